@@ -1,0 +1,583 @@
+//! Opening the services of one constellation over iceoryx2.
+//!
+//! Every service of constellation `ID` is named `cotbus/ID/<topic>` and every file iceoryx2 creates
+//! for it carries the prefix `iox2_cb_ID_` (in /dev/shm) and lives under `/tmp/iceoryx2/cotbus-ID`,
+//! so constellations never cross and [`ConstellationId::remove_leftovers`] can clean one up without
+//! touching any other. Each publish-subscribe or request-response service is paired with an event
+//! service of the same name, so receivers sleep on a WaitSet instead of polling.
+
+use crate::messages::TokenHeader;
+use core::fmt::Debug;
+use core::time::Duration;
+use iceoryx2::active_request::ActiveRequest;
+use iceoryx2::config::Config;
+use iceoryx2::port::client::Client as IoxClient;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::server::Server as IoxServer;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use std::path::PathBuf;
+
+/// The iceoryx2 service flavour every cotbus port uses: inter-process, single-threaded ports.
+pub type Svc = ipc::Service;
+
+/// Topics of a constellation, relative to `cotbus/ID/`.
+pub mod topic {
+    pub const OBSERVATION: &str = "observation";
+    pub const COT_RAW: &str = "cot/raw";
+    pub const COT_DELIVERED: &str = "cot/delivered";
+    pub const INSTRUCTION_RAW: &str = "instruction/raw";
+    pub const INSTRUCTION_DELIVERED: &str = "instruction/delivered";
+    pub const ACTION: &str = "action";
+    pub const EPISODE: &str = "episode";
+    pub const INTERCEPTOR_CONTROL: &str = "interceptor/control";
+    /// Event only: each service announces here, with its role's event id, that its ports are up.
+    pub const LIFECYCLE: &str = "lifecycle";
+}
+
+/// Errors of opening or using the bus, each naming the topic it concerns.
+#[derive(Debug, thiserror::Error)]
+pub enum BusError {
+    #[error("invalid constellation id {0:?}: use 1-24 characters from a-z, 0-9 and '-'")]
+    InvalidId(String),
+    #[error("cannot create the iceoryx2 node {node}: {message}")]
+    Node { node: String, message: String },
+    #[error("cannot open service {service}: {message}")]
+    Service { service: String, message: String },
+    #[error("cannot create a port on {service}: {message}")]
+    Port { service: String, message: String },
+    #[error("cannot send on {service}: {message}")]
+    Send { service: String, message: String },
+    #[error("cannot receive on {service}: {message}")]
+    Receive { service: String, message: String },
+    #[error("message for {service} has {len} tokens, over the maximum of {max}")]
+    Oversize { service: String, len: usize, max: usize },
+    #[error("waiting failed: {0}")]
+    Wait(String),
+}
+
+fn err_service(service: &str, e: impl Debug) -> BusError {
+    BusError::Service { service: service.to_string(), message: format!("{e:?}") }
+}
+fn err_port(service: &str, e: impl Debug) -> BusError {
+    BusError::Port { service: service.to_string(), message: format!("{e:?}") }
+}
+fn err_send(service: &str, e: impl Debug) -> BusError {
+    BusError::Send { service: service.to_string(), message: format!("{e:?}") }
+}
+fn err_recv(service: &str, e: impl Debug) -> BusError {
+    BusError::Receive { service: service.to_string(), message: format!("{e:?}") }
+}
+
+/// The name of one constellation; everything it creates in shared memory is keyed by it.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct ConstellationId(String);
+
+impl ConstellationId {
+    /// Validates an id: 1-24 characters of `a-z`, `0-9`, `-` (it becomes part of file names).
+    pub fn new(id: &str) -> Result<Self, BusError> {
+        let ok = !id.is_empty()
+            && id.len() <= 24
+            && id.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-');
+        if ok {
+            Ok(Self(id.to_string()))
+        } else {
+            Err(BusError::InvalidId(id.to_string()))
+        }
+    }
+
+    /// The id as text.
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+
+    /// Prefix of this constellation's files in /dev/shm.
+    pub fn shm_prefix(&self) -> String {
+        format!("iox2_cb_{}_", self.0)
+    }
+
+    /// Folder of this constellation's iceoryx2 bookkeeping.
+    pub fn root_dir(&self) -> PathBuf {
+        PathBuf::from(format!("/tmp/iceoryx2/cotbus-{}", self.0))
+    }
+
+    /// The iceoryx2 configuration of this constellation (built in code: no config file is needed).
+    pub fn config(&self) -> Config {
+        let mut config = Config::default();
+        // Both values are validated above to be short and file-name safe.
+        if let Ok(prefix) = FileName::new(self.shm_prefix().as_bytes()) {
+            config.global.prefix = prefix;
+        }
+        if let Ok(root) = Path::new(self.root_dir().to_string_lossy().as_bytes()) {
+            config.global.set_root_path(&root);
+        }
+        config
+    }
+
+    /// The full iceoryx2 service name of `topic`.
+    pub fn service_name(&self, topic: &str) -> String {
+        format!("cotbus/{}/{}", self.0, topic)
+    }
+
+    /// Removes every file this constellation left in /dev/shm and its bookkeeping folder. Call only
+    /// when none of its processes runs any more. Returns how many /dev/shm files were removed.
+    pub fn remove_leftovers(&self) -> usize {
+        let prefix = self.shm_prefix();
+        let mut removed = 0;
+        if let Ok(entries) = std::fs::read_dir("/dev/shm") {
+            for entry in entries.flatten() {
+                if entry.file_name().to_string_lossy().starts_with(&prefix)
+                    && std::fs::remove_file(entry.path()).is_ok()
+                {
+                    removed += 1;
+                }
+            }
+        }
+        let _ = std::fs::remove_dir_all(self.root_dir());
+        // Drop the shared parent too when this was its last constellation (fails harmlessly otherwise).
+        let _ = std::fs::remove_dir("/tmp/iceoryx2");
+        removed
+    }
+
+    /// Names of this constellation's files still in /dev/shm (for checks and tests).
+    pub fn shm_files(&self) -> Vec<String> {
+        let prefix = self.shm_prefix();
+        std::fs::read_dir("/dev/shm")
+            .map(|entries| {
+                entries
+                    .flatten()
+                    .map(|e| e.file_name().to_string_lossy().into_owned())
+                    .filter(|n| n.starts_with(&prefix))
+                    .collect()
+            })
+            .unwrap_or_default()
+    }
+}
+
+/// Keeps iceoryx2 quiet unless something is wrong (it logs to stderr, which is the service log).
+pub fn quiet_iceoryx2_logs() {
+    set_log_level(LogLevel::Error);
+}
+
+/// One process's attachment to a constellation: an iceoryx2 node and the factories of its ports.
+pub struct Bus {
+    id: ConstellationId,
+    node: Node<Svc>,
+}
+
+// Quality of service shared by every creator and opener (they must agree to open one service).
+const MAX_PUBLISHERS: usize = 4;
+const MAX_SUBSCRIBERS: usize = 8;
+const SUBSCRIBER_BUFFER: usize = 16;
+const MAX_NODES: usize = 16;
+
+impl Bus {
+    /// Creates this process's node in constellation `id`.
+    pub fn open(id: &ConstellationId, node_name: &str) -> Result<Self, BusError> {
+        quiet_iceoryx2_logs();
+        let config = id.config();
+        let name = NodeName::new(node_name)
+            .map_err(|e| BusError::Node { node: node_name.to_string(), message: format!("{e:?}") })?;
+        let node = NodeBuilder::new()
+            .name(&name)
+            .config(&config)
+            // The services handle SIGINT/SIGTERM themselves through their WaitSets.
+            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+            .create::<Svc>()
+            .map_err(|e| BusError::Node { node: node_name.to_string(), message: format!("{e:?}") })?;
+        // A crashed predecessor (kill -9) leaves its node marked dead; reclaim its resources now.
+        let _ = node.try_cleanup_dead_nodes();
+        Ok(Self { id: id.clone(), node })
+    }
+
+    /// The constellation this bus belongs to.
+    pub fn id(&self) -> &ConstellationId {
+        &self.id
+    }
+
+    /// The underlying node.
+    pub fn node(&self) -> &Node<Svc> {
+        &self.node
+    }
+
+    fn name(&self, topic: &str) -> Result<(String, ServiceName), BusError> {
+        let full = self.id.service_name(topic);
+        let name = ServiceName::new(&full).map_err(|e| err_service(&full, e))?;
+        Ok((full, name))
+    }
+
+    /// A notifier on the event service paired with `topic`.
+    pub fn notifier(&self, topic: &str) -> Result<Notifier<Svc>, BusError> {
+        let (full, name) = self.name(topic)?;
+        let ev = self
+            .node
+            .service_builder(&name)
+            .event()
+            .max_nodes(MAX_NODES)
+            .open_or_create()
+            .map_err(|e| err_service(&full, e))?;
+        ev.notifier_builder().create().map_err(|e| err_port(&full, e))
+    }
+
+    /// A listener on the event service paired with `topic`.
+    pub fn listener(&self, topic: &str) -> Result<Listener<Svc>, BusError> {
+        let (full, name) = self.name(topic)?;
+        let ev = self
+            .node
+            .service_builder(&name)
+            .event()
+            .max_nodes(MAX_NODES)
+            .open_or_create()
+            .map_err(|e| err_service(&full, e))?;
+        ev.listener_builder().create().map_err(|e| err_port(&full, e))
+    }
+
+    /// A publisher of fixed-size messages on `topic`.
+    pub fn outbox<T: Debug + Copy + ZeroCopySend + 'static>(&self, topic: &str) -> Result<Outbox<T>, BusError> {
+        let (full, name) = self.name(topic)?;
+        let service = self
+            .node
+            .service_builder(&name)
+            .publish_subscribe::<T>()
+            .max_publishers(MAX_PUBLISHERS)
+            .max_subscribers(MAX_SUBSCRIBERS)
+            .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
+            .max_nodes(MAX_NODES)
+            .open_or_create()
+            .map_err(|e| err_service(&full, e))?;
+        let publisher = service.publisher_builder().create().map_err(|e| err_port(&full, e))?;
+        Ok(Outbox { publisher, notifier: self.notifier(topic)?, service: full })
+    }
+
+    /// A subscriber of fixed-size messages on `topic`.
+    pub fn inbox<T: Debug + Copy + ZeroCopySend + 'static>(&self, topic: &str) -> Result<Inbox<T>, BusError> {
+        let (full, name) = self.name(topic)?;
+        let service = self
+            .node
+            .service_builder(&name)
+            .publish_subscribe::<T>()
+            .max_publishers(MAX_PUBLISHERS)
+            .max_subscribers(MAX_SUBSCRIBERS)
+            .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
+            .max_nodes(MAX_NODES)
+            .open_or_create()
+            .map_err(|e| err_service(&full, e))?;
+        let subscriber =
+            service.subscriber_builder().buffer_size(SUBSCRIBER_BUFFER).create().map_err(|e| err_port(&full, e))?;
+        Ok(Inbox { subscriber, listener: self.listener(topic)?, service: full })
+    }
+
+    fn token_service(
+        &self,
+        topic: &str,
+    ) -> Result<(String, iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u32], TokenHeader>), BusError>
+    {
+        let (full, name) = self.name(topic)?;
+        let service = self
+            .node
+            .service_builder(&name)
+            .publish_subscribe::<[u32]>()
+            .user_header::<TokenHeader>()
+            .max_publishers(MAX_PUBLISHERS)
+            .max_subscribers(MAX_SUBSCRIBERS)
+            .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
+            .max_nodes(MAX_NODES)
+            .open_or_create()
+            .map_err(|e| err_service(&full, e))?;
+        Ok((full, service))
+    }
+
+    /// A publisher of token-id slices (CoT, instruction) of at most `max_tokens` ids.
+    pub fn token_outbox(&self, topic: &str, max_tokens: usize) -> Result<TokenOutbox, BusError> {
+        let (full, service) = self.token_service(topic)?;
+        // The default slice length is 1 (FACTS.md): size the loans for the longest allowed message.
+        let publisher = service
+            .publisher_builder()
+            .initial_max_slice_len(max_tokens)
+            .allocation_strategy(AllocationStrategy::Static)
+            .create()
+            .map_err(|e| err_port(&full, e))?;
+        Ok(TokenOutbox { publisher, notifier: self.notifier(topic)?, service: full, max_tokens })
+    }
+
+    /// A subscriber of token-id slices.
+    pub fn token_inbox(&self, topic: &str) -> Result<TokenInbox, BusError> {
+        let (full, service) = self.token_service(topic)?;
+        let subscriber =
+            service.subscriber_builder().buffer_size(SUBSCRIBER_BUFFER).create().map_err(|e| err_port(&full, e))?;
+        Ok(TokenInbox { subscriber, listener: self.listener(topic)?, service: full })
+    }
+
+    fn rr_service<Req, Resp>(
+        &self,
+        topic: &str,
+    ) -> Result<(String, iceoryx2::service::port_factory::request_response::PortFactory<Svc, Req, (), Resp, ()>), BusError>
+    where
+        Req: Debug + Copy + ZeroCopySend + 'static,
+        Resp: Debug + Copy + ZeroCopySend + 'static,
+    {
+        let (full, name) = self.name(topic)?;
+        let service = self
+            .node
+            .service_builder(&name)
+            .request_response::<Req, Resp>()
+            .max_clients(8)
+            .max_servers(2)
+            .max_nodes(MAX_NODES)
+            .max_active_requests_per_client(4)
+            .max_response_buffer_size(4)
+            .open_or_create()
+            .map_err(|e| err_service(&full, e))?;
+        Ok((full, service))
+    }
+
+    /// The serving side of the request-response service `topic`.
+    pub fn server<Req, Resp>(&self, topic: &str) -> Result<Server<Req, Resp>, BusError>
+    where
+        Req: Debug + Copy + ZeroCopySend + 'static,
+        Resp: Debug + Copy + ZeroCopySend + 'static,
+    {
+        let (full, service) = self.rr_service::<Req, Resp>(topic)?;
+        let server = service.server_builder().create().map_err(|e| err_port(&full, e))?;
+        let reply_topic = format!("{topic}/reply");
+        Ok(Server {
+            server,
+            listener: self.listener(topic)?,
+            reply_notifier: self.notifier(&reply_topic)?,
+            service: full,
+        })
+    }
+
+    /// The calling side of the request-response service `topic`.
+    pub fn client<Req, Resp>(&self, topic: &str) -> Result<Client<Req, Resp>, BusError>
+    where
+        Req: Debug + Copy + ZeroCopySend + 'static,
+        Resp: Debug + Copy + ZeroCopySend + 'static,
+    {
+        let (full, service) = self.rr_service::<Req, Resp>(topic)?;
+        let client = service.client_builder().create().map_err(|e| err_port(&full, e))?;
+        let reply_topic = format!("{topic}/reply");
+        Ok(Client {
+            client,
+            notifier: self.notifier(topic)?,
+            reply_listener: self.listener(&reply_topic)?,
+            service: full,
+        })
+    }
+}
+
+/// Publishes fixed-size messages and wakes the subscribers.
+pub struct Outbox<T: Debug + Copy + ZeroCopySend + 'static> {
+    publisher: Publisher<Svc, T, ()>,
+    notifier: Notifier<Svc>,
+    service: String,
+}
+
+impl<T: Debug + Copy + ZeroCopySend + 'static> Outbox<T> {
+    /// Sends one message (written straight into shared memory) and notifies. Returns how many
+    /// subscribers received it.
+    pub fn send(&self, value: T) -> Result<usize, BusError> {
+        let sample = self.publisher.loan_uninit().map_err(|e| err_send(&self.service, e))?;
+        let n = sample.write_payload(value).send().map_err(|e| err_send(&self.service, e))?;
+        self.notifier.notify().map_err(|e| err_send(&self.service, e))?;
+        Ok(n)
+    }
+}
+
+/// Receives fixed-size messages; attach [`Inbox::listener`] to a WaitSet to sleep until one comes.
+pub struct Inbox<T: Debug + Copy + ZeroCopySend + 'static> {
+    subscriber: Subscriber<Svc, T, ()>,
+    listener: Listener<Svc>,
+    service: String,
+}
+
+impl<T: Debug + Copy + ZeroCopySend + 'static> Inbox<T> {
+    /// The listener woken on every send.
+    pub fn listener(&self) -> &Listener<Svc> {
+        &self.listener
+    }
+
+    /// The next waiting message, copied out, if any. Pending wake-ups are consumed as well.
+    pub fn try_recv(&self) -> Result<Option<T>, BusError> {
+        let _ = self.listener.try_wait(|_| {});
+        match self.subscriber.receive().map_err(|e| err_recv(&self.service, e))? {
+            Some(sample) => Ok(Some(*sample.payload())),
+            None => Ok(None),
+        }
+    }
+
+    /// The full service name.
+    pub fn service(&self) -> &str {
+        &self.service
+    }
+}
+
+/// Publishes token-id slices with a [`TokenHeader`].
+pub struct TokenOutbox {
+    publisher: Publisher<Svc, [u32], TokenHeader>,
+    notifier: Notifier<Svc>,
+    service: String,
+    max_tokens: usize,
+}
+
+impl TokenOutbox {
+    /// Sends `ids` with `header` (its `n_tokens` is set here). Refuses more than the maximum.
+    pub fn send(&self, mut header: TokenHeader, ids: &[u32]) -> Result<usize, BusError> {
+        if ids.len() > self.max_tokens {
+            return Err(BusError::Oversize { service: self.service.clone(), len: ids.len(), max: self.max_tokens });
+        }
+        header.n_tokens = ids.len() as u32;
+        let mut sample = self.publisher.loan_slice_uninit(ids.len()).map_err(|e| err_send(&self.service, e))?;
+        *sample.user_header_mut() = header;
+        let sample = sample.write_from_slice(ids);
+        let n = sample.send().map_err(|e| err_send(&self.service, e))?;
+        self.notifier.notify().map_err(|e| err_send(&self.service, e))?;
+        Ok(n)
+    }
+
+    /// The longest slice this outbox sends.
+    pub fn max_tokens(&self) -> usize {
+        self.max_tokens
+    }
+}
+
+/// Receives token-id slices.
+pub struct TokenInbox {
+    subscriber: Subscriber<Svc, [u32], TokenHeader>,
+    listener: Listener<Svc>,
+    service: String,
+}
+
+impl TokenInbox {
+    /// The listener woken on every send.
+    pub fn listener(&self) -> &Listener<Svc> {
+        &self.listener
+    }
+
+    /// The next waiting message (header and ids copied out), if any.
+    pub fn try_recv(&self) -> Result<Option<(TokenHeader, Vec<u32>)>, BusError> {
+        let _ = self.listener.try_wait(|_| {});
+        match self.subscriber.receive().map_err(|e| err_recv(&self.service, e))? {
+            Some(sample) => Ok(Some((*sample.user_header(), sample.payload().to_vec()))),
+            None => Ok(None),
+        }
+    }
+}
+
+/// The serving side of a request-response service.
+pub struct Server<Req: Debug + Copy + ZeroCopySend + 'static, Resp: Debug + Copy + ZeroCopySend + 'static> {
+    server: IoxServer<Svc, Req, (), Resp, ()>,
+    listener: Listener<Svc>,
+    reply_notifier: Notifier<Svc>,
+    service: String,
+}
+
+/// A request being served; answer it with [`Server::reply`].
+pub struct Pending<Req: Debug + Copy + ZeroCopySend + 'static, Resp: Debug + Copy + ZeroCopySend + 'static> {
+    active: ActiveRequest<Svc, Req, (), Resp, ()>,
+}
+
+impl<Req: Debug + Copy + ZeroCopySend + 'static, Resp: Debug + Copy + ZeroCopySend + 'static> Pending<Req, Resp> {
+    /// The request.
+    pub fn request(&self) -> Req {
+        *self.active.payload()
+    }
+}
+
+impl<Req: Debug + Copy + ZeroCopySend + 'static, Resp: Debug + Copy + ZeroCopySend + 'static> Server<Req, Resp> {
+    /// The listener woken when a request arrives.
+    pub fn listener(&self) -> &Listener<Svc> {
+        &self.listener
+    }
+
+    /// The next waiting request, if any.
+    pub fn try_recv(&self) -> Result<Option<Pending<Req, Resp>>, BusError> {
+        let _ = self.listener.try_wait(|_| {});
+        match self.server.receive().map_err(|e| err_recv(&self.service, e))? {
+            Some(active) => Ok(Some(Pending { active })),
+            None => Ok(None),
+        }
+    }
+
+    /// Answers a request and wakes the caller.
+    pub fn reply(&self, pending: Pending<Req, Resp>, response: Resp) -> Result<(), BusError> {
+        pending.active.send_copy(response).map_err(|e| err_send(&self.service, e))?;
+        self.reply_notifier.notify().map_err(|e| err_send(&self.service, e))?;
+        Ok(())
+    }
+}
+
+/// The calling side of a request-response service.
+pub struct Client<Req: Debug + Copy + ZeroCopySend + 'static, Resp: Debug + Copy + ZeroCopySend + 'static> {
+    client: IoxClient<Svc, Req, (), Resp, ()>,
+    notifier: Notifier<Svc>,
+    reply_listener: Listener<Svc>,
+    service: String,
+}
+
+/// Why a call returned without a response.
+#[derive(Debug, thiserror::Error)]
+pub enum CallError {
+    #[error("no response within {0:?}")]
+    Timeout(Duration),
+    #[error("call given up by the caller")]
+    Abandoned,
+    #[error(transparent)]
+    Bus(#[from] BusError),
+}
+
+impl<Req: Debug + Copy + ZeroCopySend + 'static, Resp: Debug + Copy + ZeroCopySend + 'static> Client<Req, Resp> {
+    /// Sends `request` and sleeps on the reply event until the response comes, `timeout` passes, or
+    /// `keep_waiting` (asked about every `slice`) says to give up.
+    pub fn call(
+        &self,
+        request: Req,
+        timeout: Duration,
+        slice: Duration,
+        mut keep_waiting: impl FnMut() -> bool,
+    ) -> Result<Resp, CallError> {
+        let pending = self.client.send_copy(request).map_err(|e| err_send(&self.service, e))?;
+        self.notifier.notify().map_err(|e| err_send(&self.service, e))?;
+        let deadline = std::time::Instant::now() + timeout;
+        loop {
+            if let Some(response) = pending.receive().map_err(|e| err_recv(&self.service, e))? {
+                return Ok(*response.payload());
+            }
+            let now = std::time::Instant::now();
+            if now >= deadline {
+                return Err(CallError::Timeout(timeout));
+            }
+            if !keep_waiting() {
+                return Err(CallError::Abandoned);
+            }
+            let _ = self.reply_listener.timed_wait(|_| {}, slice.min(deadline - now));
+        }
+    }
+}
+
+/// A WaitSet that returns early on SIGINT/SIGTERM, so services stop cleanly.
+pub fn new_waitset() -> Result<WaitSet<Svc>, BusError> {
+    WaitSetBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+        .create::<Svc>()
+        .map_err(|e| BusError::Wait(format!("{e:?}")))
+}
+
+/// Attaches a listener to a WaitSet; keep the guard alive as long as the attachment should last.
+pub fn attach<'w, 'a>(
+    waitset: &'w WaitSet<Svc>,
+    listener: &'a Listener<Svc>,
+) -> Result<WaitSetGuard<'w, 'a, Svc>, BusError> {
+    waitset.attach_notification(listener).map_err(|e| BusError::Wait(format!("{e:?}")))
+}
+
+/// Sleeps until any attached listener fires or `timeout` passes; false when the process was asked
+/// to terminate (SIGINT/SIGTERM).
+pub fn wait(waitset: &WaitSet<Svc>, timeout: Duration) -> Result<bool, BusError> {
+    let result = waitset
+        .wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, timeout)
+        .map_err(|e| BusError::Wait(format!("{e:?}")))?;
+    Ok(!matches!(result, iceoryx2::waitset::WaitSetRunResult::TerminationRequest))
+}

@@ -1,0 +1,326 @@
+//! The `#[repr(C)]` message types. Sizes and alignments are pinned by the tests at the bottom, so a
+//! C or Python peer can read them from the documented layout (all little-endian, no implicit padding).
+
+use crate::stamp::Stamp;
+use iceoryx2::prelude::ZeroCopySend;
+
+/// Entities (objects and fixtures) an observation can carry.
+pub const MAX_ENTITIES: usize = 16;
+/// Articulated fixture joints (drawers, doors, knobs) an observation can carry.
+pub const MAX_FIXTURE_JOINTS: usize = 8;
+/// Control steps in one action chunk (executed open-loop, as DeepThinkVLA does).
+pub const CHUNK_LEN: usize = 10;
+/// Degrees of freedom of one action row: dx, dy, dz, droll, dpitch, dyaw, gripper.
+pub const ACTION_DIM: usize = 7;
+/// Chunks an episode can take (520 steps of LIBERO-Long / 10, rounded up, with room to spare).
+pub const MAX_CHUNKS: usize = 64;
+/// Longest CoT (in tokens) the `cot/*` services accept; longer ones are refused at the sender.
+pub const MAX_COT_TOKENS: usize = 512;
+/// Longest instruction (in tokens) the `instruction/*` services accept.
+pub const MAX_INSTRUCTION_TOKENS: usize = 128;
+/// Marks an unused entity slot.
+pub const NO_ENTITY: u32 = u32::MAX;
+
+/// Pose of one scene entity in the world frame.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
+#[type_name("cotbus::EntityPose")]
+pub struct EntityPose {
+    /// Index into [`crate::entity::ENTITIES`], or [`NO_ENTITY`].
+    pub entity: u32,
+    /// Which instance of that entity type (0 for `plate_1`, 1 for `plate_2`).
+    pub instance: u32,
+    pub pos: [f32; 3],
+    /// Orientation quaternion (w, x, y, z), MuJoCo's convention.
+    pub quat: [f32; 4],
+}
+
+impl Default for EntityPose {
+    fn default() -> Self {
+        Self { entity: NO_ENTITY, instance: 0, pos: [0.0; 3], quat: [1.0, 0.0, 0.0, 0.0] }
+    }
+}
+
+/// What the simulator publishes at every chunk boundary (`observation`).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
+#[type_name("cotbus::Observation")]
+pub struct Observation {
+    pub schema_version: u32,
+    /// Suite index (see `cotbus_simulator::Suite`).
+    pub suite: u32,
+    /// Task index within the suite, 0-9.
+    pub task: u32,
+    /// Number of used slots in `entities`.
+    pub n_entities: u32,
+    pub episode_id: u64,
+    /// Control step (after the settle steps) at which this observation was taken.
+    pub step: u32,
+    pub max_steps: u32,
+    /// End-effector position, metres, world frame.
+    pub eef_pos: [f32; 3],
+    /// End-effector orientation as an axis-angle vector, radians.
+    pub eef_axis_angle: [f32; 3],
+    /// Finger positions (left, right): distance of each finger from the closed position, metres.
+    pub gripper: [f32; 2],
+    /// Articulation positions of the scene's fixtures (drawers, doors, knobs), in scene order.
+    pub fixture_qpos: [f32; MAX_FIXTURE_JOINTS],
+    /// Privileged state: poses of the scene's entities, for the oracle and the expert.
+    pub entities: [EntityPose; MAX_ENTITIES],
+    pub stamp: Stamp,
+}
+
+impl Default for Observation {
+    fn default() -> Self {
+        let mut o: Self = bytemuck::Zeroable::zeroed();
+        o.schema_version = crate::SCHEMA_VERSION;
+        o.entities = [EntityPose::default(); MAX_ENTITIES];
+        o
+    }
+}
+
+impl Observation {
+    /// The used entity slots.
+    pub fn entities(&self) -> &[EntityPose] {
+        &self.entities[..(self.n_entities as usize).min(MAX_ENTITIES)]
+    }
+}
+
+/// Header of a token-id slice (`cot/*` and `instruction/*`); the payload is `[u32]` token ids.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
+#[type_name("cotbus::TokenHeader")]
+pub struct TokenHeader {
+    pub schema_version: u32,
+    /// Number of token ids in the payload slice.
+    pub n_tokens: u32,
+    pub episode_id: u64,
+    /// Control step of the observation this message answers.
+    pub step: u32,
+    /// Generation of the interceptor policy that produced it (0: not intercepted).
+    pub policy_generation: u32,
+    /// Seed of that policy.
+    pub policy_seed: u64,
+    /// Name of that policy, NUL-padded ASCII ("passthrough", "entity_swap", ...; empty: direct).
+    pub policy_name: [u8; 32],
+    pub stamp: Stamp,
+}
+
+impl Default for TokenHeader {
+    fn default() -> Self {
+        let mut h: Self = bytemuck::Zeroable::zeroed();
+        h.schema_version = crate::SCHEMA_VERSION;
+        h
+    }
+}
+
+/// A 10x7 action chunk answering one observation (`action`).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
+#[type_name("cotbus::ActionChunk")]
+pub struct ActionChunk {
+    pub episode_id: u64,
+    pub step: u32,
+    pub schema_version: u32,
+    /// Rows of [dx, dy, dz, droll, dpitch, dyaw, gripper], each in [-1, 1].
+    pub actions: [[f32; ACTION_DIM]; CHUNK_LEN],
+    pub stamp: Stamp,
+}
+
+impl Default for ActionChunk {
+    fn default() -> Self {
+        let mut a: Self = bytemuck::Zeroable::zeroed();
+        a.schema_version = crate::SCHEMA_VERSION;
+        a
+    }
+}
+
+/// What the supervisor asks the simulator to run (`episode`, request).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
+#[type_name("cotbus::EpisodeRequest")]
+pub struct EpisodeRequest {
+    pub schema_version: u32,
+    pub suite: u32,
+    pub task: u32,
+    /// Episode index within (task, seed), picks the initial state.
+    pub episode_index: u32,
+    pub seed: u64,
+    /// Unique per attempt, so messages of an aborted attempt are never matched to a re-run.
+    pub episode_id: u64,
+    /// 0: the suite's default.
+    pub max_steps: u32,
+    /// How long the simulator waits for an action chunk before giving the attempt up.
+    pub chunk_timeout_ms: u32,
+    pub flags: u32,
+    pub _reserved: u32,
+}
+
+impl Default for EpisodeRequest {
+    fn default() -> Self {
+        let mut r: Self = bytemuck::Zeroable::zeroed();
+        r.schema_version = crate::SCHEMA_VERSION;
+        r
+    }
+}
+
+/// How an episode attempt ended, from the simulator's side.
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EpisodeStatus {
+    /// Ran to success or to the step limit.
+    Completed = 0,
+    /// An action chunk did not arrive in time (a service died or hung): re-run the attempt.
+    Timeout = 1,
+    /// The request named no known suite or task, or was otherwise invalid.
+    BadRequest = 2,
+    /// The simulator failed (physics error).
+    Internal = 3,
+    /// The simulator is shutting down.
+    Aborted = 4,
+}
+
+impl EpisodeStatus {
+    /// Decodes the wire value; unknown values read as `Internal`.
+    pub fn from_wire(v: u32) -> Self {
+        match v {
+            0 => Self::Completed,
+            1 => Self::Timeout,
+            2 => Self::BadRequest,
+            4 => Self::Aborted,
+            _ => Self::Internal,
+        }
+    }
+}
+
+/// The simulator's answer (`episode`, response).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
+#[type_name("cotbus::EpisodeResponse")]
+pub struct EpisodeResponse {
+    pub schema_version: u32,
+    /// An [`EpisodeStatus`].
+    pub status: u32,
+    pub episode_id: u64,
+    /// 1 when the goal held at some step.
+    pub success: u32,
+    /// Control steps taken (settle steps excluded).
+    pub steps: u32,
+    pub chunks: u32,
+    pub _reserved: u32,
+    /// Simulator wall time of the attempt.
+    pub wall_ns: u64,
+    /// Per chunk, the one-way latency of every hop (ns), from the stamps of the chunk's messages.
+    pub hop_ns: [[u32; crate::stamp::HOP_COUNT]; MAX_CHUNKS],
+    /// Why the attempt failed, NUL-padded UTF-8 (empty when completed).
+    pub error: [u8; 128],
+}
+
+impl Default for EpisodeResponse {
+    fn default() -> Self {
+        let mut r: Self = bytemuck::Zeroable::zeroed();
+        r.schema_version = crate::SCHEMA_VERSION;
+        r
+    }
+}
+
+/// Which hop an interceptor control request addresses.
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum InterceptedHop {
+    Cot = 0,
+    Instruction = 1,
+}
+
+/// Operations on the running interceptor (`interceptor/control`, request).
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ControlOp {
+    /// Report the active policies.
+    Get = 0,
+    /// Replace the policy of one hop with the spec in the request.
+    Set = 1,
+}
+
+/// Capacity of the text fields of control messages.
+pub const CONTROL_TEXT_LEN: usize = 496;
+
+/// A control request to the interceptor.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
+#[type_name("cotbus::ControlRequest")]
+pub struct ControlRequest {
+    pub schema_version: u32,
+    /// A [`ControlOp`].
+    pub op: u32,
+    /// An [`InterceptedHop`].
+    pub hop: u32,
+    pub _reserved: u32,
+    /// The policy spec (name, short form or JSON), NUL-padded UTF-8.
+    pub spec: [u8; CONTROL_TEXT_LEN],
+}
+
+/// The interceptor's answer to a [`ControlRequest`].
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
+#[type_name("cotbus::ControlResponse")]
+pub struct ControlResponse {
+    pub schema_version: u32,
+    /// 0: accepted; 1: refused (the previous policy stays active).
+    pub status: u32,
+    /// Generation of the active CoT-hop policy after the request.
+    pub generation: u32,
+    pub _reserved: u32,
+    /// On success, the active policies as JSON; on refusal, what is wrong with the spec.
+    pub message: [u8; CONTROL_TEXT_LEN],
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::mem::{align_of, size_of};
+
+    // These pins are the documented layout (README, "Messages"): a change here is a schema change.
+    #[test]
+    fn layouts_are_pinned() {
+        assert_eq!((size_of::<crate::HopTimes>(), align_of::<crate::HopTimes>()), (16, 8));
+        assert_eq!((size_of::<Stamp>(), align_of::<Stamp>()), (104, 8));
+        assert_eq!((size_of::<EntityPose>(), align_of::<EntityPose>()), (36, 4));
+        assert_eq!((size_of::<Observation>(), align_of::<Observation>()), (776, 8));
+        assert_eq!((size_of::<TokenHeader>(), align_of::<TokenHeader>()), (168, 8));
+        assert_eq!((size_of::<ActionChunk>(), align_of::<ActionChunk>()), (400, 8));
+        assert_eq!((size_of::<EpisodeRequest>(), align_of::<EpisodeRequest>()), (48, 8));
+        assert_eq!((size_of::<EpisodeResponse>(), align_of::<EpisodeResponse>()), (1704, 8));
+        assert_eq!((size_of::<ControlRequest>(), align_of::<ControlRequest>()), (512, 4));
+        assert_eq!((size_of::<ControlResponse>(), align_of::<ControlResponse>()), (512, 4));
+    }
+
+    #[test]
+    fn field_offsets_of_the_observation_are_pinned() {
+        assert_eq!(std::mem::offset_of!(Observation, episode_id), 16);
+        assert_eq!(std::mem::offset_of!(Observation, eef_pos), 32);
+        assert_eq!(std::mem::offset_of!(Observation, entities), 96);
+        assert_eq!(std::mem::offset_of!(Observation, stamp), 672);
+        assert_eq!(std::mem::offset_of!(ActionChunk, actions), 16);
+        assert_eq!(std::mem::offset_of!(TokenHeader, stamp), 64);
+    }
+
+    #[test]
+    fn defaults_carry_the_schema_version_and_empty_slots() {
+        let o = Observation::default();
+        assert_eq!(o.schema_version, crate::SCHEMA_VERSION);
+        assert!(o.entities.iter().all(|e| e.entity == NO_ENTITY));
+        assert!(o.entities().is_empty());
+        assert_eq!(EpisodeStatus::from_wire(1), EpisodeStatus::Timeout);
+        assert_eq!(EpisodeStatus::from_wire(77), EpisodeStatus::Internal);
+    }
+
+    #[test]
+    fn fixed_strings_round_trip_and_cut_at_char_boundaries() {
+        let mut f = [0u8; 8];
+        crate::write_fixed_str(&mut f, "entity_swap");
+        assert_eq!(crate::read_fixed_str(&f), "entity_s");
+        crate::write_fixed_str(&mut f, "ab\u{e9}\u{e9}\u{e9}\u{e9}");
+        assert_eq!(crate::read_fixed_str(&f), "ab\u{e9}\u{e9}\u{e9}");
+    }
+}
