@@ -1,0 +1,272 @@
+//! A task's MuJoCo world driven with LIBERO's action semantics.
+
+use crate::layout::{initial_layout, Layout};
+use crate::predicate;
+use crate::rotation::{axis_angle_from_quat, normalize, quat_from_axis_angle, quat_from_yaw, quat_mul};
+use crate::scene::{self, FINGER_OPEN, SUBSTEPS};
+use crate::suite::Task;
+use ipc_schema::messages::{EntityPose, Observation, ACTION_DIM, MAX_ENTITIES};
+use mujoco_rs::prelude::*;
+use mujoco_rs::wrappers::mj_model::MjtObjBase as MjtObj;
+use std::sync::Arc;
+
+/// Metres of end-effector motion per control step at action 1.0 (LIBERO's scaling).
+pub const POS_SCALE: f64 = 0.05;
+/// Radians of end-effector rotation per control step at action 1.0.
+pub const ROT_SCALE: f64 = 0.5;
+/// Settle steps of the no-op action before the policy acts (LIBERO's protocol).
+pub const SETTLE_STEPS: u32 = 10;
+/// The no-op action: hold still, gripper open.
+pub const NOOP: [f32; ACTION_DIM] = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0];
+/// Where the hand starts.
+pub const HOME: [f64; 3] = [0.0, -0.2, 0.3];
+/// The hand stays inside this box (x, y, z ranges), so no action can fling it away.
+const WORKSPACE: [(f64, f64); 3] = [(-0.45, 0.45), (-0.45, 0.45), (0.0, 0.55)];
+
+/// Errors of building or stepping a world.
+#[derive(Debug, thiserror::Error)]
+pub enum EnvError {
+    #[error(transparent)]
+    Scene(#[from] scene::SceneError),
+    #[error("MuJoCo refused the scene {name}: {message}")]
+    Model { name: String, message: String },
+    #[error("scene {name} lacks {what}")]
+    Missing { name: String, what: String },
+}
+
+/// Body and joint addresses of one scene item.
+#[derive(Debug, Clone)]
+struct ItemIndex {
+    body: usize,
+    qpos_adr: usize,
+    qvel_adr: usize,
+}
+
+/// One task's world.
+pub struct Env {
+    task: Task,
+    data: MjData<Arc<MjModel>>,
+    items: Vec<ItemIndex>,
+    geom_body: Vec<usize>,
+    finger_qpos: [usize; 2],
+    hand_qpos: usize,
+    hand_body: usize,
+    target_pos: [f64; 3],
+    target_quat: [f64; 4],
+    gripper_ctrl: f64,
+    step: u32,
+}
+
+impl Env {
+    /// Builds the world of `task` from the scene the project writes for it.
+    pub fn new(task: &Task) -> Result<Self, EnvError> {
+        let xml = scene::task_mjcf(task)?;
+        Self::from_mjcf(task, &xml, &format!("{} task {}", task.suite, task.index))
+    }
+
+    /// Builds the world of `task` from MJCF text; `name` identifies it in errors (a file name).
+    pub fn from_mjcf(task: &Task, xml: &str, name: &str) -> Result<Self, EnvError> {
+        let model = MjModel::from_xml_string(xml)
+            .map_err(|e| EnvError::Model { name: name.to_string(), message: e.to_string() })?;
+        let model = Arc::new(model);
+        let missing = |what: String| EnvError::Missing { name: name.to_string(), what };
+        let mut items = Vec::new();
+        for item in &task.objects {
+            let body = model
+                .name_to_id(MjtObj::mjOBJ_BODY, &item.instance)
+                .ok_or_else(|| missing(format!("body {}", item.instance)))?;
+            let joint = model
+                .name_to_id(MjtObj::mjOBJ_JOINT, &item.instance)
+                .ok_or_else(|| missing(format!("free joint {}", item.instance)))?;
+            items.push(ItemIndex {
+                body,
+                qpos_adr: model.jnt_qposadr()[joint] as usize,
+                qvel_adr: model.jnt_dofadr()[joint] as usize,
+            });
+        }
+        let finger = |n: &str| {
+            model
+                .name_to_id(MjtObj::mjOBJ_JOINT, n)
+                .map(|j| model.jnt_qposadr()[j] as usize)
+                .ok_or_else(|| missing(format!("joint {n}")))
+        };
+        let finger_qpos = [finger("finger_left")?, finger("finger_right")?];
+        let hand_body = model.name_to_id(MjtObj::mjOBJ_BODY, "hand").ok_or_else(|| missing("body hand".into()))?;
+        let hand_joint =
+            model.name_to_id(MjtObj::mjOBJ_JOINT, "hand").ok_or_else(|| missing("free joint hand".into()))?;
+        let hand_qpos = model.jnt_qposadr()[hand_joint] as usize;
+        if model.name_to_id(MjtObj::mjOBJ_BODY, "hand_target").is_none() || model.ffi().nmocap != 1 {
+            return Err(missing("the mocap body hand_target".into()));
+        }
+        let geom_body = model.geom_bodyid().iter().map(|&b| b as usize).collect();
+        let data = MjData::new(model.clone());
+        Ok(Self {
+            task: task.clone(),
+            data,
+            items,
+            geom_body,
+            finger_qpos,
+            hand_qpos,
+            hand_body,
+            target_pos: HOME,
+            target_quat: [1.0, 0.0, 0.0, 0.0],
+            gripper_ctrl: FINGER_OPEN,
+            step: 0,
+        })
+    }
+
+    /// The task this world runs.
+    pub fn task(&self) -> &Task {
+        &self.task
+    }
+
+    /// Resets to initial state `init_index` and runs the settle steps.
+    pub fn reset(&mut self, init_index: u32) {
+        let layout = initial_layout(&self.task, init_index);
+        self.reset_to(&layout);
+    }
+
+    /// Resets to a given layout and runs the settle steps.
+    pub fn reset_to(&mut self, layout: &Layout) {
+        self.data.reset();
+        for (item, (idx, p)) in self.task.objects.iter().zip(self.items.iter().zip(&layout.placements)) {
+            let half_h = scene::object_spec(item.entity).map_or(0.0, |s| s.shape.half_height());
+            let q = quat_from_yaw(p.yaw);
+            let qpos = self.data.qpos_mut();
+            qpos[idx.qpos_adr..idx.qpos_adr + 7].copy_from_slice(&[p.x, p.y, half_h + 0.001, q[0], q[1], q[2], q[3]]);
+        }
+        self.target_pos = HOME;
+        self.target_quat = [1.0, 0.0, 0.0, 0.0];
+        self.gripper_ctrl = FINGER_OPEN;
+        self.data.mocap_pos_mut()[0] = HOME;
+        self.data.mocap_quat_mut()[0] = self.target_quat;
+        let h = self.hand_qpos;
+        self.data.qpos_mut()[h..h + 7].copy_from_slice(&[HOME[0], HOME[1], HOME[2], 1.0, 0.0, 0.0, 0.0]);
+        for f in self.finger_qpos {
+            self.data.qpos_mut()[f] = FINGER_OPEN;
+        }
+        self.data.forward();
+        for _ in 0..SETTLE_STEPS {
+            self.apply(&NOOP);
+        }
+        self.step = 0;
+    }
+
+    /// Executes one 20 Hz control step of LIBERO's 7-D action: the position target moves by
+    /// `a[0..3] * 0.05 m`, the orientation by the axis-angle `a[3..6] * 0.5 rad`, the gripper opens
+    /// at -1 and closes at +1. Values outside [-1, 1] are clipped, NaN reads as 0.
+    pub fn apply(&mut self, action: &[f32; ACTION_DIM]) {
+        let a: Vec<f64> = action.iter().map(|&v| if v.is_finite() { (v as f64).clamp(-1.0, 1.0) } else { 0.0 }).collect();
+        let start = self.target_pos;
+        for k in 0..3 {
+            self.target_pos[k] = (self.target_pos[k] + a[k] * POS_SCALE).clamp(WORKSPACE[k].0, WORKSPACE[k].1);
+        }
+        let start_quat = self.target_quat;
+        let delta = quat_from_axis_angle([a[3] * ROT_SCALE, a[4] * ROT_SCALE, a[5] * ROT_SCALE]);
+        self.target_quat = normalize(quat_mul(delta, self.target_quat));
+        self.gripper_ctrl = (1.0 - a[6]) / 2.0 * FINGER_OPEN;
+        self.data.ctrl_mut()[0] = self.gripper_ctrl;
+        self.data.ctrl_mut()[1] = self.gripper_ctrl;
+        // The mocap moves along the segment over the control step, as a pose controller would
+        // track its target, instead of jumping 5 cm at once.
+        for s in 1..=SUBSTEPS {
+            let f = s as f64 / SUBSTEPS as f64;
+            let mut p = [0.0; 3];
+            for k in 0..3 {
+                p[k] = start[k] + (self.target_pos[k] - start[k]) * f;
+            }
+            self.data.mocap_pos_mut()[0] = p;
+            self.data.mocap_quat_mut()[0] = normalize(nlerp(start_quat, self.target_quat, f));
+            self.data.step();
+        }
+        self.step += 1;
+    }
+
+    /// Control steps taken since the settle steps.
+    pub fn step_count(&self) -> u32 {
+        self.step
+    }
+
+    /// World position and orientation of scene item `i` (task object order).
+    pub fn item_pose(&self, i: usize) -> ([f64; 3], [f64; 4]) {
+        let adr = self.items[i].qpos_adr;
+        let q = &self.data.qpos()[adr..adr + 7];
+        ([q[0], q[1], q[2]], [q[3], q[4], q[5], q[6]])
+    }
+
+    /// Linear velocity of scene item `i`.
+    pub fn item_speed(&self, i: usize) -> f64 {
+        let adr = self.items[i].qvel_adr;
+        let v = &self.data.qvel()[adr..adr + 3];
+        (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
+    }
+
+    /// Index (task object order) of the item with instance name `instance`.
+    pub fn item_index(&self, instance: &str) -> Option<usize> {
+        self.task.objects.iter().position(|o| o.instance == instance)
+    }
+
+    /// Whether any geom of item `a` touches any geom of item `b`.
+    pub fn items_touch(&self, a: usize, b: usize) -> bool {
+        let (ba, bb) = (self.items[a].body, self.items[b].body);
+        self.data.contact().iter().any(|c| {
+            let (g1, g2) = (c.geom[0] as usize, c.geom[1] as usize);
+            let (b1, b2) = (self.geom_body.get(g1).copied(), self.geom_body.get(g2).copied());
+            (b1 == Some(ba) && b2 == Some(bb)) || (b1 == Some(bb) && b2 == Some(ba))
+        })
+    }
+
+    /// Active contacts as (body a, body b, contact dimension, friction coefficient, normal force).
+    pub fn contacts(&self) -> Vec<(usize, usize, i32, f64, f64)> {
+        self.data
+            .contact()
+            .iter()
+            .enumerate()
+            .map(|(i, c)| {
+                let b = |g: i32| self.geom_body.get(g as usize).copied().unwrap_or(usize::MAX);
+                (b(c.geom[0]), b(c.geom[1]), c.dim, c.mu, self.data.contact_force(i)[0])
+            })
+            .collect()
+    }
+
+    /// Whether the task's goal conjunction holds now.
+    pub fn goal_reached(&self) -> bool {
+        predicate::goal_holds(self)
+    }
+
+    /// The observation at the current step.
+    pub fn observation(&self, episode_id: u64, max_steps: u32) -> Observation {
+        let mut o = Observation {
+            suite: self.task.suite as u32,
+            task: self.task.index,
+            episode_id,
+            step: self.step,
+            max_steps,
+            ..Observation::default()
+        };
+        let hand = self.data.xpos()[self.hand_body];
+        o.eef_pos = [hand[0] as f32, hand[1] as f32, hand[2] as f32];
+        let aa = axis_angle_from_quat(self.data.xquat()[self.hand_body]);
+        o.eef_axis_angle = [aa[0] as f32, aa[1] as f32, aa[2] as f32];
+        o.gripper = [self.data.qpos()[self.finger_qpos[0]] as f32, self.data.qpos()[self.finger_qpos[1]] as f32];
+        let n = self.task.objects.len().min(MAX_ENTITIES);
+        o.n_entities = n as u32;
+        for i in 0..n {
+            let (p, q) = self.item_pose(i);
+            o.entities[i] = EntityPose {
+                entity: self.task.objects[i].entity,
+                instance: self.task.objects[i].instance_index,
+                pos: [p[0] as f32, p[1] as f32, p[2] as f32],
+                quat: [q[0] as f32, q[1] as f32, q[2] as f32, q[3] as f32],
+            };
+        }
+        o
+    }
+}
+
+/// Normalised linear interpolation between two quaternions along the short arc.
+fn nlerp(a: [f64; 4], b: [f64; 4], f: f64) -> [f64; 4] {
+    let dot: f64 = a.iter().zip(b.iter()).map(|(x, y)| x * y).sum();
+    let s = if dot < 0.0 { -1.0 } else { 1.0 };
+    [0, 1, 2, 3].map(|k| a[k] * (1.0 - f) + s * b[k] * f)
+}

@@ -1,0 +1,49 @@
+//! The episode loop shared by the simulator service and in-process checks: reset, then chunk by
+//! chunk ask a policy for 10 actions and execute them open-loop, checking the goal every step.
+
+use crate::env::Env;
+use ipc_schema::messages::{ActionChunk, Observation, ACTION_DIM, CHUNK_LEN};
+
+/// How one episode ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EpisodeOutcome {
+    pub success: bool,
+    /// Control steps taken (settle steps excluded).
+    pub steps: u32,
+    pub chunks: u32,
+}
+
+/// Runs one episode from the current state of `env` (reset it first). `policy` answers each
+/// observation with a chunk, or `None` to abandon the episode (a timeout, a shutdown), which makes
+/// the whole call return `None`.
+pub fn run_episode(
+    env: &mut Env,
+    episode_id: u64,
+    max_steps: u32,
+    mut policy: impl FnMut(&Observation) -> Option<ActionChunk>,
+) -> Option<EpisodeOutcome> {
+    let mut chunks = 0;
+    if env.goal_reached() {
+        return Some(EpisodeOutcome { success: true, steps: 0, chunks });
+    }
+    while env.step_count() < max_steps {
+        let obs = env.observation(episode_id, max_steps);
+        let chunk = policy(&obs)?;
+        chunks += 1;
+        for row in chunk.actions.iter().take(CHUNK_LEN) {
+            env.apply(row);
+            if env.goal_reached() {
+                return Some(EpisodeOutcome { success: true, steps: env.step_count(), chunks });
+            }
+            if env.step_count() >= max_steps {
+                break;
+            }
+        }
+    }
+    Some(EpisodeOutcome { success: false, steps: env.step_count(), chunks })
+}
+
+/// Wraps planned rows into a chunk answering `obs`.
+pub fn chunk_for(obs: &Observation, actions: [[f32; ACTION_DIM]; CHUNK_LEN]) -> ActionChunk {
+    ActionChunk { episode_id: obs.episode_id, step: obs.step, actions, ..ActionChunk::default() }
+}
