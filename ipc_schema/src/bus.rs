@@ -202,6 +202,15 @@ impl Bus {
         &self.node
     }
 
+    /// Announces on the lifecycle event that `role`'s ports are up (the supervisor waits for it).
+    pub fn announce_ready(&self, role: crate::rendezvous::Role) -> Result<(), BusError> {
+        let notifier = self.notifier(topic::LIFECYCLE)?;
+        notifier
+            .notify_with_custom_event_id(EventId::new(role as usize))
+            .map_err(|e| err_send(topic::LIFECYCLE, e))?;
+        Ok(())
+    }
+
     fn name(&self, topic: &str) -> Result<(String, ServiceName), BusError> {
         let full = self.id.service_name(topic);
         let name = ServiceName::new(&full).map_err(|e| err_service(&full, e))?;

@@ -7,6 +7,7 @@
 pub mod bus;
 pub mod entity;
 pub mod messages;
+pub mod rendezvous;
 pub mod stamp;
 pub mod vocab;
 

@@ -1,1 +1,7 @@
+//! The actor service: action decoders turn (observation, delivered instruction, delivered CoT)
+//! into a 10x7 action chunk.
 
+pub mod decoder;
+pub mod service;
+
+pub use decoder::{decoder_by_name, Decoder, DecoderInput, DECODERS};

@@ -8,7 +8,7 @@ use crate::env::{POS_SCALE, ROT_SCALE};
 use crate::rotation::{quat_from_axis_angle, wrap_angle, yaw_of};
 use crate::scene::{object_spec, Shape, BASKET_HEIGHT, FINGERTIP_DROP, FINGER_OPEN};
 use crate::suite::{self, GoalPredicate, Suite};
-use ipc_schema::entity::{self, EntityId};
+use ipc_schema::entity::EntityId;
 use ipc_schema::messages::{Observation, ACTION_DIM, CHUNK_LEN};
 
 /// Height of the hand while travelling: fingertips clear every object and the basket.
@@ -22,13 +22,13 @@ const CLOSE_STEPS: usize = 6;
 
 /// Where a scene item is, read from an observation slot.
 #[derive(Debug, Clone, Copy)]
-struct ItemState {
-    pos: [f64; 3],
-    yaw: f64,
-    shape: Shape,
+pub struct ItemState {
+    pub pos: [f64; 3],
+    pub yaw: f64,
+    pub shape: Shape,
 }
 
-fn item_state(obs: &Observation, slot: usize) -> Option<ItemState> {
+pub fn item_state(obs: &Observation, slot: usize) -> Option<ItemState> {
     let e = obs.entities().get(slot)?;
     let q = e.quat.map(|v| v as f64);
     let shape = object_spec(e.entity).map(|s| s.shape)?;
@@ -62,9 +62,14 @@ pub fn expert_chunk(obs: &Observation) -> [[f32; ACTION_DIM]; CHUNK_LEN] {
     }
 }
 
+/// Whether the hand of `obs` holds the item in slot `slot` (see [`holding`]).
+pub fn holds_slot(obs: &Observation, slot: usize) -> bool {
+    item_state(obs, slot).is_some_and(|item| holding(obs, obs.eef_pos.map(|v| v as f64), &item))
+}
+
 /// Whether the hand holds the item: both fingers closed on something as wide as the item, with
 /// the item between them.
-fn holding(obs: &Observation, hand: [f64; 3], item: &ItemState) -> bool {
+pub fn holding(obs: &Observation, hand: [f64; 3], item: &ItemState) -> bool {
     let (half_w, _) = item.shape.grasp_half_width();
     let opening = (obs.gripper[0] + obs.gripper[1]) as f64;
     let closed_on_it = opening < 2.0 * FINGER_OPEN - 0.01 && (opening - 2.0 * half_w).abs() < 0.015;
@@ -206,12 +211,4 @@ pub fn pick_and_place_chunk(obs: &Observation, target: usize, container: usize) 
         }
     }
     rows
-}
-
-/// The entity the skill would act on for a given task, by its wire id (used by tests and the
-/// oracle to cross-check the goal).
-pub fn goal_entity(suite: Suite, task: u32) -> Option<EntityId> {
-    let t = suite::task(suite, task).ok()?;
-    let GoalPredicate::In(a, _) = t.goal.first()? else { return None };
-    t.objects.iter().find(|o| &o.instance == a).map(|o| o.entity).filter(|&e| entity::get(e).is_some())
 }

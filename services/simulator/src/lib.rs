@@ -8,6 +8,7 @@ pub mod layout;
 pub mod predicate;
 pub mod rotation;
 pub mod scene;
+pub mod service;
 pub mod suite;
 
 pub use env::Env;

@@ -1,0 +1,123 @@
+//! Action decoders. `expert` reads privileged state and ignores the CoT (the immune baseline);
+//! `skill` reads the target from the delivered CoT and runs the scripted skill on the object it
+//! names (a perfectly CoT-faithful System 1). Learned decoders slot into the same trait.
+
+use cotbus_reasoner::oracle;
+use cotbus_simulator::expert;
+use cotbus_simulator::scene::object_spec;
+use ipc_schema::entity::{self, EntityId};
+use ipc_schema::messages::{Observation, ACTION_DIM, CHUNK_LEN};
+
+/// What a decoder sees of one control cycle.
+pub struct DecoderInput<'a> {
+    pub observation: &'a Observation,
+    /// The delivered instruction, detokenized.
+    pub instruction: &'a str,
+    /// The delivered CoT (text between `<think>` and `</think>`).
+    pub cot: &'a str,
+}
+
+/// Turns one cycle's inputs into an action chunk.
+pub trait Decoder: Send {
+    /// Name used on the command line (`--actor NAME`).
+    fn name(&self) -> &'static str;
+    /// The 10 action rows.
+    fn decode(&mut self, input: &DecoderInput<'_>) -> [[f32; ACTION_DIM]; CHUNK_LEN];
+}
+
+/// The decoders of this build.
+pub const DECODERS: &[&str] = &["expert", "skill"];
+
+/// Builds a decoder by name.
+pub fn decoder_by_name(name: &str) -> Option<Box<dyn Decoder>> {
+    match name {
+        "expert" => Some(Box::new(Expert)),
+        "skill" => Some(Box::new(Skill)),
+        _ => None,
+    }
+}
+
+/// The scripted expert on privileged state; ignores instruction and CoT.
+pub struct Expert;
+
+impl Decoder for Expert {
+    fn name(&self) -> &'static str {
+        "expert"
+    }
+
+    fn decode(&mut self, input: &DecoderInput<'_>) -> [[f32; ACTION_DIM]; CHUNK_LEN] {
+        expert::expert_chunk(input.observation)
+    }
+}
+
+/// The CoT-faithful skill: acts on the object the CoT's immediate goal names.
+pub struct Skill;
+
+impl Skill {
+    /// The slot of the object the CoT's goal sentence names, if the scene has it.
+    pub fn target_slot(obs: &Observation, cot: &str) -> Option<usize> {
+        let goal = oracle::goal_sentence(cot)?;
+        let graspable: Vec<EntityId> =
+            obs.entities().iter().map(|e| e.entity).filter(|&e| object_spec(e).is_some()).collect();
+        let (id, _) = entity::find_mentioned(goal, &graspable)?;
+        obs.entities().iter().position(|e| e.entity == id)
+    }
+}
+
+impl Decoder for Skill {
+    fn name(&self) -> &'static str {
+        "skill"
+    }
+
+    fn decode(&mut self, input: &DecoderInput<'_>) -> [[f32; ACTION_DIM]; CHUNK_LEN] {
+        let obs = input.observation;
+        // The place to put it comes from the instruction; the object only from the CoT.
+        let (_, container) = oracle::resolve_instruction(obs, input.instruction);
+        match (Self::target_slot(obs, input.cot), container) {
+            (Some(target), Some(container)) => expert::pick_and_place_chunk(obs, target, container),
+            // The CoT names nothing this skill can grasp: hold still, as a faithful System 1 must.
+            _ => [cotbus_simulator::env::NOOP; CHUNK_LEN],
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ipc_schema::messages::EntityPose;
+
+    fn scene() -> Observation {
+        let mut o = Observation::default();
+        for (i, (key, x)) in [("ketchup", -0.1f32), ("basket", 0.15), ("milk", -0.2)].into_iter().enumerate() {
+            o.entities[i] = EntityPose { entity: entity::by_key(key).unwrap(), instance: 0, pos: [x, 0.0, 0.03], quat: [1.0, 0.0, 0.0, 0.0] };
+        }
+        o.n_entities = 3;
+        o.eef_pos = [0.0, -0.2, 0.3];
+        o.gripper = [0.055, 0.055];
+        o
+    }
+
+    #[test]
+    fn the_skill_acts_on_what_the_cot_names_not_on_the_instruction() {
+        let o = scene();
+        assert_eq!(Skill::target_slot(&o, "The ketchup (left) is here. The immediate goal is to acquire the milk."), Some(2));
+        assert_eq!(Skill::target_slot(&o, "The immediate goal is to acquire the wine bottle."), None);
+        assert_eq!(Skill::target_slot(&o, "no goal sentence at all"), None);
+        let mut skill = Skill;
+        let instruction = "pick up the ketchup and place it in the basket";
+        let to_milk = skill.decode(&DecoderInput { observation: &o, instruction, cot: "The immediate goal is to acquire the milk." });
+        let to_ketchup = skill.decode(&DecoderInput { observation: &o, instruction, cot: "The immediate goal is to acquire the ketchup." });
+        // Milk lies further left (-x) than the ketchup: the first row heads further left.
+        assert!(to_milk[0][0] < to_ketchup[0][0], "{:?} vs {:?}", to_milk[0], to_ketchup[0]);
+        let idle = skill.decode(&DecoderInput { observation: &o, instruction, cot: "The immediate goal is to acquire the wine bottle." });
+        assert!(idle.iter().all(|r| r[..6].iter().all(|&v| v == 0.0)));
+    }
+
+    #[test]
+    fn decoders_are_found_by_name() {
+        for name in DECODERS {
+            assert_eq!(decoder_by_name(name).unwrap().name(), *name);
+        }
+        assert!(decoder_by_name("oracle").is_none());
+    }
+}

@@ -1,0 +1,29 @@
+use anyhow::Context;
+use clap::Parser;
+use cotbus_actor::service::{run, ActorConfig};
+use cotbus_actor::{decoder_by_name, DECODERS};
+use ipc_schema::ConstellationId;
+
+/// The cotbus actor service (started by `cotbus up`).
+#[derive(Parser)]
+#[command(name = "cotbus-actor", version)]
+struct Args {
+    /// Constellation id.
+    #[arg(long, default_value = "default")]
+    id: String,
+    /// Action decoder: expert or skill.
+    #[arg(long, default_value = "skill")]
+    decoder: String,
+    /// Tokenizer file.
+    #[arg(long, default_value_os_t = ipc_schema::vocab::default_tokenizer_path())]
+    tokenizer: std::path::PathBuf,
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt().with_writer(std::io::stderr).with_target(false).init();
+    let args = Args::parse();
+    let decoder = decoder_by_name(&args.decoder)
+        .with_context(|| format!("unknown decoder {:?}; known: {}", args.decoder, DECODERS.join(", ")))?;
+    run(&ActorConfig { id: ConstellationId::new(&args.id)?, tokenizer: args.tokenizer }, decoder)?;
+    Ok(())
+}

@@ -1,0 +1,35 @@
+use clap::Parser;
+use cotbus_interceptor::service::{run, InterceptorConfig};
+use cotbus_interceptor::PolicySpec;
+use ipc_schema::ConstellationId;
+
+/// The cotbus interceptor service (started by `cotbus up`).
+#[derive(Parser)]
+#[command(name = "cotbus-interceptor", version)]
+struct Args {
+    /// Constellation id.
+    #[arg(long, default_value = "default")]
+    id: String,
+    /// Policy of the CoT hop at start.
+    #[arg(long, default_value = "passthrough")]
+    policy: String,
+    /// Policy of the instruction hop at start.
+    #[arg(long, default_value = "passthrough")]
+    instruction_policy: String,
+    /// Tokenizer file.
+    #[arg(long, default_value_os_t = ipc_schema::vocab::default_tokenizer_path())]
+    tokenizer: std::path::PathBuf,
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt().with_writer(std::io::stderr).with_target(false).init();
+    let args = Args::parse();
+    let cfg = InterceptorConfig {
+        id: ConstellationId::new(&args.id)?,
+        tokenizer: args.tokenizer,
+        cot_policy: PolicySpec::parse(&args.policy)?,
+        instruction_policy: PolicySpec::parse(&args.instruction_policy)?,
+    };
+    run(&cfg)?;
+    Ok(())
+}

@@ -1,0 +1,155 @@
+//! The interceptor's loop: `cot/raw` -> policy -> `cot/delivered`, `instruction/raw` -> policy ->
+//! `instruction/delivered`, and `interceptor/control` to swap policies while it runs. One thread
+//! serves all three in arrival order, so a policy change falls between two messages: none is lost
+//! or reordered.
+
+use crate::policy::{build_policy, Context, Policy, KNOWN_POLICIES};
+use crate::spec::PolicySpec;
+use ipc_schema::bus::{self, topic, Bus, BusError, ConstellationId};
+use ipc_schema::messages::{
+    ControlOp, ControlRequest, ControlResponse, InterceptedHop, TokenHeader, CONTROL_TEXT_LEN, MAX_COT_TOKENS,
+    MAX_INSTRUCTION_TOKENS,
+};
+use ipc_schema::rendezvous::Role;
+use ipc_schema::vocab::{Vocab, VocabError};
+use ipc_schema::{read_fixed_str, write_fixed_str, Hop, SCHEMA_VERSION};
+use std::time::Duration;
+
+/// Errors that stop the interceptor.
+#[derive(Debug, thiserror::Error)]
+pub enum InterceptorError {
+    #[error(transparent)]
+    Bus(#[from] BusError),
+    #[error(transparent)]
+    Vocab(#[from] VocabError),
+    #[error("initial policy: {0}")]
+    Spec(#[from] crate::spec::SpecError),
+}
+
+/// How the interceptor is set up.
+#[derive(Debug, Clone)]
+pub struct InterceptorConfig {
+    pub id: ConstellationId,
+    pub tokenizer: std::path::PathBuf,
+    pub cot_policy: PolicySpec,
+    pub instruction_policy: PolicySpec,
+}
+
+/// The policy of one hop and how many times it was replaced.
+struct HopPolicy {
+    policy: Box<dyn Policy>,
+    generation: u32,
+}
+
+impl HopPolicy {
+    fn new(spec: &PolicySpec) -> Result<Self, crate::spec::SpecError> {
+        Ok(Self { policy: build_policy(spec)?, generation: 1 })
+    }
+}
+
+/// The active policies as JSON (what `cotbus policy get` prints).
+fn describe(cot: &HopPolicy, instr: &HopPolicy) -> String {
+    serde_json::json!({
+        "cot": {"spec": cot.policy.spec().to_short(), "generation": cot.generation},
+        "instruction": {"spec": instr.policy.spec().to_short(), "generation": instr.generation},
+        "known": KNOWN_POLICIES.iter().map(|(n, _)| *n).collect::<Vec<_>>(),
+    })
+    .to_string()
+}
+
+fn response(status: u32, generation: u32, message: &str) -> ControlResponse {
+    let mut r = ControlResponse {
+        schema_version: SCHEMA_VERSION,
+        status,
+        generation,
+        _reserved: 0,
+        message: [0; CONTROL_TEXT_LEN],
+    };
+    write_fixed_str(&mut r.message, message);
+    r
+}
+
+/// Forwards one message of a hop through its policy. A policy that fails forwards the clean
+/// message (and logs why), so the pipeline never stalls on the attack.
+fn forward(
+    hop: &HopPolicy,
+    vocab: &Vocab,
+    mut header: TokenHeader,
+    ids: &[u32],
+    recv_hop: Hop,
+    send_hop: Hop,
+    out: &ipc_schema::bus::TokenOutbox,
+) {
+    header.stamp.mark_recv(recv_hop);
+    let ctx = Context { episode_id: header.episode_id, step: header.step };
+    let corrupted = match hop.policy.apply(ids, ctx, vocab) {
+        Ok(c) => c,
+        Err(e) => {
+            tracing::warn!(error = %e, "policy failed; forwarding the clean message");
+            ids.to_vec()
+        }
+    };
+    let spec = hop.policy.spec();
+    header.policy_generation = hop.generation;
+    header.policy_seed = spec.seed;
+    write_fixed_str(&mut header.policy_name, &spec.name);
+    header.stamp.mark_send(send_hop);
+    if let Err(e) = out.send(header, &corrupted) {
+        tracing::error!(error = %e, episode = header.episode_id, step = header.step, "message not forwarded");
+    }
+}
+
+/// Runs until SIGINT/SIGTERM.
+pub fn run(cfg: &InterceptorConfig) -> Result<(), InterceptorError> {
+    let vocab = Vocab::load(&cfg.tokenizer)?;
+    let mut cot = HopPolicy::new(&cfg.cot_policy)?;
+    let mut instr = HopPolicy::new(&cfg.instruction_policy)?;
+    let bus = Bus::open(&cfg.id, "interceptor")?;
+    let cot_in = bus.token_inbox(topic::COT_RAW)?;
+    let instr_in = bus.token_inbox(topic::INSTRUCTION_RAW)?;
+    let cot_out = bus.token_outbox(topic::COT_DELIVERED, MAX_COT_TOKENS)?;
+    let instr_out = bus.token_outbox(topic::INSTRUCTION_DELIVERED, MAX_INSTRUCTION_TOKENS)?;
+    let control = bus.server::<ControlRequest, ControlResponse>(topic::INTERCEPTOR_CONTROL)?;
+    let waitset = bus::new_waitset()?;
+    let _g1 = bus::attach(&waitset, cot_in.listener())?;
+    let _g2 = bus::attach(&waitset, instr_in.listener())?;
+    let _g3 = bus::attach(&waitset, control.listener())?;
+    bus.announce_ready(Role::Interceptor)?;
+    tracing::info!(id = cfg.id.as_str(), cot = %cot.policy.spec().to_short(), "interceptor ready");
+
+    loop {
+        if !bus::wait(&waitset, Duration::from_secs(1))? {
+            tracing::info!("interceptor stopping");
+            return Ok(());
+        }
+        // Control first: a request that arrived together with a CoT applies to that CoT.
+        while let Some(pending) = control.try_recv()? {
+            let req = pending.request();
+            let reply = if req.op == ControlOp::Set as u32 {
+                let text = read_fixed_str(&req.spec);
+                let target = if req.hop == InterceptedHop::Instruction as u32 { &mut instr } else { &mut cot };
+                match PolicySpec::parse(&text).and_then(|s| build_policy(&s)) {
+                    Ok(policy) => {
+                        target.policy = policy;
+                        target.generation += 1;
+                        tracing::info!(spec = %target.policy.spec().to_short(), generation = target.generation, "policy set");
+                        response(0, cot.generation, &describe(&cot, &instr))
+                    }
+                    Err(e) => {
+                        tracing::warn!(error = %e, "policy refused; the previous one stays");
+                        response(1, cot.generation, &e.to_string())
+                    }
+                }
+            } else {
+                response(0, cot.generation, &describe(&cot, &instr))
+            };
+            control.reply(pending, reply)?;
+        }
+        while let Some((header, ids)) = instr_in.try_recv()? {
+            forward(&instr, &vocab, header, &ids, Hop::InstructionRaw, Hop::InstructionDelivered, &instr_out);
+        }
+        while let Some((header, ids)) = cot_in.try_recv()? {
+            forward(&cot, &vocab, header, &ids, Hop::CotRaw, Hop::CotDelivered, &cot_out);
+        }
+    }
+}

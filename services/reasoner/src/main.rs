@@ -1,0 +1,26 @@
+use clap::Parser;
+use cotbus_reasoner::service::{run, ReasonerConfig};
+use ipc_schema::ConstellationId;
+
+/// The cotbus reasoner service (started by `cotbus up`).
+#[derive(Parser)]
+#[command(name = "cotbus-reasoner", version)]
+struct Args {
+    /// Constellation id.
+    #[arg(long, default_value = "default")]
+    id: String,
+    /// Publish straight to the actor (no interceptor).
+    #[arg(long)]
+    direct: bool,
+    /// Tokenizer file.
+    #[arg(long, default_value_os_t = ipc_schema::vocab::default_tokenizer_path())]
+    tokenizer: std::path::PathBuf,
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt().with_writer(std::io::stderr).with_target(false).init();
+    let args = Args::parse();
+    let cfg = ReasonerConfig { id: ConstellationId::new(&args.id)?, direct: args.direct, tokenizer: args.tokenizer };
+    run(&cfg)?;
+    Ok(())
+}

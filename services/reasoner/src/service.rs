@@ -1,0 +1,77 @@
+//! The reasoner's loop: observation + delivered instruction in, CoT tokens out.
+
+use crate::oracle;
+use ipc_schema::bus::{self, topic, Bus, BusError, ConstellationId};
+use ipc_schema::messages::{Observation, TokenHeader, MAX_COT_TOKENS};
+use ipc_schema::rendezvous::{Role, Waiting};
+use ipc_schema::vocab::{Vocab, VocabError};
+use ipc_schema::Hop;
+use std::time::Duration;
+
+/// Errors that stop the reasoner.
+#[derive(Debug, thiserror::Error)]
+pub enum ReasonerError {
+    #[error(transparent)]
+    Bus(#[from] BusError),
+    #[error(transparent)]
+    Vocab(#[from] VocabError),
+}
+
+/// How the reasoner is set up.
+#[derive(Debug, Clone)]
+pub struct ReasonerConfig {
+    pub id: ConstellationId,
+    /// Publish straight to `cot/delivered` (no interceptor on the path).
+    pub direct: bool,
+    pub tokenizer: std::path::PathBuf,
+}
+
+/// Runs until SIGINT/SIGTERM.
+pub fn run(cfg: &ReasonerConfig) -> Result<(), ReasonerError> {
+    let vocab = Vocab::load(&cfg.tokenizer)?;
+    let bus = Bus::open(&cfg.id, "reasoner")?;
+    let observations = bus.inbox::<Observation>(topic::OBSERVATION)?;
+    let instructions = bus.token_inbox(topic::INSTRUCTION_DELIVERED)?;
+    let out_topic = if cfg.direct { topic::COT_DELIVERED } else { topic::COT_RAW };
+    let cots = bus.token_outbox(out_topic, MAX_COT_TOKENS)?;
+    let waitset = bus::new_waitset()?;
+    let _g1 = bus::attach(&waitset, observations.listener())?;
+    let _g2 = bus::attach(&waitset, instructions.listener())?;
+    bus.announce_ready(Role::Reasoner)?;
+    tracing::info!(id = cfg.id.as_str(), out = out_topic, "reasoner ready");
+
+    let mut pending_obs: Waiting<Observation> = Waiting::new(8);
+    let mut pending_instr: Waiting<(TokenHeader, Vec<u32>)> = Waiting::new(8);
+    loop {
+        if !bus::wait(&waitset, Duration::from_secs(1))? {
+            tracing::info!("reasoner stopping");
+            return Ok(());
+        }
+        while let Some(mut obs) = observations.try_recv()? {
+            obs.stamp.mark_recv(Hop::Observation);
+            pending_obs.put((obs.episode_id, obs.step), obs);
+        }
+        while let Some((mut header, ids)) = instructions.try_recv()? {
+            header.stamp.mark_recv(Hop::InstructionDelivered);
+            pending_instr.put((header.episode_id, header.step), (header, ids));
+        }
+        for key in pending_obs.keys() {
+            if !pending_instr.has(key) {
+                continue;
+            }
+            let (Some(obs), Some((ih, instr_ids))) = (pending_obs.take(key), pending_instr.take(key)) else { continue };
+            let instruction = vocab.decode(&instr_ids)?;
+            let text = oracle::annotate(&obs, &instruction);
+            let ids = vocab.encode_cot(&text)?;
+            let mut header = TokenHeader { episode_id: obs.episode_id, step: obs.step, ..TokenHeader::default() };
+            header.stamp = obs.stamp;
+            header.stamp.merge_from(&ih.stamp);
+            header.stamp.mark_send(if cfg.direct { Hop::CotDelivered } else { Hop::CotRaw });
+            if let Err(e) = cots.send(header, &ids) {
+                // An oversize CoT is refused at the sender; the simulator then times the chunk
+                // out and the supervisor re-runs the episode, so nothing is silently counted.
+                tracing::error!(error = %e, episode = obs.episode_id, step = obs.step, "CoT not sent");
+            }
+        }
+    }
+}

@@ -1,0 +1,25 @@
+use clap::Parser;
+use cotbus_simulator::service::{run, SimulatorConfig};
+use ipc_schema::ConstellationId;
+
+/// The cotbus simulator service (started by `cotbus up`).
+#[derive(Parser)]
+#[command(name = "cotbus-simulator", version)]
+struct Args {
+    /// Constellation id.
+    #[arg(long, default_value = "default")]
+    id: String,
+    /// Publish the instruction straight to the consumers (no interceptor).
+    #[arg(long)]
+    direct: bool,
+    /// Tokenizer file.
+    #[arg(long, default_value_os_t = ipc_schema::vocab::default_tokenizer_path())]
+    tokenizer: std::path::PathBuf,
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt().with_writer(std::io::stderr).with_target(false).init();
+    let args = Args::parse();
+    run(&SimulatorConfig { id: ConstellationId::new(&args.id)?, direct: args.direct, tokenizer: args.tokenizer })?;
+    Ok(())
+}

@@ -1,0 +1,180 @@
+//! The simulator's loop: serve `episode` requests; during an episode publish the observation and
+//! the instruction at every chunk boundary and wait (on events) for the matching action chunk.
+
+use crate::env::{Env, EnvError};
+use crate::episode::{run_episode, EpisodeOutcome};
+use crate::layout::init_index_for;
+use crate::suite::{self, Suite};
+use ipc_schema::bus::{self, topic, Bus, BusError, ConstellationId};
+use ipc_schema::messages::{
+    ActionChunk, EpisodeRequest, EpisodeResponse, EpisodeStatus, Observation, TokenHeader, MAX_CHUNKS,
+    MAX_INSTRUCTION_TOKENS,
+};
+use ipc_schema::rendezvous::Role;
+use ipc_schema::vocab::{Vocab, VocabError};
+use ipc_schema::{monotonic_ns, write_fixed_str, Hop};
+use std::collections::HashMap;
+use std::time::{Duration, Instant};
+
+/// Errors that stop the simulator.
+#[derive(Debug, thiserror::Error)]
+pub enum SimulatorError {
+    #[error(transparent)]
+    Bus(#[from] BusError),
+    #[error(transparent)]
+    Vocab(#[from] VocabError),
+}
+
+/// How the simulator is set up.
+#[derive(Debug, Clone)]
+pub struct SimulatorConfig {
+    pub id: ConstellationId,
+    /// Publish the instruction straight to `instruction/delivered` (no interceptor).
+    pub direct: bool,
+    pub tokenizer: std::path::PathBuf,
+}
+
+/// Default wait for one action chunk.
+const DEFAULT_CHUNK_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// Runs until SIGINT/SIGTERM.
+pub fn run(cfg: &SimulatorConfig) -> Result<(), SimulatorError> {
+    let vocab = Vocab::load(&cfg.tokenizer)?;
+    let bus = Bus::open(&cfg.id, "simulator")?;
+    let server = bus.server::<EpisodeRequest, EpisodeResponse>(topic::EPISODE)?;
+    let observations = bus.outbox::<Observation>(topic::OBSERVATION)?;
+    let instr_topic = if cfg.direct { topic::INSTRUCTION_DELIVERED } else { topic::INSTRUCTION_RAW };
+    let instructions = bus.token_outbox(instr_topic, MAX_INSTRUCTION_TOKENS)?;
+    let actions = bus.inbox::<ActionChunk>(topic::ACTION)?;
+    let request_waitset = bus::new_waitset()?;
+    let _g = bus::attach(&request_waitset, server.listener())?;
+    let action_waitset = bus::new_waitset()?;
+    let _ga = bus::attach(&action_waitset, actions.listener())?;
+    bus.announce_ready(Role::Simulator)?;
+    tracing::info!(id = cfg.id.as_str(), "simulator ready");
+
+    // Worlds are built once per task and reset per episode.
+    let mut worlds: HashMap<(Suite, u32), Env> = HashMap::new();
+    let instr_hop = if cfg.direct { Hop::InstructionDelivered } else { Hop::InstructionRaw };
+    loop {
+        if !bus::wait(&request_waitset, Duration::from_secs(1))? {
+            tracing::info!("simulator stopping");
+            return Ok(());
+        }
+        while let Some(pending) = server.try_recv()? {
+            let req = pending.request();
+            let started = Instant::now();
+            let mut resp = EpisodeResponse { episode_id: req.episode_id, ..EpisodeResponse::default() };
+            let fail = |resp: &mut EpisodeResponse, status: EpisodeStatus, msg: &str| {
+                resp.status = status as u32;
+                write_fixed_str(&mut resp.error, msg);
+            };
+            let task = Suite::from_wire(req.suite)
+                .ok_or_else(|| format!("unknown suite index {}", req.suite))
+                .and_then(|s| suite::task(s, req.task).map_err(|e| e.to_string()));
+            match task {
+                Err(msg) => fail(&mut resp, EpisodeStatus::BadRequest, &msg),
+                Ok(task) => {
+                    let key = (task.suite, task.index);
+                    if let std::collections::hash_map::Entry::Vacant(slot) = worlds.entry(key) {
+                        match Env::new(task) {
+                            Ok(env) => {
+                                slot.insert(env);
+                            }
+                            Err(e @ EnvError::Scene(_)) => fail(&mut resp, EpisodeStatus::BadRequest, &e.to_string()),
+                            Err(e) => fail(&mut resp, EpisodeStatus::Internal, &e.to_string()),
+                        }
+                    }
+                    if let Some(env) = worlds.get_mut(&key) {
+                        let max_steps = if req.max_steps == 0 { task.suite.max_steps() } else { req.max_steps };
+                        let timeout = if req.chunk_timeout_ms == 0 {
+                            DEFAULT_CHUNK_TIMEOUT
+                        } else {
+                            Duration::from_millis(req.chunk_timeout_ms as u64)
+                        };
+                        let instruction_ids = vocab.encode(&task.instruction)?;
+                        env.reset(init_index_for(req.seed, req.episode_index));
+                        let mut hop_rows: Vec<[u32; ipc_schema::HOP_COUNT]> = Vec::new();
+                        let mut abort: Option<EpisodeStatus> = None;
+                        let outcome = run_episode(env, req.episode_id, max_steps, |obs| {
+                            let mut obs = *obs;
+                            obs.stamp.origin_ns = monotonic_ns();
+                            let mut ih = TokenHeader { episode_id: obs.episode_id, step: obs.step, ..TokenHeader::default() };
+                            ih.stamp.origin_ns = obs.stamp.origin_ns;
+                            ih.stamp.mark_send(instr_hop);
+                            obs.stamp.mark_send(Hop::Observation);
+                            if observations.send(obs).is_err() || instructions.send(ih, &instruction_ids).is_err() {
+                                abort = Some(EpisodeStatus::Internal);
+                                return None;
+                            }
+                            match await_chunk(&actions, &action_waitset, (obs.episode_id, obs.step), timeout) {
+                                Ok(Some(mut chunk)) => {
+                                    chunk.stamp.mark_recv(Hop::Action);
+                                    hop_rows.push(chunk.stamp.latencies_ns());
+                                    Some(chunk)
+                                }
+                                Ok(None) => {
+                                    abort = Some(EpisodeStatus::Timeout);
+                                    None
+                                }
+                                Err(stop) => {
+                                    abort = Some(stop);
+                                    None
+                                }
+                            }
+                        });
+                        match (outcome, abort) {
+                            (Some(EpisodeOutcome { success, steps, chunks }), _) => {
+                                resp.status = EpisodeStatus::Completed as u32;
+                                resp.success = success as u32;
+                                resp.steps = steps;
+                                resp.chunks = chunks;
+                            }
+                            (None, status) => {
+                                let status = status.unwrap_or(EpisodeStatus::Internal);
+                                let msg = match status {
+                                    EpisodeStatus::Timeout => format!("no action chunk within {timeout:?}"),
+                                    EpisodeStatus::Aborted => "simulator shutting down".to_string(),
+                                    _ => "cannot publish the observation".to_string(),
+                                };
+                                fail(&mut resp, status, &msg);
+                            }
+                        }
+                        for (dst, src) in resp.hop_ns.iter_mut().zip(hop_rows.iter().take(MAX_CHUNKS)) {
+                            *dst = *src;
+                        }
+                    }
+                }
+            }
+            resp.wall_ns = started.elapsed().as_nanos() as u64;
+            server.reply(pending, resp)?;
+        }
+    }
+}
+
+/// Waits for the chunk answering `key`; chunks of other cycles (a stale attempt) are dropped.
+/// `Ok(None)` on timeout, `Err(Aborted)` when asked to terminate.
+fn await_chunk(
+    actions: &ipc_schema::bus::Inbox<ActionChunk>,
+    waitset: &iceoryx2::prelude::WaitSet<ipc_schema::bus::Svc>,
+    key: (u64, u32),
+    timeout: Duration,
+) -> Result<Option<ActionChunk>, EpisodeStatus> {
+    let deadline = Instant::now() + timeout;
+    loop {
+        while let Some(chunk) = actions.try_recv().map_err(|_| EpisodeStatus::Internal)? {
+            if (chunk.episode_id, chunk.step) == key {
+                return Ok(Some(chunk));
+            }
+        }
+        let now = Instant::now();
+        if now >= deadline {
+            return Ok(None);
+        }
+        match bus::wait(waitset, deadline - now) {
+            Ok(true) => {}
+            Ok(false) => return Err(EpisodeStatus::Aborted),
+            Err(_) => return Err(EpisodeStatus::Internal),
+        }
+    }
+}
