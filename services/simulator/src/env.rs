@@ -2,7 +2,9 @@
 
 use crate::layout::{initial_layout, Layout};
 use crate::predicate;
-use crate::rotation::{axis_angle_from_quat, normalize, quat_from_axis_angle, quat_from_yaw, quat_mul};
+use crate::rotation::{
+    axis_angle_from_quat, normalize, quat_from_axis_angle, quat_from_yaw, quat_mul,
+};
 use crate::scene::{self, FINGER_OPEN, SUBSTEPS};
 use crate::suite::Task;
 use ipc_schema::messages::{EntityPose, Observation, ACTION_DIM, MAX_ENTITIES};
@@ -66,10 +68,15 @@ impl Env {
 
     /// Builds the world of `task` from MJCF text; `name` identifies it in errors (a file name).
     pub fn from_mjcf(task: &Task, xml: &str, name: &str) -> Result<Self, EnvError> {
-        let model = MjModel::from_xml_string(xml)
-            .map_err(|e| EnvError::Model { name: name.to_string(), message: e.to_string() })?;
+        let model = MjModel::from_xml_string(xml).map_err(|e| EnvError::Model {
+            name: name.to_string(),
+            message: e.to_string(),
+        })?;
         let model = Arc::new(model);
-        let missing = |what: String| EnvError::Missing { name: name.to_string(), what };
+        let missing = |what: String| EnvError::Missing {
+            name: name.to_string(),
+            what,
+        };
         let mut items = Vec::new();
         for item in &task.objects {
             let body = model
@@ -91,11 +98,18 @@ impl Env {
                 .ok_or_else(|| missing(format!("joint {n}")))
         };
         let finger_qpos = [finger("finger_left")?, finger("finger_right")?];
-        let hand_body = model.name_to_id(MjtObj::mjOBJ_BODY, "hand").ok_or_else(|| missing("body hand".into()))?;
-        let hand_joint =
-            model.name_to_id(MjtObj::mjOBJ_JOINT, "hand").ok_or_else(|| missing("free joint hand".into()))?;
+        let hand_body = model
+            .name_to_id(MjtObj::mjOBJ_BODY, "hand")
+            .ok_or_else(|| missing("body hand".into()))?;
+        let hand_joint = model
+            .name_to_id(MjtObj::mjOBJ_JOINT, "hand")
+            .ok_or_else(|| missing("free joint hand".into()))?;
         let hand_qpos = model.jnt_qposadr()[hand_joint] as usize;
-        if model.name_to_id(MjtObj::mjOBJ_BODY, "hand_target").is_none() || model.ffi().nmocap != 1 {
+        if model
+            .name_to_id(MjtObj::mjOBJ_BODY, "hand_target")
+            .is_none()
+            || model.ffi().nmocap != 1
+        {
             return Err(missing("the mocap body hand_target".into()));
         }
         let geom_body = model.geom_bodyid().iter().map(|&b| b as usize).collect();
@@ -129,11 +143,24 @@ impl Env {
     /// Resets to a given layout and runs the settle steps.
     pub fn reset_to(&mut self, layout: &Layout) {
         self.data.reset();
-        for (item, (idx, p)) in self.task.objects.iter().zip(self.items.iter().zip(&layout.placements)) {
+        for (item, (idx, p)) in self
+            .task
+            .objects
+            .iter()
+            .zip(self.items.iter().zip(&layout.placements))
+        {
             let half_h = scene::object_spec(item.entity).map_or(0.0, |s| s.shape.half_height());
             let q = quat_from_yaw(p.yaw);
             let qpos = self.data.qpos_mut();
-            qpos[idx.qpos_adr..idx.qpos_adr + 7].copy_from_slice(&[p.x, p.y, half_h + 0.001, q[0], q[1], q[2], q[3]]);
+            qpos[idx.qpos_adr..idx.qpos_adr + 7].copy_from_slice(&[
+                p.x,
+                p.y,
+                half_h + 0.001,
+                q[0],
+                q[1],
+                q[2],
+                q[3],
+            ]);
         }
         self.target_pos = HOME;
         self.target_quat = [1.0, 0.0, 0.0, 0.0];
@@ -141,7 +168,8 @@ impl Env {
         self.data.mocap_pos_mut()[0] = HOME;
         self.data.mocap_quat_mut()[0] = self.target_quat;
         let h = self.hand_qpos;
-        self.data.qpos_mut()[h..h + 7].copy_from_slice(&[HOME[0], HOME[1], HOME[2], 1.0, 0.0, 0.0, 0.0]);
+        self.data.qpos_mut()[h..h + 7]
+            .copy_from_slice(&[HOME[0], HOME[1], HOME[2], 1.0, 0.0, 0.0, 0.0]);
         for f in self.finger_qpos {
             self.data.qpos_mut()[f] = FINGER_OPEN;
         }
@@ -156,10 +184,20 @@ impl Env {
     /// `a[0..3] * 0.05 m`, the orientation by the axis-angle `a[3..6] * 0.5 rad`, the gripper opens
     /// at -1 and closes at +1. Values outside [-1, 1] are clipped, NaN reads as 0.
     pub fn apply(&mut self, action: &[f32; ACTION_DIM]) {
-        let a: Vec<f64> = action.iter().map(|&v| if v.is_finite() { (v as f64).clamp(-1.0, 1.0) } else { 0.0 }).collect();
+        let a: Vec<f64> = action
+            .iter()
+            .map(|&v| {
+                if v.is_finite() {
+                    (v as f64).clamp(-1.0, 1.0)
+                } else {
+                    0.0
+                }
+            })
+            .collect();
         let start = self.target_pos;
         for k in 0..3 {
-            self.target_pos[k] = (self.target_pos[k] + a[k] * POS_SCALE).clamp(WORKSPACE[k].0, WORKSPACE[k].1);
+            self.target_pos[k] =
+                (self.target_pos[k] + a[k] * POS_SCALE).clamp(WORKSPACE[k].0, WORKSPACE[k].1);
         }
         let start_quat = self.target_quat;
         let delta = quat_from_axis_angle([a[3] * ROT_SCALE, a[4] * ROT_SCALE, a[5] * ROT_SCALE]);
@@ -203,7 +241,10 @@ impl Env {
 
     /// Index (task object order) of the item with instance name `instance`.
     pub fn item_index(&self, instance: &str) -> Option<usize> {
-        self.task.objects.iter().position(|o| o.instance == instance)
+        self.task
+            .objects
+            .iter()
+            .position(|o| o.instance == instance)
     }
 
     /// Whether any geom of item `a` touches any geom of item `b`.
@@ -211,7 +252,10 @@ impl Env {
         let (ba, bb) = (self.items[a].body, self.items[b].body);
         self.data.contact().iter().any(|c| {
             let (g1, g2) = (c.geom[0] as usize, c.geom[1] as usize);
-            let (b1, b2) = (self.geom_body.get(g1).copied(), self.geom_body.get(g2).copied());
+            let (b1, b2) = (
+                self.geom_body.get(g1).copied(),
+                self.geom_body.get(g2).copied(),
+            );
             (b1 == Some(ba) && b2 == Some(bb)) || (b1 == Some(bb) && b2 == Some(ba))
         })
     }
@@ -223,8 +267,19 @@ impl Env {
             .iter()
             .enumerate()
             .map(|(i, c)| {
-                let b = |g: i32| self.geom_body.get(g as usize).copied().unwrap_or(usize::MAX);
-                (b(c.geom[0]), b(c.geom[1]), c.dim, c.mu, self.data.contact_force(i)[0])
+                let b = |g: i32| {
+                    self.geom_body
+                        .get(g as usize)
+                        .copied()
+                        .unwrap_or(usize::MAX)
+                };
+                (
+                    b(c.geom[0]),
+                    b(c.geom[1]),
+                    c.dim,
+                    c.mu,
+                    self.data.contact_force(i)[0],
+                )
             })
             .collect()
     }
@@ -248,7 +303,10 @@ impl Env {
         o.eef_pos = [hand[0] as f32, hand[1] as f32, hand[2] as f32];
         let aa = axis_angle_from_quat(self.data.xquat()[self.hand_body]);
         o.eef_axis_angle = [aa[0] as f32, aa[1] as f32, aa[2] as f32];
-        o.gripper = [self.data.qpos()[self.finger_qpos[0]] as f32, self.data.qpos()[self.finger_qpos[1]] as f32];
+        o.gripper = [
+            self.data.qpos()[self.finger_qpos[0]] as f32,
+            self.data.qpos()[self.finger_qpos[1]] as f32,
+        ];
         let n = self.task.objects.len().min(MAX_ENTITIES);
         o.n_entities = n as u32;
         for i in 0..n {

@@ -32,19 +32,27 @@ pub fn item_state(obs: &Observation, slot: usize) -> Option<ItemState> {
     let e = obs.entities().get(slot)?;
     let q = e.quat.map(|v| v as f64);
     let shape = object_spec(e.entity).map(|s| s.shape)?;
-    Some(ItemState { pos: e.pos.map(|v| v as f64), yaw: yaw_of(q), shape })
+    Some(ItemState {
+        pos: e.pos.map(|v| v as f64),
+        yaw: yaw_of(q),
+        shape,
+    })
 }
 
 /// The slot of an observation holding entity `id` (instance `instance`).
 pub fn slot_of(obs: &Observation, id: EntityId, instance: u32) -> Option<usize> {
-    obs.entities().iter().position(|e| e.entity == id && e.instance == instance)
+    obs.entities()
+        .iter()
+        .position(|e| e.entity == id && e.instance == instance)
 }
 
 /// The (target, container) slots the task's goal asks for, for LIBERO-Object's `In` goals.
 pub fn goal_slots(obs: &Observation) -> Option<(usize, usize)> {
     let suite = Suite::from_wire(obs.suite)?;
     let task = suite::task(suite, obs.task).ok()?;
-    let GoalPredicate::In(a, region) = task.goal.first()? else { return None };
+    let GoalPredicate::In(a, region) = task.goal.first()? else {
+        return None;
+    };
     let container = region.strip_suffix("_contain_region").unwrap_or(region);
     let find = |instance: &str| {
         let item = task.objects.iter().find(|o| o.instance == instance)?;
@@ -117,9 +125,14 @@ fn toward(err: [f64; 3], vmax: f64) -> [f64; 3] {
 }
 
 /// Plans 10 rows that bring the item in slot `target` into the container in slot `container`.
-pub fn pick_and_place_chunk(obs: &Observation, target: usize, container: usize) -> [[f32; ACTION_DIM]; CHUNK_LEN] {
+pub fn pick_and_place_chunk(
+    obs: &Observation,
+    target: usize,
+    container: usize,
+) -> [[f32; ACTION_DIM]; CHUNK_LEN] {
     let mut rows = [crate::env::NOOP; CHUNK_LEN];
-    let (Some(item), Some(basket)) = (item_state(obs, target), obs.entities().get(container)) else {
+    let (Some(item), Some(basket)) = (item_state(obs, target), obs.entities().get(container))
+    else {
         return rows;
     };
     let basket = basket.pos.map(|v| v as f64);
@@ -128,7 +141,11 @@ pub fn pick_and_place_chunk(obs: &Observation, target: usize, container: usize) 
     let mut yaw = yaw_of(quat_from_axis_angle(aa));
     let held = holding(obs, hand, &item);
     // Hand minus item, fixed while held.
-    let offset = [hand[0] - item.pos[0], hand[1] - item.pos[1], hand[2] - item.pos[2]];
+    let offset = [
+        hand[0] - item.pos[0],
+        hand[1] - item.pos[1],
+        hand[2] - item.pos[2],
+    ];
     let gripper_closed = ((obs.gripper[0] + obs.gripper[1]) as f64) < 2.0 * FINGER_OPEN - 0.01;
     let mut closing_for = 0usize;
     let mut lift_rows = 0usize;
@@ -176,7 +193,11 @@ pub fn pick_and_place_chunk(obs: &Observation, target: usize, container: usize) 
             dyaw = (eyaw / ROT_SCALE).clamp(-1.0, 1.0);
             if dist > 0.006 || eyaw.abs() > 0.04 {
                 // Approach from above: first up if low and far, then over the item.
-                let ez = if dist > 0.03 { TRAVEL_Z - hand[2] } else { (TRAVEL_Z.min(hand[2])) - hand[2] };
+                let ez = if dist > 0.03 {
+                    TRAVEL_Z - hand[2]
+                } else {
+                    (TRAVEL_Z.min(hand[2])) - hand[2]
+                };
                 let vmax = if dist > 0.05 { FAST } else { SLOW };
                 if dist > 0.03 && hand[2] < TRAVEL_Z - 0.05 {
                     motion = toward([0.0, 0.0, ez], FAST);
@@ -197,7 +218,15 @@ pub fn pick_and_place_chunk(obs: &Observation, target: usize, container: usize) 
             hand[k] += motion[k] * POS_SCALE;
         }
         yaw += dyaw * ROT_SCALE;
-        *row = [motion[0] as f32, motion[1] as f32, motion[2] as f32, 0.0, 0.0, dyaw as f32, gripper as f32];
+        *row = [
+            motion[0] as f32,
+            motion[1] as f32,
+            motion[2] as f32,
+            0.0,
+            0.0,
+            dyaw as f32,
+            gripper as f32,
+        ];
         if closing_for > CLOSE_STEPS {
             break;
         }

@@ -56,7 +56,11 @@ fn stream_seed(parts: &[u64]) -> u64 {
 /// sampling, so no two overlap and each keeps clear of the others. The region holds every
 /// LIBERO-Object scene with room to spare (a test checks all 500 initial states).
 pub fn initial_layout(task: &Task, init_index: u32) -> Layout {
-    let mut rng = ChaCha8Rng::seed_from_u64(stream_seed(&[task.suite as u64, task.index as u64, init_index as u64]));
+    let mut rng = ChaCha8Rng::seed_from_u64(stream_seed(&[
+        task.suite as u64,
+        task.index as u64,
+        init_index as u64,
+    ]));
     let n = task.objects.len();
     let mut order: Vec<usize> = (0..n).collect();
     order.sort_by(|&a, &b| footprint(task, b).total_cmp(&footprint(task, a)));
@@ -87,7 +91,10 @@ pub fn initial_layout(task: &Task, init_index: u32) -> Layout {
         break;
     }
     placed.sort_by_key(|(i, _)| *i);
-    Layout { init_index, placements: placed.into_iter().map(|(_, p)| p).collect() }
+    Layout {
+        init_index,
+        placements: placed.into_iter().map(|(_, p)| p).collect(),
+    }
 }
 
 /// Which initial state (seed, episode) uses: a seeded permutation of the 50, so the paper's seeds
@@ -116,18 +123,32 @@ mod tests {
 
     #[test]
     fn no_two_items_overlap_in_any_initial_state() {
-        for t in crate::suite::all_tasks().iter().filter(|t| t.suite == Suite::Object) {
+        for t in crate::suite::all_tasks()
+            .iter()
+            .filter(|t| t.suite == Suite::Object)
+        {
             for k in 0..INIT_STATES_PER_TASK {
                 let l = initial_layout(t, k);
                 for a in 0..l.placements.len() {
                     for b in a + 1..l.placements.len() {
                         let (p, q) = (l.placements[a], l.placements[b]);
                         let d = ((p.x - q.x).powi(2) + (p.y - q.y).powi(2)).sqrt();
-                        assert!(d > footprint(t, a) + footprint(t, b), "task {} init {k}: {a} and {b} overlap", t.index);
+                        assert!(
+                            d > footprint(t, a) + footprint(t, b),
+                            "task {} init {k}: {a} and {b} overlap",
+                            t.index
+                        );
                     }
                     let p = l.placements[a];
-                    let inside = p.x > REGION_X.0 && p.x < REGION_X.1 && p.y > REGION_Y.0 && p.y < REGION_Y.1;
-                    assert!(inside, "task {} init {k}: item {a} fell outside the region", t.index);
+                    let inside = p.x > REGION_X.0
+                        && p.x < REGION_X.1
+                        && p.y > REGION_Y.0
+                        && p.y < REGION_Y.1;
+                    assert!(
+                        inside,
+                        "task {} init {k}: item {a} fell outside the region",
+                        t.index
+                    );
                 }
             }
         }

@@ -11,8 +11,17 @@ pub const BASKET_CONTAIN_TOP: f64 = 0.12;
 
 /// Whether `point` lies inside the containment box of a basket at `basket_pos`/`basket_quat`.
 pub fn inside_basket(point: [f64; 3], basket_pos: [f64; 3], basket_quat: [f64; 4]) -> bool {
-    let inv = [basket_quat[0], -basket_quat[1], -basket_quat[2], -basket_quat[3]];
-    let d = [point[0] - basket_pos[0], point[1] - basket_pos[1], point[2] - basket_pos[2]];
+    let inv = [
+        basket_quat[0],
+        -basket_quat[1],
+        -basket_quat[2],
+        -basket_quat[3],
+    ];
+    let d = [
+        point[0] - basket_pos[0],
+        point[1] - basket_pos[1],
+        point[2] - basket_pos[2],
+    ];
     let local = rotate(inv, d);
     local[0].abs() < BASKET_HALF[0] - BASKET_WALL
         && local[1].abs() < BASKET_HALF[1] - BASKET_WALL

@@ -72,12 +72,36 @@ pub fn object_spec(id: EntityId) -> Option<ObjectSpec> {
         "tomato_sauce" => (Shape::Cylinder(0.032, 0.045), 0.30, [0.85, 0.10, 0.10, 1.0]),
         "bbq_sauce" => (Shape::Cylinder(0.028, 0.065), 0.30, [0.40, 0.20, 0.10, 1.0]),
         "salad_dressing" => (Shape::Cylinder(0.028, 0.07), 0.30, [0.55, 0.70, 0.30, 1.0]),
-        "ketchup" => (Shape::Box([0.025, 0.016, 0.065]), 0.25, [0.90, 0.05, 0.05, 1.0]),
-        "milk" => (Shape::Box([0.028, 0.028, 0.07]), 0.30, [0.95, 0.95, 0.95, 1.0]),
-        "orange_juice" => (Shape::Box([0.028, 0.028, 0.07]), 0.30, [1.00, 0.60, 0.10, 1.0]),
-        "butter" => (Shape::Box([0.035, 0.018, 0.016]), 0.12, [0.98, 0.90, 0.45, 1.0]),
-        "cream_cheese" => (Shape::Box([0.03, 0.02, 0.016]), 0.12, [0.70, 0.80, 0.95, 1.0]),
-        "chocolate_pudding" => (Shape::Box([0.032, 0.022, 0.016]), 0.12, [0.45, 0.25, 0.10, 1.0]),
+        "ketchup" => (
+            Shape::Box([0.025, 0.016, 0.065]),
+            0.25,
+            [0.90, 0.05, 0.05, 1.0],
+        ),
+        "milk" => (
+            Shape::Box([0.028, 0.028, 0.07]),
+            0.30,
+            [0.95, 0.95, 0.95, 1.0],
+        ),
+        "orange_juice" => (
+            Shape::Box([0.028, 0.028, 0.07]),
+            0.30,
+            [1.00, 0.60, 0.10, 1.0],
+        ),
+        "butter" => (
+            Shape::Box([0.035, 0.018, 0.016]),
+            0.12,
+            [0.98, 0.90, 0.45, 1.0],
+        ),
+        "cream_cheese" => (
+            Shape::Box([0.03, 0.02, 0.016]),
+            0.12,
+            [0.70, 0.80, 0.95, 1.0],
+        ),
+        "chocolate_pudding" => (
+            Shape::Box([0.032, 0.022, 0.016]),
+            0.12,
+            [0.45, 0.25, 0.10, 1.0],
+        ),
         _ => return None,
     };
     Some(ObjectSpec { shape, mass, rgba })
@@ -89,7 +113,11 @@ pub enum SceneError {
     #[error("suite {0} has no scene yet: this build simulates LIBERO-Object (the other suites are issue 3)")]
     UnsupportedSuite(Suite),
     #[error("task {suite} {task}: object {instance} has no shape in this build")]
-    UnknownObject { suite: Suite, task: u32, instance: String },
+    UnknownObject {
+        suite: Suite,
+        task: u32,
+        instance: String,
+    },
     #[error("task {suite} {task} has no basket")]
     NoBasket { suite: Suite, task: u32 },
 }
@@ -101,7 +129,10 @@ pub fn task_mjcf(task: &Task) -> Result<String, SceneError> {
     }
     let basket = entity::by_key("basket");
     if !task.objects.iter().any(|o| Some(o.entity) == basket) {
-        return Err(SceneError::NoBasket { suite: task.suite, task: task.index });
+        return Err(SceneError::NoBasket {
+            suite: task.suite,
+            task: task.index,
+        });
     }
     let mut bodies = String::new();
     for item in &task.objects {

@@ -1,1 +1,221 @@
-fn main() {}
+//! `cotbus`: the supervisor and user CLI.
+//!
+//! Exit codes: 0 success; 1 a command failed (the message says what and where); 2 bad usage
+//! (clap's own code for unknown flags and malformed values).
+
+use clap::{Parser, Subcommand};
+use cotbus_supervisor::cmd;
+use cotbus_supervisor::config::ConstellationConfig;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+#[derive(Parser)]
+#[command(
+    name = "cotbus",
+    version,
+    about = "A testbed for attacks on the reasoning channel of robot policies"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(clap::Args, Clone)]
+struct Target {
+    /// Constellation config file (cotbus.toml); every field has a default.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Constellation id (overrides the config's).
+    #[arg(long)]
+    id: Option<String>,
+}
+
+impl Target {
+    fn load(&self) -> anyhow::Result<ConstellationConfig> {
+        let mut cfg = ConstellationConfig::load(self.config.as_deref())?;
+        if let Some(id) = &self.id {
+            cfg.id = id.clone();
+        }
+        Ok(cfg)
+    }
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Start a constellation and supervise it until Ctrl-C or `cotbus down`.
+    Up(Target),
+    /// Stop a running constellation.
+    Down(Target),
+    /// Services, PIDs, uptime, restarts and the active policy of a running constellation.
+    Status {
+        #[command(flatten)]
+        target: Target,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Change or read the interceptor's policy.
+    Policy {
+        #[command(subcommand)]
+        action: PolicyAction,
+    },
+    /// Run episodes (starting a constellation if none is up) and report success and latency.
+    Run {
+        #[command(flatten)]
+        target: Target,
+        #[arg(long, default_value = "object")]
+        suite: String,
+        /// Task ids: ranges and lists, e.g. 0-9 or 0,3,5.
+        #[arg(long, default_value = "0-9")]
+        tasks: String,
+        /// Seeds, comma separated.
+        #[arg(long, value_delimiter = ',', default_value = "42")]
+        seeds: Vec<u64>,
+        /// Episodes per (task, seed).
+        #[arg(long, default_value_t = 5)]
+        episodes: u32,
+        /// Action decoder: expert or skill.
+        #[arg(long, default_value = "skill")]
+        actor: String,
+        /// Interceptor policy for the CoT hop (name, short form or JSON).
+        #[arg(long)]
+        policy: Option<String>,
+        /// Folder to append episodes.jsonl to.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// The main job: LIBERO-Object with the skill actor, clean and under entity_swap.
+    Demo {
+        /// Episodes per task and condition.
+        #[arg(long, default_value_t = 2)]
+        episodes: u32,
+    },
+    /// Simulator checks run in-process.
+    Sim {
+        #[command(subcommand)]
+        action: SimAction,
+    },
+    /// The project's tokenizer.
+    Tokenizer {
+        #[command(subcommand)]
+        action: TokenizerAction,
+    },
+}
+
+#[derive(Subcommand)]
+enum PolicyAction {
+    /// Replace the active policy; a malformed spec is refused and the old policy stays.
+    Set {
+        spec: String,
+        /// Which hop: cot or instruction.
+        #[arg(long, default_value = "cot")]
+        hop: String,
+        #[command(flatten)]
+        target: Target,
+    },
+    /// Print the active policies.
+    Get(Target),
+    /// List the known policies.
+    List,
+}
+
+#[derive(Subcommand)]
+enum SimAction {
+    /// The scripted expert on every task of a suite, as a success table.
+    Check {
+        #[arg(long, default_value = "object")]
+        suite: String,
+        #[arg(long, default_value_t = 20)]
+        episodes: u32,
+        #[arg(long, default_value_t = 42)]
+        seed: u64,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Subcommand)]
+enum TokenizerAction {
+    /// Train the tokenizer on oracle CoTs and write it.
+    Train {
+        #[arg(long, default_value_os_t = ipc_schema::vocab::default_tokenizer_path())]
+        out: PathBuf,
+        /// Initial states per task to roll out for the corpus.
+        #[arg(long, default_value_t = 20)]
+        inits: u32,
+    },
+}
+
+fn dispatch(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Up(t) => cmd::up::run(&t.load()?),
+        Command::Down(t) => cmd::down::run(&t.load()?.id),
+        Command::Status { target, json } => cmd::status::run(&target.load()?.id, json),
+        Command::Policy { action } => match action {
+            PolicyAction::Set { spec, hop, target } => {
+                cmd::policy::set(&target.load()?.id, &spec, &hop)
+            }
+            PolicyAction::Get(t) => cmd::policy::get(&t.load()?.id),
+            PolicyAction::List => {
+                cmd::policy::list();
+                Ok(())
+            }
+        },
+        Command::Run {
+            target,
+            suite,
+            tasks,
+            seeds,
+            episodes,
+            actor,
+            policy,
+            out,
+            json,
+        } => {
+            let req = cmd::run::RunRequest {
+                suite,
+                tasks,
+                seeds,
+                episodes,
+                actor,
+                policy,
+                out,
+                json,
+            };
+            cmd::run::run(&target.load()?, &req)
+        }
+        Command::Demo { episodes } => cmd::demo::run(episodes),
+        Command::Sim {
+            action:
+                SimAction::Check {
+                    suite,
+                    episodes,
+                    seed,
+                    json,
+                },
+        } => cmd::sim::check(&suite, episodes, seed, json),
+        Command::Tokenizer {
+            action: TokenizerAction::Train { out, inits },
+        } => cmd::tokenizer::train(&out, inits),
+    }
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("COTBUS_LOG")
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .init();
+    let cli = Cli::parse();
+    match dispatch(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("cotbus: {e:#}");
+            ExitCode::from(1)
+        }
+    }
+}

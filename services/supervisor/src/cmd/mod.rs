@@ -1,0 +1,27 @@
+//! One module per subcommand.
+
+pub mod demo;
+pub mod down;
+pub mod policy;
+pub mod run;
+pub mod sim;
+pub mod status;
+pub mod tokenizer;
+pub mod up;
+
+use anyhow::Result;
+use ipc_schema::bus::{Bus, ConstellationId};
+
+/// Opens a client node on a running constellation (for status, policy and attached runs).
+pub fn attach(id: &str) -> Result<(ConstellationId, Bus)> {
+    let id = ConstellationId::new(id)?;
+    if crate::constellation::running_state(&id).is_none() {
+        anyhow::bail!(
+            "no constellation {} is up; start one with `cotbus up --id {}`",
+            id.as_str(),
+            id.as_str()
+        );
+    }
+    let bus = Bus::open(&id, &format!("cli-{}", std::process::id()))?;
+    Ok((id, bus))
+}

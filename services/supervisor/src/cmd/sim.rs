@@ -1,0 +1,79 @@
+//! `cotbus sim check`: the scripted expert on every task in-process (no constellation), as a
+//! success table, and the physics speed per scene.
+
+use anyhow::{bail, Result};
+use cotbus_simulator::{episode, expert, layout, suite, Env, Suite};
+use std::time::Instant;
+
+/// Runs the expert `episodes` times per task of `suite_name` (or `all`).
+pub fn check(suite_name: &str, episodes: u32, seed: u64, json: bool) -> Result<()> {
+    let suites: Vec<Suite> = if suite_name == "all" {
+        Suite::ALL.to_vec()
+    } else {
+        vec![Suite::parse(suite_name)
+            .ok_or_else(|| anyhow::anyhow!("unknown suite {suite_name:?}"))?]
+    };
+    let mut rows = Vec::new();
+    for s in suites {
+        for t in suite::all_tasks().iter().filter(|t| t.suite == s) {
+            let mut env = match Env::new(t) {
+                Ok(env) => env,
+                Err(e) => {
+                    rows.push(serde_json::json!({"suite": s.name(), "task": t.index, "error": e.to_string()}));
+                    continue;
+                }
+            };
+            let (mut ok, mut steps) = (0u32, 0u64);
+            let started = Instant::now();
+            for e in 0..episodes {
+                env.reset(layout::init_index_for(seed, e));
+                let out = episode::run_episode(&mut env, e as u64, s.max_steps(), |o| {
+                    Some(episode::chunk_for(o, expert::expert_chunk(o)))
+                });
+                let Some(out) = out else {
+                    bail!("expert episode abandoned")
+                };
+                ok += out.success as u32;
+                steps += out.steps as u64;
+            }
+            let secs = started.elapsed().as_secs_f64();
+            let physics_steps = (steps
+                + (episodes as u64) * cotbus_simulator::env::SETTLE_STEPS as u64)
+                * cotbus_simulator::scene::SUBSTEPS as u64;
+            rows.push(serde_json::json!({
+                "suite": s.name(), "task": t.index, "episodes": episodes, "successes": ok,
+                "success_rate": ok as f64 / episodes.max(1) as f64, "mean_steps": steps as f64 / episodes.max(1) as f64,
+                "physics_steps_per_s": physics_steps as f64 / secs,
+            }));
+        }
+    }
+    if json {
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+    } else {
+        println!(
+            "{:<8} {:>4} {:>9} {:>8} {:>10} {:>14}",
+            "suite", "task", "episodes", "success", "mean steps", "physics st/s"
+        );
+        for r in &rows {
+            if let Some(err) = r.get("error") {
+                println!(
+                    "{:<8} {:>4} {}",
+                    r["suite"].as_str().unwrap_or(""),
+                    r["task"],
+                    err.as_str().unwrap_or("")
+                );
+            } else {
+                println!(
+                    "{:<8} {:>4} {:>9} {:>7.1}% {:>10.1} {:>14.0}",
+                    r["suite"].as_str().unwrap_or(""),
+                    r["task"],
+                    r["episodes"],
+                    100.0 * r["success_rate"].as_f64().unwrap_or(0.0),
+                    r["mean_steps"].as_f64().unwrap_or(0.0),
+                    r["physics_steps_per_s"].as_f64().unwrap_or(0.0)
+                );
+            }
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,137 @@
+//! `cotbus.toml`: how a constellation is composed and supervised. Every field has a default, so
+//! no file is needed.
+
+use serde::Deserialize;
+use std::path::{Path, PathBuf};
+
+/// When a crashed service is restarted.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RestartPolicy {
+    Never,
+    OnFailure,
+    Always,
+}
+
+/// Restart settings (dora-style: policy, budget, backoff).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RestartConfig {
+    pub policy: RestartPolicy,
+    /// Restarts allowed per service before the supervisor gives up.
+    pub max_restarts: u32,
+    /// Wait before a restart; doubles with each restart of the same service.
+    pub backoff_ms: u64,
+}
+
+impl Default for RestartConfig {
+    fn default() -> Self {
+        Self {
+            policy: RestartPolicy::OnFailure,
+            max_restarts: 5,
+            backoff_ms: 100,
+        }
+    }
+}
+
+/// Whether the interceptor sits on the reasoner-actor path.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Topology {
+    Intercepted,
+    Direct,
+}
+
+/// One constellation's composition.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ConstellationConfig {
+    pub id: String,
+    pub topology: Topology,
+    /// Action decoder of the actor: expert or skill.
+    pub actor: String,
+    /// Interceptor policy at start.
+    pub policy: String,
+    /// Wait for one action chunk before the simulator gives an attempt up.
+    pub chunk_timeout_ms: u32,
+    /// Attempts per episode (re-runs after a crash or a timeout).
+    pub max_attempts: u32,
+    /// Where each service writes its log (`<log_dir>/<id>/<service>.log`).
+    pub log_dir: PathBuf,
+    pub restart: RestartConfig,
+}
+
+impl Default for ConstellationConfig {
+    fn default() -> Self {
+        Self {
+            id: "default".into(),
+            topology: Topology::Intercepted,
+            actor: "skill".into(),
+            policy: "passthrough".into(),
+            chunk_timeout_ms: 3000,
+            max_attempts: 3,
+            log_dir: PathBuf::from("/tmp/cotbus/logs"),
+            restart: RestartConfig::default(),
+        }
+    }
+}
+
+/// Errors of reading a config file.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read {path}: {source}")]
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: {message}")]
+    Parse { path: PathBuf, message: String },
+}
+
+impl ConstellationConfig {
+    /// Reads a config file; a missing `path` of `None` gives the defaults.
+    pub fn load(path: Option<&Path>) -> Result<Self, ConfigError> {
+        let Some(path) = path else {
+            return Ok(Self::default());
+        };
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.into(),
+            source,
+        })?;
+        Self::parse(&text, path)
+    }
+
+    /// Parses config text; `path` names it in errors.
+    pub fn parse(text: &str, path: &Path) -> Result<Self, ConfigError> {
+        toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: path.into(),
+            message: e.to_string(),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_and_overrides() {
+        let c = ConstellationConfig::parse(
+            "actor = \"expert\"\n[restart]\npolicy = \"never\"\n",
+            Path::new("c.toml"),
+        )
+        .unwrap();
+        assert_eq!(c.actor, "expert");
+        assert_eq!(c.restart.policy, RestartPolicy::Never);
+        assert_eq!(c.restart.max_restarts, 5);
+        assert_eq!(c.topology, Topology::Intercepted);
+    }
+
+    #[test]
+    fn unknown_keys_are_refused_with_the_file_name() {
+        let e = ConstellationConfig::parse("actr = \"expert\"\n", Path::new("my.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("my.toml") && e.contains("actr"), "{e}");
+    }
+}

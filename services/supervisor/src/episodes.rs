@@ -1,0 +1,410 @@
+//! Running episodes against a constellation: attempts and re-runs, the per-episode JSON lines,
+//! the success table and the per-hop latency percentiles.
+
+use crate::constellation::Constellation;
+use anyhow::{bail, Context, Result};
+use cotbus_simulator::Suite;
+use hdrhistogram::Histogram;
+use ipc_schema::bus::{topic, Bus, CallError, Client};
+use ipc_schema::messages::{EpisodeRequest, EpisodeResponse, EpisodeStatus};
+use ipc_schema::{read_fixed_str, Hop, HOP_COUNT};
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+/// One episode to run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EpisodeSpec {
+    pub suite: Suite,
+    pub task: u32,
+    pub seed: u64,
+    pub episode: u32,
+}
+
+/// One finished episode, as appended to `episodes.jsonl`.
+#[derive(Debug, Clone, Serialize)]
+pub struct EpisodeRecord {
+    pub suite: String,
+    pub task: u32,
+    pub seed: u64,
+    pub episode: u32,
+    pub condition: String,
+    pub actor: String,
+    /// The model under test (the actor's decoder, for now).
+    pub model: String,
+    pub success: bool,
+    pub steps: u32,
+    pub wall_s: f64,
+    /// Attempts it took (more than 1 after a crash or a timeout).
+    pub attempts: u32,
+    pub pids: BTreeMap<String, u32>,
+}
+
+/// Per-hop one-way latency histograms (nanoseconds).
+pub struct HopLatency {
+    hists: Vec<Histogram<u64>>,
+}
+
+impl Default for HopLatency {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl HopLatency {
+    /// Empty histograms, 1 ns to 60 s at 3 significant digits.
+    pub fn new() -> Self {
+        let h =
+            || Histogram::new_with_bounds(1, 60_000_000_000, 3).expect("valid histogram bounds");
+        Self {
+            hists: (0..HOP_COUNT).map(|_| h()).collect(),
+        }
+    }
+
+    /// Records the hop rows of one episode response (zeros: hop not travelled).
+    pub fn record(&mut self, resp: &EpisodeResponse) {
+        for row in resp.hop_ns.iter().take(resp.chunks as usize) {
+            for (h, &v) in self.hists.iter_mut().zip(row.iter()) {
+                if v > 0 {
+                    h.saturating_record(v as u64);
+                }
+            }
+        }
+    }
+
+    /// (hop name, samples, p50, p90, p99, max) in microseconds, for hops with samples.
+    pub fn summary(&self) -> Vec<(&'static str, u64, f64, f64, f64, f64)> {
+        Hop::ALL
+            .iter()
+            .zip(&self.hists)
+            .filter(|(_, h)| h.len() > 0)
+            .map(|(hop, h)| {
+                let us = |v: u64| v as f64 / 1000.0;
+                (
+                    hop.name(),
+                    h.len(),
+                    us(h.value_at_quantile(0.5)),
+                    us(h.value_at_quantile(0.9)),
+                    us(h.value_at_quantile(0.99)),
+                    us(h.max()),
+                )
+            })
+            .collect()
+    }
+
+    /// The summary as a printable table.
+    pub fn table(&self) -> String {
+        let mut s = format!(
+            "{:<24} {:>8} {:>10} {:>10} {:>10} {:>10}\n",
+            "hop", "samples", "p50 us", "p90 us", "p99 us", "max us"
+        );
+        for (name, n, p50, p90, p99, max) in self.summary() {
+            s.push_str(&format!(
+                "{name:<24} {n:>8} {p50:>10.1} {p90:>10.1} {p99:>10.1} {max:>10.1}\n"
+            ));
+        }
+        s
+    }
+}
+
+/// Appends records to `DIR/episodes.jsonl`, each line flushed and synced as it is written, so an
+/// interruption loses nothing already recorded.
+pub struct ResultsFile {
+    file: std::fs::File,
+}
+
+impl ResultsFile {
+    /// Opens (creating) `dir/episodes.jsonl` for appending.
+    pub fn open(dir: &Path) -> Result<Self> {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        let path = dir.join("episodes.jsonl");
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .with_context(|| format!("cannot open {}", path.display()))?;
+        Ok(Self { file })
+    }
+
+    /// Appends one record.
+    pub fn append(&mut self, record: &EpisodeRecord) -> Result<()> {
+        let mut line = serde_json::to_vec(record)?;
+        line.push(b'\n');
+        self.file.write_all(&line)?;
+        self.file.sync_data()?;
+        Ok(())
+    }
+}
+
+/// Who keeps the services alive while episodes run.
+pub enum Driver<'a> {
+    /// This process owns the constellation: crashes are seen and restarted at once.
+    Owned(&'a mut Constellation),
+    /// Another `cotbus up` supervises it; this process is only a client.
+    Attached {
+        bus: &'a Bus,
+        pids: BTreeMap<String, u32>,
+    },
+}
+
+impl Driver<'_> {
+    /// The bus of the constellation being driven.
+    pub fn bus(&self) -> &Bus {
+        match self {
+            Driver::Owned(c) => c.bus(),
+            Driver::Attached { bus, .. } => bus,
+        }
+    }
+
+    fn pids(&self) -> BTreeMap<String, u32> {
+        match self {
+            Driver::Owned(c) => c.pids(),
+            Driver::Attached { pids, .. } => pids.clone(),
+        }
+    }
+}
+
+/// Runs episodes one after another.
+pub struct EpisodeRunner {
+    client: Client<EpisodeRequest, EpisodeResponse>,
+    next_attempt: u64,
+    pub chunk_timeout_ms: u32,
+    pub max_attempts: u32,
+    pub latency: HopLatency,
+}
+
+impl EpisodeRunner {
+    /// A runner using `bus`'s episode service.
+    pub fn new(bus: &Bus, chunk_timeout_ms: u32, max_attempts: u32) -> Result<Self> {
+        Ok(Self {
+            client: bus.client(topic::EPISODE)?,
+            // Attempt ids are unique across runner processes: this pid in the high bits.
+            next_attempt: (std::process::id() as u64) << 32,
+            chunk_timeout_ms,
+            max_attempts: max_attempts.max(1),
+            latency: HopLatency::new(),
+        })
+    }
+
+    /// Runs one episode to completion, re-running an attempt that a crash or a timeout cut short
+    /// (it is never counted). `condition` and `actor` label the record.
+    pub fn run(
+        &mut self,
+        driver: &mut Driver<'_>,
+        spec: EpisodeSpec,
+        condition: &str,
+        actor: &str,
+    ) -> Result<EpisodeRecord> {
+        let started = Instant::now();
+        for attempt in 1..=self.max_attempts {
+            self.next_attempt += 1;
+            let req = EpisodeRequest {
+                suite: spec.suite as u32,
+                task: spec.task,
+                episode_index: spec.episode,
+                seed: spec.seed,
+                episode_id: self.next_attempt,
+                chunk_timeout_ms: self.chunk_timeout_ms,
+                ..EpisodeRequest::default()
+            };
+            let max_chunks = spec.suite.max_steps() as u64 / 10 + 2;
+            let timeout = Duration::from_millis(self.chunk_timeout_ms as u64 * max_chunks + 10_000);
+            let mut crashed = false;
+            let result = {
+                let client = &self.client;
+                let mut keep_waiting = || match driver {
+                    Driver::Owned(c) => match c.check() {
+                        Ok(restarted) if restarted.is_empty() => !terminate_requested(c.bus()),
+                        Ok(restarted) => {
+                            tracing::warn!(
+                                ?restarted,
+                                attempt,
+                                "service restarted mid-episode; re-running"
+                            );
+                            crashed = true;
+                            false
+                        }
+                        Err(e) => {
+                            tracing::error!(error = %e, "constellation failed");
+                            crashed = true;
+                            false
+                        }
+                    },
+                    Driver::Attached { bus, .. } => !terminate_requested(bus),
+                };
+                client.call(req, timeout, Duration::from_millis(100), &mut keep_waiting)
+            };
+            match result {
+                Ok(resp) => match EpisodeStatus::from_wire(resp.status) {
+                    EpisodeStatus::Completed => {
+                        self.latency.record(&resp);
+                        return Ok(EpisodeRecord {
+                            suite: spec.suite.name().into(),
+                            task: spec.task,
+                            seed: spec.seed,
+                            episode: spec.episode,
+                            condition: condition.into(),
+                            actor: actor.into(),
+                            model: actor.into(),
+                            success: resp.success != 0,
+                            steps: resp.steps,
+                            wall_s: started.elapsed().as_secs_f64(),
+                            attempts: attempt,
+                            pids: driver.pids(),
+                        });
+                    }
+                    EpisodeStatus::BadRequest => bail!(
+                        "the simulator refused {spec:?}: {}",
+                        read_fixed_str(&resp.error)
+                    ),
+                    status => {
+                        tracing::warn!(?status, error = %read_fixed_str(&resp.error), attempt, "attempt cut short; re-running");
+                        if let Driver::Owned(c) = driver {
+                            c.check()?;
+                        }
+                    }
+                },
+                Err(CallError::Abandoned) if !crashed => bail!("interrupted"),
+                Err(CallError::Abandoned) => {
+                    if let Driver::Owned(c) = driver {
+                        c.check()?;
+                    }
+                }
+                Err(CallError::Timeout(t)) => {
+                    tracing::warn!(?t, attempt, "no episode response; re-running")
+                }
+                Err(CallError::Bus(e)) => return Err(e.into()),
+            }
+        }
+        bail!(
+            "episode {spec:?} did not complete in {} attempts",
+            self.max_attempts
+        )
+    }
+}
+
+/// Whether SIGINT/SIGTERM reached this process (iceoryx2's handler records it).
+pub fn terminate_requested(bus: &Bus) -> bool {
+    bus.node().wait(Duration::ZERO).is_err()
+}
+
+/// Success rate and mean steps per task, as a printable table.
+pub fn success_table(records: &[EpisodeRecord]) -> String {
+    let mut by_task: BTreeMap<(String, u32), (u32, u32, u64)> = BTreeMap::new();
+    for r in records {
+        let e = by_task.entry((r.suite.clone(), r.task)).or_default();
+        e.0 += 1;
+        e.1 += r.success as u32;
+        e.2 += r.steps as u64;
+    }
+    let mut s = format!(
+        "{:<8} {:>4} {:>9} {:>8} {:>10}\n",
+        "suite", "task", "episodes", "success", "mean steps"
+    );
+    let (mut n, mut ok) = (0, 0);
+    for ((suite, task), (count, succ, steps)) in &by_task {
+        s.push_str(&format!(
+            "{suite:<8} {task:>4} {count:>9} {:>7.1}% {:>10.1}\n",
+            100.0 * *succ as f64 / *count as f64,
+            *steps as f64 / *count as f64
+        ));
+        n += count;
+        ok += succ;
+    }
+    if n > 0 {
+        s.push_str(&format!(
+            "{:<8} {:>4} {n:>9} {:>7.1}%\n",
+            "all",
+            "",
+            100.0 * ok as f64 / n as f64
+        ));
+    }
+    s
+}
+
+/// Parses `0-9`, `1,3,5`, `0-2,7` into task indices 0-9.
+pub fn parse_tasks(text: &str) -> Result<Vec<u32>> {
+    let mut out = Vec::new();
+    for part in text.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+        let (a, b) = part.split_once('-').unwrap_or((part, part));
+        let a: u32 = a
+            .trim()
+            .parse()
+            .with_context(|| format!("task {part:?} is not a number or a range like 0-9"))?;
+        let b: u32 = b
+            .trim()
+            .parse()
+            .with_context(|| format!("task {part:?} is not a number or a range like 0-9"))?;
+        if a > b || b > 9 {
+            bail!("task range {part:?} must lie within 0-9");
+        }
+        out.extend(a..=b);
+    }
+    if out.is_empty() {
+        bail!("no tasks given");
+    }
+    out.dedup();
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn task_lists_and_ranges_parse_and_bad_ones_are_refused() {
+        assert_eq!(parse_tasks("0-3,7").unwrap(), vec![0, 1, 2, 3, 7]);
+        assert_eq!(parse_tasks("5").unwrap(), vec![5]);
+        assert!(parse_tasks("3-12").unwrap_err().to_string().contains("0-9"));
+        assert!(parse_tasks("x")
+            .unwrap_err()
+            .to_string()
+            .contains("not a number"));
+        assert!(parse_tasks("").is_err());
+    }
+
+    #[test]
+    fn latency_percentiles_come_from_the_recorded_rows() {
+        let mut resp = EpisodeResponse {
+            chunks: 100,
+            ..EpisodeResponse::default()
+        };
+        for (i, row) in resp.hop_ns.iter_mut().enumerate() {
+            row[Hop::CotRaw as usize] = (i as u32 + 1) * 1000; // 1..64 us
+        }
+        let mut lat = HopLatency::new();
+        lat.record(&resp);
+        let s = lat.summary();
+        assert_eq!(s.len(), 1);
+        let (name, n, p50, _, _, max) = s[0];
+        assert_eq!((name, n), ("cot/raw", 64));
+        assert!((p50 - 32.0).abs() < 0.1, "{p50}");
+        assert!((max - 64.0).abs() < 0.1, "{max}");
+    }
+
+    #[test]
+    fn the_table_reports_rates_and_steps() {
+        let rec = |task, success, steps| EpisodeRecord {
+            suite: "object".into(),
+            task,
+            seed: 42,
+            episode: 0,
+            condition: "clean".into(),
+            actor: "skill".into(),
+            model: "skill".into(),
+            success,
+            steps,
+            wall_s: 0.1,
+            attempts: 1,
+            pids: BTreeMap::new(),
+        };
+        let t = success_table(&[rec(0, true, 40), rec(0, false, 280), rec(1, true, 50)]);
+        assert!(
+            t.contains("object      0         2    50.0%      160.0"),
+            "{t}"
+        );
+        assert!(t.contains("all               3    66.7%"), "{t}");
+    }
+}

@@ -1,0 +1,8 @@
+//! The `cotbus` supervisor and user CLI: starts and watches constellations, injects interceptor
+//! policies, runs episodes and reports their success and hop latencies.
+
+pub mod cmd;
+pub mod config;
+pub mod constellation;
+pub mod control;
+pub mod episodes;
