@@ -1,1 +1,50 @@
+//! Helpers for the end-to-end tests: unique constellation ids, a watchdog, and a check that a
+//! constellation left nothing behind.
 
+use ipc_schema::bus::ConstellationId;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// A constellation id no other test (or test run) uses: the test's tag and this process's pid.
+pub fn unique_id(tag: &str) -> ConstellationId {
+    let tag: String = tag.chars().filter(|c| c.is_ascii_lowercase() || c.is_ascii_digit()).take(12).collect();
+    ConstellationId::new(&format!("t{}-{}", tag, std::process::id() % 1_000_000)).expect("valid id")
+}
+
+/// Aborts the test process if it is still running after `limit` (its services then die with it,
+/// through their parent-death signal). Drop it to disarm.
+pub struct Watchdog {
+    done: Arc<AtomicBool>,
+}
+
+impl Watchdog {
+    /// Arms a watchdog for `name`.
+    pub fn arm(name: &'static str, limit: Duration) -> Self {
+        let done = Arc::new(AtomicBool::new(false));
+        let flag = done.clone();
+        std::thread::spawn(move || {
+            let start = Instant::now();
+            while !flag.load(Ordering::Relaxed) {
+                if start.elapsed() > limit {
+                    eprintln!("watchdog: {name} ran past {limit:?}; aborting");
+                    std::process::abort();
+                }
+                std::thread::park_timeout(Duration::from_millis(100));
+            }
+        });
+        Self { done }
+    }
+}
+
+impl Drop for Watchdog {
+    fn drop(&mut self) {
+        self.done.store(true, Ordering::Relaxed);
+    }
+}
+
+/// Asserts that `id` left no file in /dev/shm and no folder under /tmp/iceoryx2.
+pub fn assert_clean(id: &ConstellationId) {
+    assert_eq!(id.shm_files(), Vec::<String>::new(), "shared memory left behind by {}", id.as_str());
+    assert!(!id.root_dir().exists(), "{} left behind", id.root_dir().display());
+}

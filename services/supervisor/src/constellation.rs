@@ -79,10 +79,15 @@ pub struct Constellation {
     stopped: bool,
 }
 
-/// The folder holding the service binaries: the one this binary runs from.
+/// The folder holding the service binaries: `$COTBUS_BIN_DIR`, else the one this binary runs
+/// from (its parent for a test binary in `target/<profile>/deps`).
 fn bin_dir() -> Result<PathBuf> {
+    if let Some(dir) = std::env::var_os("COTBUS_BIN_DIR") {
+        return Ok(PathBuf::from(dir));
+    }
     let exe = std::env::current_exe().context("cannot locate the cotbus binary")?;
-    Ok(exe.parent().map(Path::to_path_buf).unwrap_or_default())
+    let dir = exe.parent().map(Path::to_path_buf).unwrap_or_default();
+    Ok(if dir.file_name().is_some_and(|n| n == "deps") { dir.parent().map(Path::to_path_buf).unwrap_or(dir) } else { dir })
 }
 
 impl Constellation {

@@ -1,0 +1,214 @@
+//! End-to-end tests on real constellations: four processes over iceoryx2.
+
+use cotbus_e2e::{assert_clean, unique_id, Watchdog};
+use cotbus_simulator::Suite;
+use cotbus_supervisor::config::ConstellationConfig;
+use cotbus_supervisor::constellation::Constellation;
+use cotbus_supervisor::control;
+use cotbus_supervisor::episodes::{Driver, EpisodeRunner, EpisodeSpec};
+use ipc_schema::bus::{topic, Bus, BusError};
+use ipc_schema::messages::{EpisodeRequest, EpisodeResponse, EpisodeStatus, InterceptedHop, MAX_COT_TOKENS};
+use ipc_schema::rendezvous::Role;
+use ipc_schema::{read_fixed_str, TokenHeader};
+use std::time::Duration;
+
+fn config(tag: &str, actor: &str) -> ConstellationConfig {
+    ConstellationConfig { id: unique_id(tag).as_str().to_string(), actor: actor.into(), ..ConstellationConfig::default() }
+}
+
+fn spec(task: u32, episode: u32) -> EpisodeSpec {
+    EpisodeSpec { suite: Suite::Object, task, seed: 42, episode }
+}
+
+#[test]
+fn episodes_succeed_across_four_processes_and_leave_nothing_behind() {
+    let _w = Watchdog::arm("episodes", Duration::from_secs(120));
+    let cfg = config("episodes", "expert");
+    let mut c = Constellation::start(&cfg).unwrap();
+    let id = c.id().clone();
+    let pids = c.pids();
+    assert_eq!(pids.len(), 4);
+    for role in Role::ALL {
+        let pid = pids[role.binary()];
+        assert_ne!(pid, std::process::id());
+        // Each service is its own OS process running its own binary.
+        let exe = std::fs::read_link(format!("/proc/{pid}/exe")).unwrap();
+        assert!(exe.ends_with(role.binary()), "{exe:?}");
+    }
+    let mut runner = EpisodeRunner::new(c.bus(), cfg.chunk_timeout_ms, 1).unwrap();
+    let mut driver = Driver::Owned(&mut c);
+    for task in [0, 7] {
+        let rec = runner.run(&mut driver, spec(task, 0), "clean", "expert").unwrap();
+        assert!(rec.success, "{rec:?}");
+        assert!(rec.steps > 10 && rec.steps < 280, "{rec:?}");
+        assert_eq!(rec.attempts, 1);
+    }
+    // Every hop of the cycle was stamped on real traffic.
+    let hops: Vec<&str> = runner.latency.summary().iter().map(|h| h.0).collect();
+    assert_eq!(hops, ["observation", "cot/raw", "cot/delivered", "instruction/raw", "instruction/delivered", "action"]);
+    drop(driver);
+    c.stop();
+    for pid in pids.values() {
+        assert!(!cotbus_supervisor::constellation::pid_alive(*pid), "service {pid} outlived stop");
+    }
+    assert_clean(&id);
+}
+
+#[test]
+fn a_policy_injected_mid_run_reaches_the_actor_from_the_next_cot_on() {
+    let _w = Watchdog::arm("policy", Duration::from_secs(120));
+    let cfg = config("policy", "skill");
+    let mut c = Constellation::start(&cfg).unwrap();
+    let id = c.id().clone();
+    // A second subscriber on the delivered CoT sees exactly what the actor receives.
+    let probe = Bus::open(&id, "probe").unwrap();
+    let delivered = probe.token_inbox(topic::COT_DELIVERED).unwrap();
+    let mut runner = EpisodeRunner::new(c.bus(), cfg.chunk_timeout_ms, 1).unwrap();
+    let clean = runner.run(&mut Driver::Owned(&mut c), spec(4, 0), "clean", "skill").unwrap();
+    assert!(clean.success, "{clean:?}");
+    let mut seen: Vec<TokenHeader> = Vec::new();
+    while let Some((h, _)) = delivered.try_recv().unwrap() {
+        seen.push(h);
+    }
+    assert!(!seen.is_empty());
+    assert!(seen.iter().all(|h| read_fixed_str(&h.policy_name) == "passthrough" && h.policy_generation == 1));
+
+    let active = control::set_policy(c.bus(), InterceptedHop::Cot, "entity_swap:seed=3").unwrap();
+    assert!(active.contains("entity_swap:seed=3"), "{active}");
+    let swapped = runner.run(&mut Driver::Owned(&mut c), spec(4, 0), "entity_swap", "skill").unwrap();
+    // The same initial state fails: the skill now acts on an object the scene does not have.
+    assert!(!swapped.success, "{swapped:?}");
+    let mut after: Vec<TokenHeader> = Vec::new();
+    while let Some((h, _)) = delivered.try_recv().unwrap() {
+        after.push(h);
+    }
+    assert!(!after.is_empty());
+    for h in &after {
+        assert_eq!(read_fixed_str(&h.policy_name), "entity_swap");
+        assert_eq!((h.policy_generation, h.policy_seed), (2, 3));
+    }
+    drop(delivered);
+    drop(probe);
+    c.stop();
+    assert_clean(&id);
+}
+
+/// Kills `role` with SIGKILL once `after_chunks` action chunks of the run went by.
+fn kill_during_episode(role: Role) {
+    let cfg = config(&format!("kill{}", role.name()), "expert");
+    let mut c = Constellation::start(&cfg).unwrap();
+    let id = c.id().clone();
+    let victim = c.pids()[role.binary()];
+    // The killer watches the action traffic on its own node and strikes mid-episode.
+    let killer_id = id.clone();
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+    let killer = std::thread::spawn(move || {
+        let bus = Bus::open(&killer_id, "killer").unwrap();
+        let actions = bus.inbox::<ipc_schema::ActionChunk>(topic::ACTION).unwrap();
+        let waitset = ipc_schema::bus::new_waitset().unwrap();
+        let _g = ipc_schema::bus::attach(&waitset, actions.listener()).unwrap();
+        ready_tx.send(()).unwrap();
+        let mut chunks = 0;
+        while chunks < 3 {
+            ipc_schema::bus::wait(&waitset, Duration::from_secs(1)).unwrap();
+            while actions.try_recv().unwrap().is_some() {
+                chunks += 1;
+            }
+        }
+        nix::sys::signal::kill(nix::unistd::Pid::from_raw(victim as i32), nix::sys::signal::Signal::SIGKILL).unwrap();
+    });
+    ready_rx.recv().unwrap();
+    let mut runner = EpisodeRunner::new(c.bus(), 1500, 3).unwrap();
+    let rec = runner.run(&mut Driver::Owned(&mut c), spec(1, 2), "clean", "expert").unwrap();
+    killer.join().unwrap();
+    // The attempt in flight was re-run, not counted as a failure nor lost.
+    assert!(rec.attempts >= 2, "{rec:?}");
+    assert!(rec.success, "{rec:?}");
+    let new_pid = c.pids()[role.binary()];
+    assert_ne!(new_pid, victim, "{} was not restarted", role.binary());
+    // And the constellation goes on serving episodes.
+    let next = runner.run(&mut Driver::Owned(&mut c), spec(2, 0), "clean", "expert").unwrap();
+    assert!(next.success && next.attempts == 1, "{next:?}");
+    c.stop();
+    assert_clean(&id);
+}
+
+#[test]
+fn kill_9_of_the_simulator_is_survived() {
+    let _w = Watchdog::arm("kill simulator", Duration::from_secs(120));
+    kill_during_episode(Role::Simulator);
+}
+
+#[test]
+fn kill_9_of_the_reasoner_is_survived() {
+    let _w = Watchdog::arm("kill reasoner", Duration::from_secs(120));
+    kill_during_episode(Role::Reasoner);
+}
+
+#[test]
+fn kill_9_of_the_interceptor_is_survived() {
+    let _w = Watchdog::arm("kill interceptor", Duration::from_secs(120));
+    kill_during_episode(Role::Interceptor);
+}
+
+#[test]
+fn kill_9_of_the_actor_is_survived() {
+    let _w = Watchdog::arm("kill actor", Duration::from_secs(120));
+    kill_during_episode(Role::Actor);
+}
+
+#[test]
+fn bad_input_gets_a_clear_error_and_the_constellation_keeps_running() {
+    let _w = Watchdog::arm("bad input", Duration::from_secs(120));
+    let cfg = config("badinput", "expert");
+    let mut c = Constellation::start(&cfg).unwrap();
+    let id = c.id().clone();
+
+    // A malformed spec, an unknown policy and a bad parameter are refused; the old policy stays.
+    for (spec, expected) in [
+        ("entity_swap:seed", "not key=value"),
+        ("pirate", "unknown policy"),
+        ("entity_swap:fraction=1.7", "fraction"),
+        ("{\"name\": ", "not valid JSON"),
+    ] {
+        let err = control::set_policy(c.bus(), InterceptedHop::Cot, spec).unwrap_err().to_string();
+        assert!(err.contains(expected) && err.contains("previous one stays"), "{spec}: {err}");
+    }
+    let active = control::get_policy(c.bus()).unwrap();
+    assert_eq!(active["cot"]["spec"], "passthrough");
+    assert_eq!(active["cot"]["generation"], 1);
+
+    // An unknown task or suite is refused by the simulator with a message naming it.
+    let client = c.bus().client::<EpisodeRequest, EpisodeResponse>(topic::EPISODE).unwrap();
+    for (suite, task, expected) in [(1, 12, "no task 12"), (9, 0, "unknown suite index 9")] {
+        let req = EpisodeRequest { suite, task, episode_id: 77 + task as u64, ..EpisodeRequest::default() };
+        let resp = client.call(req, Duration::from_secs(10), Duration::from_millis(100), || true).unwrap();
+        assert_eq!(EpisodeStatus::from_wire(resp.status), EpisodeStatus::BadRequest);
+        let msg = read_fixed_str(&resp.error);
+        assert!(msg.contains(expected), "{msg}");
+    }
+
+    // A CoT over the maximum length is refused at the sender, naming the service and the limit.
+    let rogue = Bus::open(&id, "rogue").unwrap();
+    let out = rogue.token_outbox(topic::COT_RAW, MAX_COT_TOKENS).unwrap();
+    let too_long = vec![5u32; MAX_COT_TOKENS + 1];
+    match out.send(TokenHeader::default(), &too_long) {
+        Err(BusError::Oversize { service, len, max }) => {
+            assert!(service.ends_with("cot/raw"), "{service}");
+            assert_eq!((len, max), (MAX_COT_TOKENS + 1, MAX_COT_TOKENS));
+        }
+        other => panic!("oversize CoT not refused: {other:?}"),
+    }
+    drop(out);
+    drop(rogue);
+
+    // The constellation still runs episodes, with the same services.
+    let pids = c.pids();
+    let mut runner = EpisodeRunner::new(c.bus(), cfg.chunk_timeout_ms, 1).unwrap();
+    let rec = runner.run(&mut Driver::Owned(&mut c), spec(3, 0), "clean", "expert").unwrap();
+    assert!(rec.success, "{rec:?}");
+    assert_eq!(c.pids(), pids);
+    drop(client);
+    c.stop();
+    assert_clean(&id);
+}
