@@ -10,7 +10,7 @@ id="idle-$$"
 up=$!
 trap 'kill -TERM $up 2>/dev/null; wait $up 2>/dev/null || true' EXIT
 for _ in $(seq 100); do ./target/release/cotbus status --id "$id" >/dev/null 2>&1 && break; sleep 0.1; done
-pids=$(./target/release/cotbus status --id "$id" --json | python3 -c 'import json,sys; print(" ".join(f"{s["name"]}:{s["pid"]}" for s in json.load(sys.stdin)["state"]["services"]))')
+pids=$(./target/release/cotbus status --id "$id" --json | python3 -c 'import json,sys; st=json.load(sys.stdin)["state"]; print(" ".join(["cotbus-up:" + str(st["supervisor_pid"])] + [s["name"] + ":" + str(s["pid"]) for s in st["services"]]))')
 ticks() { awk '{print $14 + $15}' "/proc/$1/stat"; }
 declare -A before
 for np in $pids; do before[$np]=$(ticks "${np#*:}"); done

@@ -87,7 +87,11 @@ fn bin_dir() -> Result<PathBuf> {
     }
     let exe = std::env::current_exe().context("cannot locate the cotbus binary")?;
     let dir = exe.parent().map(Path::to_path_buf).unwrap_or_default();
-    Ok(if dir.file_name().is_some_and(|n| n == "deps") { dir.parent().map(Path::to_path_buf).unwrap_or(dir) } else { dir })
+    Ok(if dir.file_name().is_some_and(|n| n == "deps") {
+        dir.parent().map(Path::to_path_buf).unwrap_or(dir)
+    } else {
+        dir
+    })
 }
 
 impl Constellation {

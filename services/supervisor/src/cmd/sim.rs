@@ -66,8 +66,8 @@ pub fn check(suite_name: &str, episodes: u32, seed: u64, json: bool) -> Result<(
                 println!(
                     "{:<8} {:>4} {:>9} {:>7.1}% {:>10.1} {:>14.0}",
                     r["suite"].as_str().unwrap_or(""),
-                    r["task"],
-                    r["episodes"],
+                    r["task"].as_u64().unwrap_or(0),
+                    r["episodes"].as_u64().unwrap_or(0),
                     100.0 * r["success_rate"].as_f64().unwrap_or(0.0),
                     r["mean_steps"].as_f64().unwrap_or(0.0),
                     r["physics_steps_per_s"].as_f64().unwrap_or(0.0)
