@@ -401,10 +401,9 @@ mod tests {
             pids: BTreeMap::new(),
         };
         let t = success_table(&[rec(0, true, 40), rec(0, false, 280), rec(1, true, 50)]);
-        assert!(
-            t.contains("object      0         2    50.0%      160.0"),
-            "{t}"
-        );
-        assert!(t.contains("all               3    66.7%"), "{t}");
+        let rows: Vec<Vec<&str>> = t.lines().map(|l| l.split_whitespace().collect()).collect();
+        assert_eq!(rows[1], ["object", "0", "2", "50.0%", "160.0"], "{t}");
+        assert_eq!(rows[2], ["object", "1", "1", "100.0%", "50.0"], "{t}");
+        assert_eq!(rows[3], ["all", "3", "66.7%"], "{t}");
     }
 }
