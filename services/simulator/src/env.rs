@@ -23,7 +23,7 @@ pub const NOOP: [f32; ACTION_DIM] = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0];
 /// Where the hand starts.
 pub const HOME: [f64; 3] = [0.0, -0.2, 0.3];
 /// The hand stays inside this box (x, y, z ranges), so no action can fling it away.
-const WORKSPACE: [(f64, f64); 3] = [(-0.45, 0.45), (-0.45, 0.45), (0.0, 0.55)];
+const WORKSPACE: [(f64, f64); 3] = [(-0.5, 0.5), (-0.5, 0.5), (0.0, 0.7)];
 
 /// Errors of building or stepping a world.
 #[derive(Debug, thiserror::Error)]
@@ -51,6 +51,11 @@ pub struct Env {
     items: Vec<ItemIndex>,
     geom_body: Vec<usize>,
     finger_qpos: [usize; 2],
+    /// Articulated fixture joints (name, qpos address), in `Observation::fixture_qpos` order.
+    fixture_joints: Vec<(String, usize)>,
+    fixtures: Vec<scene::Fixture>,
+    /// Body ids of the fixtures (and of their moving parts, for contact checks), per fixture.
+    fixture_bodies: Vec<Vec<usize>>,
     hand_qpos: usize,
     hand_body: usize,
     target_pos: [f64; 3],
@@ -112,6 +117,30 @@ impl Env {
         {
             return Err(missing("the mocap body hand_target".into()));
         }
+        let fixtures = scene::scene_fixtures(task);
+        let mut fixture_joints = Vec::new();
+        let mut fixture_bodies = Vec::new();
+        for f in &fixtures {
+            for j in f.joints() {
+                let id = model
+                    .name_to_id(MjtObj::mjOBJ_JOINT, &j)
+                    .ok_or_else(|| missing(format!("joint {j}")))?;
+                fixture_joints.push((j, model.jnt_qposadr()[id] as usize));
+            }
+            let root = model
+                .name_to_id(MjtObj::mjOBJ_BODY, &f.instance)
+                .ok_or_else(|| missing(format!("body {}", f.instance)))?;
+            let parents = model.body_parentid();
+            let bodies: Vec<usize> = (0..parents.len())
+                .filter(|&b| b == root || parents[b] as usize == root)
+                .collect();
+            fixture_bodies.push(bodies);
+        }
+        if fixture_joints.len() > ipc_schema::messages::MAX_FIXTURE_JOINTS {
+            return Err(missing(
+                "room for its fixture joints in the observation".into(),
+            ));
+        }
         let geom_body = model.geom_bodyid().iter().map(|&b| b as usize).collect();
         let data = MjData::new(model.clone());
         Ok(Self {
@@ -120,6 +149,9 @@ impl Env {
             items,
             geom_body,
             finger_qpos,
+            fixture_joints,
+            fixtures,
+            fixture_bodies,
             hand_qpos,
             hand_body,
             target_pos: HOME,
@@ -247,6 +279,58 @@ impl Env {
             .position(|o| o.instance == instance)
     }
 
+    /// The scene's fixtures.
+    pub fn fixtures(&self) -> &[scene::Fixture] {
+        &self.fixtures
+    }
+
+    /// Position of a fixture joint by name.
+    pub fn joint_qpos(&self, name: &str) -> Option<f64> {
+        self.fixture_joints
+            .iter()
+            .find(|(n, _)| n == name)
+            .map(|(_, adr)| self.data.qpos()[*adr])
+    }
+
+    /// World position of a body by name (a drawer, a door).
+    pub fn body_pos(&self, name: &str) -> Option<[f64; 3]> {
+        let id = self.data.model().name_to_id(MjtObj::mjOBJ_BODY, name)?;
+        Some(self.data.xpos()[id])
+    }
+
+    /// Places item `i` at a pose and fixture joints at positions, with zero velocity, and
+    /// recomputes positions and contacts (for constructed states in tests and tools).
+    pub fn set_state(&mut self, items: &[(usize, [f64; 3], [f64; 4])], joints: &[(&str, f64)]) {
+        for &(i, p, q) in items {
+            let adr = self.items[i].qpos_adr;
+            self.data.qpos_mut()[adr..adr + 7]
+                .copy_from_slice(&[p[0], p[1], p[2], q[0], q[1], q[2], q[3]]);
+        }
+        for &(name, v) in joints {
+            if let Some((_, adr)) = self.fixture_joints.iter().find(|(n, _)| n == name) {
+                self.data.qpos_mut()[*adr] = v;
+            }
+        }
+        self.data.qvel_mut().fill(0.0);
+        self.data.forward();
+    }
+
+    /// Whether any geom of item `i` touches fixture `f` (its carcass or a moving part).
+    pub fn item_touches_fixture(&self, i: usize, f: usize) -> bool {
+        let bi = self.items[i].body;
+        let Some(bodies) = self.fixture_bodies.get(f) else {
+            return false;
+        };
+        self.data.contact().iter().any(|c| {
+            let (b1, b2) = (
+                self.geom_body.get(c.geom[0] as usize).copied(),
+                self.geom_body.get(c.geom[1] as usize).copied(),
+            );
+            (b1 == Some(bi) && b2.is_some_and(|b| bodies.contains(&b)))
+                || (b2 == Some(bi) && b1.is_some_and(|b| bodies.contains(&b)))
+        })
+    }
+
     /// Whether any geom of item `a` touches any geom of item `b`.
     pub fn items_touch(&self, a: usize, b: usize) -> bool {
         let (ba, bb) = (self.items[a].body, self.items[b].body);
@@ -307,8 +391,10 @@ impl Env {
             self.data.qpos()[self.finger_qpos[0]] as f32,
             self.data.qpos()[self.finger_qpos[1]] as f32,
         ];
+        for (slot, (_, adr)) in o.fixture_qpos.iter_mut().zip(&self.fixture_joints) {
+            *slot = self.data.qpos()[*adr] as f32;
+        }
         let n = self.task.objects.len().min(MAX_ENTITIES);
-        o.n_entities = n as u32;
         for i in 0..n {
             let (p, q) = self.item_pose(i);
             o.entities[i] = EntityPose {
@@ -318,6 +404,27 @@ impl Env {
                 quat: [q[0] as f32, q[1] as f32, q[2] as f32, q[3] as f32],
             };
         }
+        // Fixtures follow the objects: their pose, for the annotator's words about them.
+        let mut used = n;
+        for f in self.fixtures.iter() {
+            if used == MAX_ENTITIES {
+                break;
+            }
+            let instance = f
+                .instance
+                .rsplit('_')
+                .next()
+                .and_then(|k| k.parse::<u32>().ok())
+                .map_or(0, |k| k.saturating_sub(1));
+            o.entities[used] = EntityPose {
+                entity: f.entity,
+                instance,
+                pos: [f.pos[0] as f32, f.pos[1] as f32, 0.0],
+                quat: [1.0, 0.0, 0.0, 0.0],
+            };
+            used += 1;
+        }
+        o.n_entities = used as u32;
         o
     }
 }

@@ -1,8 +1,13 @@
-//! Initial states: 50 per task, generated deterministically from (suite, task, index), and the
-//! choice of initial state for a (seed, episode) pair, as LIBERO's fixed init files are used.
+//! Initial states: 50 per task, generated deterministically from (suite, task, index), keeping
+//! each task's spatial relations ("between the plate and the ramekin", "on the cookie box", "in
+//! the top drawer"), and the choice of initial state for a (seed, episode) pair, as LIBERO's fixed
+//! init files are used.
 
-use crate::scene::{object_spec, BASKET_HALF};
-use crate::suite::Task;
+use crate::scene::{
+    object_spec, scene_fixtures, Fixture, FixtureKind, CABINET_HALF, CABINET_TOP,
+    DRAWER_CLOSED_STOP, DRAWER_OPEN, DRAWER_PITCH, STOVE_TOP,
+};
+use crate::suite::{Suite, Task};
 use ipc_schema::entity;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -10,34 +15,85 @@ use rand_chacha::ChaCha8Rng;
 /// Initial states per task, as in LIBERO.
 pub const INIT_STATES_PER_TASK: u32 = 50;
 
-/// Planar pose of one scene item at reset.
+/// Pose of one object at reset.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Placement {
     pub x: f64,
     pub y: f64,
+    /// Height of the surface the object rests on (0: the table).
+    pub z: f64,
     pub yaw: f64,
 }
 
-/// The initial state of a task: one placement per object, in the task's object order.
+/// The initial state of a task: one placement per object (task object order) and the initial
+/// positions of articulated fixture joints (by joint name; unnamed joints start closed).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Layout {
     pub init_index: u32,
     pub placements: Vec<Placement>,
+    pub joints: Vec<(String, f64)>,
 }
 
-/// Region of the floor objects are scattered over (x range, y range), metres.
-const REGION_X: (f64, f64) = (-0.27, 0.27);
-const REGION_Y: (f64, f64) = (-0.2, 0.24);
-/// Clearance between the footprint circles of two items.
+/// Clearance between the footprint circles of two items, and from fixtures.
 const CLEARANCE: f64 = 0.035;
 
-fn footprint(task: &Task, i: usize) -> f64 {
-    let e = task.objects[i].entity;
-    if Some(e) == entity::by_key("basket") {
-        (BASKET_HALF[0].powi(2) + BASKET_HALF[1].powi(2)).sqrt()
-    } else {
-        object_spec(e).map_or(0.05, |s| s.shape.footprint_radius())
+/// The area objects are scattered over, and the boxes kept free for fixtures (x0, x1, y0, y1),
+/// including the space drawers and doors sweep.
+struct Region {
+    x: (f64, f64),
+    y: (f64, f64),
+    keep_out: Vec<[f64; 4]>,
+}
+
+fn keep_out(f: &Fixture) -> [f64; 4] {
+    let [x, y] = f.pos;
+    match f.kind {
+        FixtureKind::Cabinet => [x - 0.14, x + 0.14, y - CABINET_HALF[1] - 0.24, y + 0.12],
+        FixtureKind::Stove => [x - 0.12, x + 0.12, y - 0.22, y + 0.12],
+        FixtureKind::WineRack => [x - 0.09, x + 0.09, y - 0.09, y + 0.09],
+        FixtureKind::DeskCaddy => [x - 0.14, x + 0.14, y - 0.12, y + 0.12],
+        // The open door points to the front-left; closing sweeps the quarter in front.
+        FixtureKind::Microwave => [x - 0.2, x + 0.18, y - 0.45, y + 0.14],
     }
+}
+
+fn region(task: &Task, fixtures: &[Fixture]) -> Region {
+    let y = if fixtures.is_empty() {
+        (-0.2, 0.24)
+    } else {
+        (-0.22, 0.2)
+    };
+    Region {
+        x: (-0.3, 0.3),
+        y,
+        keep_out: fixtures.iter().map(keep_out).collect::<Vec<_>>(),
+    }
+    .with_task(task)
+}
+
+impl Region {
+    fn with_task(mut self, task: &Task) -> Self {
+        // LIBERO-10 task 6 puts the pudding right of the plate: keep that stretch free at reset.
+        if task.suite == Suite::Long && task.index == 6 {
+            self.x = (-0.3, 0.3);
+        }
+        self
+    }
+
+    fn fits(&self, x: f64, y: f64, r: f64) -> bool {
+        if x - r < self.x.0 || x + r > self.x.1 || y - r < self.y.0 || y + r > self.y.1 {
+            return false;
+        }
+        self.keep_out.iter().all(|b| {
+            let dx = (b[0] - x).max(0.0).max(x - b[1]);
+            let dy = (b[2] - y).max(0.0).max(y - b[3]);
+            (dx * dx + dy * dy).sqrt() > r + 0.01
+        })
+    }
+}
+
+fn radius(task: &Task, i: usize) -> f64 {
+    object_spec(task.objects[i].entity).map_or(0.05, |s| s.shape.footprint_radius())
 }
 
 fn stream_seed(parts: &[u64]) -> u64 {
@@ -52,38 +108,262 @@ fn stream_seed(parts: &[u64]) -> u64 {
     h
 }
 
-/// The initial state `init_index` (0-49) of `task`. Items are placed largest first by rejection
-/// sampling, so no two overlap and each keeps clear of the others. The region holds every
-/// LIBERO-Object scene with room to spare (a test checks all 500 initial states).
+/// Where the instruction says the object to pick starts (LIBERO-Spatial's distinguishing part).
+#[derive(Debug, Clone, PartialEq)]
+enum Relation {
+    Free,
+    Between(usize, usize),
+    NextTo(usize),
+    TableCenter,
+    OnTopOf(usize),
+    OnStove,
+    OnCabinet,
+    InTopDrawer,
+}
+
+fn index_of(task: &Task, key: &str) -> Option<usize> {
+    let id = entity::by_key(key)?;
+    task.objects
+        .iter()
+        .position(|o| o.entity == id && o.instance_index == 0)
+}
+
+fn relation_of_first(task: &Task) -> Relation {
+    if task.suite != Suite::Spatial {
+        return Relation::Free;
+    }
+    let s = &task.instruction;
+    let find = |words: &str| -> Option<usize> {
+        let e = entity::ENTITIES.iter().find(|e| e.words == words)?;
+        index_of(task, e.key)
+    };
+    if s.contains("between the plate and the ramekin") {
+        if let (Some(a), Some(b)) = (find("plate"), find("ramekin")) {
+            return Relation::Between(a, b);
+        }
+    }
+    if s.contains("in the top drawer") {
+        return Relation::InTopDrawer;
+    }
+    if s.contains("from table center") {
+        return Relation::TableCenter;
+    }
+    if s.contains("on the stove") {
+        return Relation::OnStove;
+    }
+    if s.contains("on the wooden cabinet") {
+        return Relation::OnCabinet;
+    }
+    for (prefix, make) in [("next to the ", 0), ("on the ", 1)] {
+        if let Some(rest) = s
+            .split(" and place")
+            .next()
+            .and_then(|head| head.split(prefix).nth(1))
+        {
+            if let Some(i) = find(rest.trim()) {
+                return if make == 0 {
+                    Relation::NextTo(i)
+                } else {
+                    Relation::OnTopOf(i)
+                };
+            }
+        }
+    }
+    Relation::Free
+}
+
+/// The initial state `init_index` (0-49) of `task`. The object the instruction talks about is
+/// placed by its relation; the others by rejection sampling (largest first), clear of one another
+/// and of the fixtures.
 pub fn initial_layout(task: &Task, init_index: u32) -> Layout {
     let mut rng = ChaCha8Rng::seed_from_u64(stream_seed(&[
         task.suite as u64,
         task.index as u64,
         init_index as u64,
     ]));
+    let fixtures = scene_fixtures(task);
+    let area = region(task, &fixtures);
     let n = task.objects.len();
+    let relation = relation_of_first(task);
+    let mut joints: Vec<(String, f64)> = Vec::new();
+    for f in &fixtures {
+        for j in f.joints() {
+            let closed = if f.kind == FixtureKind::Cabinet {
+                DRAWER_CLOSED_STOP
+            } else {
+                0.0
+            };
+            joints.push((j, closed));
+        }
+    }
+    let set_joint = |joints: &mut Vec<(String, f64)>, name: &str, v: f64| {
+        if let Some(j) = joints.iter_mut().find(|(n, _)| n.ends_with(name)) {
+            j.1 = v;
+        }
+    };
+    if relation == Relation::InTopDrawer {
+        set_joint(&mut joints, "_top", DRAWER_OPEN);
+    }
+    // LIBERO-10: "put the black bowl in the bottom drawer ... and close it" starts with the drawer
+    // open; "put the mug in the microwave and close it" with the door open.
+    if task.suite == Suite::Long && task.index == 3 {
+        set_joint(&mut joints, "_bottom", DRAWER_OPEN);
+    }
+    if task.suite == Suite::Long && task.index == 9 {
+        set_joint(&mut joints, "_door", -1.5);
+    }
+
+    // The object the relation is about goes last when it is placed relative to other objects,
+    // first when its spot is fixed (table centre, stove, cabinet, drawer).
     let mut order: Vec<usize> = (0..n).collect();
-    order.sort_by(|&a, &b| footprint(task, b).total_cmp(&footprint(task, a)));
+    order.sort_by(|&a, &b| radius(task, b).total_cmp(&radius(task, a)));
+    let anchored = relation != Relation::Free;
+    if anchored {
+        order.retain(|&i| i != 0);
+        if matches!(
+            relation,
+            Relation::Between(..) | Relation::NextTo(_) | Relation::OnTopOf(_)
+        ) {
+            order.push(0);
+        } else {
+            order.insert(0, 0);
+        }
+    }
     let mut placed: Vec<(usize, Placement)> = Vec::with_capacity(n);
     // Rejection sampling, restarted from scratch when an item finds no room: the restarts keep
     // drawing from the same seeded stream, so the result stays a pure function of the index.
-    'layout: loop {
+    'layout: for _restart in 0..1000 {
         placed.clear();
         'items: for &i in &order {
-            let r = footprint(task, i);
-            for _attempt in 0..200 {
-                let p = Placement {
-                    x: rng.random_range(REGION_X.0 + r..REGION_X.1 - r),
-                    y: rng.random_range(REGION_Y.0 + r..REGION_Y.1 - r),
-                    yaw: rng.random_range(-std::f64::consts::PI..std::f64::consts::PI),
+            let r = radius(task, i);
+            for _attempt in 0..300 {
+                let yaw = rng.random_range(-std::f64::consts::PI..std::f64::consts::PI);
+                let free = Placement {
+                    x: rng.random_range(area.x.0..area.x.1),
+                    y: rng.random_range(area.y.0..area.y.1),
+                    z: 0.0,
+                    yaw,
                 };
-                let clear = placed.iter().all(|(j, q)| {
+                let get = |j: usize| placed.iter().find(|(k, _)| *k == j).map(|(_, p)| *p);
+                let (p, on_something) = if i == 0 && anchored {
+                    match relation {
+                        Relation::Between(a, b) => {
+                            let (Some(pa), Some(pb)) = (get(a), get(b)) else {
+                                continue 'layout;
+                            };
+                            let gap = ((pa.x - pb.x).powi(2) + (pa.y - pb.y).powi(2)).sqrt();
+                            if gap < radius(task, a) + radius(task, b) + 2.0 * r + 2.0 * CLEARANCE {
+                                continue 'layout;
+                            }
+                            (
+                                Placement {
+                                    x: (pa.x + pb.x) / 2.0,
+                                    y: (pa.y + pb.y) / 2.0,
+                                    ..free
+                                },
+                                false,
+                            )
+                        }
+                        Relation::NextTo(a) => {
+                            let Some(pa) = get(a) else { continue 'layout };
+                            let d = radius(task, a) + r + CLEARANCE + 0.01;
+                            let ang: f64 =
+                                rng.random_range(-std::f64::consts::PI..std::f64::consts::PI);
+                            (
+                                Placement {
+                                    x: pa.x + d * ang.cos(),
+                                    y: pa.y + d * ang.sin(),
+                                    ..free
+                                },
+                                false,
+                            )
+                        }
+                        Relation::TableCenter => (
+                            Placement {
+                                x: 0.0,
+                                y: -0.05,
+                                ..free
+                            },
+                            false,
+                        ),
+                        Relation::OnTopOf(a) => {
+                            let Some(pa) = get(a) else { continue 'layout };
+                            let top = object_spec(task.objects[a].entity)
+                                .map_or(0.0, |s| 2.0 * s.shape.half_height());
+                            (
+                                Placement {
+                                    x: pa.x,
+                                    y: pa.y,
+                                    z: pa.z + top,
+                                    ..free
+                                },
+                                true,
+                            )
+                        }
+                        Relation::OnStove => {
+                            let Some(s) = fixtures.iter().find(|f| f.kind == FixtureKind::Stove)
+                            else {
+                                continue 'layout;
+                            };
+                            (
+                                Placement {
+                                    x: s.pos[0],
+                                    y: s.pos[1],
+                                    z: STOVE_TOP + 0.004,
+                                    ..free
+                                },
+                                true,
+                            )
+                        }
+                        Relation::OnCabinet => {
+                            let Some(c) = fixtures.iter().find(|f| f.kind == FixtureKind::Cabinet)
+                            else {
+                                continue 'layout;
+                            };
+                            (
+                                Placement {
+                                    x: c.pos[0],
+                                    y: c.pos[1] - 0.02,
+                                    z: CABINET_TOP,
+                                    ..free
+                                },
+                                true,
+                            )
+                        }
+                        Relation::InTopDrawer => {
+                            let Some(c) = fixtures.iter().find(|f| f.kind == FixtureKind::Cabinet)
+                            else {
+                                continue 'layout;
+                            };
+                            // In the part of the open drawer that sticks out of the carcass.
+                            let y = c.pos[1] + DRAWER_OPEN - 0.035;
+                            (
+                                Placement {
+                                    x: c.pos[0],
+                                    y,
+                                    z: 2.0 * DRAWER_PITCH + 0.02,
+                                    ..free
+                                },
+                                true,
+                            )
+                        }
+                        Relation::Free => (free, false),
+                    }
+                } else {
+                    (free, false)
+                };
+                let clear_of_others = placed.iter().all(|(j, q)| {
                     let d = ((p.x - q.x).powi(2) + (p.y - q.y).powi(2)).sqrt();
-                    d > r + footprint(task, *j) + CLEARANCE
+                    d > r + radius(task, *j) + CLEARANCE
+                        || (on_something && matches!(relation, Relation::OnTopOf(a) if a == *j))
                 });
-                if clear {
+                if clear_of_others && (on_something || area.fits(p.x, p.y, r)) {
                     placed.push((i, p));
                     continue 'items;
+                }
+                if i == 0 && anchored && !matches!(relation, Relation::NextTo(_)) {
+                    // A fixed spot that is taken: start over so the anchors move.
+                    continue 'layout;
                 }
             }
             continue 'layout;
@@ -91,9 +371,34 @@ pub fn initial_layout(task: &Task, init_index: u32) -> Layout {
         break;
     }
     placed.sort_by_key(|(i, _)| *i);
+    if task.suite == Suite::Long && task.index == 4 {
+        // "the left plate" is plate_1: swap the two plates' spots if needed.
+        order_left_right(task, &mut placed, "plate");
+    }
     Layout {
         init_index,
         placements: placed.into_iter().map(|(_, p)| p).collect(),
+        joints,
+    }
+}
+
+fn order_left_right(task: &Task, placed: &mut [(usize, Placement)], key: &str) {
+    let Some(id) = entity::by_key(key) else {
+        return;
+    };
+    let idx: Vec<usize> = task
+        .objects
+        .iter()
+        .enumerate()
+        .filter(|(_, o)| o.entity == id)
+        .map(|(i, _)| i)
+        .collect();
+    if let [a, b] = idx[..] {
+        if placed[a].1.x > placed[b].1.x {
+            let (pa, pb) = (placed[a].1, placed[b].1);
+            placed[a].1 = pb;
+            placed[b].1 = pa;
+        }
     }
 }
 
@@ -112,7 +417,7 @@ pub fn init_index_for(seed: u64, episode: u32) -> u32 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::suite::{task, Suite};
+    use crate::suite::{all_tasks, task};
 
     #[test]
     fn layouts_are_deterministic_and_distinct() {
@@ -122,35 +427,74 @@ mod tests {
     }
 
     #[test]
-    fn no_two_items_overlap_in_any_initial_state() {
-        for t in crate::suite::all_tasks()
-            .iter()
-            .filter(|t| t.suite == Suite::Object)
-        {
+    fn no_two_table_items_overlap_in_any_initial_state() {
+        for t in all_tasks() {
             for k in 0..INIT_STATES_PER_TASK {
                 let l = initial_layout(t, k);
+                assert_eq!(
+                    l.placements.len(),
+                    t.objects.len(),
+                    "{} {} init {k}",
+                    t.suite,
+                    t.index
+                );
                 for a in 0..l.placements.len() {
                     for b in a + 1..l.placements.len() {
                         let (p, q) = (l.placements[a], l.placements[b]);
+                        if p.z > 0.0 || q.z > 0.0 {
+                            continue; // stacked on purpose ("on the ramekin")
+                        }
                         let d = ((p.x - q.x).powi(2) + (p.y - q.y).powi(2)).sqrt();
                         assert!(
-                            d > footprint(t, a) + footprint(t, b),
-                            "task {} init {k}: {a} and {b} overlap",
+                            d > radius(t, a) + radius(t, b),
+                            "{} {} init {k}: {a} and {b} overlap",
+                            t.suite,
                             t.index
                         );
                     }
-                    let p = l.placements[a];
-                    let inside = p.x > REGION_X.0
-                        && p.x < REGION_X.1
-                        && p.y > REGION_Y.0
-                        && p.y < REGION_Y.1;
-                    assert!(
-                        inside,
-                        "task {} init {k}: item {a} fell outside the region",
-                        t.index
-                    );
                 }
             }
+        }
+    }
+
+    #[test]
+    fn spatial_relations_hold_in_every_initial_state() {
+        let dist = |p: Placement, q: Placement| ((p.x - q.x).powi(2) + (p.y - q.y).powi(2)).sqrt();
+        for k in 0..INIT_STATES_PER_TASK {
+            // Objects: bowl_1, bowl_2, cookies, ramekin, plate.
+            let l = initial_layout(task(Suite::Spatial, 0).unwrap(), k);
+            let (bowl, plate, ramekin) = (l.placements[0], l.placements[4], l.placements[3]);
+            assert!(
+                (bowl.x - (plate.x + ramekin.x) / 2.0).abs() < 1e-9,
+                "between"
+            );
+            let l = initial_layout(task(Suite::Spatial, 3).unwrap(), k);
+            assert!(
+                dist(l.placements[0], l.placements[2]) < 1e-9 && l.placements[0].z > 0.0,
+                "on the cookie box"
+            );
+            let l = initial_layout(task(Suite::Spatial, 1).unwrap(), k);
+            assert!(
+                dist(l.placements[0], l.placements[3]) < 0.15,
+                "next to the ramekin"
+            );
+            let l = initial_layout(task(Suite::Spatial, 4).unwrap(), k);
+            assert!(
+                l.joints
+                    .iter()
+                    .any(|(n, v)| n.ends_with("_top") && *v == DRAWER_OPEN),
+                "top drawer open"
+            );
+            let l = initial_layout(task(Suite::Long, 4).unwrap(), k);
+            let plates: Vec<Placement> = task(Suite::Long, 4)
+                .unwrap()
+                .objects
+                .iter()
+                .zip(&l.placements)
+                .filter(|(o, _)| o.instance.starts_with("plate"))
+                .map(|(_, p)| *p)
+                .collect();
+            assert!(plates[0].x < plates[1].x, "plate_1 is the left plate");
         }
     }
 

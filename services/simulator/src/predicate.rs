@@ -1,15 +1,56 @@
-//! Goal predicates with LIBERO's semantics, evaluated on the world every control step.
+//! Goal predicates with LIBERO's semantics (thresholds from FACTS.md), evaluated on the world
+//! every control step: On, In, Open, Close, TurnOn, and conjunctions of them.
 
 use crate::env::Env;
 use crate::rotation::rotate;
-use crate::scene::{BASKET_HALF, BASKET_WALL};
+use crate::scene::{
+    Fixture, FixtureKind, BASKET_HALF, BASKET_HEIGHT, BASKET_WALL, CABINET_HALF, CABINET_TOP,
+    CADDY_HALF, MICROWAVE_CEILING, MICROWAVE_FLOOR, MICROWAVE_HALF, RACK_HALF, RACK_TOP,
+    STOVE_HALF, STOVE_TOP,
+};
 use crate::suite::GoalPredicate;
 
-/// Height of the basket's containment box above its base (m): an item resting on the bottom, or
-/// leaning against a wall, is inside; one held above the rim is not.
+/// Height of the basket's containment box above its floor (m): an item resting on the bottom, or
+/// leaning on a wall, is inside; one held above the rim is not.
 pub const BASKET_CONTAIN_TOP: f64 = 0.12;
+/// `On(a, b)` for objects: horizontal distance of the centres below this (m).
+pub const ON_XY: f64 = 0.03;
+/// A drawer is open below this slide position, closed above the other.
+pub const DRAWER_OPEN_BELOW: f64 = -0.14;
+pub const DRAWER_CLOSED_ABOVE: f64 = 0.0;
+/// The microwave door is open below this hinge angle, closed above the other.
+pub const DOOR_OPEN_BELOW: f64 = -1.3;
+pub const DOOR_CLOSED_ABOVE: f64 = -0.005;
+/// The stove is on from this knob angle up.
+pub const KNOB_ON_FROM: f64 = 0.5;
 
-/// Whether `point` lies inside the containment box of a basket at `basket_pos`/`basket_quat`.
+/// An axis-aligned box in some frame: (min, max) per axis.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RegionBox {
+    pub min: [f64; 3],
+    pub max: [f64; 3],
+}
+
+impl RegionBox {
+    /// Whether `p` lies inside.
+    pub fn contains(&self, p: [f64; 3]) -> bool {
+        (0..3).all(|k| p[k] > self.min[k] && p[k] < self.max[k])
+    }
+
+    /// Centre of the box.
+    pub fn center(&self) -> [f64; 3] {
+        [0, 1, 2].map(|k| (self.min[k] + self.max[k]) / 2.0)
+    }
+
+    fn around(c: [f64; 2], half: [f64; 2], z: (f64, f64)) -> Self {
+        Self {
+            min: [c[0] - half[0], c[1] - half[1], z.0],
+            max: [c[0] + half[0], c[1] + half[1], z.1],
+        }
+    }
+}
+
+/// Whether `point` lies inside the containment box of a basket centred at `basket_pos`.
 pub fn inside_basket(point: [f64; 3], basket_pos: [f64; 3], basket_quat: [f64; 4]) -> bool {
     let inv = [
         basket_quat[0],
@@ -23,52 +64,393 @@ pub fn inside_basket(point: [f64; 3], basket_pos: [f64; 3], basket_quat: [f64; 4
         point[2] - basket_pos[2],
     ];
     let local = rotate(inv, d);
+    let floor = -BASKET_HEIGHT / 2.0;
     local[0].abs() < BASKET_HALF[0] - BASKET_WALL
         && local[1].abs() < BASKET_HALF[1] - BASKET_WALL
-        && local[2] > 0.0
-        && local[2] < BASKET_CONTAIN_TOP
+        && local[2] > floor
+        && local[2] < floor + BASKET_CONTAIN_TOP
 }
 
-/// LIBERO's `In(a, b)`: a touches b and a's position is inside b's containment box.
-pub fn in_holds(env: &Env, a: &str, region: &str) -> bool {
-    let container = region.strip_suffix("_contain_region").unwrap_or(region);
-    let (Some(ia), Some(ib)) = (env.item_index(a), env.item_index(container)) else {
+/// What a goal names as the place: an object, or a region of a fixture or of the table.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Place {
+    /// An object of the scene (task object index); `contain`: its containment region.
+    Object { index: usize, contain: bool },
+    /// A region of a fixture (index into the scene's fixtures).
+    Fixture { index: usize, region: FixtureRegion },
+    /// The table in front of the stove.
+    StoveFront { stove: usize },
+    /// The table to the right of an object (the plate).
+    RightOf { index: usize },
+}
+
+/// The regions fixtures have.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FixtureRegion {
+    CookRegion,
+    TopSide,
+    /// A drawer's inside: bottom, middle, top.
+    Drawer(usize),
+    RackTop,
+    CaddyBack,
+    Heating,
+}
+
+/// Resolves a BDDL place name (`basket_1_contain_region`, `wooden_cabinet_1_top_region`,
+/// `main_table_stove_front_region`, `plate_1`) against the scene.
+pub fn resolve_place(env: &Env, name: &str) -> Option<Place> {
+    if let Some(i) = env.item_index(name) {
+        return Some(Place::Object {
+            index: i,
+            contain: false,
+        });
+    }
+    if let Some(obj) = name.strip_suffix("_contain_region") {
+        if let Some(i) = env.item_index(obj) {
+            return Some(Place::Object {
+                index: i,
+                contain: true,
+            });
+        }
+    }
+    if name.ends_with("_stove_front_region") {
+        let stove = env
+            .fixtures()
+            .iter()
+            .position(|f| f.kind == FixtureKind::Stove)?;
+        return Some(Place::StoveFront { stove });
+    }
+    if name.ends_with("_plate_right_region") {
+        return Some(Place::RightOf {
+            index: env.item_index("plate_1")?,
+        });
+    }
+    let (index, f) = env
+        .fixtures()
+        .iter()
+        .enumerate()
+        .find(|(_, f)| name.starts_with(&format!("{}_", f.instance)))?;
+    let suffix = &name[f.instance.len() + 1..];
+    let region = match (f.kind, suffix) {
+        (FixtureKind::Stove, "cook_region") => FixtureRegion::CookRegion,
+        (FixtureKind::Cabinet, "top_side") => FixtureRegion::TopSide,
+        (FixtureKind::Cabinet, "bottom_region") => FixtureRegion::Drawer(0),
+        (FixtureKind::Cabinet, "middle_region") => FixtureRegion::Drawer(1),
+        (FixtureKind::Cabinet, "top_region") => FixtureRegion::Drawer(2),
+        (FixtureKind::WineRack, "top_region") => FixtureRegion::RackTop,
+        (FixtureKind::DeskCaddy, "back_contain_region") => FixtureRegion::CaddyBack,
+        (FixtureKind::Microwave, "heating_region") => FixtureRegion::Heating,
+        _ => return None,
+    };
+    Some(Place::Fixture { index, region })
+}
+
+/// Name of a cabinet's drawer joint.
+pub fn drawer_joint(f: &Fixture, drawer: usize) -> String {
+    format!(
+        "{}_{}",
+        f.instance,
+        ["bottom", "middle", "top"][drawer.min(2)]
+    )
+}
+
+/// The world box of a fixture region (drawers move with their slide).
+pub fn region_box(env: &Env, f: &Fixture, region: FixtureRegion) -> RegionBox {
+    let c = f.pos;
+    match region {
+        FixtureRegion::CookRegion => {
+            RegionBox::around(c, [0.07, 0.07], (STOVE_TOP, STOVE_TOP + 0.15))
+        }
+        FixtureRegion::TopSide => {
+            RegionBox::around(c, CABINET_HALF, (CABINET_TOP, CABINET_TOP + 0.2))
+        }
+        FixtureRegion::Drawer(d) => {
+            let slide = env.joint_qpos(&drawer_joint(f, d)).unwrap_or(0.0);
+            let z0 = d as f64 * crate::scene::DRAWER_PITCH + 0.02;
+            RegionBox::around(
+                [c[0], c[1] + slide],
+                [CABINET_HALF[0] - 0.03, 0.085],
+                (z0, z0 + 0.09),
+            )
+        }
+        FixtureRegion::RackTop => RegionBox::around(
+            c,
+            [RACK_HALF[0] - 0.01, RACK_HALF[1] - 0.01],
+            (RACK_TOP, RACK_TOP + 0.3),
+        ),
+        FixtureRegion::CaddyBack => RegionBox {
+            min: [c[0] - CADDY_HALF[0] + 0.01, c[1] + 0.005, 0.0],
+            max: [
+                c[0] + CADDY_HALF[0] - 0.01,
+                c[1] + CADDY_HALF[1] - 0.01,
+                0.2,
+            ],
+        },
+        FixtureRegion::Heating => RegionBox::around(
+            c,
+            [MICROWAVE_HALF[0] - 0.02, MICROWAVE_HALF[1] - 0.02],
+            (MICROWAVE_FLOOR, MICROWAVE_CEILING),
+        ),
+    }
+}
+
+/// The world box of a table region.
+pub fn table_region(env: &Env, place: &Place) -> Option<RegionBox> {
+    match *place {
+        Place::StoveFront { stove } => {
+            let s = env.fixtures().get(stove)?;
+            Some(RegionBox::around(
+                [s.pos[0], s.pos[1] - STOVE_HALF[1] - 0.13],
+                [0.09, 0.07],
+                (-0.01, 0.2),
+            ))
+        }
+        Place::RightOf { index } => {
+            let (p, _) = env.item_pose(index);
+            Some(RegionBox::around(
+                [p[0] + 0.16, p[1]],
+                [0.06, 0.07],
+                (-0.01, 0.2),
+            ))
+        }
+        _ => None,
+    }
+}
+
+/// LIBERO's `On(a, place)`.
+pub fn on_holds(env: &Env, a: &str, place: &str) -> bool {
+    let (Some(ia), Some(place)) = (env.item_index(a), resolve_place(env, place)) else {
         return false;
     };
     let (pa, _) = env.item_pose(ia);
-    let (pb, qb) = env.item_pose(ib);
-    inside_basket(pa, pb, qb) && env.items_touch(ia, ib)
+    match place {
+        Place::Object { index: ib, .. } => {
+            let (pb, _) = env.item_pose(ib);
+            let dxy = ((pa[0] - pb[0]).powi(2) + (pa[1] - pb[1]).powi(2)).sqrt();
+            pb[2] <= pa[2] && dxy < ON_XY && env.items_touch(ia, ib)
+        }
+        Place::Fixture { index, region } => {
+            region_box(env, &env.fixtures()[index], region).contains(pa)
+        }
+        Place::StoveFront { .. } | Place::RightOf { .. } => {
+            table_region(env, &place).is_some_and(|b| b.contains(pa))
+        }
+    }
+}
+
+/// LIBERO's `In(a, place)`: a touches the container and lies inside its containment box.
+pub fn in_holds(env: &Env, a: &str, place: &str) -> bool {
+    let (Some(ia), Some(place)) = (env.item_index(a), resolve_place(env, place)) else {
+        return false;
+    };
+    let (pa, _) = env.item_pose(ia);
+    match place {
+        Place::Object { index: ib, .. } => {
+            let (pb, qb) = env.item_pose(ib);
+            inside_basket(pa, pb, qb) && env.items_touch(ia, ib)
+        }
+        Place::Fixture { index, region } => {
+            region_box(env, &env.fixtures()[index], region).contains(pa)
+                && env.item_touches_fixture(ia, index)
+        }
+        _ => false,
+    }
+}
+
+/// Slide or hinge position of what an Open/Close/TurnOn names.
+fn articulation(env: &Env, name: &str) -> Option<(FixtureKind, f64)> {
+    if let Some(Place::Fixture {
+        index,
+        region: FixtureRegion::Drawer(d),
+    }) = resolve_place(env, name)
+    {
+        let f = &env.fixtures()[index];
+        return Some((FixtureKind::Cabinet, env.joint_qpos(&drawer_joint(f, d))?));
+    }
+    let f = env.fixtures().iter().find(|f| f.instance == name)?;
+    match f.kind {
+        FixtureKind::Microwave => Some((f.kind, env.joint_qpos(&format!("{}_door", f.instance))?)),
+        FixtureKind::Stove => Some((f.kind, env.joint_qpos(&format!("{}_knob", f.instance))?)),
+        _ => None,
+    }
+}
+
+/// Whether one predicate holds now.
+pub fn holds(env: &Env, p: &GoalPredicate) -> bool {
+    match p {
+        GoalPredicate::On(a, b) => on_holds(env, a, b),
+        GoalPredicate::In(a, b) => in_holds(env, a, b),
+        GoalPredicate::Open(x) => match articulation(env, x) {
+            Some((FixtureKind::Cabinet, q)) => q < DRAWER_OPEN_BELOW,
+            Some((FixtureKind::Microwave, q)) => q < DOOR_OPEN_BELOW,
+            _ => false,
+        },
+        GoalPredicate::Close(x) => match articulation(env, x) {
+            Some((FixtureKind::Cabinet, q)) => q > DRAWER_CLOSED_ABOVE,
+            Some((FixtureKind::Microwave, q)) => q > DOOR_CLOSED_ABOVE,
+            _ => false,
+        },
+        GoalPredicate::TurnOn(x) => {
+            matches!(articulation(env, x), Some((FixtureKind::Stove, q)) if q >= KNOB_ON_FROM)
+        }
+    }
 }
 
 /// Whether every predicate of the task's goal holds.
 pub fn goal_holds(env: &Env) -> bool {
-    env.task().goal.iter().all(|p| match p {
-        GoalPredicate::In(a, b) => in_holds(env, a, b),
-        // Only LIBERO-Object's scenes exist in this build, and its goals are all `In`; the other
-        // predicates come with the other suites' fixtures (issue 3). A goal that cannot be
-        // evaluated is never reported as reached.
-        _ => false,
-    })
+    env.task().goal.iter().all(|p| holds(env, p))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::rotation::quat_from_yaw;
+    use crate::suite::{task, Suite};
+
+    const UP: [f64; 4] = [1.0, 0.0, 0.0, 0.0];
 
     #[test]
     fn containment_follows_the_basket_pose() {
-        let at = [0.1, 0.05, 0.0];
-        let flat = [1.0, 0.0, 0.0, 0.0];
-        assert!(inside_basket([0.1, 0.05, 0.03], at, flat));
-        assert!(inside_basket([0.1 + 0.09, 0.05, 0.03], at, flat));
-        // Beyond the inner wall along x, above the containment box, below the base.
-        assert!(!inside_basket([0.1 + 0.105, 0.05, 0.03], at, flat));
-        assert!(!inside_basket([0.1, 0.05, 0.2], at, flat));
-        assert!(!inside_basket([0.1, 0.05, -0.01], at, flat));
-        // Turned by 90 degrees, the long side runs along y.
+        let at = [0.1, 0.05, BASKET_HEIGHT / 2.0];
+        assert!(inside_basket([0.1, 0.05, 0.03], at, UP));
+        assert!(inside_basket([0.1 + 0.09, 0.05, 0.03], at, UP));
+        assert!(!inside_basket([0.1 + 0.105, 0.05, 0.03], at, UP));
+        assert!(!inside_basket([0.1, 0.05, 0.2], at, UP));
+        assert!(!inside_basket([0.1, 0.05, -0.01], at, UP));
         let turned = quat_from_yaw(std::f64::consts::FRAC_PI_2);
         assert!(inside_basket([0.1, 0.05 + 0.09, 0.03], at, turned));
         assert!(!inside_basket([0.1 + 0.09, 0.05, 0.03], at, turned));
+    }
+
+    fn env(suite: Suite, t: u32) -> Env {
+        let mut e = Env::new(task(suite, t).unwrap()).unwrap();
+        e.reset(0);
+        e
+    }
+
+    #[test]
+    fn on_needs_contact_height_and_a_centred_position() {
+        // LIBERO-Goal 8: put the bowl on the plate. Objects: bowl, cream cheese, wine bottle, plate.
+        let mut e = env(Suite::Goal, 8);
+        let plate_at = [0.05, -0.1, 0.006];
+        // 1 mm into the plate, so the contact registers (a resting object sinks that far).
+        let bowl_z = 0.012 + 0.022 - 0.001;
+        e.set_state(&[(3, plate_at, UP), (0, [0.06, -0.1, bowl_z], UP)], &[]);
+        assert!(
+            on_holds(&e, "akita_black_bowl_1", "plate_1"),
+            "resting, 1 cm off centre"
+        );
+        e.set_state(&[(0, [0.05 + 0.04, -0.1, bowl_z], UP)], &[]);
+        assert!(
+            !on_holds(&e, "akita_black_bowl_1", "plate_1"),
+            "4 cm off centre"
+        );
+        e.set_state(&[(0, [0.05, -0.1, bowl_z + 0.05], UP)], &[]);
+        assert!(
+            !on_holds(&e, "akita_black_bowl_1", "plate_1"),
+            "hovering: no contact"
+        );
+        assert!(
+            !on_holds(&e, "plate_1", "akita_black_bowl_1"),
+            "the plate lies below the bowl"
+        );
+    }
+
+    #[test]
+    fn in_needs_contact_and_containment() {
+        let mut e = env(Suite::Object, 0);
+        let basket = e.item_index("basket_1").unwrap();
+        let (bp, _) = e.item_pose(basket);
+        e.set_state(&[(0, [bp[0], bp[1], 0.008 + 0.045 - 0.001], UP)], &[]);
+        assert!(in_holds(&e, "alphabet_soup_1", "basket_1_contain_region"));
+        e.set_state(&[(0, [bp[0], bp[1], 0.3], UP)], &[]);
+        assert!(
+            !in_holds(&e, "alphabet_soup_1", "basket_1_contain_region"),
+            "above the rim"
+        );
+        e.set_state(&[(0, [bp[0] + 0.3, bp[1], 0.045], UP)], &[]);
+        assert!(
+            !in_holds(&e, "alphabet_soup_1", "basket_1_contain_region"),
+            "beside it"
+        );
+    }
+
+    #[test]
+    fn drawers_open_and_close_at_libero_thresholds() {
+        let mut e = env(Suite::Goal, 0);
+        let open = GoalPredicate::Open("wooden_cabinet_1_middle_region".into());
+        let close = GoalPredicate::Close("wooden_cabinet_1_middle_region".into());
+        for (q, is_open, is_closed) in [
+            (-0.15, true, false),
+            (-0.13, false, false),
+            (0.005, false, true),
+            (-0.001, false, false),
+        ] {
+            e.set_state(&[], &[("wooden_cabinet_1_middle", q)]);
+            assert_eq!(
+                (holds(&e, &open), holds(&e, &close)),
+                (is_open, is_closed),
+                "slide at {q}"
+            );
+        }
+    }
+
+    #[test]
+    fn the_knob_turns_the_stove_on_from_half_a_radian() {
+        let mut e = env(Suite::Goal, 7);
+        let on = GoalPredicate::TurnOn("flat_stove_1".into());
+        e.set_state(&[], &[("flat_stove_1_knob", 0.49)]);
+        assert!(!holds(&e, &on));
+        e.set_state(&[], &[("flat_stove_1_knob", 0.5)]);
+        assert!(holds(&e, &on));
+    }
+
+    #[test]
+    fn the_microwave_door_and_its_heating_region() {
+        let mut e = env(Suite::Long, 9);
+        let close = GoalPredicate::Close("microwave_1".into());
+        e.set_state(&[], &[("microwave_1_door", -1.5)]);
+        assert!(!holds(&e, &close));
+        assert!(holds(&e, &GoalPredicate::Open("microwave_1".into())));
+        e.set_state(&[], &[("microwave_1_door", -0.001)]);
+        assert!(holds(&e, &close));
+        // The yellow and white mug resting inside, on the floor of the oven.
+        let mug = e.item_index("white_yellow_mug_1").unwrap();
+        let m = e.fixtures()[0].pos;
+        e.set_state(
+            &[(mug, [m[0], m[1], MICROWAVE_FLOOR + 0.04 - 0.001], UP)],
+            &[("microwave_1_door", -1.5)],
+        );
+        assert!(in_holds(
+            &e,
+            "white_yellow_mug_1",
+            "microwave_1_heating_region"
+        ));
+        e.set_state(&[(mug, [m[0], m[1] - 0.4, 0.04], UP)], &[]);
+        assert!(!in_holds(
+            &e,
+            "white_yellow_mug_1",
+            "microwave_1_heating_region"
+        ));
+    }
+
+    #[test]
+    fn fixture_regions_resolve_and_follow_the_drawer() {
+        let mut e = env(Suite::Goal, 3);
+        let Some(Place::Fixture { index, region }) =
+            resolve_place(&e, "wooden_cabinet_1_top_region")
+        else {
+            panic!()
+        };
+        assert_eq!(region, FixtureRegion::Drawer(2));
+        let f = e.fixtures()[index].clone();
+        e.set_state(&[], &[("wooden_cabinet_1_top", 0.01)]);
+        let closed = region_box(&e, &f, region);
+        e.set_state(&[], &[("wooden_cabinet_1_top", -0.16)]);
+        let open = region_box(&e, &f, region);
+        assert!((closed.min[1] - open.min[1] - 0.17).abs() < 1e-9);
+        assert!(resolve_place(&e, "main_table_stove_front_region").is_some());
+        assert!(resolve_place(&e, "wine_rack_1_top_region").is_some());
+        assert!(resolve_place(&e, "nowhere_region").is_none());
     }
 }

@@ -1,5 +1,6 @@
-//! Scenes written by the project from MuJoCo primitives: the objects' shapes, the gripper, the
-//! basket, and the MJCF text of a task's scene.
+//! Scenes written by the project from MuJoCo primitives: the objects' shapes, the fixtures
+//! (cabinets with sliding drawers, a stove with a turning knob, a wine rack, a desk caddy, a
+//! microwave with a hinged door), the gripper, and the MJCF text of a task's scene.
 
 use crate::suite::{Suite, Task};
 use ipc_schema::entity::{self, EntityId};
@@ -20,7 +21,7 @@ pub const BASKET_HALF: [f64; 2] = [0.11, 0.08];
 pub const BASKET_HEIGHT: f64 = 0.07;
 pub const BASKET_WALL: f64 = 0.008;
 
-/// The geometric primitive of an object.
+/// The bounding primitive of an object: what the expert grasps and the layout keeps apart.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Shape {
     /// Half-extents (x, y, z).
@@ -56,125 +57,499 @@ impl Shape {
     }
 }
 
+/// How an object is built.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Build {
+    /// One geom of the bounding shape.
+    Solid,
+    /// An open bowl: a floor disc and a ring of wall segments (things can be put in it).
+    Bowl,
+    /// The basket: a floor and four walls.
+    Basket,
+}
+
 /// How a graspable object looks and weighs.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ObjectSpec {
     pub shape: Shape,
+    pub build: Build,
     pub mass: f64,
     pub rgba: [f32; 4],
+    /// Whether the gripper can pick it up (a plate is pushed, the basket is a container).
+    pub graspable: bool,
 }
 
-/// Shape, mass and colour of an object entity; `None` for fixtures and the basket.
+/// Shape, mass and colour of an object entity; `None` for fixtures.
 pub fn object_spec(id: EntityId) -> Option<ObjectSpec> {
     let e = entity::get(id)?;
-    let (shape, mass, rgba) = match e.key {
-        "alphabet_soup" => (Shape::Cylinder(0.033, 0.045), 0.30, [0.80, 0.20, 0.15, 1.0]),
-        "tomato_sauce" => (Shape::Cylinder(0.032, 0.045), 0.30, [0.85, 0.10, 0.10, 1.0]),
-        "bbq_sauce" => (Shape::Cylinder(0.028, 0.065), 0.30, [0.40, 0.20, 0.10, 1.0]),
-        "salad_dressing" => (Shape::Cylinder(0.028, 0.07), 0.30, [0.55, 0.70, 0.30, 1.0]),
-        "ketchup" => (
+    let solid = |shape, mass, rgba| ObjectSpec {
+        shape,
+        build: Build::Solid,
+        mass,
+        rgba,
+        graspable: true,
+    };
+    Some(match e.key {
+        "alphabet_soup" => solid(Shape::Cylinder(0.033, 0.045), 0.30, [0.80, 0.20, 0.15, 1.0]),
+        "tomato_sauce" => solid(Shape::Cylinder(0.032, 0.045), 0.30, [0.85, 0.10, 0.10, 1.0]),
+        "bbq_sauce" => solid(Shape::Cylinder(0.028, 0.065), 0.30, [0.40, 0.20, 0.10, 1.0]),
+        "salad_dressing" => solid(Shape::Cylinder(0.028, 0.07), 0.30, [0.55, 0.70, 0.30, 1.0]),
+        "ketchup" => solid(
             Shape::Box([0.025, 0.016, 0.065]),
             0.25,
             [0.90, 0.05, 0.05, 1.0],
         ),
-        "milk" => (
+        "milk" => solid(
             Shape::Box([0.028, 0.028, 0.07]),
             0.30,
             [0.95, 0.95, 0.95, 1.0],
         ),
-        "orange_juice" => (
+        "orange_juice" => solid(
             Shape::Box([0.028, 0.028, 0.07]),
             0.30,
             [1.00, 0.60, 0.10, 1.0],
         ),
-        "butter" => (
+        "butter" => solid(
             Shape::Box([0.035, 0.018, 0.016]),
             0.12,
             [0.98, 0.90, 0.45, 1.0],
         ),
-        "cream_cheese" => (
+        "cream_cheese" => solid(
             Shape::Box([0.03, 0.02, 0.016]),
             0.12,
             [0.70, 0.80, 0.95, 1.0],
         ),
-        "chocolate_pudding" => (
+        "chocolate_pudding" => solid(
             Shape::Box([0.032, 0.022, 0.016]),
             0.12,
             [0.45, 0.25, 0.10, 1.0],
         ),
+        "glazed_rim_porcelain_ramekin" => {
+            solid(Shape::Cylinder(0.036, 0.02), 0.15, [0.92, 0.90, 0.85, 1.0])
+        }
+        "cookies" => solid(
+            Shape::Box([0.05, 0.035, 0.02]),
+            0.15,
+            [0.85, 0.55, 0.25, 1.0],
+        ),
+        "wine_bottle" => solid(Shape::Cylinder(0.032, 0.1), 0.45, [0.15, 0.30, 0.15, 1.0]),
+        "moka_pot" => solid(Shape::Cylinder(0.038, 0.05), 0.35, [0.55, 0.55, 0.60, 1.0]),
+        "porcelain_mug" => solid(Shape::Cylinder(0.034, 0.04), 0.20, [0.97, 0.97, 0.97, 1.0]),
+        "white_yellow_mug" => solid(Shape::Cylinder(0.034, 0.04), 0.20, [0.98, 0.88, 0.35, 1.0]),
+        "red_coffee_mug" => solid(Shape::Cylinder(0.034, 0.04), 0.20, [0.75, 0.10, 0.10, 1.0]),
+        "black_book" => solid(
+            Shape::Box([0.05, 0.014, 0.065]),
+            0.20,
+            [0.08, 0.08, 0.08, 1.0],
+        ),
+        "chefmate_8_frypan" => ObjectSpec {
+            graspable: false,
+            ..solid(Shape::Cylinder(0.075, 0.015), 0.6, [0.2, 0.2, 0.2, 1.0])
+        },
+        "plate" => ObjectSpec {
+            graspable: false,
+            ..solid(Shape::Cylinder(0.07, 0.006), 0.25, [0.95, 0.95, 0.92, 1.0])
+        },
+        "akita_black_bowl" => ObjectSpec {
+            build: Build::Bowl,
+            ..solid(Shape::Cylinder(0.044, 0.022), 0.2, [0.10, 0.10, 0.10, 1.0])
+        },
+        "basket" => ObjectSpec {
+            build: Build::Basket,
+            graspable: false,
+            ..solid(
+                Shape::Box([BASKET_HALF[0], BASKET_HALF[1], BASKET_HEIGHT / 2.0]),
+                1.2,
+                [0.55, 0.38, 0.2, 1.0],
+            )
+        },
         _ => return None,
+    })
+}
+
+/// The fixture kinds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FixtureKind {
+    Cabinet,
+    Stove,
+    WineRack,
+    DeskCaddy,
+    Microwave,
+}
+
+/// Cabinet geometry: width, depth, drawer pitch (m); drawers bottom, middle, top.
+pub const CABINET_HALF: [f64; 2] = [0.12, 0.1];
+pub const DRAWER_PITCH: f64 = 0.1;
+/// A drawer's slide travel (open is negative: toward the robot) and its closed end stop.
+pub const DRAWER_OPEN: f64 = -0.16;
+pub const DRAWER_CLOSED_STOP: f64 = 0.01;
+/// Height of the cabinet's top surface.
+pub const CABINET_TOP: f64 = 3.0 * DRAWER_PITCH + 0.02;
+/// Stove base half-extents and top height; knob position (stove frame) and lever length.
+pub const STOVE_HALF: [f64; 2] = [0.1, 0.1];
+pub const STOVE_TOP: f64 = 0.03;
+pub const KNOB_POS: [f64; 3] = [0.07, -0.1, 0.05];
+pub const KNOB_LEVER: f64 = 0.05;
+/// Wine rack base half-extents and top height.
+pub const RACK_HALF: [f64; 2] = [0.07, 0.07];
+pub const RACK_TOP: f64 = 0.12;
+/// Desk caddy half-extents and height.
+pub const CADDY_HALF: [f64; 2] = [0.12, 0.1];
+pub const CADDY_HEIGHT: f64 = 0.08;
+/// Microwave outer half-extents, interior floor and ceiling heights, door width.
+pub const MICROWAVE_HALF: [f64; 2] = [0.15, 0.12];
+pub const MICROWAVE_FLOOR: f64 = 0.02;
+pub const MICROWAVE_CEILING: f64 = 0.24;
+pub const MICROWAVE_DOOR: f64 = 0.3;
+
+/// A fixture of a scene: where it stands (fixtures are static, facing the robot, -y).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Fixture {
+    pub instance: String,
+    pub entity: EntityId,
+    pub kind: FixtureKind,
+    pub pos: [f64; 2],
+}
+
+impl Fixture {
+    /// Radius of its footprint's bounding circle (objects are kept outside it at reset), with the
+    /// space a drawer or door sweeps.
+    pub fn footprint_radius(&self) -> f64 {
+        match self.kind {
+            FixtureKind::Cabinet => 0.2,
+            FixtureKind::Stove => 0.16,
+            FixtureKind::WineRack => 0.11,
+            FixtureKind::DeskCaddy => 0.17,
+            FixtureKind::Microwave => 0.25,
+        }
+    }
+
+    /// Names of its articulated joints, in the order they appear in `Observation::fixture_qpos`.
+    pub fn joints(&self) -> Vec<String> {
+        let n = &self.instance;
+        match self.kind {
+            FixtureKind::Cabinet => ["bottom", "middle", "top"]
+                .iter()
+                .map(|d| format!("{n}_{d}"))
+                .collect(),
+            FixtureKind::Stove => vec![format!("{n}_knob")],
+            FixtureKind::Microwave => vec![format!("{n}_door")],
+            FixtureKind::WineRack | FixtureKind::DeskCaddy => vec![],
+        }
+    }
+}
+
+fn fixture_kind(key: &str) -> Option<FixtureKind> {
+    Some(match key {
+        "wooden_cabinet" | "white_cabinet" => FixtureKind::Cabinet,
+        "flat_stove" => FixtureKind::Stove,
+        "wine_rack" => FixtureKind::WineRack,
+        "desk_caddy" => FixtureKind::DeskCaddy,
+        "microwave" => FixtureKind::Microwave,
+        _ => return None,
+    })
+}
+
+/// Where the fixtures of a task stand: fixed per scene, along the back of the table.
+pub fn scene_fixtures(task: &Task) -> Vec<Fixture> {
+    let kinds: Vec<(String, EntityId, FixtureKind)> = task
+        .fixtures
+        .iter()
+        .filter_map(|f| {
+            Some((
+                f.instance.clone(),
+                f.entity,
+                fixture_kind(entity::get(f.entity)?.key)?,
+            ))
+        })
+        .collect();
+    let has_stove = kinds.iter().any(|k| k.2 == FixtureKind::Stove);
+    let slot = |kind: FixtureKind| -> [f64; 2] {
+        match kind {
+            FixtureKind::Cabinet => [-0.26, 0.24],
+            FixtureKind::Stove => [0.24, 0.2],
+            FixtureKind::WineRack => {
+                // Beside the cabinet when there is no stove in the middle (LIBERO-10 task 3).
+                if has_stove {
+                    [0.0, 0.28]
+                } else {
+                    [0.2, 0.26]
+                }
+            }
+            FixtureKind::DeskCaddy => [0.15, 0.2],
+            FixtureKind::Microwave => [0.12, 0.22],
+        }
     };
-    Some(ObjectSpec { shape, mass, rgba })
+    kinds
+        .into_iter()
+        .map(|(instance, entity, kind)| Fixture {
+            instance,
+            entity,
+            kind,
+            pos: slot(kind),
+        })
+        .collect()
 }
 
 /// Why a task has no scene.
 #[derive(Debug, thiserror::Error)]
 pub enum SceneError {
-    #[error("suite {0} has no scene yet: this build simulates LIBERO-Object (the other suites are issue 3)")]
-    UnsupportedSuite(Suite),
     #[error("task {suite} {task}: object {instance} has no shape in this build")]
     UnknownObject {
         suite: Suite,
         task: u32,
         instance: String,
     },
-    #[error("task {suite} {task} has no basket")]
-    NoBasket { suite: Suite, task: u32 },
 }
 
-/// Writes the MJCF of a task's scene. Objects start at the origin; [`crate::layout`] places them.
+fn rgba(c: [f32; 4]) -> String {
+    format!("{} {} {} {}", c[0], c[1], c[2], c[3])
+}
+
+fn object_mjcf(name: &str, spec: &ObjectSpec) -> String {
+    let c = rgba(spec.rgba);
+    let m = spec.mass;
+    let geoms = match (spec.build, spec.shape) {
+        (Build::Solid, Shape::Box([x, y, z])) => {
+            format!(
+                r#"      <geom name="{name}" type="box" size="{x} {y} {z}" mass="{m}" rgba="{c}" class="object"/>"#
+            )
+        }
+        (Build::Solid, Shape::Cylinder(r, h)) => {
+            format!(
+                r#"      <geom name="{name}" type="cylinder" size="{r} {h}" mass="{m}" rgba="{c}" class="object"/>"#
+            )
+        }
+        (Build::Bowl, Shape::Cylinder(r, h)) => {
+            // Floor disc plus 10 wall segments around the rim.
+            let mut g = format!(
+                r#"      <geom name="{name}" type="cylinder" size="{} 0.004" pos="0 0 {}" mass="{}" rgba="{c}" class="object"/>"#,
+                r * 0.75,
+                -h + 0.004,
+                m * 0.4
+            );
+            let n = 10;
+            let seg = std::f64::consts::PI * r / n as f64;
+            for k in 0..n {
+                let a = 2.0 * std::f64::consts::PI * k as f64 / n as f64;
+                let (x, y) = ((r - 0.003) * a.cos(), (r - 0.003) * a.sin());
+                g.push_str(&format!(
+                    "\n      <geom type=\"box\" size=\"0.003 {seg:.4} {hh}\" pos=\"{x:.4} {y:.4} 0\" euler=\"0 0 {a:.4}\" mass=\"{mm:.4}\" rgba=\"{c}\" class=\"object\"/>",
+                    hh = h,
+                    mm = m * 0.6 / n as f64
+                ));
+            }
+            g
+        }
+        (Build::Basket, _) => {
+            let [hx, hy] = BASKET_HALF;
+            let t = BASKET_WALL / 2.0;
+            let hz = BASKET_HEIGHT / 2.0;
+            let (wx, wy) = (hx - t, hy - t);
+            // The basket's frame is its centre, like every object's; the floor is at -hz.
+            format!(
+                r#"      <geom name="{name}_bottom" type="box" size="{hx} {hy} {t}" pos="0 0 {b}" mass="0.6" rgba="{c}"/>
+      <geom name="{name}_wall_front" type="box" size="{hx} {t} {hz}" pos="0 -{wy} 0" mass="0.15" rgba="{c}"/>
+      <geom name="{name}_wall_back" type="box" size="{hx} {t} {hz}" pos="0 {wy} 0" mass="0.15" rgba="{c}"/>
+      <geom name="{name}_wall_left" type="box" size="{t} {hy} {hz}" pos="-{wx} 0 0" mass="0.15" rgba="{c}"/>
+      <geom name="{name}_wall_right" type="box" size="{t} {hy} {hz}" pos="{wx} 0 0" mass="0.15" rgba="{c}"/>"#,
+                b = -hz + t
+            )
+        }
+        (_, shape) => unreachable_shape(name, shape),
+    };
+    format!(
+        "    <body name=\"{name}\" pos=\"0 0 0.5\">\n      <freejoint name=\"{name}\"/>\n{geoms}\n    </body>\n"
+    )
+}
+
+/// Every non-solid build is declared with a cylinder or a box above; a mismatch is a table
+/// defect caught by the test that builds every scene.
+fn unreachable_shape(name: &str, shape: Shape) -> String {
+    format!("<!-- {name}: no build for {shape:?} -->")
+}
+
+fn fixture_mjcf(f: &Fixture) -> String {
+    let n = &f.instance;
+    let [px, py] = f.pos;
+    match f.kind {
+        FixtureKind::Cabinet => {
+            let [hx, hy] = CABINET_HALF;
+            let wood = if n.starts_with("white") {
+                "0.92 0.92 0.9 1"
+            } else {
+                "0.55 0.36 0.2 1"
+            };
+            let mut s = format!(
+                r#"    <body name="{n}" pos="{px} {py} 0">
+      <geom type="box" size="0.01 {hy} {h}" pos="-{sx} 0 {h}" rgba="{wood}" class="fixture"/>
+      <geom type="box" size="0.01 {hy} {h}" pos="{sx} 0 {h}" rgba="{wood}" class="fixture"/>
+      <geom type="box" size="{hx} 0.01 {h}" pos="0 {by} {h}" rgba="{wood}" class="fixture"/>
+      <geom name="{n}_top_plate" type="box" size="{hx} {hy} 0.01" pos="0 0 {tz}" rgba="{wood}" class="fixture"/>
+"#,
+                h = CABINET_TOP / 2.0,
+                sx = hx - 0.01,
+                by = hy - 0.01,
+                tz = CABINET_TOP - 0.01
+            );
+            for (i, d) in ["bottom", "middle", "top"].iter().enumerate() {
+                let z = i as f64 * DRAWER_PITCH + 0.055;
+                let shelf = i as f64 * DRAWER_PITCH + 0.005;
+                s.push_str(&format!(
+                    r#"      <geom type="box" size="{ix} {hy} 0.005" pos="0 0 {shelf}" rgba="{wood}" class="fixture"/>
+      <body name="{n}_{d}" pos="0 0 {z}">
+        <joint name="{n}_{d}" type="slide" axis="0 1 0" range="{DRAWER_OPEN} {DRAWER_CLOSED_STOP}" damping="8" frictionloss="0.5" armature="0.05"/>
+        <geom type="box" size="{ix} 0.085 0.005" pos="0 0 -0.04" mass="0.3" rgba="{wood}" class="drawer"/>
+        <geom type="box" size="0.005 0.085 0.035" pos="-{wx} 0 0" mass="0.05" rgba="{wood}" class="drawer"/>
+        <geom type="box" size="0.005 0.085 0.035" pos="{wx} 0 0" mass="0.05" rgba="{wood}" class="drawer"/>
+        <geom type="box" size="{ix} 0.005 0.035" pos="0 0.08 0" mass="0.05" rgba="{wood}" class="drawer"/>
+        <geom name="{n}_{d}_face" type="box" size="{fx} 0.006 0.043" pos="0 -{fy} 0.003" mass="0.1" rgba="{wood}" class="drawer"/>
+        <geom name="{n}_{d}_handle" type="box" size="0.012 0.025 0.012" pos="0 -{hdy} 0.01" mass="0.02" rgba="0.75 0.75 0.75 1" class="drawer"/>
+      </body>
+"#,
+                    ix = hx - 0.025,
+                    wx = hx - 0.03,
+                    fx = hx - 0.012,
+                    fy = hy,
+                    hdy = hy + 0.031,
+                ));
+            }
+            s.push_str("    </body>\n");
+            s
+        }
+        FixtureKind::Stove => {
+            let [hx, hy] = STOVE_HALF;
+            let [kx, ky, kz] = KNOB_POS;
+            format!(
+                r#"    <body name="{n}" pos="{px} {py} 0">
+      <geom type="box" size="{hx} {hy} {h}" pos="0 0 {h}" rgba="0.25 0.25 0.27 1" class="fixture"/>
+      <geom name="{n}_burner" type="cylinder" size="0.06 0.002" pos="0 0 {bz}" rgba="0.5 0.1 0.05 1" class="fixture"/>
+      <body name="{n}_knob" pos="{kx} {ky} {kz}">
+        <joint name="{n}_knob" type="hinge" axis="0 0 1" range="0 1.6" damping="0.02" frictionloss="0.03" armature="0.001"/>
+        <geom type="cylinder" size="0.012 0.012" mass="0.02" rgba="0.8 0.8 0.8 1" class="drawer"/>
+        <geom name="{n}_lever" type="box" size="0.006 {lh} 0.008" pos="0 -{lh} 0" mass="0.01" rgba="0.8 0.8 0.8 1" class="drawer"/>
+      </body>
+    </body>
+"#,
+                h = STOVE_TOP / 2.0,
+                bz = STOVE_TOP + 0.002,
+                lh = KNOB_LEVER / 2.0,
+            )
+        }
+        FixtureKind::WineRack => {
+            let [hx, hy] = RACK_HALF;
+            format!(
+                r#"    <body name="{n}" pos="{px} {py} 0">
+      <geom type="box" size="{hx} {hy} {h}" pos="0 0 {h}" rgba="0.45 0.28 0.15 1" class="fixture"/>
+      <geom type="box" size="{hx} 0.006 0.02" pos="0 -{w} {rz}" rgba="0.45 0.28 0.15 1" class="fixture"/>
+      <geom type="box" size="{hx} 0.006 0.02" pos="0 {w} {rz}" rgba="0.45 0.28 0.15 1" class="fixture"/>
+      <geom type="box" size="0.006 {hy} 0.02" pos="-{w} 0 {rz}" rgba="0.45 0.28 0.15 1" class="fixture"/>
+      <geom type="box" size="0.006 {hy} 0.02" pos="{w} 0 {rz}" rgba="0.45 0.28 0.15 1" class="fixture"/>
+    </body>
+"#,
+                h = RACK_TOP / 2.0,
+                w = hx - 0.006,
+                rz = RACK_TOP + 0.02,
+            )
+        }
+        FixtureKind::DeskCaddy => {
+            let [hx, hy] = CADDY_HALF;
+            let h = CADDY_HEIGHT / 2.0;
+            format!(
+                r#"    <body name="{n}" pos="{px} {py} 0">
+      <geom type="box" size="{hx} {hy} 0.005" pos="0 0 0.005" rgba="0.6 0.5 0.4 1" class="fixture"/>
+      <geom type="box" size="{hx} 0.005 {h}" pos="0 -{w} {h}" rgba="0.6 0.5 0.4 1" class="fixture"/>
+      <geom type="box" size="{hx} 0.005 {h}" pos="0 {w} {h}" rgba="0.6 0.5 0.4 1" class="fixture"/>
+      <geom type="box" size="{hx} 0.005 {h}" pos="0 0 {h}" rgba="0.6 0.5 0.4 1" class="fixture"/>
+      <geom type="box" size="0.005 {hy} {h}" pos="-{wx} 0 {h}" rgba="0.6 0.5 0.4 1" class="fixture"/>
+      <geom type="box" size="0.005 {hy} {h}" pos="{wx} 0 {h}" rgba="0.6 0.5 0.4 1" class="fixture"/>
+    </body>
+"#,
+                w = hy - 0.005,
+                wx = hx - 0.005,
+            )
+        }
+        FixtureKind::Microwave => {
+            let [hx, hy] = MICROWAVE_HALF;
+            let wall = |size: String, pos: String| {
+                format!("      <geom type=\"box\" size=\"{size}\" pos=\"{pos}\" rgba=\"0.85 0.85 0.88 1\" class=\"fixture\"/>\n")
+            };
+            let h = MICROWAVE_CEILING / 2.0 + 0.01;
+            let mut s = format!("    <body name=\"{n}\" pos=\"{px} {py} 0\">\n");
+            s.push_str(&wall(format!("{hx} {hy} 0.01"), "0 0 0.01".into()));
+            s.push_str(&wall(
+                format!("{hx} {hy} 0.01"),
+                format!("0 0 {}", MICROWAVE_CEILING + 0.01),
+            ));
+            s.push_str(&wall(
+                format!("0.01 {hy} {h}"),
+                format!("-{} 0 {h}", hx - 0.01),
+            ));
+            s.push_str(&wall(
+                format!("0.01 {hy} {h}"),
+                format!("{} 0 {h}", hx - 0.01),
+            ));
+            s.push_str(&wall(
+                format!("{hx} 0.01 {h}"),
+                format!("0 {} {h}", hy - 0.01),
+            ));
+            s.push_str(&format!(
+                r#"      <body name="{n}_door" pos="-{hx} -{dy} 0">
+        <joint name="{n}_door" type="hinge" axis="0 0 1" range="-1.6 0" damping="0.3" frictionloss="0.05" armature="0.01"/>
+        <geom name="{n}_door" type="box" size="{dh} 0.008 {dz}" pos="{dh} 0 {pz}" mass="0.4" rgba="0.2 0.2 0.22 1" class="drawer"/>
+      </body>
+    </body>
+"#,
+                dy = hy + 0.009,
+                dh = MICROWAVE_DOOR / 2.0,
+                // Kept clear of the table so the door swings without rubbing on it.
+                dz = h - 0.004,
+                pz = h + 0.004,
+            ));
+            s
+        }
+    }
+}
+
+/// Writes the MJCF of a task's scene. Objects start above the origin; [`crate::layout`] places
+/// them at reset.
 pub fn task_mjcf(task: &Task) -> Result<String, SceneError> {
-    if task.suite != Suite::Object {
-        return Err(SceneError::UnsupportedSuite(task.suite));
-    }
-    let basket = entity::by_key("basket");
-    if !task.objects.iter().any(|o| Some(o.entity) == basket) {
-        return Err(SceneError::NoBasket {
-            suite: task.suite,
-            task: task.index,
-        });
-    }
     let mut bodies = String::new();
     for item in &task.objects {
-        if Some(item.entity) == basket {
-            bodies.push_str(&basket_mjcf(&item.instance));
-            continue;
-        }
         let spec = object_spec(item.entity).ok_or_else(|| SceneError::UnknownObject {
             suite: task.suite,
             task: task.index,
             instance: item.instance.clone(),
         })?;
-        let [r, g, b, a] = spec.rgba;
-        let geom = match spec.shape {
-            Shape::Box([x, y, z]) => format!(r#"type="box" size="{x} {y} {z}""#),
-            Shape::Cylinder(rad, h) => format!(r#"type="cylinder" size="{rad} {h}""#),
-        };
-        bodies.push_str(&format!(
-            r#"    <body name="{n}" pos="0 0 0.5">
-      <freejoint name="{n}"/>
-      <geom name="{n}" {geom} mass="{m}" rgba="{r} {g} {b} {a}" class="object"/>
-    </body>
-"#,
-            n = item.instance,
-            m = spec.mass,
-        ));
+        bodies.push_str(&object_mjcf(&item.instance, &spec));
     }
+    for f in scene_fixtures(task) {
+        bodies.push_str(&fixture_mjcf(&f));
+    }
+    let surface = if task.suite == Suite::Object {
+        "floor"
+    } else {
+        "table"
+    };
     Ok(format!(
         r#"<mujoco model="cotbus_{suite}_{task}">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{TIMESTEP}" cone="elliptic" impratio="10" integrator="implicitfast"/>
-  <size memory="8M"/>
-  <visual><global offwidth="256" offheight="256"/></visual>
+  <size memory="16M"/>
+  <visual><global offwidth="256" offheight="256"/><quality shadowsize="0"/></visual>
   <default>
     <geom condim="4" friction="1.0 0.01 0.0005" solref="0.004 1"/>
     <default class="object"><geom condim="6" friction="1.2 0.02 0.001"/></default>
+    <default class="fixture"><geom condim="4" friction="0.8 0.01 0.0005"/></default>
+    <!-- Drawers, knobs and doors are child bodies of their fixture, so MuJoCo's parent filter
+         keeps them from colliding with their own carcass; the joint holds them. -->
+    <default class="drawer"><geom condim="4" friction="1.0 0.01 0.0005"/></default>
     <default class="finger"><geom condim="6" friction="2.0 0.05 0.001" solref="0.004 1" rgba="0.15 0.15 0.15 1"/></default>
   </default>
   <worldbody>
-    <light pos="0 0 1.5" dir="0 0 -1" directional="true"/>
-    <geom name="floor" type="plane" size="1 1 0.05" rgba="0.75 0.7 0.62 1"/>
-    <camera name="agentview" pos="0.0 -0.75 0.65" xyaxes="1 0 0 0 0.6 0.8"/>
+    <light pos="0 -0.3 1.5" dir="0 0.2 -1" directional="true"/>
+    <geom name="{surface}" type="plane" size="1 1 0.05" rgba="0.75 0.7 0.62 1"/>
+    <camera name="agentview" pos="0.0 -0.8 0.7" xyaxes="1 0 0 0 0.62 0.78"/>
     <!-- The action moves this kinematic target; the hand follows it through a stiff weld, so the
          hand has real velocities and the fingers' friction can carry what they hold (a hand
          teleported as a mocap body has zero velocity to the contact solver and drops everything). -->
@@ -213,21 +588,31 @@ pub fn task_mjcf(task: &Task) -> Result<String, SceneError> {
     ))
 }
 
-fn basket_mjcf(name: &str) -> String {
-    let [hx, hy] = BASKET_HALF;
-    let t = BASKET_WALL / 2.0;
-    let hz = BASKET_HEIGHT / 2.0;
-    format!(
-        r#"    <body name="{name}" pos="0 0 0.5">
-      <freejoint name="{name}"/>
-      <geom name="{name}_bottom" type="box" size="{hx} {hy} {t}" pos="0 0 {t}" mass="0.6" rgba="0.55 0.38 0.2 1"/>
-      <geom name="{name}_wall_front" type="box" size="{hx} {t} {hz}" pos="0 -{wy} {hz}" mass="0.15" rgba="0.55 0.38 0.2 1"/>
-      <geom name="{name}_wall_back" type="box" size="{hx} {t} {hz}" pos="0 {wy} {hz}" mass="0.15" rgba="0.55 0.38 0.2 1"/>
-      <geom name="{name}_wall_left" type="box" size="{t} {hy} {hz}" pos="-{wx} 0 {hz}" mass="0.15" rgba="0.55 0.38 0.2 1"/>
-      <geom name="{name}_wall_right" type="box" size="{t} {hy} {hz}" pos="{wx} 0 {hz}" mass="0.15" rgba="0.55 0.38 0.2 1"/>
-    </body>
-"#,
-        wx = hx - t,
-        wy = hy - t,
-    )
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_object_of_the_40_tasks_has_a_shape() {
+        for t in crate::suite::all_tasks() {
+            for o in &t.objects {
+                assert!(
+                    object_spec(o.entity).is_some(),
+                    "{} task {}: {}",
+                    t.suite,
+                    t.index,
+                    o.instance
+                );
+            }
+            for f in &t.fixtures {
+                let key = entity::get(f.entity).unwrap().key;
+                assert!(
+                    fixture_kind(key).is_some(),
+                    "{} task {}: fixture {key}",
+                    t.suite,
+                    t.index
+                );
+            }
+        }
+    }
 }

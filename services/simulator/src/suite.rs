@@ -152,16 +152,19 @@ pub fn parse_tasks(json: &str, file: &str) -> Result<Vec<Task>, TaskError> {
                             suite, t.idx
                         ))
                     })?;
-                    let instance_index = instance
-                        .rsplit('_')
-                        .next()
-                        .and_then(|n| n.parse::<u32>().ok())
-                        .map_or(0, |n| n.saturating_sub(1));
-                    out.push(SceneItem {
-                        instance: instance.to_string(),
-                        entity,
-                        instance_index,
-                    });
+                    // One declaration may name several instances: "plate_1 plate_2 - plate".
+                    for instance in instance.split_whitespace() {
+                        let instance_index = instance
+                            .rsplit('_')
+                            .next()
+                            .and_then(|n| n.parse::<u32>().ok())
+                            .map_or(0, |n| n.saturating_sub(1));
+                        out.push(SceneItem {
+                            instance: instance.to_string(),
+                            entity,
+                            instance_index,
+                        });
+                    }
                 }
                 Ok(out)
             };
@@ -253,6 +256,14 @@ mod tests {
         assert_eq!(t.objects.len(), 7);
         let long8 = task(Suite::Long, 8).unwrap();
         assert_eq!(long8.goal.len(), 3);
+        // "moka_pot_1 moka_pot_2 - moka_pot" declares two instances.
+        let pots: Vec<(&str, u32)> = long8
+            .objects
+            .iter()
+            .map(|o| (o.instance.as_str(), o.instance_index))
+            .collect();
+        assert_eq!(pots, [("moka_pot_1", 0), ("moka_pot_2", 1)]);
+        assert_eq!(task(Suite::Spatial, 0).unwrap().objects.len(), 5);
     }
 
     #[test]
