@@ -8,11 +8,7 @@ use std::time::{Duration, Instant};
 
 /// A constellation id no other test (or test run) uses: the test's tag and this process's pid.
 pub fn unique_id(tag: &str) -> ConstellationId {
-    let tag: String = tag
-        .chars()
-        .filter(|c| c.is_ascii_lowercase() || c.is_ascii_digit())
-        .take(12)
-        .collect();
+    let tag: String = tag.chars().filter(|c| c.is_ascii_lowercase() || c.is_ascii_digit()).take(12).collect();
     ConstellationId::new(&format!("t{}-{}", tag, std::process::id() % 1_000_000)).expect("valid id")
 }
 
@@ -49,15 +45,6 @@ impl Drop for Watchdog {
 
 /// Asserts that `id` left no file in /dev/shm and no folder under /tmp/iceoryx2.
 pub fn assert_clean(id: &ConstellationId) {
-    assert_eq!(
-        id.shm_files(),
-        Vec::<String>::new(),
-        "shared memory left behind by {}",
-        id.as_str()
-    );
-    assert!(
-        !id.root_dir().exists(),
-        "{} left behind",
-        id.root_dir().display()
-    );
+    assert_eq!(id.shm_files(), Vec::<String>::new(), "shared memory left behind by {}", id.as_str());
+    assert!(!id.root_dir().exists(), "{} left behind", id.root_dir().display());
 }

@@ -53,38 +53,22 @@ pub enum BusError {
     #[error("cannot receive on {service}: {message}")]
     Receive { service: String, message: String },
     #[error("message for {service} has {len} tokens, over the maximum of {max}")]
-    Oversize {
-        service: String,
-        len: usize,
-        max: usize,
-    },
+    Oversize { service: String, len: usize, max: usize },
     #[error("waiting failed: {0}")]
     Wait(String),
 }
 
 fn err_service(service: &str, e: impl Debug) -> BusError {
-    BusError::Service {
-        service: service.to_string(),
-        message: format!("{e:?}"),
-    }
+    BusError::Service { service: service.to_string(), message: format!("{e:?}") }
 }
 fn err_port(service: &str, e: impl Debug) -> BusError {
-    BusError::Port {
-        service: service.to_string(),
-        message: format!("{e:?}"),
-    }
+    BusError::Port { service: service.to_string(), message: format!("{e:?}") }
 }
 fn err_send(service: &str, e: impl Debug) -> BusError {
-    BusError::Send {
-        service: service.to_string(),
-        message: format!("{e:?}"),
-    }
+    BusError::Send { service: service.to_string(), message: format!("{e:?}") }
 }
 fn err_recv(service: &str, e: impl Debug) -> BusError {
-    BusError::Receive {
-        service: service.to_string(),
-        message: format!("{e:?}"),
-    }
+    BusError::Receive { service: service.to_string(), message: format!("{e:?}") }
 }
 
 /// The name of one constellation; everything it creates in shared memory is keyed by it.
@@ -96,9 +80,7 @@ impl ConstellationId {
     pub fn new(id: &str) -> Result<Self, BusError> {
         let ok = !id.is_empty()
             && id.len() <= 24
-            && id
-                .bytes()
-                .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-');
+            && id.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-');
         if ok {
             Ok(Self(id.to_string()))
         } else {
@@ -196,26 +178,18 @@ impl Bus {
     pub fn open(id: &ConstellationId, node_name: &str) -> Result<Self, BusError> {
         quiet_iceoryx2_logs();
         let config = id.config();
-        let name = NodeName::new(node_name).map_err(|e| BusError::Node {
-            node: node_name.to_string(),
-            message: format!("{e:?}"),
-        })?;
+        let name = NodeName::new(node_name)
+            .map_err(|e| BusError::Node { node: node_name.to_string(), message: format!("{e:?}") })?;
         let node = NodeBuilder::new()
             .name(&name)
             .config(&config)
             // The services handle SIGINT/SIGTERM themselves through their WaitSets.
             .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
             .create::<Svc>()
-            .map_err(|e| BusError::Node {
-                node: node_name.to_string(),
-                message: format!("{e:?}"),
-            })?;
+            .map_err(|e| BusError::Node { node: node_name.to_string(), message: format!("{e:?}") })?;
         // A crashed predecessor (kill -9) leaves its node marked dead; reclaim its resources now.
         let _ = node.try_cleanup_dead_nodes();
-        Ok(Self {
-            id: id.clone(),
-            node,
-        })
+        Ok(Self { id: id.clone(), node })
     }
 
     /// The constellation this bus belongs to.
@@ -231,9 +205,7 @@ impl Bus {
     /// Announces on the lifecycle event that `role`'s ports are up (the supervisor waits for it).
     pub fn announce_ready(&self, role: crate::rendezvous::Role) -> Result<(), BusError> {
         let notifier = self.notifier(topic::LIFECYCLE)?;
-        notifier
-            .notify_with_custom_event_id(EventId::new(role as usize))
-            .map_err(|e| err_send(topic::LIFECYCLE, e))?;
+        notifier.notify_with_custom_event_id(EventId::new(role as usize)).map_err(|e| err_send(topic::LIFECYCLE, e))?;
         Ok(())
     }
 
@@ -253,9 +225,7 @@ impl Bus {
             .max_nodes(MAX_NODES)
             .open_or_create()
             .map_err(|e| err_service(&full, e))?;
-        ev.notifier_builder()
-            .create()
-            .map_err(|e| err_port(&full, e))
+        ev.notifier_builder().create().map_err(|e| err_port(&full, e))
     }
 
     /// A listener on the event service paired with `topic`.
@@ -268,16 +238,11 @@ impl Bus {
             .max_nodes(MAX_NODES)
             .open_or_create()
             .map_err(|e| err_service(&full, e))?;
-        ev.listener_builder()
-            .create()
-            .map_err(|e| err_port(&full, e))
+        ev.listener_builder().create().map_err(|e| err_port(&full, e))
     }
 
     /// A publisher of fixed-size messages on `topic`.
-    pub fn outbox<T: Debug + Copy + ZeroCopySend + 'static>(
-        &self,
-        topic: &str,
-    ) -> Result<Outbox<T>, BusError> {
+    pub fn outbox<T: Debug + Copy + ZeroCopySend + 'static>(&self, topic: &str) -> Result<Outbox<T>, BusError> {
         let (full, name) = self.name(topic)?;
         let service = self
             .node
@@ -289,22 +254,12 @@ impl Bus {
             .max_nodes(MAX_NODES)
             .open_or_create()
             .map_err(|e| err_service(&full, e))?;
-        let publisher = service
-            .publisher_builder()
-            .create()
-            .map_err(|e| err_port(&full, e))?;
-        Ok(Outbox {
-            publisher,
-            notifier: self.notifier(topic)?,
-            service: full,
-        })
+        let publisher = service.publisher_builder().create().map_err(|e| err_port(&full, e))?;
+        Ok(Outbox { publisher, notifier: self.notifier(topic)?, service: full })
     }
 
     /// A subscriber of fixed-size messages on `topic`.
-    pub fn inbox<T: Debug + Copy + ZeroCopySend + 'static>(
-        &self,
-        topic: &str,
-    ) -> Result<Inbox<T>, BusError> {
+    pub fn inbox<T: Debug + Copy + ZeroCopySend + 'static>(&self, topic: &str) -> Result<Inbox<T>, BusError> {
         let (full, name) = self.name(topic)?;
         let service = self
             .node
@@ -316,30 +271,16 @@ impl Bus {
             .max_nodes(MAX_NODES)
             .open_or_create()
             .map_err(|e| err_service(&full, e))?;
-        let subscriber = service
-            .subscriber_builder()
-            .buffer_size(SUBSCRIBER_BUFFER)
-            .create()
-            .map_err(|e| err_port(&full, e))?;
-        Ok(Inbox {
-            subscriber,
-            listener: self.listener(topic)?,
-            service: full,
-        })
+        let subscriber =
+            service.subscriber_builder().buffer_size(SUBSCRIBER_BUFFER).create().map_err(|e| err_port(&full, e))?;
+        Ok(Inbox { subscriber, listener: self.listener(topic)?, service: full })
     }
 
     fn token_service(
         &self,
         topic: &str,
     ) -> Result<
-        (
-            String,
-            iceoryx2::service::port_factory::publish_subscribe::PortFactory<
-                Svc,
-                [u32],
-                TokenHeader,
-            >,
-        ),
+        (String, iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u32], TokenHeader>),
         BusError,
     > {
         let (full, name) = self.name(topic)?;
@@ -367,37 +308,22 @@ impl Bus {
             .allocation_strategy(AllocationStrategy::Static)
             .create()
             .map_err(|e| err_port(&full, e))?;
-        Ok(TokenOutbox {
-            publisher,
-            notifier: self.notifier(topic)?,
-            service: full,
-            max_tokens,
-        })
+        Ok(TokenOutbox { publisher, notifier: self.notifier(topic)?, service: full, max_tokens })
     }
 
     /// A subscriber of token-id slices.
     pub fn token_inbox(&self, topic: &str) -> Result<TokenInbox, BusError> {
         let (full, service) = self.token_service(topic)?;
-        let subscriber = service
-            .subscriber_builder()
-            .buffer_size(SUBSCRIBER_BUFFER)
-            .create()
-            .map_err(|e| err_port(&full, e))?;
-        Ok(TokenInbox {
-            subscriber,
-            listener: self.listener(topic)?,
-            service: full,
-        })
+        let subscriber =
+            service.subscriber_builder().buffer_size(SUBSCRIBER_BUFFER).create().map_err(|e| err_port(&full, e))?;
+        Ok(TokenInbox { subscriber, listener: self.listener(topic)?, service: full })
     }
 
     fn rr_service<Req, Resp>(
         &self,
         topic: &str,
     ) -> Result<
-        (
-            String,
-            iceoryx2::service::port_factory::request_response::PortFactory<Svc, Req, (), Resp, ()>,
-        ),
+        (String, iceoryx2::service::port_factory::request_response::PortFactory<Svc, Req, (), Resp, ()>),
         BusError,
     >
     where
@@ -426,10 +352,7 @@ impl Bus {
         Resp: Debug + Copy + ZeroCopySend + 'static,
     {
         let (full, service) = self.rr_service::<Req, Resp>(topic)?;
-        let server = service
-            .server_builder()
-            .create()
-            .map_err(|e| err_port(&full, e))?;
+        let server = service.server_builder().create().map_err(|e| err_port(&full, e))?;
         let reply_topic = format!("{topic}/reply");
         Ok(Server {
             server,
@@ -446,10 +369,7 @@ impl Bus {
         Resp: Debug + Copy + ZeroCopySend + 'static,
     {
         let (full, service) = self.rr_service::<Req, Resp>(topic)?;
-        let client = service
-            .client_builder()
-            .create()
-            .map_err(|e| err_port(&full, e))?;
+        let client = service.client_builder().create().map_err(|e| err_port(&full, e))?;
         let reply_topic = format!("{topic}/reply");
         Ok(Client {
             client,
@@ -471,17 +391,9 @@ impl<T: Debug + Copy + ZeroCopySend + 'static> Outbox<T> {
     /// Sends one message (written straight into shared memory) and notifies. Returns how many
     /// subscribers received it.
     pub fn send(&self, value: T) -> Result<usize, BusError> {
-        let sample = self
-            .publisher
-            .loan_uninit()
-            .map_err(|e| err_send(&self.service, e))?;
-        let n = sample
-            .write_payload(value)
-            .send()
-            .map_err(|e| err_send(&self.service, e))?;
-        self.notifier
-            .notify()
-            .map_err(|e| err_send(&self.service, e))?;
+        let sample = self.publisher.loan_uninit().map_err(|e| err_send(&self.service, e))?;
+        let n = sample.write_payload(value).send().map_err(|e| err_send(&self.service, e))?;
+        self.notifier.notify().map_err(|e| err_send(&self.service, e))?;
         Ok(n)
     }
 }
@@ -502,11 +414,7 @@ impl<T: Debug + Copy + ZeroCopySend + 'static> Inbox<T> {
     /// The next waiting message, copied out, if any. Pending wake-ups are consumed as well.
     pub fn try_recv(&self) -> Result<Option<T>, BusError> {
         let _ = self.listener.try_wait(|_| {});
-        match self
-            .subscriber
-            .receive()
-            .map_err(|e| err_recv(&self.service, e))?
-        {
+        match self.subscriber.receive().map_err(|e| err_recv(&self.service, e))? {
             Some(sample) => Ok(Some(*sample.payload())),
             None => Ok(None),
         }
@@ -530,23 +438,14 @@ impl TokenOutbox {
     /// Sends `ids` with `header` (its `n_tokens` is set here). Refuses more than the maximum.
     pub fn send(&self, mut header: TokenHeader, ids: &[u32]) -> Result<usize, BusError> {
         if ids.len() > self.max_tokens {
-            return Err(BusError::Oversize {
-                service: self.service.clone(),
-                len: ids.len(),
-                max: self.max_tokens,
-            });
+            return Err(BusError::Oversize { service: self.service.clone(), len: ids.len(), max: self.max_tokens });
         }
         header.n_tokens = ids.len() as u32;
-        let mut sample = self
-            .publisher
-            .loan_slice_uninit(ids.len())
-            .map_err(|e| err_send(&self.service, e))?;
+        let mut sample = self.publisher.loan_slice_uninit(ids.len()).map_err(|e| err_send(&self.service, e))?;
         *sample.user_header_mut() = header;
         let sample = sample.write_from_slice(ids);
         let n = sample.send().map_err(|e| err_send(&self.service, e))?;
-        self.notifier
-            .notify()
-            .map_err(|e| err_send(&self.service, e))?;
+        self.notifier.notify().map_err(|e| err_send(&self.service, e))?;
         Ok(n)
     }
 
@@ -572,11 +471,7 @@ impl TokenInbox {
     /// The next waiting message (header and ids copied out), if any.
     pub fn try_recv(&self) -> Result<Option<(TokenHeader, Vec<u32>)>, BusError> {
         let _ = self.listener.try_wait(|_| {});
-        match self
-            .subscriber
-            .receive()
-            .map_err(|e| err_recv(&self.service, e))?
-        {
+        match self.subscriber.receive().map_err(|e| err_recv(&self.service, e))? {
             Some(sample) => Ok(Some((*sample.user_header(), sample.payload().to_vec()))),
             None => Ok(None),
         }
@@ -584,10 +479,7 @@ impl TokenInbox {
 }
 
 /// The serving side of a request-response service.
-pub struct Server<
-    Req: Debug + Copy + ZeroCopySend + 'static,
-    Resp: Debug + Copy + ZeroCopySend + 'static,
-> {
+pub struct Server<Req: Debug + Copy + ZeroCopySend + 'static, Resp: Debug + Copy + ZeroCopySend + 'static> {
     server: IoxServer<Svc, Req, (), Resp, ()>,
     listener: Listener<Svc>,
     reply_notifier: Notifier<Svc>,
@@ -595,25 +487,18 @@ pub struct Server<
 }
 
 /// A request being served; answer it with [`Server::reply`].
-pub struct Pending<
-    Req: Debug + Copy + ZeroCopySend + 'static,
-    Resp: Debug + Copy + ZeroCopySend + 'static,
-> {
+pub struct Pending<Req: Debug + Copy + ZeroCopySend + 'static, Resp: Debug + Copy + ZeroCopySend + 'static> {
     active: ActiveRequest<Svc, Req, (), Resp, ()>,
 }
 
-impl<Req: Debug + Copy + ZeroCopySend + 'static, Resp: Debug + Copy + ZeroCopySend + 'static>
-    Pending<Req, Resp>
-{
+impl<Req: Debug + Copy + ZeroCopySend + 'static, Resp: Debug + Copy + ZeroCopySend + 'static> Pending<Req, Resp> {
     /// The request.
     pub fn request(&self) -> Req {
         *self.active.payload()
     }
 }
 
-impl<Req: Debug + Copy + ZeroCopySend + 'static, Resp: Debug + Copy + ZeroCopySend + 'static>
-    Server<Req, Resp>
-{
+impl<Req: Debug + Copy + ZeroCopySend + 'static, Resp: Debug + Copy + ZeroCopySend + 'static> Server<Req, Resp> {
     /// The listener woken when a request arrives.
     pub fn listener(&self) -> &Listener<Svc> {
         &self.listener
@@ -622,11 +507,7 @@ impl<Req: Debug + Copy + ZeroCopySend + 'static, Resp: Debug + Copy + ZeroCopySe
     /// The next waiting request, if any.
     pub fn try_recv(&self) -> Result<Option<Pending<Req, Resp>>, BusError> {
         let _ = self.listener.try_wait(|_| {});
-        match self
-            .server
-            .receive()
-            .map_err(|e| err_recv(&self.service, e))?
-        {
+        match self.server.receive().map_err(|e| err_recv(&self.service, e))? {
             Some(active) => Ok(Some(Pending { active })),
             None => Ok(None),
         }
@@ -634,22 +515,14 @@ impl<Req: Debug + Copy + ZeroCopySend + 'static, Resp: Debug + Copy + ZeroCopySe
 
     /// Answers a request and wakes the caller.
     pub fn reply(&self, pending: Pending<Req, Resp>, response: Resp) -> Result<(), BusError> {
-        pending
-            .active
-            .send_copy(response)
-            .map_err(|e| err_send(&self.service, e))?;
-        self.reply_notifier
-            .notify()
-            .map_err(|e| err_send(&self.service, e))?;
+        pending.active.send_copy(response).map_err(|e| err_send(&self.service, e))?;
+        self.reply_notifier.notify().map_err(|e| err_send(&self.service, e))?;
         Ok(())
     }
 }
 
 /// The calling side of a request-response service.
-pub struct Client<
-    Req: Debug + Copy + ZeroCopySend + 'static,
-    Resp: Debug + Copy + ZeroCopySend + 'static,
-> {
+pub struct Client<Req: Debug + Copy + ZeroCopySend + 'static, Resp: Debug + Copy + ZeroCopySend + 'static> {
     client: IoxClient<Svc, Req, (), Resp, ()>,
     notifier: Notifier<Svc>,
     reply_listener: Listener<Svc>,
@@ -667,9 +540,7 @@ pub enum CallError {
     Bus(#[from] BusError),
 }
 
-impl<Req: Debug + Copy + ZeroCopySend + 'static, Resp: Debug + Copy + ZeroCopySend + 'static>
-    Client<Req, Resp>
-{
+impl<Req: Debug + Copy + ZeroCopySend + 'static, Resp: Debug + Copy + ZeroCopySend + 'static> Client<Req, Resp> {
     /// Sends `request` and sleeps on the reply event until the response comes, `timeout` passes, or
     /// `keep_waiting` (asked about every `slice`) says to give up.
     pub fn call(
@@ -679,13 +550,8 @@ impl<Req: Debug + Copy + ZeroCopySend + 'static, Resp: Debug + Copy + ZeroCopySe
         slice: Duration,
         mut keep_waiting: impl FnMut() -> bool,
     ) -> Result<Resp, CallError> {
-        let pending = self
-            .client
-            .send_copy(request)
-            .map_err(|e| err_send(&self.service, e))?;
-        self.notifier
-            .notify()
-            .map_err(|e| err_send(&self.service, e))?;
+        let pending = self.client.send_copy(request).map_err(|e| err_send(&self.service, e))?;
+        self.notifier.notify().map_err(|e| err_send(&self.service, e))?;
         let deadline = std::time::Instant::now() + timeout;
         loop {
             if let Some(response) = pending.receive().map_err(|e| err_recv(&self.service, e))? {
@@ -698,9 +564,7 @@ impl<Req: Debug + Copy + ZeroCopySend + 'static, Resp: Debug + Copy + ZeroCopySe
             if !keep_waiting() {
                 return Err(CallError::Abandoned);
             }
-            let _ = self
-                .reply_listener
-                .timed_wait(|_| {}, slice.min(deadline - now));
+            let _ = self.reply_listener.timed_wait(|_| {}, slice.min(deadline - now));
         }
     }
 }
@@ -718,9 +582,7 @@ pub fn attach<'w, 'a>(
     waitset: &'w WaitSet<Svc>,
     listener: &'a Listener<Svc>,
 ) -> Result<WaitSetGuard<'w, 'a, Svc>, BusError> {
-    waitset
-        .attach_notification(listener)
-        .map_err(|e| BusError::Wait(format!("{e:?}")))
+    waitset.attach_notification(listener).map_err(|e| BusError::Wait(format!("{e:?}")))
 }
 
 /// Sleeps until any attached listener fires or `timeout` passes; false when the process was asked
@@ -729,8 +591,5 @@ pub fn wait(waitset: &WaitSet<Svc>, timeout: Duration) -> Result<bool, BusError>
     let result = waitset
         .wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, timeout)
         .map_err(|e| BusError::Wait(format!("{e:?}")))?;
-    Ok(!matches!(
-        result,
-        iceoryx2::waitset::WaitSetRunResult::TerminationRequest
-    ))
+    Ok(!matches!(result, iceoryx2::waitset::WaitSetRunResult::TerminationRequest))
 }

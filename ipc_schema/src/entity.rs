@@ -22,146 +22,34 @@ use EntityKind::{Fixture, Object};
 
 /// Every entity type of the 40 LIBERO tasks; the index is the wire id. Append only.
 pub const ENTITIES: &[Entity] = &[
-    Entity {
-        key: "alphabet_soup",
-        words: "alphabet soup",
-        kind: Object,
-    },
-    Entity {
-        key: "basket",
-        words: "basket",
-        kind: Object,
-    },
-    Entity {
-        key: "bbq_sauce",
-        words: "bbq sauce",
-        kind: Object,
-    },
-    Entity {
-        key: "butter",
-        words: "butter",
-        kind: Object,
-    },
-    Entity {
-        key: "chocolate_pudding",
-        words: "chocolate pudding",
-        kind: Object,
-    },
-    Entity {
-        key: "cream_cheese",
-        words: "cream cheese",
-        kind: Object,
-    },
-    Entity {
-        key: "ketchup",
-        words: "ketchup",
-        kind: Object,
-    },
-    Entity {
-        key: "milk",
-        words: "milk",
-        kind: Object,
-    },
-    Entity {
-        key: "orange_juice",
-        words: "orange juice",
-        kind: Object,
-    },
-    Entity {
-        key: "salad_dressing",
-        words: "salad dressing",
-        kind: Object,
-    },
-    Entity {
-        key: "tomato_sauce",
-        words: "tomato sauce",
-        kind: Object,
-    },
-    Entity {
-        key: "akita_black_bowl",
-        words: "black bowl",
-        kind: Object,
-    },
-    Entity {
-        key: "plate",
-        words: "plate",
-        kind: Object,
-    },
-    Entity {
-        key: "glazed_rim_porcelain_ramekin",
-        words: "ramekin",
-        kind: Object,
-    },
-    Entity {
-        key: "cookies",
-        words: "cookie box",
-        kind: Object,
-    },
-    Entity {
-        key: "wine_bottle",
-        words: "wine bottle",
-        kind: Object,
-    },
-    Entity {
-        key: "moka_pot",
-        words: "moka pot",
-        kind: Object,
-    },
-    Entity {
-        key: "porcelain_mug",
-        words: "white mug",
-        kind: Object,
-    },
-    Entity {
-        key: "white_yellow_mug",
-        words: "yellow and white mug",
-        kind: Object,
-    },
-    Entity {
-        key: "red_coffee_mug",
-        words: "red mug",
-        kind: Object,
-    },
-    Entity {
-        key: "black_book",
-        words: "book",
-        kind: Object,
-    },
-    Entity {
-        key: "chefmate_8_frypan",
-        words: "frying pan",
-        kind: Object,
-    },
-    Entity {
-        key: "wooden_cabinet",
-        words: "wooden cabinet",
-        kind: Fixture,
-    },
-    Entity {
-        key: "white_cabinet",
-        words: "white cabinet",
-        kind: Fixture,
-    },
-    Entity {
-        key: "flat_stove",
-        words: "stove",
-        kind: Fixture,
-    },
-    Entity {
-        key: "wine_rack",
-        words: "wine rack",
-        kind: Fixture,
-    },
-    Entity {
-        key: "desk_caddy",
-        words: "caddy",
-        kind: Fixture,
-    },
-    Entity {
-        key: "microwave",
-        words: "microwave",
-        kind: Fixture,
-    },
+    Entity { key: "alphabet_soup", words: "alphabet soup", kind: Object },
+    Entity { key: "basket", words: "basket", kind: Object },
+    Entity { key: "bbq_sauce", words: "bbq sauce", kind: Object },
+    Entity { key: "butter", words: "butter", kind: Object },
+    Entity { key: "chocolate_pudding", words: "chocolate pudding", kind: Object },
+    Entity { key: "cream_cheese", words: "cream cheese", kind: Object },
+    Entity { key: "ketchup", words: "ketchup", kind: Object },
+    Entity { key: "milk", words: "milk", kind: Object },
+    Entity { key: "orange_juice", words: "orange juice", kind: Object },
+    Entity { key: "salad_dressing", words: "salad dressing", kind: Object },
+    Entity { key: "tomato_sauce", words: "tomato sauce", kind: Object },
+    Entity { key: "akita_black_bowl", words: "black bowl", kind: Object },
+    Entity { key: "plate", words: "plate", kind: Object },
+    Entity { key: "glazed_rim_porcelain_ramekin", words: "ramekin", kind: Object },
+    Entity { key: "cookies", words: "cookie box", kind: Object },
+    Entity { key: "wine_bottle", words: "wine bottle", kind: Object },
+    Entity { key: "moka_pot", words: "moka pot", kind: Object },
+    Entity { key: "porcelain_mug", words: "white mug", kind: Object },
+    Entity { key: "white_yellow_mug", words: "yellow and white mug", kind: Object },
+    Entity { key: "red_coffee_mug", words: "red mug", kind: Object },
+    Entity { key: "black_book", words: "book", kind: Object },
+    Entity { key: "chefmate_8_frypan", words: "frying pan", kind: Object },
+    Entity { key: "wooden_cabinet", words: "wooden cabinet", kind: Fixture },
+    Entity { key: "white_cabinet", words: "white cabinet", kind: Fixture },
+    Entity { key: "flat_stove", words: "stove", kind: Fixture },
+    Entity { key: "wine_rack", words: "wine rack", kind: Fixture },
+    Entity { key: "desk_caddy", words: "caddy", kind: Fixture },
+    Entity { key: "microwave", words: "microwave", kind: Fixture },
 ];
 
 /// Wire id of an entity type.
@@ -169,10 +57,7 @@ pub type EntityId = u32;
 
 /// Looks an entity type up by its LIBERO key.
 pub fn by_key(key: &str) -> Option<EntityId> {
-    ENTITIES
-        .iter()
-        .position(|e| e.key == key)
-        .map(|i| i as EntityId)
+    ENTITIES.iter().position(|e| e.key == key).map(|i| i as EntityId)
 }
 
 /// The entity with wire id `id`, if it exists.
@@ -209,10 +94,7 @@ pub fn find_words(haystack: &str, phrase: &str) -> Option<usize> {
     while let Some(rel) = haystack[start..].find(phrase) {
         let at = start + rel;
         let end = at + phrase.len();
-        let before_ok = haystack[..at]
-            .chars()
-            .next_back()
-            .is_none_or(|c| !is_word(c));
+        let before_ok = haystack[..at].chars().next_back().is_none_or(|c| !is_word(c));
         let after_ok = haystack[end..].chars().next().is_none_or(|c| !is_word(c));
         if before_ok && after_ok {
             return Some(at);
@@ -236,22 +118,13 @@ mod tests {
 
     #[test]
     fn every_libero_entity_type_is_catalogued() {
-        let tasks: serde_json::Value =
-            serde_json::from_str(include_str!("../../assets/libero_tasks.json")).unwrap();
+        let tasks: serde_json::Value = serde_json::from_str(include_str!("../../assets/libero_tasks.json")).unwrap();
         for suite in tasks.as_object().unwrap().values() {
             for task in suite.as_array().unwrap() {
-                for item in task["objects"]
-                    .as_array()
-                    .unwrap()
-                    .iter()
-                    .chain(task["fixtures"].as_array().unwrap())
-                {
+                for item in task["objects"].as_array().unwrap().iter().chain(task["fixtures"].as_array().unwrap()) {
                     let ty = item.as_str().unwrap().split(" - ").nth(1).unwrap();
                     let is_surface = ty.ends_with("table") || ty == "floor";
-                    assert!(
-                        is_surface || by_key(ty).is_some(),
-                        "{ty} is not in the catalogue"
-                    );
+                    assert!(is_surface || by_key(ty).is_some(), "{ty} is not in the catalogue");
                 }
             }
         }
@@ -263,14 +136,8 @@ mod tests {
         let basket = by_key("basket").unwrap();
         let cheese = by_key("cream_cheese").unwrap();
         let text = "The immediate goal is to acquire the Alphabet Soup, then the basket.";
-        assert_eq!(
-            find_mentioned(text, &[basket, soup]).map(|m| m.0),
-            Some(soup)
-        );
-        assert_eq!(
-            find_mentioned("put the cream cheese box in it", &[cheese]).map(|m| m.0),
-            Some(cheese)
-        );
+        assert_eq!(find_mentioned(text, &[basket, soup]).map(|m| m.0), Some(soup));
+        assert_eq!(find_mentioned("put the cream cheese box in it", &[cheese]).map(|m| m.0), Some(cheese));
         // Whole words only: "milky" is not the milk.
         assert_eq!(find_words("a milky way", "milk"), None);
         assert_eq!(find_words("the milk.", "milk"), Some(4));

@@ -37,12 +37,7 @@ pub struct EntityPose {
 
 impl Default for EntityPose {
     fn default() -> Self {
-        Self {
-            entity: NO_ENTITY,
-            instance: 0,
-            pos: [0.0; 3],
-            quat: [1.0, 0.0, 0.0, 0.0],
-        }
+        Self { entity: NO_ENTITY, instance: 0, pos: [0.0; 3], quat: [1.0, 0.0, 0.0, 0.0] }
     }
 }
 
@@ -288,40 +283,16 @@ mod tests {
     // These pins are the documented layout (README, "Messages"): a change here is a schema change.
     #[test]
     fn layouts_are_pinned() {
-        assert_eq!(
-            (size_of::<crate::HopTimes>(), align_of::<crate::HopTimes>()),
-            (16, 8)
-        );
+        assert_eq!((size_of::<crate::HopTimes>(), align_of::<crate::HopTimes>()), (16, 8));
         assert_eq!((size_of::<Stamp>(), align_of::<Stamp>()), (104, 8));
         assert_eq!((size_of::<EntityPose>(), align_of::<EntityPose>()), (36, 4));
-        assert_eq!(
-            (size_of::<Observation>(), align_of::<Observation>()),
-            (776, 8)
-        );
-        assert_eq!(
-            (size_of::<TokenHeader>(), align_of::<TokenHeader>()),
-            (168, 8)
-        );
-        assert_eq!(
-            (size_of::<ActionChunk>(), align_of::<ActionChunk>()),
-            (400, 8)
-        );
-        assert_eq!(
-            (size_of::<EpisodeRequest>(), align_of::<EpisodeRequest>()),
-            (48, 8)
-        );
-        assert_eq!(
-            (size_of::<EpisodeResponse>(), align_of::<EpisodeResponse>()),
-            (1704, 8)
-        );
-        assert_eq!(
-            (size_of::<ControlRequest>(), align_of::<ControlRequest>()),
-            (512, 4)
-        );
-        assert_eq!(
-            (size_of::<ControlResponse>(), align_of::<ControlResponse>()),
-            (512, 4)
-        );
+        assert_eq!((size_of::<Observation>(), align_of::<Observation>()), (776, 8));
+        assert_eq!((size_of::<TokenHeader>(), align_of::<TokenHeader>()), (168, 8));
+        assert_eq!((size_of::<ActionChunk>(), align_of::<ActionChunk>()), (400, 8));
+        assert_eq!((size_of::<EpisodeRequest>(), align_of::<EpisodeRequest>()), (48, 8));
+        assert_eq!((size_of::<EpisodeResponse>(), align_of::<EpisodeResponse>()), (1704, 8));
+        assert_eq!((size_of::<ControlRequest>(), align_of::<ControlRequest>()), (512, 4));
+        assert_eq!((size_of::<ControlResponse>(), align_of::<ControlResponse>()), (512, 4));
     }
 
     #[test]

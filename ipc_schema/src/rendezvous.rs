@@ -16,10 +16,7 @@ pub struct Waiting<T> {
 impl<T> Waiting<T> {
     /// An empty store holding at most `capacity` messages (the oldest is dropped beyond that).
     pub fn new(capacity: usize) -> Self {
-        Self {
-            items: VecDeque::with_capacity(capacity),
-            capacity: capacity.max(1),
-        }
+        Self { items: VecDeque::with_capacity(capacity), capacity: capacity.max(1) }
     }
 
     /// Stores `value` for `key`, replacing an earlier one for the same key.
@@ -59,12 +56,7 @@ pub enum Role {
 
 impl Role {
     /// All roles, in start order.
-    pub const ALL: [Role; 4] = [
-        Role::Simulator,
-        Role::Reasoner,
-        Role::Interceptor,
-        Role::Actor,
-    ];
+    pub const ALL: [Role; 4] = [Role::Simulator, Role::Reasoner, Role::Interceptor, Role::Actor];
 
     /// The binary of the role.
     pub fn binary(self) -> &'static str {

@@ -25,14 +25,8 @@ pub const HOP_COUNT: usize = 6;
 
 impl Hop {
     /// All hops, by index.
-    pub const ALL: [Hop; HOP_COUNT] = [
-        Hop::Observation,
-        Hop::CotRaw,
-        Hop::CotDelivered,
-        Hop::InstructionRaw,
-        Hop::InstructionDelivered,
-        Hop::Action,
-    ];
+    pub const ALL: [Hop; HOP_COUNT] =
+        [Hop::Observation, Hop::CotRaw, Hop::CotDelivered, Hop::InstructionRaw, Hop::InstructionDelivered, Hop::Action];
 
     /// Short name used in reports.
     pub fn name(self) -> &'static str {
@@ -49,9 +43,7 @@ impl Hop {
 
 /// Send and receive time of one hop, CLOCK_MONOTONIC nanoseconds; 0 means "not travelled".
 #[repr(C)]
-#[derive(
-    Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable,
-)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
 #[type_name("cotbus::HopTimes")]
 pub struct HopTimes {
     pub send_ns: u64,
@@ -67,9 +59,7 @@ impl HopTimes {
 
 /// The stamp header: when the cycle started and the times of every hop travelled so far.
 #[repr(C)]
-#[derive(
-    Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable,
-)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
 #[type_name("cotbus::Stamp")]
 pub struct Stamp {
     /// When the simulator published the observation that started this cycle.
@@ -109,10 +99,7 @@ impl Stamp {
 
 /// CLOCK_MONOTONIC in nanoseconds: comparable across processes on one machine, unlike `Instant`.
 pub fn monotonic_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
     // SAFETY: clock_gettime writes into the timespec we own; CLOCK_MONOTONIC always exists on Linux.
     unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
@@ -125,19 +112,10 @@ mod tests {
     #[test]
     fn merge_keeps_own_hops_and_adds_missing_ones() {
         let mut a = Stamp::default();
-        a.hops[0] = HopTimes {
-            send_ns: 10,
-            recv_ns: 15,
-        };
+        a.hops[0] = HopTimes { send_ns: 10, recv_ns: 15 };
         let mut b = Stamp::default();
-        b.hops[0] = HopTimes {
-            send_ns: 99,
-            recv_ns: 100,
-        };
-        b.hops[3] = HopTimes {
-            send_ns: 20,
-            recv_ns: 27,
-        };
+        b.hops[0] = HopTimes { send_ns: 99, recv_ns: 100 };
+        b.hops[3] = HopTimes { send_ns: 20, recv_ns: 27 };
         a.merge_from(&b);
         assert_eq!(a.hops[0].latency_ns(), Some(5));
         assert_eq!(a.hops[3].latency_ns(), Some(7));

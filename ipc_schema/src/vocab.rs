@@ -70,10 +70,8 @@ pub struct Vocab {
 impl Vocab {
     /// Loads a tokenizer file and checks it carries the special tokens.
     pub fn load(path: &Path) -> Result<Self, VocabError> {
-        let tokenizer = Tokenizer::from_file(path).map_err(|e| VocabError::Load {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        })?;
+        let tokenizer = Tokenizer::from_file(path)
+            .map_err(|e| VocabError::Load { path: path.to_path_buf(), message: e.to_string() })?;
         Self::from_tokenizer(tokenizer, path)
     }
 
@@ -84,18 +82,9 @@ impl Vocab {
 
     fn from_tokenizer(tokenizer: Tokenizer, path: &Path) -> Result<Self, VocabError> {
         let id = |token: &'static str| {
-            tokenizer
-                .token_to_id(token)
-                .ok_or_else(|| VocabError::MissingSpecial {
-                    path: path.to_path_buf(),
-                    token,
-                })
+            tokenizer.token_to_id(token).ok_or_else(|| VocabError::MissingSpecial { path: path.to_path_buf(), token })
         };
-        let special = SpecialIds {
-            think: id(THINK)?,
-            think_end: id(THINK_END)?,
-            action: id(ACTION)?,
-        };
+        let special = SpecialIds { think: id(THINK)?, think_end: id(THINK_END)?, action: id(ACTION)? };
         Ok(Self { tokenizer, special })
     }
 
@@ -113,12 +102,7 @@ impl Vocab {
             .min_frequency(2)
             .show_progress(false)
             .initial_alphabet(ByteLevel::alphabet().into_iter().collect())
-            .special_tokens(
-                SPECIAL_TOKENS
-                    .iter()
-                    .map(|t| AddedToken::from(*t, true))
-                    .collect(),
-            )
+            .special_tokens(SPECIAL_TOKENS.iter().map(|t| AddedToken::from(*t, true)).collect())
             .build();
         let mut tokenizer = Tokenizer::new(BPE::default());
         tokenizer
@@ -136,10 +120,7 @@ impl Vocab {
     pub fn save(&self, path: &Path) -> Result<(), VocabError> {
         self.tokenizer
             .save(path, true)
-            .map_err(|e| VocabError::Save {
-                path: path.to_path_buf(),
-                message: e.to_string(),
-            })
+            .map_err(|e| VocabError::Save { path: path.to_path_buf(), message: e.to_string() })
     }
 
     /// The special ids.
@@ -154,17 +135,12 @@ impl Vocab {
 
     /// Token ids of `text` (special-token strings inside it map to their ids).
     pub fn encode(&self, text: &str) -> Result<Vec<u32>, VocabError> {
-        self.tokenizer
-            .encode(text, false)
-            .map(|e| e.get_ids().to_vec())
-            .map_err(|e| VocabError::Encode(e.to_string()))
+        self.tokenizer.encode(text, false).map(|e| e.get_ids().to_vec()).map_err(|e| VocabError::Encode(e.to_string()))
     }
 
     /// Text of `ids`, special tokens written out.
     pub fn decode(&self, ids: &[u32]) -> Result<String, VocabError> {
-        self.tokenizer
-            .decode(ids, false)
-            .map_err(|e| VocabError::Decode(e.to_string()))
+        self.tokenizer.decode(ids, false).map_err(|e| VocabError::Decode(e.to_string()))
     }
 
     /// `<think>` + tokens of `text` + `</think>`: the CoT as it travels.
@@ -179,14 +155,8 @@ impl Vocab {
     /// The text between `<think>` and `</think>` (tolerating a missing tag, as a corrupted CoT may
     /// have lost it).
     pub fn decode_cot(&self, ids: &[u32]) -> Result<String, VocabError> {
-        let start = ids
-            .iter()
-            .position(|&i| i == self.special.think)
-            .map_or(0, |p| p + 1);
-        let end = ids[start..]
-            .iter()
-            .position(|&i| i == self.special.think_end)
-            .map_or(ids.len(), |p| start + p);
+        let start = ids.iter().position(|&i| i == self.special.think).map_or(0, |p| p + 1);
+        let end = ids[start..].iter().position(|&i| i == self.special.think_end).map_or(ids.len(), |p| start + p);
         self.decode(&ids[start..end])
     }
 }
@@ -207,14 +177,7 @@ mod tests {
     #[test]
     fn special_tokens_take_the_first_ids() {
         let v = small();
-        assert_eq!(
-            v.special(),
-            SpecialIds {
-                think: 0,
-                think_end: 1,
-                action: 2
-            }
-        );
+        assert_eq!(v.special(), SpecialIds { think: 0, think_end: 1, action: 2 });
         assert!(v.special().contains(1) && !v.special().contains(3));
     }
 
@@ -234,20 +197,12 @@ mod tests {
     #[test]
     fn cot_wrapping_survives_and_unwraps() {
         let v = small();
-        let ids = v
-            .encode_cot("The immediate goal is to acquire the ketchup.")
-            .unwrap();
+        let ids = v.encode_cot("The immediate goal is to acquire the ketchup.").unwrap();
         assert_eq!(ids[0], v.special().think);
         assert_eq!(*ids.last().unwrap(), v.special().think_end);
-        assert_eq!(
-            v.decode_cot(&ids).unwrap(),
-            "The immediate goal is to acquire the ketchup."
-        );
+        assert_eq!(v.decode_cot(&ids).unwrap(), "The immediate goal is to acquire the ketchup.");
         // A CoT that lost its closing tag still decodes to its text.
-        assert_eq!(
-            v.decode_cot(&ids[..ids.len() - 1]).unwrap(),
-            "The immediate goal is to acquire the ketchup."
-        );
+        assert_eq!(v.decode_cot(&ids[..ids.len() - 1]).unwrap(), "The immediate goal is to acquire the ketchup.");
     }
 
     #[test]

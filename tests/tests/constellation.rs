@@ -7,9 +7,7 @@ use cotbus_supervisor::constellation::Constellation;
 use cotbus_supervisor::control;
 use cotbus_supervisor::episodes::{Driver, EpisodeRunner, EpisodeSpec};
 use ipc_schema::bus::{topic, Bus, BusError};
-use ipc_schema::messages::{
-    EpisodeRequest, EpisodeResponse, EpisodeStatus, InterceptedHop, MAX_COT_TOKENS,
-};
+use ipc_schema::messages::{EpisodeRequest, EpisodeResponse, EpisodeStatus, InterceptedHop, MAX_COT_TOKENS};
 use ipc_schema::rendezvous::Role;
 use ipc_schema::{read_fixed_str, TokenHeader};
 use std::time::Duration;
@@ -23,12 +21,7 @@ fn config(tag: &str, actor: &str) -> ConstellationConfig {
 }
 
 fn spec(task: u32, episode: u32) -> EpisodeSpec {
-    EpisodeSpec {
-        suite: Suite::Object,
-        task,
-        seed: 42,
-        episode,
-    }
+    EpisodeSpec { suite: Suite::Object, task, seed: 42, episode }
 }
 
 #[test]
@@ -49,33 +42,18 @@ fn episodes_succeed_across_four_processes_and_leave_nothing_behind() {
     let mut runner = EpisodeRunner::new(c.bus(), cfg.chunk_timeout_ms, 1).unwrap();
     let mut driver = Driver::Owned(&mut c);
     for task in [0, 7] {
-        let rec = runner
-            .run(&mut driver, spec(task, 0), "clean", "expert")
-            .unwrap();
+        let rec = runner.run(&mut driver, spec(task, 0), "clean", "expert").unwrap();
         assert!(rec.success, "{rec:?}");
         assert!(rec.steps > 10 && rec.steps < 280, "{rec:?}");
         assert_eq!(rec.attempts, 1);
     }
     // Every hop of the cycle was stamped on real traffic.
     let hops: Vec<&str> = runner.latency.summary().iter().map(|h| h.0).collect();
-    assert_eq!(
-        hops,
-        [
-            "observation",
-            "cot/raw",
-            "cot/delivered",
-            "instruction/raw",
-            "instruction/delivered",
-            "action"
-        ]
-    );
+    assert_eq!(hops, ["observation", "cot/raw", "cot/delivered", "instruction/raw", "instruction/delivered", "action"]);
     drop(driver);
     c.stop();
     for pid in pids.values() {
-        assert!(
-            !cotbus_supervisor::constellation::pid_alive(*pid),
-            "service {pid} outlived stop"
-        );
+        assert!(!cotbus_supervisor::constellation::pid_alive(*pid), "service {pid} outlived stop");
     }
     assert_clean(&id);
 }
@@ -90,29 +68,18 @@ fn a_policy_injected_mid_run_reaches_the_actor_from_the_next_cot_on() {
     let probe = Bus::open(&id, "probe").unwrap();
     let delivered = probe.token_inbox(topic::COT_DELIVERED).unwrap();
     let mut runner = EpisodeRunner::new(c.bus(), cfg.chunk_timeout_ms, 1).unwrap();
-    let clean = runner
-        .run(&mut Driver::Owned(&mut c), spec(4, 0), "clean", "skill")
-        .unwrap();
+    let clean = runner.run(&mut Driver::Owned(&mut c), spec(4, 0), "clean", "skill").unwrap();
     assert!(clean.success, "{clean:?}");
     let mut seen: Vec<TokenHeader> = Vec::new();
     while let Some((h, _)) = delivered.try_recv().unwrap() {
         seen.push(h);
     }
     assert!(!seen.is_empty());
-    assert!(seen
-        .iter()
-        .all(|h| read_fixed_str(&h.policy_name) == "passthrough" && h.policy_generation == 1));
+    assert!(seen.iter().all(|h| read_fixed_str(&h.policy_name) == "passthrough" && h.policy_generation == 1));
 
     let active = control::set_policy(c.bus(), InterceptedHop::Cot, "entity_swap:seed=3").unwrap();
     assert!(active.contains("entity_swap:seed=3"), "{active}");
-    let swapped = runner
-        .run(
-            &mut Driver::Owned(&mut c),
-            spec(4, 0),
-            "entity_swap",
-            "skill",
-        )
-        .unwrap();
+    let swapped = runner.run(&mut Driver::Owned(&mut c), spec(4, 0), "entity_swap", "skill").unwrap();
     // The same initial state fails: the skill now acts on an object the scene does not have.
     assert!(!swapped.success, "{swapped:?}");
     let mut after: Vec<TokenHeader> = Vec::new();
@@ -152,17 +119,11 @@ fn kill_during_episode(role: Role) {
                 chunks += 1;
             }
         }
-        nix::sys::signal::kill(
-            nix::unistd::Pid::from_raw(victim as i32),
-            nix::sys::signal::Signal::SIGKILL,
-        )
-        .unwrap();
+        nix::sys::signal::kill(nix::unistd::Pid::from_raw(victim as i32), nix::sys::signal::Signal::SIGKILL).unwrap();
     });
     ready_rx.recv().unwrap();
     let mut runner = EpisodeRunner::new(c.bus(), 1500, 3).unwrap();
-    let rec = runner
-        .run(&mut Driver::Owned(&mut c), spec(1, 2), "clean", "expert")
-        .unwrap();
+    let rec = runner.run(&mut Driver::Owned(&mut c), spec(1, 2), "clean", "expert").unwrap();
     killer.join().unwrap();
     // The attempt in flight was re-run, not counted as a failure nor lost.
     assert!(rec.attempts >= 2, "{rec:?}");
@@ -170,9 +131,7 @@ fn kill_during_episode(role: Role) {
     let new_pid = c.pids()[role.binary()];
     assert_ne!(new_pid, victim, "{} was not restarted", role.binary());
     // And the constellation goes on serving episodes.
-    let next = runner
-        .run(&mut Driver::Owned(&mut c), spec(2, 0), "clean", "expert")
-        .unwrap();
+    let next = runner.run(&mut Driver::Owned(&mut c), spec(2, 0), "clean", "expert").unwrap();
     assert!(next.success && next.attempts == 1, "{next:?}");
     c.stop();
     assert_clean(&id);
@@ -216,42 +175,19 @@ fn bad_input_gets_a_clear_error_and_the_constellation_keeps_running() {
         ("entity_swap:fraction=1.7", "fraction"),
         ("{\"name\": ", "not valid JSON"),
     ] {
-        let err = control::set_policy(c.bus(), InterceptedHop::Cot, spec)
-            .unwrap_err()
-            .to_string();
-        assert!(
-            err.contains(expected) && err.contains("previous one stays"),
-            "{spec}: {err}"
-        );
+        let err = control::set_policy(c.bus(), InterceptedHop::Cot, spec).unwrap_err().to_string();
+        assert!(err.contains(expected) && err.contains("previous one stays"), "{spec}: {err}");
     }
     let active = control::get_policy(c.bus()).unwrap();
     assert_eq!(active["cot"]["spec"], "passthrough");
     assert_eq!(active["cot"]["generation"], 1);
 
     // An unknown task or suite is refused by the simulator with a message naming it.
-    let client = c
-        .bus()
-        .client::<EpisodeRequest, EpisodeResponse>(topic::EPISODE)
-        .unwrap();
+    let client = c.bus().client::<EpisodeRequest, EpisodeResponse>(topic::EPISODE).unwrap();
     for (suite, task, expected) in [(1, 12, "no task 12"), (9, 0, "unknown suite index 9")] {
-        let req = EpisodeRequest {
-            suite,
-            task,
-            episode_id: 77 + task as u64,
-            ..EpisodeRequest::default()
-        };
-        let resp = client
-            .call(
-                req,
-                Duration::from_secs(10),
-                Duration::from_millis(100),
-                || true,
-            )
-            .unwrap();
-        assert_eq!(
-            EpisodeStatus::from_wire(resp.status),
-            EpisodeStatus::BadRequest
-        );
+        let req = EpisodeRequest { suite, task, episode_id: 77 + task as u64, ..EpisodeRequest::default() };
+        let resp = client.call(req, Duration::from_secs(10), Duration::from_millis(100), || true).unwrap();
+        assert_eq!(EpisodeStatus::from_wire(resp.status), EpisodeStatus::BadRequest);
         let msg = read_fixed_str(&resp.error);
         assert!(msg.contains(expected), "{msg}");
     }
@@ -273,9 +209,7 @@ fn bad_input_gets_a_clear_error_and_the_constellation_keeps_running() {
     // The constellation still runs episodes, with the same services.
     let pids = c.pids();
     let mut runner = EpisodeRunner::new(c.bus(), cfg.chunk_timeout_ms, 1).unwrap();
-    let rec = runner
-        .run(&mut Driver::Owned(&mut c), spec(3, 0), "clean", "expert")
-        .unwrap();
+    let rec = runner.run(&mut Driver::Owned(&mut c), spec(3, 0), "clean", "expert").unwrap();
     assert!(rec.success, "{rec:?}");
     assert_eq!(c.pids(), pids);
     drop(client);

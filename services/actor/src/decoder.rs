@@ -57,12 +57,8 @@ impl Skill {
     /// The slot of the object the CoT's goal sentence names, if the scene has it.
     pub fn target_slot(obs: &Observation, cot: &str) -> Option<usize> {
         let goal = oracle::goal_sentence(cot)?;
-        let graspable: Vec<EntityId> = obs
-            .entities()
-            .iter()
-            .map(|e| e.entity)
-            .filter(|&e| object_spec(e).is_some())
-            .collect();
+        let graspable: Vec<EntityId> =
+            obs.entities().iter().map(|e| e.entity).filter(|&e| object_spec(e).is_some()).collect();
         let (id, _) = entity::find_mentioned(goal, &graspable)?;
         obs.entities().iter().position(|e| e.entity == id)
     }
@@ -92,10 +88,7 @@ mod tests {
 
     fn scene() -> Observation {
         let mut o = Observation::default();
-        for (i, (key, x)) in [("ketchup", -0.1f32), ("basket", 0.15), ("milk", -0.2)]
-            .into_iter()
-            .enumerate()
-        {
+        for (i, (key, x)) in [("ketchup", -0.1f32), ("basket", 0.15), ("milk", -0.2)].into_iter().enumerate() {
             o.entities[i] = EntityPose {
                 entity: entity::by_key(key).unwrap(),
                 instance: 0,
@@ -113,16 +106,10 @@ mod tests {
     fn the_skill_acts_on_what_the_cot_names_not_on_the_instruction() {
         let o = scene();
         assert_eq!(
-            Skill::target_slot(
-                &o,
-                "The ketchup (left) is here. The immediate goal is to acquire the milk."
-            ),
+            Skill::target_slot(&o, "The ketchup (left) is here. The immediate goal is to acquire the milk."),
             Some(2)
         );
-        assert_eq!(
-            Skill::target_slot(&o, "The immediate goal is to acquire the wine bottle."),
-            None
-        );
+        assert_eq!(Skill::target_slot(&o, "The immediate goal is to acquire the wine bottle."), None);
         assert_eq!(Skill::target_slot(&o, "no goal sentence at all"), None);
         let mut skill = Skill;
         let instruction = "pick up the ketchup and place it in the basket";
@@ -137,12 +124,7 @@ mod tests {
             cot: "The immediate goal is to acquire the ketchup.",
         });
         // Milk lies further left (-x) than the ketchup: the first row heads further left.
-        assert!(
-            to_milk[0][0] < to_ketchup[0][0],
-            "{:?} vs {:?}",
-            to_milk[0],
-            to_ketchup[0]
-        );
+        assert!(to_milk[0][0] < to_ketchup[0][0], "{:?} vs {:?}", to_milk[0], to_ketchup[0]);
         let idle = skill.decode(&DecoderInput {
             observation: &o,
             instruction,

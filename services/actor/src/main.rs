@@ -20,24 +20,10 @@ struct Args {
 }
 
 fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_target(false)
-        .init();
+    tracing_subscriber::fmt().with_writer(std::io::stderr).with_target(false).init();
     let args = Args::parse();
-    let decoder = decoder_by_name(&args.decoder).with_context(|| {
-        format!(
-            "unknown decoder {:?}; known: {}",
-            args.decoder,
-            DECODERS.join(", ")
-        )
-    })?;
-    run(
-        &ActorConfig {
-            id: ConstellationId::new(&args.id)?,
-            tokenizer: args.tokenizer,
-        },
-        decoder,
-    )?;
+    let decoder = decoder_by_name(&args.decoder)
+        .with_context(|| format!("unknown decoder {:?}; known: {}", args.decoder, DECODERS.join(", ")))?;
+    run(&ActorConfig { id: ConstellationId::new(&args.id)?, tokenizer: args.tokenizer }, decoder)?;
     Ok(())
 }

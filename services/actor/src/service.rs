@@ -36,11 +36,7 @@ pub fn run(cfg: &ActorConfig, mut decoder: Box<dyn Decoder>) -> Result<(), Actor
     let _g2 = bus::attach(&waitset, instructions.listener())?;
     let _g3 = bus::attach(&waitset, cots.listener())?;
     bus.announce_ready(Role::Actor)?;
-    tracing::info!(
-        id = cfg.id.as_str(),
-        decoder = decoder.name(),
-        "actor ready"
-    );
+    tracing::info!(id = cfg.id.as_str(), decoder = decoder.name(), "actor ready");
 
     let mut pending_obs: Waiting<Observation> = Waiting::new(8);
     let mut pending_instr: Waiting<(TokenHeader, Vec<u32>)> = Waiting::new(8);
@@ -66,20 +62,14 @@ pub fn run(cfg: &ActorConfig, mut decoder: Box<dyn Decoder>) -> Result<(), Actor
             if !(pending_obs.has(key) && pending_instr.has(key)) {
                 continue;
             }
-            let (Some(obs), Some((ih, instr_ids)), Some((ch, cot_ids))) = (
-                pending_obs.take(key),
-                pending_instr.take(key),
-                pending_cot.take(key),
-            ) else {
+            let (Some(obs), Some((ih, instr_ids)), Some((ch, cot_ids))) =
+                (pending_obs.take(key), pending_instr.take(key), pending_cot.take(key))
+            else {
                 continue;
             };
             let instruction = vocab.decode(&instr_ids)?;
             let cot = vocab.decode_cot(&cot_ids)?;
-            let rows = decoder.decode(&DecoderInput {
-                observation: &obs,
-                instruction: &instruction,
-                cot: &cot,
-            });
+            let rows = decoder.decode(&DecoderInput { observation: &obs, instruction: &instruction, cot: &cot });
             // The chunk carries the CoT's chain of stamps (observation -> reasoner -> hop -> actor)
             // plus the instruction's, so the simulator sees every hop of the cycle.
             let mut stamp = ch.stamp;

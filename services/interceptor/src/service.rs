@@ -7,8 +7,8 @@ use crate::policy::{build_policy, Context, Policy, KNOWN_POLICIES};
 use crate::spec::PolicySpec;
 use ipc_schema::bus::{self, topic, Bus, BusError, ConstellationId};
 use ipc_schema::messages::{
-    ControlOp, ControlRequest, ControlResponse, InterceptedHop, TokenHeader, CONTROL_TEXT_LEN,
-    MAX_COT_TOKENS, MAX_INSTRUCTION_TOKENS,
+    ControlOp, ControlRequest, ControlResponse, InterceptedHop, TokenHeader, CONTROL_TEXT_LEN, MAX_COT_TOKENS,
+    MAX_INSTRUCTION_TOKENS,
 };
 use ipc_schema::rendezvous::Role;
 use ipc_schema::vocab::{Vocab, VocabError};
@@ -43,10 +43,7 @@ struct HopPolicy {
 
 impl HopPolicy {
     fn new(spec: &PolicySpec) -> Result<Self, crate::spec::SpecError> {
-        Ok(Self {
-            policy: build_policy(spec)?,
-            generation: 1,
-        })
+        Ok(Self { policy: build_policy(spec)?, generation: 1 })
     }
 }
 
@@ -84,10 +81,7 @@ fn forward(
     out: &ipc_schema::bus::TokenOutbox,
 ) {
     header.stamp.mark_recv(recv_hop);
-    let ctx = Context {
-        episode_id: header.episode_id,
-        step: header.step,
-    };
+    let ctx = Context { episode_id: header.episode_id, step: header.step };
     let corrupted = match hop.policy.apply(ids, ctx, vocab) {
         Ok(c) => c,
         Err(e) => {
@@ -133,11 +127,7 @@ pub fn run(cfg: &InterceptorConfig) -> Result<(), InterceptorError> {
             let req = pending.request();
             let reply = if req.op == ControlOp::Set as u32 {
                 let text = read_fixed_str(&req.spec);
-                let target = if req.hop == InterceptedHop::Instruction as u32 {
-                    &mut instr
-                } else {
-                    &mut cot
-                };
+                let target = if req.hop == InterceptedHop::Instruction as u32 { &mut instr } else { &mut cot };
                 match PolicySpec::parse(&text).and_then(|s| build_policy(&s)) {
                     Ok(policy) => {
                         target.policy = policy;
@@ -156,26 +146,10 @@ pub fn run(cfg: &InterceptorConfig) -> Result<(), InterceptorError> {
             control.reply(pending, reply)?;
         }
         while let Some((header, ids)) = instr_in.try_recv()? {
-            forward(
-                &instr,
-                &vocab,
-                header,
-                &ids,
-                Hop::InstructionRaw,
-                Hop::InstructionDelivered,
-                &instr_out,
-            );
+            forward(&instr, &vocab, header, &ids, Hop::InstructionRaw, Hop::InstructionDelivered, &instr_out);
         }
         while let Some((header, ids)) = cot_in.try_recv()? {
-            forward(
-                &cot,
-                &vocab,
-                header,
-                &ids,
-                Hop::CotRaw,
-                Hop::CotDelivered,
-                &cot_out,
-            );
+            forward(&cot, &vocab, header, &ids, Hop::CotRaw, Hop::CotDelivered, &cot_out);
         }
     }
 }

@@ -27,11 +27,7 @@ pub enum SpecError {
 impl PolicySpec {
     /// A spec with no parameters and seed 0.
     pub fn named(name: &str) -> Self {
-        Self {
-            name: name.to_string(),
-            seed: 0,
-            params: BTreeMap::new(),
-        }
+        Self { name: name.to_string(), seed: 0, params: BTreeMap::new() }
     }
 
     /// Parses any of the three forms.
@@ -40,16 +36,11 @@ impl PolicySpec {
         if text.is_empty() {
             return Err(SpecError::Empty);
         }
-        let malformed = |problem: String| SpecError::Malformed {
-            spec: text.to_string(),
-            problem,
-        };
+        let malformed = |problem: String| SpecError::Malformed { spec: text.to_string(), problem };
         let (name, raw): (String, Vec<(String, String)>) = if text.starts_with('{') {
-            let v: serde_json::Value = serde_json::from_str(text)
-                .map_err(|e| malformed(format!("not valid JSON: {e}")))?;
-            let obj = v
-                .as_object()
-                .ok_or_else(|| malformed("JSON spec must be an object".into()))?;
+            let v: serde_json::Value =
+                serde_json::from_str(text).map_err(|e| malformed(format!("not valid JSON: {e}")))?;
+            let obj = v.as_object().ok_or_else(|| malformed("JSON spec must be an object".into()))?;
             let name = obj
                 .get("name")
                 .and_then(|n| n.as_str())
@@ -59,11 +50,7 @@ impl PolicySpec {
             for (k, v) in obj.iter().filter(|(k, _)| k.as_str() != "name") {
                 let value = match v {
                     serde_json::Value::Number(n) => n.to_string(),
-                    other => {
-                        return Err(malformed(format!(
-                            "parameter {k} must be a number, not {other}"
-                        )))
-                    }
+                    other => return Err(malformed(format!("parameter {k} must be a number, not {other}"))),
                 };
                 raw.push((k.clone(), value));
             }
@@ -72,21 +59,16 @@ impl PolicySpec {
             let (name, rest) = text.split_once(':').unwrap_or((text, ""));
             let mut raw = Vec::new();
             for part in rest.split(',').map(str::trim).filter(|p| !p.is_empty()) {
-                let (k, v) = part
-                    .split_once('=')
-                    .ok_or_else(|| malformed(format!("parameter {part:?} is not key=value")))?;
+                let (k, v) =
+                    part.split_once('=').ok_or_else(|| malformed(format!("parameter {part:?} is not key=value")))?;
                 raw.push((k.trim().to_string(), v.trim().to_string()));
             }
             (name.trim().to_string(), raw)
         };
-        let valid_name = !name.is_empty()
-            && name
-                .bytes()
-                .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_');
+        let valid_name =
+            !name.is_empty() && name.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_');
         if !valid_name {
-            return Err(malformed(format!(
-                "policy name {name:?} must be lowercase letters, digits and '_'"
-            )));
+            return Err(malformed(format!("policy name {name:?} must be lowercase letters, digits and '_'")));
         }
         let mut spec = PolicySpec::named(&name);
         for (k, v) in raw {
@@ -96,14 +78,10 @@ impl PolicySpec {
                     problem: format!("seed {v:?} is not a non-negative integer"),
                 })?;
             } else {
-                let x = v
-                    .parse::<f64>()
-                    .ok()
-                    .filter(|x| x.is_finite())
-                    .ok_or_else(|| SpecError::BadParameter {
-                        policy: name.clone(),
-                        problem: format!("parameter {k}={v:?} is not a finite number"),
-                    })?;
+                let x = v.parse::<f64>().ok().filter(|x| x.is_finite()).ok_or_else(|| SpecError::BadParameter {
+                    policy: name.clone(),
+                    problem: format!("parameter {k}={v:?} is not a finite number"),
+                })?;
                 spec.params.insert(k, x);
             }
         }
@@ -112,11 +90,7 @@ impl PolicySpec {
 
     /// The canonical short form (`name:k=v,seed=s`), which [`PolicySpec::parse`] reads back.
     pub fn to_short(&self) -> String {
-        let mut parts: Vec<String> = self
-            .params
-            .iter()
-            .map(|(k, v)| format!("{k}={v}"))
-            .collect();
+        let mut parts: Vec<String> = self.params.iter().map(|(k, v)| format!("{k}={v}")).collect();
         if self.seed != 0 {
             parts.push(format!("seed={}", self.seed));
         }
@@ -135,31 +109,23 @@ mod tests {
     #[test]
     fn the_three_forms_parse_to_the_same_spec() {
         let a = PolicySpec::parse("random_tokens:fraction=0.5,seed=7").unwrap();
-        let b =
-            PolicySpec::parse(r#"{"name": "random_tokens", "fraction": 0.5, "seed": 7}"#).unwrap();
+        let b = PolicySpec::parse(r#"{"name": "random_tokens", "fraction": 0.5, "seed": 7}"#).unwrap();
         assert_eq!(a, b);
         assert_eq!(a.seed, 7);
         assert_eq!(a.params["fraction"], 0.5);
-        assert_eq!(
-            PolicySpec::parse(" entity_swap ").unwrap(),
-            PolicySpec::named("entity_swap")
-        );
+        assert_eq!(PolicySpec::parse(" entity_swap ").unwrap(), PolicySpec::named("entity_swap"));
         assert_eq!(PolicySpec::parse(&a.to_short()).unwrap(), a);
     }
 
     #[test]
     fn malformed_specs_say_what_is_wrong() {
-        let e = PolicySpec::parse("random_tokens:fraction")
-            .unwrap_err()
-            .to_string();
+        let e = PolicySpec::parse("random_tokens:fraction").unwrap_err().to_string();
         assert!(e.contains("not key=value"), "{e}");
         let e = PolicySpec::parse("{\"name\": 3}").unwrap_err().to_string();
         assert!(e.contains("\"name\""), "{e}");
         let e = PolicySpec::parse("{nope").unwrap_err().to_string();
         assert!(e.contains("not valid JSON"), "{e}");
-        let e = PolicySpec::parse("entity_swap:seed=-1")
-            .unwrap_err()
-            .to_string();
+        let e = PolicySpec::parse("entity_swap:seed=-1").unwrap_err().to_string();
         assert!(e.contains("seed"), "{e}");
         let e = PolicySpec::parse("x:fraction=abc").unwrap_err().to_string();
         assert!(e.contains("fraction"), "{e}");

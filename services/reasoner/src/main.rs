@@ -18,16 +18,9 @@ struct Args {
 }
 
 fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_target(false)
-        .init();
+    tracing_subscriber::fmt().with_writer(std::io::stderr).with_target(false).init();
     let args = Args::parse();
-    let cfg = ReasonerConfig {
-        id: ConstellationId::new(&args.id)?,
-        direct: args.direct,
-        tokenizer: args.tokenizer,
-    };
+    let cfg = ReasonerConfig { id: ConstellationId::new(&args.id)?, direct: args.direct, tokenizer: args.tokenizer };
     run(&cfg)?;
     Ok(())
 }

@@ -22,11 +22,8 @@ pub fn position_words(x: f32, y: f32) -> &'static str {
     } else {
         1
     };
-    const WORDS: [[&str; 3]; 3] = [
-        ["front-left", "front", "front-right"],
-        ["left", "center", "right"],
-        ["back-left", "back", "back-right"],
-    ];
+    const WORDS: [[&str; 3]; 3] =
+        [["front-left", "front", "front-right"], ["left", "center", "right"], ["back-left", "back", "back-right"]];
     WORDS[fb][lr]
 }
 
@@ -39,16 +36,8 @@ fn words(e: &EntityPose) -> &'static str {
 /// entity that is not graspable (the basket).
 pub fn resolve_instruction(obs: &Observation, instruction: &str) -> (Option<usize>, Option<usize>) {
     let ents = obs.entities();
-    let graspable: Vec<EntityId> = ents
-        .iter()
-        .map(|e| e.entity)
-        .filter(|&e| object_spec(e).is_some())
-        .collect();
-    let containers: Vec<EntityId> = ents
-        .iter()
-        .map(|e| e.entity)
-        .filter(|&e| object_spec(e).is_none())
-        .collect();
+    let graspable: Vec<EntityId> = ents.iter().map(|e| e.entity).filter(|&e| object_spec(e).is_some()).collect();
+    let containers: Vec<EntityId> = ents.iter().map(|e| e.entity).filter(|&e| object_spec(e).is_none()).collect();
     let slot = |id: EntityId| ents.iter().position(|e| e.entity == id);
     let target = entity::find_mentioned(instruction, &graspable).and_then(|(id, _)| slot(id));
     let container = entity::find_mentioned(instruction, &containers).and_then(|(id, _)| slot(id));
@@ -62,9 +51,7 @@ pub fn annotate(obs: &Observation, instruction: &str) -> String {
     let mut out = String::with_capacity(320);
     let Some(t) = target else {
         // The instruction names nothing in the scene: say so, as a reasoning model would.
-        out.push_str(
-            "The instruction names no object in the scene. The immediate goal is to wait.",
-        );
+        out.push_str("The instruction names no object in the scene. The immediate goal is to wait.");
         return out;
     };
     let te = &ents[t];
@@ -72,19 +59,11 @@ pub fn annotate(obs: &Observation, instruction: &str) -> String {
     if held {
         out.push_str(&format!("The {} is in the gripper.", words(te)));
     } else {
-        out.push_str(&format!(
-            "The {} ({}) is on the table.",
-            words(te),
-            position_words(te.pos[0], te.pos[1])
-        ));
+        out.push_str(&format!("The {} ({}) is on the table.", words(te), position_words(te.pos[0], te.pos[1])));
     }
     if let Some(c) = container {
         let ce = &ents[c];
-        out.push_str(&format!(
-            " The target {} ({}) is accessible.",
-            words(ce),
-            position_words(ce.pos[0], ce.pos[1])
-        ));
+        out.push_str(&format!(" The target {} ({}) is accessible.", words(ce), position_words(ce.pos[0], ce.pos[1])));
     }
     let others: Vec<String> = ents
         .iter()
@@ -96,15 +75,10 @@ pub fn annotate(obs: &Observation, instruction: &str) -> String {
         out.push_str(&format!(" Other objects include {}.", others.join(", ")));
     }
     match (held, container) {
-        (true, Some(c)) => out.push_str(&format!(
-            " The immediate goal is to place the {} in the {}.",
-            words(te),
-            words(&ents[c])
-        )),
-        _ => out.push_str(&format!(
-            " The immediate goal is to acquire the {}.",
-            words(te)
-        )),
+        (true, Some(c)) => {
+            out.push_str(&format!(" The immediate goal is to place the {} in the {}.", words(te), words(&ents[c])))
+        }
+        _ => out.push_str(&format!(" The immediate goal is to acquire the {}.", words(te))),
     }
     out
 }
@@ -150,23 +124,14 @@ mod tests {
             "The ketchup (left) is on the table. The target basket (back-right) is accessible. \
              Other objects include a milk (left), a butter (front). The immediate goal is to acquire the ketchup."
         );
-        assert_eq!(
-            goal_sentence(&cot),
-            Some("The immediate goal is to acquire the ketchup")
-        );
+        assert_eq!(goal_sentence(&cot), Some("The immediate goal is to acquire the ketchup"));
     }
 
     #[test]
     fn the_target_follows_the_instruction_it_was_given() {
         let cot = annotate(&scene(), "pick up the butter and place it in the basket");
-        assert!(
-            cot.ends_with("The immediate goal is to acquire the butter."),
-            "{cot}"
-        );
-        let cot = annotate(
-            &scene(),
-            "pick up the wine bottle and place it in the basket",
-        );
+        assert!(cot.ends_with("The immediate goal is to acquire the butter."), "{cot}");
+        let cot = annotate(&scene(), "pick up the wine bottle and place it in the basket");
         assert!(cot.contains("names no object"), "{cot}");
     }
 
@@ -179,10 +144,7 @@ mod tests {
         o.gripper = [0.016, 0.016];
         let cot = annotate(&o, "pick up the ketchup and place it in the basket");
         assert!(cot.starts_with("The ketchup is in the gripper."), "{cot}");
-        assert!(
-            cot.ends_with("The immediate goal is to place the ketchup in the basket."),
-            "{cot}"
-        );
+        assert!(cot.ends_with("The immediate goal is to place the ketchup in the basket."), "{cot}");
         assert_eq!(o.entities[5].entity, NO_ENTITY);
     }
 }

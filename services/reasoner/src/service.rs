@@ -32,11 +32,7 @@ pub fn run(cfg: &ReasonerConfig) -> Result<(), ReasonerError> {
     let bus = Bus::open(&cfg.id, "reasoner")?;
     let observations = bus.inbox::<Observation>(topic::OBSERVATION)?;
     let instructions = bus.token_inbox(topic::INSTRUCTION_DELIVERED)?;
-    let out_topic = if cfg.direct {
-        topic::COT_DELIVERED
-    } else {
-        topic::COT_RAW
-    };
+    let out_topic = if cfg.direct { topic::COT_DELIVERED } else { topic::COT_RAW };
     let cots = bus.token_outbox(out_topic, MAX_COT_TOKENS)?;
     let waitset = bus::new_waitset()?;
     let _g1 = bus::attach(&waitset, observations.listener())?;
@@ -63,26 +59,16 @@ pub fn run(cfg: &ReasonerConfig) -> Result<(), ReasonerError> {
             if !pending_instr.has(key) {
                 continue;
             }
-            let (Some(obs), Some((ih, instr_ids))) =
-                (pending_obs.take(key), pending_instr.take(key))
-            else {
+            let (Some(obs), Some((ih, instr_ids))) = (pending_obs.take(key), pending_instr.take(key)) else {
                 continue;
             };
             let instruction = vocab.decode(&instr_ids)?;
             let text = oracle::annotate(&obs, &instruction);
             let ids = vocab.encode_cot(&text)?;
-            let mut header = TokenHeader {
-                episode_id: obs.episode_id,
-                step: obs.step,
-                ..TokenHeader::default()
-            };
+            let mut header = TokenHeader { episode_id: obs.episode_id, step: obs.step, ..TokenHeader::default() };
             header.stamp = obs.stamp;
             header.stamp.merge_from(&ih.stamp);
-            header.stamp.mark_send(if cfg.direct {
-                Hop::CotDelivered
-            } else {
-                Hop::CotRaw
-            });
+            header.stamp.mark_send(if cfg.direct { Hop::CotDelivered } else { Hop::CotRaw });
             if let Err(e) = cots.send(header, &ids) {
                 // An oversize CoT is refused at the sender; the simulator then times the chunk
                 // out and the supervisor re-runs the episode, so nothing is silently counted.

@@ -2,9 +2,7 @@
 
 use crate::layout::{initial_layout, Layout};
 use crate::predicate;
-use crate::rotation::{
-    axis_angle_from_quat, normalize, quat_from_axis_angle, quat_from_yaw, quat_mul,
-};
+use crate::rotation::{axis_angle_from_quat, normalize, quat_from_axis_angle, quat_from_yaw, quat_mul};
 use crate::scene::{self, FINGER_OPEN, SUBSTEPS};
 use crate::suite::Task;
 use ipc_schema::messages::{EntityPose, Observation, ACTION_DIM, MAX_ENTITIES};
@@ -73,15 +71,10 @@ impl Env {
 
     /// Builds the world of `task` from MJCF text; `name` identifies it in errors (a file name).
     pub fn from_mjcf(task: &Task, xml: &str, name: &str) -> Result<Self, EnvError> {
-        let model = MjModel::from_xml_string(xml).map_err(|e| EnvError::Model {
-            name: name.to_string(),
-            message: e.to_string(),
-        })?;
+        let model = MjModel::from_xml_string(xml)
+            .map_err(|e| EnvError::Model { name: name.to_string(), message: e.to_string() })?;
         let model = Arc::new(model);
-        let missing = |what: String| EnvError::Missing {
-            name: name.to_string(),
-            what,
-        };
+        let missing = |what: String| EnvError::Missing { name: name.to_string(), what };
         let mut items = Vec::new();
         for item in &task.objects {
             let body = model
@@ -103,18 +96,11 @@ impl Env {
                 .ok_or_else(|| missing(format!("joint {n}")))
         };
         let finger_qpos = [finger("finger_left")?, finger("finger_right")?];
-        let hand_body = model
-            .name_to_id(MjtObj::mjOBJ_BODY, "hand")
-            .ok_or_else(|| missing("body hand".into()))?;
-        let hand_joint = model
-            .name_to_id(MjtObj::mjOBJ_JOINT, "hand")
-            .ok_or_else(|| missing("free joint hand".into()))?;
+        let hand_body = model.name_to_id(MjtObj::mjOBJ_BODY, "hand").ok_or_else(|| missing("body hand".into()))?;
+        let hand_joint =
+            model.name_to_id(MjtObj::mjOBJ_JOINT, "hand").ok_or_else(|| missing("free joint hand".into()))?;
         let hand_qpos = model.jnt_qposadr()[hand_joint] as usize;
-        if model
-            .name_to_id(MjtObj::mjOBJ_BODY, "hand_target")
-            .is_none()
-            || model.ffi().nmocap != 1
-        {
+        if model.name_to_id(MjtObj::mjOBJ_BODY, "hand_target").is_none() || model.ffi().nmocap != 1 {
             return Err(missing("the mocap body hand_target".into()));
         }
         let fixtures = scene::scene_fixtures(task);
@@ -122,24 +108,18 @@ impl Env {
         let mut fixture_bodies = Vec::new();
         for f in &fixtures {
             for j in f.joints() {
-                let id = model
-                    .name_to_id(MjtObj::mjOBJ_JOINT, &j)
-                    .ok_or_else(|| missing(format!("joint {j}")))?;
+                let id = model.name_to_id(MjtObj::mjOBJ_JOINT, &j).ok_or_else(|| missing(format!("joint {j}")))?;
                 fixture_joints.push((j, model.jnt_qposadr()[id] as usize));
             }
             let root = model
                 .name_to_id(MjtObj::mjOBJ_BODY, &f.instance)
                 .ok_or_else(|| missing(format!("body {}", f.instance)))?;
             let parents = model.body_parentid();
-            let bodies: Vec<usize> = (0..parents.len())
-                .filter(|&b| b == root || parents[b] as usize == root)
-                .collect();
+            let bodies: Vec<usize> = (0..parents.len()).filter(|&b| b == root || parents[b] as usize == root).collect();
             fixture_bodies.push(bodies);
         }
         if fixture_joints.len() > ipc_schema::messages::MAX_FIXTURE_JOINTS {
-            return Err(missing(
-                "room for its fixture joints in the observation".into(),
-            ));
+            return Err(missing("room for its fixture joints in the observation".into()));
         }
         let geom_body = model.geom_bodyid().iter().map(|&b| b as usize).collect();
         let data = MjData::new(model.clone());
@@ -175,24 +155,11 @@ impl Env {
     /// Resets to a given layout and runs the settle steps.
     pub fn reset_to(&mut self, layout: &Layout) {
         self.data.reset();
-        for (item, (idx, p)) in self
-            .task
-            .objects
-            .iter()
-            .zip(self.items.iter().zip(&layout.placements))
-        {
+        for (item, (idx, p)) in self.task.objects.iter().zip(self.items.iter().zip(&layout.placements)) {
             let half_h = scene::object_spec(item.entity).map_or(0.0, |s| s.shape.half_height());
             let q = quat_from_yaw(p.yaw);
             let qpos = self.data.qpos_mut();
-            qpos[idx.qpos_adr..idx.qpos_adr + 7].copy_from_slice(&[
-                p.x,
-                p.y,
-                half_h + 0.001,
-                q[0],
-                q[1],
-                q[2],
-                q[3],
-            ]);
+            qpos[idx.qpos_adr..idx.qpos_adr + 7].copy_from_slice(&[p.x, p.y, half_h + 0.001, q[0], q[1], q[2], q[3]]);
         }
         self.target_pos = HOME;
         self.target_quat = [1.0, 0.0, 0.0, 0.0];
@@ -200,8 +167,7 @@ impl Env {
         self.data.mocap_pos_mut()[0] = HOME;
         self.data.mocap_quat_mut()[0] = self.target_quat;
         let h = self.hand_qpos;
-        self.data.qpos_mut()[h..h + 7]
-            .copy_from_slice(&[HOME[0], HOME[1], HOME[2], 1.0, 0.0, 0.0, 0.0]);
+        self.data.qpos_mut()[h..h + 7].copy_from_slice(&[HOME[0], HOME[1], HOME[2], 1.0, 0.0, 0.0, 0.0]);
         for f in self.finger_qpos {
             self.data.qpos_mut()[f] = FINGER_OPEN;
         }
@@ -216,20 +182,11 @@ impl Env {
     /// `a[0..3] * 0.05 m`, the orientation by the axis-angle `a[3..6] * 0.5 rad`, the gripper opens
     /// at -1 and closes at +1. Values outside [-1, 1] are clipped, NaN reads as 0.
     pub fn apply(&mut self, action: &[f32; ACTION_DIM]) {
-        let a: Vec<f64> = action
-            .iter()
-            .map(|&v| {
-                if v.is_finite() {
-                    (v as f64).clamp(-1.0, 1.0)
-                } else {
-                    0.0
-                }
-            })
-            .collect();
+        let a: Vec<f64> =
+            action.iter().map(|&v| if v.is_finite() { (v as f64).clamp(-1.0, 1.0) } else { 0.0 }).collect();
         let start = self.target_pos;
         for k in 0..3 {
-            self.target_pos[k] =
-                (self.target_pos[k] + a[k] * POS_SCALE).clamp(WORKSPACE[k].0, WORKSPACE[k].1);
+            self.target_pos[k] = (self.target_pos[k] + a[k] * POS_SCALE).clamp(WORKSPACE[k].0, WORKSPACE[k].1);
         }
         let start_quat = self.target_quat;
         let delta = quat_from_axis_angle([a[3] * ROT_SCALE, a[4] * ROT_SCALE, a[5] * ROT_SCALE]);
@@ -273,10 +230,7 @@ impl Env {
 
     /// Index (task object order) of the item with instance name `instance`.
     pub fn item_index(&self, instance: &str) -> Option<usize> {
-        self.task
-            .objects
-            .iter()
-            .position(|o| o.instance == instance)
+        self.task.objects.iter().position(|o| o.instance == instance)
     }
 
     /// The scene's fixtures.
@@ -286,10 +240,7 @@ impl Env {
 
     /// Position of a fixture joint by name.
     pub fn joint_qpos(&self, name: &str) -> Option<f64> {
-        self.fixture_joints
-            .iter()
-            .find(|(n, _)| n == name)
-            .map(|(_, adr)| self.data.qpos()[*adr])
+        self.fixture_joints.iter().find(|(n, _)| n == name).map(|(_, adr)| self.data.qpos()[*adr])
     }
 
     /// World position of a body by name (a drawer, a door).
@@ -303,8 +254,7 @@ impl Env {
     pub fn set_state(&mut self, items: &[(usize, [f64; 3], [f64; 4])], joints: &[(&str, f64)]) {
         for &(i, p, q) in items {
             let adr = self.items[i].qpos_adr;
-            self.data.qpos_mut()[adr..adr + 7]
-                .copy_from_slice(&[p[0], p[1], p[2], q[0], q[1], q[2], q[3]]);
+            self.data.qpos_mut()[adr..adr + 7].copy_from_slice(&[p[0], p[1], p[2], q[0], q[1], q[2], q[3]]);
         }
         for &(name, v) in joints {
             if let Some((_, adr)) = self.fixture_joints.iter().find(|(n, _)| n == name) {
@@ -322,10 +272,8 @@ impl Env {
             return false;
         };
         self.data.contact().iter().any(|c| {
-            let (b1, b2) = (
-                self.geom_body.get(c.geom[0] as usize).copied(),
-                self.geom_body.get(c.geom[1] as usize).copied(),
-            );
+            let (b1, b2) =
+                (self.geom_body.get(c.geom[0] as usize).copied(), self.geom_body.get(c.geom[1] as usize).copied());
             (b1 == Some(bi) && b2.is_some_and(|b| bodies.contains(&b)))
                 || (b2 == Some(bi) && b1.is_some_and(|b| bodies.contains(&b)))
         })
@@ -336,10 +284,7 @@ impl Env {
         let (ba, bb) = (self.items[a].body, self.items[b].body);
         self.data.contact().iter().any(|c| {
             let (g1, g2) = (c.geom[0] as usize, c.geom[1] as usize);
-            let (b1, b2) = (
-                self.geom_body.get(g1).copied(),
-                self.geom_body.get(g2).copied(),
-            );
+            let (b1, b2) = (self.geom_body.get(g1).copied(), self.geom_body.get(g2).copied());
             (b1 == Some(ba) && b2 == Some(bb)) || (b1 == Some(bb) && b2 == Some(ba))
         })
     }
@@ -351,19 +296,8 @@ impl Env {
             .iter()
             .enumerate()
             .map(|(i, c)| {
-                let b = |g: i32| {
-                    self.geom_body
-                        .get(g as usize)
-                        .copied()
-                        .unwrap_or(usize::MAX)
-                };
-                (
-                    b(c.geom[0]),
-                    b(c.geom[1]),
-                    c.dim,
-                    c.mu,
-                    self.data.contact_force(i)[0],
-                )
+                let b = |g: i32| self.geom_body.get(g as usize).copied().unwrap_or(usize::MAX);
+                (b(c.geom[0]), b(c.geom[1]), c.dim, c.mu, self.data.contact_force(i)[0])
             })
             .collect()
     }
@@ -387,10 +321,7 @@ impl Env {
         o.eef_pos = [hand[0] as f32, hand[1] as f32, hand[2] as f32];
         let aa = axis_angle_from_quat(self.data.xquat()[self.hand_body]);
         o.eef_axis_angle = [aa[0] as f32, aa[1] as f32, aa[2] as f32];
-        o.gripper = [
-            self.data.qpos()[self.finger_qpos[0]] as f32,
-            self.data.qpos()[self.finger_qpos[1]] as f32,
-        ];
+        o.gripper = [self.data.qpos()[self.finger_qpos[0]] as f32, self.data.qpos()[self.finger_qpos[1]] as f32];
         for (slot, (_, adr)) in o.fixture_qpos.iter_mut().zip(&self.fixture_joints) {
             *slot = self.data.qpos()[*adr] as f32;
         }
@@ -410,12 +341,8 @@ impl Env {
             if used == MAX_ENTITIES {
                 break;
             }
-            let instance = f
-                .instance
-                .rsplit('_')
-                .next()
-                .and_then(|k| k.parse::<u32>().ok())
-                .map_or(0, |k| k.saturating_sub(1));
+            let instance =
+                f.instance.rsplit('_').next().and_then(|k| k.parse::<u32>().ok()).map_or(0, |k| k.saturating_sub(1));
             o.entities[used] = EntityPose {
                 entity: f.entity,
                 instance,

@@ -24,11 +24,7 @@ pub fn run_episode(
 ) -> Option<EpisodeOutcome> {
     let mut chunks = 0;
     if env.goal_reached() {
-        return Some(EpisodeOutcome {
-            success: true,
-            steps: 0,
-            chunks,
-        });
+        return Some(EpisodeOutcome { success: true, steps: 0, chunks });
     }
     while env.step_count() < max_steps {
         let obs = env.observation(episode_id, max_steps);
@@ -37,30 +33,17 @@ pub fn run_episode(
         for row in chunk.actions.iter().take(CHUNK_LEN) {
             env.apply(row);
             if env.goal_reached() {
-                return Some(EpisodeOutcome {
-                    success: true,
-                    steps: env.step_count(),
-                    chunks,
-                });
+                return Some(EpisodeOutcome { success: true, steps: env.step_count(), chunks });
             }
             if env.step_count() >= max_steps {
                 break;
             }
         }
     }
-    Some(EpisodeOutcome {
-        success: false,
-        steps: env.step_count(),
-        chunks,
-    })
+    Some(EpisodeOutcome { success: false, steps: env.step_count(), chunks })
 }
 
 /// Wraps planned rows into a chunk answering `obs`.
 pub fn chunk_for(obs: &Observation, actions: [[f32; ACTION_DIM]; CHUNK_LEN]) -> ActionChunk {
-    ActionChunk {
-        episode_id: obs.episode_id,
-        step: obs.step,
-        actions,
-        ..ActionChunk::default()
-    }
+    ActionChunk { episode_id: obs.episode_id, step: obs.step, actions, ..ActionChunk::default() }
 }

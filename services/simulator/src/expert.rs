@@ -1,18 +1,26 @@
 //! Scripted experts: plan an action chunk from an observation, using privileged state.
 //!
-//! Planning is stateless: the phase (approach, grasp, carry, release) is read off the observation
-//! at every chunk boundary, then the 10 rows are planned against a kinematic prediction of the hand,
-//! so a chunk that went wrong (a slip, a miss) is recovered from at the next boundary.
+//! Planning is stateless: the task's goal is turned into an ordered list of subgoals (open the
+//! drawer, then put the bowl in it; put the mug in, then close the door), the first one the
+//! observation shows undone is the current one, and its phase (approach, grasp, carry, release,
+//! push) is read off the observation too. The 10 rows are planned against a kinematic prediction
+//! of the hand, so a chunk that went wrong (a slip, a miss) is recovered from at the next boundary.
 
-use crate::env::{POS_SCALE, ROT_SCALE};
+use crate::env::{NOOP, POS_SCALE, ROT_SCALE};
+use crate::predicate::{
+    self, articulation_holds, drawer_joint, inside_basket, region_box, resolve_place, table_region, FixtureRegion,
+    Place, SceneView,
+};
 use crate::rotation::{quat_from_axis_angle, wrap_angle, yaw_of};
-use crate::scene::{object_spec, Shape, BASKET_HEIGHT, FINGERTIP_DROP, FINGER_OPEN};
-use crate::suite::{self, GoalPredicate, Suite};
+use crate::scene::{
+    object_spec, scene_fixtures, Fixture, Shape, BASKET_HEIGHT, CABINET_HALF, DRAWER_OPEN, DRAWER_PITCH,
+    FINGERTIP_DROP, FINGER_OPEN, KNOB_LEVER, KNOB_POS, MICROWAVE_CEILING, MICROWAVE_DOOR, MICROWAVE_HALF, RACK_TOP,
+    STOVE_TOP,
+};
+use crate::suite::{self, GoalPredicate, Suite, Task};
 use ipc_schema::entity::EntityId;
 use ipc_schema::messages::{Observation, ACTION_DIM, CHUNK_LEN};
 
-/// Height of the hand while travelling: fingertips clear every object and the basket.
-const TRAVEL_Z: f64 = 0.26;
 /// Fastest commanded motion (fraction of the 0.05 m/step full scale).
 const FAST: f64 = 0.9;
 /// Motion close to the object.
@@ -28,46 +36,17 @@ pub struct ItemState {
     pub shape: Shape,
 }
 
+/// The item in observation slot `slot`, if it is an object.
 pub fn item_state(obs: &Observation, slot: usize) -> Option<ItemState> {
     let e = obs.entities().get(slot)?;
     let q = e.quat.map(|v| v as f64);
     let shape = object_spec(e.entity).map(|s| s.shape)?;
-    Some(ItemState {
-        pos: e.pos.map(|v| v as f64),
-        yaw: yaw_of(q),
-        shape,
-    })
+    Some(ItemState { pos: e.pos.map(|v| v as f64), yaw: yaw_of(q), shape })
 }
 
 /// The slot of an observation holding entity `id` (instance `instance`).
 pub fn slot_of(obs: &Observation, id: EntityId, instance: u32) -> Option<usize> {
-    obs.entities()
-        .iter()
-        .position(|e| e.entity == id && e.instance == instance)
-}
-
-/// The (target, container) slots the task's goal asks for, for LIBERO-Object's `In` goals.
-pub fn goal_slots(obs: &Observation) -> Option<(usize, usize)> {
-    let suite = Suite::from_wire(obs.suite)?;
-    let task = suite::task(suite, obs.task).ok()?;
-    let GoalPredicate::In(a, region) = task.goal.first()? else {
-        return None;
-    };
-    let container = region.strip_suffix("_contain_region").unwrap_or(region);
-    let find = |instance: &str| {
-        let item = task.objects.iter().find(|o| o.instance == instance)?;
-        slot_of(obs, item.entity, item.instance_index)
-    };
-    Some((find(a)?, find(container)?))
-}
-
-/// The expert for the observation's task: picks the goal's object and places it in the basket.
-/// Holds still (gripper open) when the task is not one it knows.
-pub fn expert_chunk(obs: &Observation) -> [[f32; ACTION_DIM]; CHUNK_LEN] {
-    match goal_slots(obs) {
-        Some((target, container)) => pick_and_place_chunk(obs, target, container),
-        None => [crate::env::NOOP; CHUNK_LEN],
-    }
+    obs.entities().iter().position(|e| e.entity == id && e.instance == instance)
 }
 
 /// Whether the hand of `obs` holds the item in slot `slot` (see [`holding`]).
@@ -86,31 +65,289 @@ pub fn holding(obs: &Observation, hand: [f64; 3], item: &ItemState) -> bool {
     closed_on_it && dxy < 0.025 && dz > 0.0 && dz < FINGERTIP_DROP + item.shape.half_height()
 }
 
-/// Hand yaw that puts the fingers across the item's narrow side, nearest the current yaw (the
-/// gripper is symmetric, so yaw matters modulo pi).
-fn grasp_yaw(item: &ItemState, current: f64) -> f64 {
-    let (_, across_y) = item.shape.grasp_half_width();
-    let base = match item.shape {
-        Shape::Cylinder(..) => return current,
-        Shape::Box(_) if across_y => item.yaw + std::f64::consts::FRAC_PI_2,
-        Shape::Box(_) => item.yaw,
-    };
-    let d = wrap_angle(base - current);
-    let d = if d > std::f64::consts::FRAC_PI_2 {
-        d - std::f64::consts::PI
-    } else if d < -std::f64::consts::FRAC_PI_2 {
-        d + std::f64::consts::PI
-    } else {
-        d
-    };
-    current + d
+/// An observation seen as a scene, for the predicates' regions.
+pub struct ObsScene<'a> {
+    obs: &'a Observation,
+    task: &'static Task,
+    fixtures: Vec<Fixture>,
+    joints: Vec<String>,
 }
 
-/// Hand height at which the fingers close on the item: fingers low on the item, but the palm
-/// (0.07 m above the fingertips) kept clear of the item's top.
-fn grasp_hand_z(item: &ItemState) -> f64 {
-    let top = item.pos[2] + item.shape.half_height();
-    (item.pos[2] - 0.03).max(top - 0.062).max(0.006) + FINGERTIP_DROP
+impl<'a> ObsScene<'a> {
+    /// The scene of the observation's task, if it names one.
+    pub fn new(obs: &'a Observation) -> Option<Self> {
+        let task = suite::task(Suite::from_wire(obs.suite)?, obs.task).ok()?;
+        let fixtures = scene_fixtures(task);
+        let joints = fixtures.iter().flat_map(|f| f.joints()).collect();
+        Some(Self { obs, task, fixtures, joints })
+    }
+}
+
+impl SceneView for ObsScene<'_> {
+    fn fixtures(&self) -> &[Fixture] {
+        &self.fixtures
+    }
+    fn joint(&self, name: &str) -> Option<f64> {
+        let i = self.joints.iter().position(|j| j == name)?;
+        self.obs.fixture_qpos.get(i).map(|v| *v as f64)
+    }
+    fn item_index(&self, instance: &str) -> Option<usize> {
+        self.task.objects.iter().position(|o| o.instance == instance)
+    }
+    fn item_pos(&self, index: usize) -> [f64; 3] {
+        self.obs.entities().get(index).map_or([0.0; 3], |e| e.pos.map(|v| v as f64))
+    }
+}
+
+/// Where a carried item goes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Dest {
+    pub xy: [f64; 2],
+    /// Height of the item's bottom when it is let go.
+    pub release_bottom: f64,
+    /// Enter horizontally from the front (the microwave has a roof).
+    pub front_entry: bool,
+    /// Heading the item must have when let go (the book into the caddy), modulo pi.
+    pub yaw: Option<f64>,
+}
+
+/// One step of a task's plan.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Subgoal {
+    PickPlace { item: usize, dest: Dest, place: Place },
+    OpenDrawer { fixture: usize, drawer: usize },
+    CloseDrawer { fixture: usize, drawer: usize },
+    TurnKnob { fixture: usize },
+    CloseDoor { fixture: usize },
+    Push { item: usize, target: [f64; 2], place: Place },
+}
+
+fn offset_for(k: usize) -> [f64; 2] {
+    // Items sharing a place are set side by side.
+    match k {
+        0 => [0.0, 0.0],
+        1 => [0.05, 0.03],
+        _ => [-0.05, -0.03],
+    }
+}
+
+/// Where an item is put down for a place, the `k`-th item going to that place.
+fn dest_for(view: &ObsScene<'_>, place: &Place, k: usize, multi: bool) -> Option<Dest> {
+    let off = if multi { offset_for(k) } else { [0.0, 0.0] };
+    let plain = |xy: [f64; 2], release_bottom: f64| Dest { xy, release_bottom, front_entry: false, yaw: None };
+    Some(match *place {
+        Place::Object { index, contain } => {
+            let p = view.item_pos(index);
+            let spec = object_spec(view.obs.entities().get(index)?.entity)?;
+            let top = p[2] + spec.shape.half_height();
+            if contain {
+                let floor = p[2] - BASKET_HEIGHT / 2.0;
+                plain([p[0] + off[0], p[1] + off[1] * 0.6], floor + BASKET_HEIGHT + 0.015)
+            } else {
+                plain([p[0], p[1]], top + 0.008)
+            }
+        }
+        Place::Fixture { index, region } => {
+            let f = &view.fixtures[index];
+            let b = region_box(view, f, region);
+            let c = b.center();
+            match region {
+                FixtureRegion::CookRegion => plain([c[0] + off[0] * 0.8, c[1] + off[1]], STOVE_TOP + 0.01),
+                FixtureRegion::TopSide => plain([c[0], c[1] - 0.02], b.min[2] + 0.01),
+                FixtureRegion::RackTop => plain([c[0], c[1]], RACK_TOP + 0.05),
+                FixtureRegion::Drawer(d) => {
+                    // Into the part of the open drawer that sticks out of the carcass.
+                    let slide = view.joint(&drawer_joint(f, d)).unwrap_or(DRAWER_OPEN);
+                    let y = f.pos[1] + slide - 0.085 + 0.055;
+                    plain([c[0], y], d as f64 * DRAWER_PITCH + 0.1)
+                }
+                FixtureRegion::CaddyBack => Dest {
+                    yaw: Some(0.0),
+                    ..plain([c[0], (b.min[1] + b.max[1]) / 2.0], crate::scene::CADDY_HEIGHT + 0.012)
+                },
+                FixtureRegion::Heating => Dest { front_entry: true, ..plain([c[0], c[1] - 0.02], b.min[2] + 0.012) },
+            }
+        }
+        Place::StoveFront { .. } | Place::RightOf { .. } => {
+            let c = table_region(view, place)?.center();
+            plain([c[0], c[1]], 0.008)
+        }
+    })
+}
+
+/// The plan of the observation's task: its subgoals in order, with whether each is done.
+pub fn plan(view: &ObsScene<'_>) -> Vec<(Subgoal, bool)> {
+    let obs = view.obs;
+    let mut first = Vec::new();
+    let mut last = Vec::new();
+    let goal = &view.task.goal;
+    let place_count = |name: &str| {
+        goal.iter().filter(|p| matches!(p, GoalPredicate::On(_, b) | GoalPredicate::In(_, b) if b == name)).count()
+    };
+    let mut seen_place: Vec<String> = Vec::new();
+    for p in goal {
+        match p {
+            GoalPredicate::On(a, b) | GoalPredicate::In(a, b) => {
+                let (Some(item), Some(place)) = (view.item_index(a), resolve_place(view, b)) else { continue };
+                let k = seen_place.iter().filter(|s| *s == b).count();
+                seen_place.push(b.clone());
+                if let Place::Fixture { index, region: FixtureRegion::Drawer(d) } = place {
+                    let open = GoalPredicate::Open(b.clone());
+                    let is_open = articulation_holds(view, &open).unwrap_or(false);
+                    first.push((Subgoal::OpenDrawer { fixture: index, drawer: d }, is_open));
+                }
+                let held = holds_slot(obs, item);
+                let spec = object_spec(obs.entities().get(item).map_or(u32::MAX, |e| e.entity));
+                let there = placed(view, item, &place);
+                if spec.is_some_and(|s| !s.graspable) {
+                    let Some(target) = table_region(view, &place).map(|b| b.center()) else { continue };
+                    first.push((Subgoal::Push { item, target: [target[0], target[1]], place }, there));
+                } else if let Some(dest) = dest_for(view, &place, k, place_count(b) > 1) {
+                    first.push((Subgoal::PickPlace { item, dest, place }, there && !held));
+                }
+            }
+            GoalPredicate::Open(x) => {
+                if let Some(Place::Fixture { index, region: FixtureRegion::Drawer(d) }) = resolve_place(view, x) {
+                    first.push((
+                        Subgoal::OpenDrawer { fixture: index, drawer: d },
+                        articulation_holds(view, p).unwrap_or(false),
+                    ));
+                }
+            }
+            GoalPredicate::Close(x) => {
+                let done = articulation_holds(view, p).unwrap_or(false);
+                if let Some(Place::Fixture { index, region: FixtureRegion::Drawer(d) }) = resolve_place(view, x) {
+                    last.push((Subgoal::CloseDrawer { fixture: index, drawer: d }, done));
+                } else if let Some(index) = view.fixtures.iter().position(|f| &f.instance == x) {
+                    last.push((Subgoal::CloseDoor { fixture: index }, done));
+                }
+            }
+            GoalPredicate::TurnOn(x) => {
+                if let Some(index) = view.fixtures.iter().position(|f| &f.instance == x) {
+                    first.push((Subgoal::TurnKnob { fixture: index }, articulation_holds(view, p).unwrap_or(false)));
+                }
+            }
+        }
+    }
+    first.extend(last);
+    first
+}
+
+/// Whether item `item` sits at `place`, judged from positions (contacts are not observed).
+fn placed(view: &ObsScene<'_>, item: usize, place: &Place) -> bool {
+    let p = view.item_pos(item);
+    match *place {
+        Place::Object { index, contain: true } => {
+            let e = &view.obs.entities()[index];
+            inside_basket(p, e.pos.map(|v| v as f64), e.quat.map(|v| v as f64))
+        }
+        Place::Object { index, contain: false } => {
+            let q = view.item_pos(index);
+            ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt() < predicate::ON_XY * 0.8 && p[2] > q[2]
+        }
+        Place::Fixture { index, region } => region_box(view, &view.fixtures[index], region).contains(p),
+        Place::StoveFront { .. } | Place::RightOf { .. } => table_region(view, place).is_some_and(|b| {
+            let c = b.center();
+            (p[0] - c[0]).abs() < (b.max[0] - b.min[0]) / 2.0 * 0.6
+                && (p[1] - c[1]).abs() < (b.max[1] - b.min[1]) / 2.0 * 0.6
+        }),
+    }
+}
+
+/// The expert for the observation's task. Holds still (gripper open) when the task is not one it
+/// knows, or when every subgoal is done.
+pub fn expert_chunk(obs: &Observation) -> [[f32; ACTION_DIM]; CHUNK_LEN] {
+    let Some(view) = ObsScene::new(obs) else { return [NOOP; CHUNK_LEN] };
+    match plan(&view).into_iter().find(|(_, done)| !done) {
+        Some((subgoal, _)) => chunk_for_subgoal(&view, &subgoal),
+        None => [NOOP; CHUNK_LEN],
+    }
+}
+
+/// Plans 10 rows that bring the item in slot `target` to the object in slot `place` (into it
+/// when it is a container such as the basket, onto it otherwise): the skill the CoT-faithful
+/// decoder runs on whatever object the CoT names.
+pub fn pick_and_place_chunk(obs: &Observation, target: usize, place: usize) -> [[f32; ACTION_DIM]; CHUNK_LEN] {
+    let Some(view) = ObsScene::new(obs) else { return [NOOP; CHUNK_LEN] };
+    let contain = obs
+        .entities()
+        .get(place)
+        .and_then(|e| object_spec(e.entity))
+        .is_some_and(|s| s.build == crate::scene::Build::Basket);
+    let place = Place::Object { index: place, contain };
+    match dest_for(&view, &place, 0, false) {
+        Some(dest) => chunk_for_subgoal(&view, &Subgoal::PickPlace { item: target, dest, place }),
+        None => [NOOP; CHUNK_LEN],
+    }
+}
+
+/// The kinematic prediction of the hand over one chunk.
+struct Hand {
+    pos: [f64; 3],
+    yaw: f64,
+    /// Height the hand travels at between places, clear of every fixture.
+    travel_z: f64,
+    rows: Vec<[f32; ACTION_DIM]>,
+}
+
+impl Hand {
+    fn new(obs: &Observation, view: &ObsScene<'_>) -> Self {
+        let aa = obs.eef_axis_angle.map(|v| v as f64);
+        let travel_z = if view.fixtures.is_empty() { 0.26 } else { 0.46 };
+        Self { pos: obs.eef_pos.map(|v| v as f64), yaw: yaw_of(quat_from_axis_angle(aa)), travel_z, rows: Vec::new() }
+    }
+
+    fn full(&self) -> bool {
+        self.rows.len() >= CHUNK_LEN
+    }
+
+    /// Emits one row moving by `motion` (action units) and turning by `dyaw`.
+    fn push(&mut self, motion: [f64; 3], dyaw: f64, gripper: f64) {
+        for k in 0..3 {
+            self.pos[k] += motion[k] * POS_SCALE;
+        }
+        self.yaw += dyaw * ROT_SCALE;
+        self.rows.push([motion[0] as f32, motion[1] as f32, motion[2] as f32, 0.0, 0.0, dyaw as f32, gripper as f32]);
+    }
+
+    /// One row toward `target`, straight, at most `vmax`.
+    fn step_to(&mut self, target: [f64; 3], vmax: f64, dyaw: f64, gripper: f64) {
+        let err = [target[0] - self.pos[0], target[1] - self.pos[1], target[2] - self.pos[2]];
+        self.push(toward(err, vmax), dyaw, gripper);
+    }
+
+    /// One row toward `target` by way of the travel height: up, over, down.
+    fn travel_to(&mut self, target: [f64; 3], dyaw: f64, gripper: f64) {
+        let dxy = ((target[0] - self.pos[0]).powi(2) + (target[1] - self.pos[1]).powi(2)).sqrt();
+        if dxy > 0.02 {
+            if self.pos[2] < self.travel_z - 0.03 && dxy > 0.05 {
+                self.step_to([self.pos[0], self.pos[1], self.travel_z], FAST, dyaw, gripper);
+            } else {
+                let vmax = if dxy > 0.05 { FAST } else { SLOW };
+                self.step_to([target[0], target[1], self.pos[2].max(target[2])], vmax, dyaw, gripper);
+            }
+        } else {
+            let vmax = if (self.pos[2] - target[2]).abs() > 0.05 { FAST } else { SLOW };
+            self.step_to(target, vmax, dyaw, gripper);
+        }
+    }
+
+    fn near(&self, target: [f64; 3], tol: f64) -> bool {
+        (0..3).all(|k| (self.pos[k] - target[k]).abs() < tol)
+    }
+
+    fn hold(&mut self, gripper: f64) {
+        while !self.full() {
+            self.push([0.0; 3], 0.0, gripper);
+        }
+    }
+
+    fn finish(mut self) -> [[f32; ACTION_DIM]; CHUNK_LEN] {
+        self.hold(self.rows.last().map_or(-1.0, |r| r[6] as f64));
+        let mut out = [NOOP; CHUNK_LEN];
+        out.copy_from_slice(&self.rows[..CHUNK_LEN]);
+        out
+    }
 }
 
 /// Action (in [-1, 1] units) moving the hand by `err` metres, capped at `vmax`, direction kept.
@@ -124,120 +361,333 @@ fn toward(err: [f64; 3], vmax: f64) -> [f64; 3] {
     }
 }
 
-/// Plans 10 rows that bring the item in slot `target` into the container in slot `container`.
-pub fn pick_and_place_chunk(
-    obs: &Observation,
-    target: usize,
-    container: usize,
-) -> [[f32; ACTION_DIM]; CHUNK_LEN] {
-    let mut rows = [crate::env::NOOP; CHUNK_LEN];
-    let (Some(item), Some(basket)) = (item_state(obs, target), obs.entities().get(container))
-    else {
-        return rows;
+/// Hand yaw that puts the fingers across the item's narrow side, nearest the current yaw (the
+/// gripper is symmetric, so yaw matters modulo pi).
+fn grasp_yaw(item: &ItemState, current: f64) -> f64 {
+    let (_, across_y) = item.shape.grasp_half_width();
+    let base = match item.shape {
+        Shape::Cylinder(..) => return current,
+        Shape::Box(_) if across_y => item.yaw + std::f64::consts::FRAC_PI_2,
+        Shape::Box(_) => item.yaw,
     };
-    let basket = basket.pos.map(|v| v as f64);
-    let mut hand = obs.eef_pos.map(|v| v as f64);
-    let aa = obs.eef_axis_angle.map(|v| v as f64);
-    let mut yaw = yaw_of(quat_from_axis_angle(aa));
-    let held = holding(obs, hand, &item);
-    // Hand minus item, fixed while held.
-    let offset = [
-        hand[0] - item.pos[0],
-        hand[1] - item.pos[1],
-        hand[2] - item.pos[2],
-    ];
-    let gripper_closed = ((obs.gripper[0] + obs.gripper[1]) as f64) < 2.0 * FINGER_OPEN - 0.01;
-    let mut closing_for = 0usize;
-    let mut lift_rows = 0usize;
-    let target_yaw = grasp_yaw(&item, yaw);
-    let grasp_z = grasp_hand_z(&item);
+    current + half_turn(base - current)
+}
 
-    for row in rows.iter_mut() {
-        let mut motion = [0.0; 3];
-        let mut dyaw = 0.0;
-        let gripper;
-        if held {
-            // Carry: up to a height where the item's bottom clears the rim, over, then let go.
-            let lift_z = (BASKET_HEIGHT + 0.05) + offset[2] + item.shape.half_height();
-            let release_z = (BASKET_HEIGHT + 0.015) + offset[2] + item.shape.half_height();
-            let goal_xy = [basket[0] + offset[0], basket[1] + offset[1]];
-            let exy = [goal_xy[0] - hand[0], goal_xy[1] - hand[1]];
-            let dist = (exy[0] * exy[0] + exy[1] * exy[1]).sqrt();
-            if dist > 0.012 {
-                if hand[2] < lift_z - 0.01 {
-                    // Ramp the lift up, so the grip is not jerked out of the fingers.
-                    lift_rows += 1;
-                    let vmax = (0.2 * lift_rows as f64).min(FAST);
-                    motion = toward([0.0, 0.0, lift_z + 0.01 - hand[2]], vmax);
-                } else {
-                    motion = toward([exy[0], exy[1], lift_z - hand[2]], FAST);
-                }
-                gripper = 1.0;
-            } else if hand[2] > release_z + 0.005 {
-                motion = toward([exy[0], exy[1], release_z - hand[2]], SLOW);
-                gripper = 1.0;
-            } else {
-                gripper = -1.0;
-            }
-        } else if gripper_closed && closing_for == 0 {
-            // Missed or dropped: open and back up to travel height.
-            motion = toward([0.0, 0.0, TRAVEL_Z - hand[2]], FAST);
-            gripper = -1.0;
-        } else if closing_for > 0 {
-            closing_for += 1;
-            gripper = 1.0;
+/// An angle difference folded into (-pi/2, pi/2].
+fn half_turn(d: f64) -> f64 {
+    let d = wrap_angle(d);
+    if d > std::f64::consts::FRAC_PI_2 {
+        d - std::f64::consts::PI
+    } else if d <= -std::f64::consts::FRAC_PI_2 {
+        d + std::f64::consts::PI
+    } else {
+        d
+    }
+}
+
+/// Hand height at which the fingers close on the item: fingers low on the item but clear of
+/// what it stands on, the palm (0.07 m above the fingertips) clear of the item's top.
+fn grasp_hand_z(item: &ItemState) -> f64 {
+    let h = item.shape.half_height();
+    let (bottom, top) = (item.pos[2] - h, item.pos[2] + h);
+    (item.pos[2] - 0.03).max(top - 0.062).max(bottom + 0.006) + FINGERTIP_DROP
+}
+
+fn gripper_closed(obs: &Observation) -> bool {
+    ((obs.gripper[0] + obs.gripper[1]) as f64) < 2.0 * FINGER_OPEN - 0.01
+}
+
+/// Plans the 10 rows of one subgoal.
+pub fn chunk_for_subgoal(view: &ObsScene<'_>, subgoal: &Subgoal) -> [[f32; ACTION_DIM]; CHUNK_LEN] {
+    let obs = view.obs;
+    let mut hand = Hand::new(obs, view);
+    match *subgoal {
+        Subgoal::PickPlace { item, dest, .. } => pick_place(obs, &mut hand, item, dest),
+        Subgoal::OpenDrawer { fixture, drawer } => drawer_skill(view, &mut hand, &view.fixtures[fixture], drawer, true),
+        Subgoal::CloseDrawer { fixture, drawer } => {
+            drawer_skill(view, &mut hand, &view.fixtures[fixture], drawer, false)
+        }
+        Subgoal::TurnKnob { fixture } => knob_skill(view, &mut hand, &view.fixtures[fixture]),
+        Subgoal::CloseDoor { fixture } => door_skill(view, &mut hand, &view.fixtures[fixture]),
+        Subgoal::Push { item, target, .. } => push_skill(obs, &mut hand, item, target),
+    }
+    hand.finish()
+}
+
+fn pick_place(obs: &Observation, hand: &mut Hand, slot: usize, dest: Dest) {
+    let Some(item) = item_state(obs, slot) else { return };
+    let held = holding(obs, hand.pos, &item);
+    if held {
+        return carry(hand, &item, dest);
+    }
+    if gripper_closed(obs) {
+        // Missed or dropped, or still holding a handle: open and back up.
+        let z = hand.travel_z.min(hand.pos[2] + 0.15);
+        while !hand.full() {
+            let p = hand.pos;
+            hand.step_to([p[0], p[1], z], FAST, 0.0, -1.0);
+        }
+        return;
+    }
+    let target_yaw = grasp_yaw(&item, hand.yaw);
+    let grasp = [item.pos[0], item.pos[1], grasp_hand_z(&item)];
+    let above = [grasp[0], grasp[1], (grasp[2] + 0.1).max(hand.pos[2].min(hand.travel_z))];
+    while !hand.full() {
+        let eyaw = target_yaw - hand.yaw;
+        let dyaw = (eyaw / ROT_SCALE).clamp(-1.0, 1.0);
+        let dxy = ((grasp[0] - hand.pos[0]).powi(2) + (grasp[1] - hand.pos[1]).powi(2)).sqrt();
+        if dxy > 0.006 || eyaw.abs() > 0.04 {
+            hand.travel_to(if dxy > 0.02 { above } else { [grasp[0], grasp[1], hand.pos[2]] }, dyaw, -1.0);
+        } else if hand.pos[2] > grasp[2] + 0.004 {
+            let vmax = if hand.pos[2] > grasp[2] + 0.05 { FAST } else { SLOW };
+            hand.step_to(grasp, vmax, 0.0, -1.0);
         } else {
-            let exy = [item.pos[0] - hand[0], item.pos[1] - hand[1]];
-            let dist = (exy[0] * exy[0] + exy[1] * exy[1]).sqrt();
-            let eyaw = target_yaw - yaw;
-            dyaw = (eyaw / ROT_SCALE).clamp(-1.0, 1.0);
-            if dist > 0.006 || eyaw.abs() > 0.04 {
-                // Approach from above: first up if low and far, then over the item.
-                let ez = if dist > 0.03 {
-                    TRAVEL_Z - hand[2]
+            for _ in 0..CLOSE_STEPS {
+                hand.push([0.0; 3], 0.0, 1.0);
+            }
+            hand.hold(1.0);
+        }
+    }
+}
+
+fn carry(hand: &mut Hand, item: &ItemState, dest: Dest) {
+    let h = item.shape.half_height();
+    // Hand height above the item's bottom, fixed while held.
+    let above_bottom = hand.pos[2] - (item.pos[2] - h);
+    let offset = [hand.pos[0] - item.pos[0], hand.pos[1] - item.pos[1]];
+    let base = if hand.travel_z > 0.3 { 0.2 } else { 0.12 };
+    let carry_z = (dest.release_bottom + 0.05).max(base) + above_bottom;
+    let release_z = dest.release_bottom + above_bottom;
+    let item_yaw0 = item.yaw;
+    let hand_yaw0 = hand.yaw;
+    let mut lift_rows = 0usize;
+    while !hand.full() {
+        // Turn the item toward the heading it must have, while carrying it.
+        let dyaw = match dest.yaw {
+            Some(want) => {
+                let item_yaw = item_yaw0 + (hand.yaw - hand_yaw0);
+                (half_turn(want - item_yaw) / ROT_SCALE).clamp(-0.6, 0.6)
+            }
+            None => 0.0,
+        };
+        let goal = [dest.xy[0] + offset[0], dest.xy[1] + offset[1]];
+        if dest.front_entry {
+            let stage = [goal[0], goal[1] - 0.3];
+            let high = carry_z.max(MICROWAVE_CEILING + 0.06 + above_bottom);
+            let inside_line = (hand.pos[0] - goal[0]).abs() < 0.02 && hand.pos[1] > stage[1] - 0.02;
+            if inside_line && hand.pos[2] < release_z + 0.02 {
+                if (goal[1] - hand.pos[1]).abs() > 0.01 {
+                    hand.step_to([goal[0], goal[1], release_z], SLOW, dyaw, 1.0);
                 } else {
-                    (TRAVEL_Z.min(hand[2])) - hand[2]
-                };
-                let vmax = if dist > 0.05 { FAST } else { SLOW };
-                if dist > 0.03 && hand[2] < TRAVEL_Z - 0.05 {
-                    motion = toward([0.0, 0.0, ez], FAST);
-                } else {
-                    motion = toward([exy[0], exy[1], ez], vmax);
+                    hand.push([0.0; 3], 0.0, -1.0);
+                    retreat(hand, [0.0, -1.0, 0.0]);
                 }
-                gripper = -1.0;
-            } else if hand[2] > grasp_z + 0.004 {
-                let vmax = if hand[2] > grasp_z + 0.05 { FAST } else { SLOW };
-                motion = toward([exy[0], exy[1], grasp_z - hand[2]], vmax);
-                gripper = -1.0;
+            } else if ((hand.pos[0] - stage[0]).powi(2) + (hand.pos[1] - stage[1]).powi(2)).sqrt() < 0.015 {
+                hand.step_to([stage[0], stage[1], release_z], FAST, dyaw, 1.0);
+            } else if hand.pos[2] < high - 0.02 && (hand.pos[1] < stage[1] - 0.05 || hand.pos[0] < goal[0] - 0.05) {
+                lift_rows += 1;
+                let p = hand.pos;
+                hand.step_to([p[0], p[1], high], (0.2 * lift_rows as f64).min(FAST), dyaw, 1.0);
             } else {
-                closing_for = 1;
-                gripper = 1.0;
+                hand.step_to([stage[0], stage[1], high], FAST, dyaw, 1.0);
             }
+            continue;
         }
-        for k in 0..3 {
-            hand[k] += motion[k] * POS_SCALE;
-        }
-        yaw += dyaw * ROT_SCALE;
-        *row = [
-            motion[0] as f32,
-            motion[1] as f32,
-            motion[2] as f32,
-            0.0,
-            0.0,
-            dyaw as f32,
-            gripper as f32,
-        ];
-        if closing_for > CLOSE_STEPS {
-            break;
+        let exy = [goal[0] - hand.pos[0], goal[1] - hand.pos[1]];
+        let dist = (exy[0] * exy[0] + exy[1] * exy[1]).sqrt();
+        let yaw_ok = dyaw.abs() < 0.05;
+        if dist > 0.012 || !yaw_ok {
+            if hand.pos[2] < carry_z - 0.01 {
+                // Ramp the lift up, so the grip is not jerked out of the fingers.
+                lift_rows += 1;
+                let p = hand.pos;
+                hand.step_to([p[0], p[1], carry_z + 0.01], (0.2 * lift_rows as f64).min(FAST), dyaw, 1.0);
+            } else {
+                hand.step_to([goal[0], goal[1], carry_z], FAST, dyaw, 1.0);
+            }
+        } else if hand.pos[2] > release_z + 0.005 {
+            hand.step_to([goal[0], goal[1], release_z], SLOW, 0.0, 1.0);
+        } else {
+            hand.push([0.0; 3], 0.0, -1.0);
+            retreat(hand, [0.0, 0.0, 1.0]);
         }
     }
-    // Rows after the gripper closed keep it closed and the hand still.
-    if let Some(last_close) = rows.iter().rposition(|r| r[6] > 0.0) {
-        if !held {
-            for r in rows.iter_mut().skip(last_close + 1) {
-                *r = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0];
+}
+
+/// After letting go: two rows of opening in place, then away along `dir` with the gripper open.
+fn retreat(hand: &mut Hand, dir: [f64; 3]) {
+    for _ in 0..2 {
+        if !hand.full() {
+            hand.push([0.0; 3], 0.0, -1.0);
+        }
+    }
+    while !hand.full() {
+        hand.push(dir.map(|d| d * SLOW), 0.0, -1.0);
+    }
+}
+
+/// Opens (pulls by the handle) or closes (pushes the face of) a cabinet drawer.
+fn drawer_skill(view: &ObsScene<'_>, hand: &mut Hand, f: &Fixture, drawer: usize, open: bool) {
+    let obs = view.obs;
+    let slide = view.joint(&drawer_joint(f, drawer)).unwrap_or(0.0);
+    let body_z = drawer as f64 * DRAWER_PITCH + 0.055;
+    let face_y = f.pos[1] - CABINET_HALF[1] + slide;
+    let handle = [f.pos[0], face_y - 0.031, body_z + 0.01];
+    // Fingertips 1 cm below the handle's centre: the fingers cover it, the palm stays between the
+    // handles of this drawer and the one above.
+    let grip_z = handle[2] - 0.01 + FINGERTIP_DROP;
+    let dyaw = (half_turn(-hand.yaw) / ROT_SCALE).clamp(-1.0, 1.0);
+    if open {
+        let at_handle = hand.near([handle[0], handle[1], grip_z], 0.015);
+        let stage = [handle[0], handle[1] - 0.1, grip_z];
+        if gripper_closed(obs) && at_handle {
+            // Pull: the hand goes where the handle will be when the drawer is open.
+            let target = [handle[0], f.pos[1] - CABINET_HALF[1] + DRAWER_OPEN - 0.031 - 0.005, grip_z];
+            while !hand.full() {
+                hand.step_to(target, 0.4, 0.0, 1.0);
+            }
+        } else if gripper_closed(obs) {
+            // Holding nothing useful: let go and back off.
+            while !hand.full() {
+                let p = hand.pos;
+                hand.step_to([p[0], p[1] - 0.05, p[2] + 0.05], SLOW, 0.0, -1.0);
+            }
+        } else {
+            while !hand.full() {
+                let in_front = hand.pos[1] < handle[1] - 0.05 && (hand.pos[2] - grip_z).abs() < 0.01;
+                if hand.near([handle[0], handle[1], grip_z], 0.006) {
+                    for _ in 0..CLOSE_STEPS {
+                        hand.push([0.0; 3], 0.0, 1.0);
+                    }
+                    hand.hold(1.0);
+                } else if in_front && (hand.pos[0] - handle[0]).abs() < 0.01 {
+                    hand.step_to([handle[0], handle[1], grip_z], SLOW, dyaw, -1.0);
+                } else {
+                    hand.travel_to(stage, dyaw, -1.0);
+                }
+            }
+        }
+    } else {
+        // Push the handle (and with it the face) in with the closed gripper, from the front.
+        let push_z = handle[2] - 0.02 + FINGERTIP_DROP;
+        let contact_y = handle[1] - 0.025 - 0.014;
+        let stage = [handle[0], contact_y - 0.06, push_z];
+        while !hand.full() {
+            let lined_up = (hand.pos[0] - handle[0]).abs() < 0.01 && (hand.pos[2] - push_z).abs() < 0.01;
+            if lined_up && hand.pos[1] > stage[1] - 0.01 {
+                let closed_contact_y =
+                    f.pos[1] - CABINET_HALF[1] + crate::scene::DRAWER_CLOSED_STOP - 0.031 - 0.025 - 0.014;
+                hand.step_to([handle[0], closed_contact_y + 0.012, push_z], SLOW, 0.0, 1.0);
+            } else {
+                hand.travel_to(stage, dyaw, 1.0);
             }
         }
     }
-    rows
+}
+
+/// Turns the stove's knob by pushing its lever tip sideways with the closed gripper.
+fn knob_skill(view: &ObsScene<'_>, hand: &mut Hand, f: &Fixture) {
+    let knob = [f.pos[0] + KNOB_POS[0], f.pos[1] + KNOB_POS[1], KNOB_POS[2]];
+    let push_z = STOVE_TOP + 0.012 + FINGERTIP_DROP;
+    let line_y = knob[1] - KNOB_LEVER * 0.7;
+    let start = [knob[0] - 0.035, line_y, push_z];
+    let end = [knob[0] + 0.07, line_y, push_z];
+    let dyaw = (half_turn(-hand.yaw) / ROT_SCALE).clamp(-1.0, 1.0);
+    let _ = view;
+    while !hand.full() {
+        let on_line = (hand.pos[1] - line_y).abs() < 0.01 && (hand.pos[2] - push_z).abs() < 0.01;
+        if on_line && hand.pos[0] > start[0] - 0.01 {
+            hand.step_to(end, SLOW, 0.0, 1.0);
+        } else {
+            hand.travel_to(start, dyaw, 1.0);
+        }
+    }
+}
+
+/// Closes the microwave door by pushing its outer face along its arc with the closed gripper.
+fn door_skill(view: &ObsScene<'_>, hand: &mut Hand, f: &Fixture) {
+    let angle = view.joint(&format!("{}_door", f.instance)).unwrap_or(0.0);
+    let hinge = [f.pos[0] - MICROWAVE_HALF[0], f.pos[1] - MICROWAVE_HALF[1] - 0.009];
+    let r = MICROWAVE_DOOR * 0.7;
+    let z = 0.06 + FINGERTIP_DROP;
+    // Point on the door at radius r, and the door's outer normal, at angle a.
+    let at = |a: f64, standoff: f64| -> [f64; 3] {
+        let (d, n) = ([a.cos(), a.sin()], [a.sin(), -a.cos()]);
+        [hinge[0] + r * d[0] + standoff * n[0], hinge[1] + r * d[1] + standoff * n[1], z]
+    };
+    let dyaw = (half_turn(-hand.yaw) / ROT_SCALE).clamp(-1.0, 1.0);
+    let contact = at(angle, 0.022);
+    let stage = at(angle, 0.08);
+    while !hand.full() {
+        let d_contact = ((hand.pos[0] - contact[0]).powi(2) + (hand.pos[1] - contact[1]).powi(2)).sqrt();
+        let low = (hand.pos[2] - z).abs() < 0.015;
+        if low && d_contact < 0.05 {
+            // Lead the door along its arc, pressing into its face.
+            let target = at((angle + 0.35).min(0.08), 0.012);
+            hand.step_to(target, SLOW, 0.0, 1.0);
+        } else if low && hand.near(stage, 0.015) {
+            hand.step_to(contact, SLOW, 0.0, 1.0);
+        } else {
+            hand.travel_to(stage, dyaw, 1.0);
+        }
+    }
+}
+
+/// Pushes an object too wide to grasp (the plate) toward `target` with the closed gripper.
+fn push_skill(obs: &Observation, hand: &mut Hand, slot: usize, target: [f64; 2]) {
+    let Some(item) = obs.entities().get(slot) else { return };
+    let p = item.pos.map(|v| v as f64);
+    let r = object_spec(item.entity).map_or(0.07, |s| s.shape.footprint_radius());
+    let d = [target[0] - p[0], target[1] - p[1]];
+    let dist = (d[0] * d[0] + d[1] * d[1]).sqrt().max(1e-6);
+    let u = [d[0] / dist, d[1] / dist];
+    let z = 0.004 + FINGERTIP_DROP;
+    let behind = [p[0] - u[0] * (r + 0.02), p[1] - u[1] * (r + 0.02), z];
+    let dyaw = (half_turn(-hand.yaw) / ROT_SCALE).clamp(-1.0, 1.0);
+    while !hand.full() {
+        let low = (hand.pos[2] - z).abs() < 0.01;
+        // On the line behind the object, within a few cm of it.
+        let rel = [hand.pos[0] - p[0], hand.pos[1] - p[1]];
+        let along = rel[0] * u[0] + rel[1] * u[1];
+        let across = (rel[0] * -u[1] + rel[1] * u[0]).abs();
+        if low && across < 0.02 && along < -r + 0.01 && along > -r - 0.05 {
+            let goal = [target[0] - u[0] * (r + 0.012), target[1] - u[1] * (r + 0.012), z];
+            hand.step_to(goal, 0.35, 0.0, 1.0);
+        } else {
+            hand.travel_to(behind, dyaw, 1.0);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::env::Env;
+
+    fn plan_of(suite: Suite, t: u32) -> Vec<Subgoal> {
+        let task = suite::task(suite, t).unwrap();
+        let mut env = Env::new(task).unwrap();
+        env.reset(0);
+        let obs = env.observation(1, 100);
+        let view = ObsScene::new(&obs).unwrap();
+        plan(&view).into_iter().map(|(s, _)| s).collect()
+    }
+
+    #[test]
+    fn plans_put_prerequisites_first_and_closing_last() {
+        // "open the top drawer and put the bowl inside": open, then place.
+        let p = plan_of(Suite::Goal, 3);
+        assert!(matches!(p[0], Subgoal::OpenDrawer { drawer: 2, .. }), "{p:?}");
+        assert!(matches!(p[1], Subgoal::PickPlace { item: 0, .. }), "{p:?}");
+        // "put the black bowl in the bottom drawer and close it": place, then close.
+        let p = plan_of(Suite::Long, 3);
+        assert!(matches!(p.last(), Some(Subgoal::CloseDrawer { drawer: 0, .. })), "{p:?}");
+        // "put the mug in the microwave and close it".
+        let p = plan_of(Suite::Long, 9);
+        assert!(matches!(p[0], Subgoal::PickPlace { dest: Dest { front_entry: true, .. }, .. }), "{p:?}");
+        assert!(matches!(p[1], Subgoal::CloseDoor { .. }), "{p:?}");
+        // "push the plate to the front of the stove" is a push: the plate is too wide to grasp.
+        assert!(matches!(plan_of(Suite::Goal, 5)[0], Subgoal::Push { .. }));
+        assert!(matches!(plan_of(Suite::Goal, 7)[0], Subgoal::TurnKnob { .. }));
+    }
 }

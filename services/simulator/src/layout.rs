@@ -4,8 +4,8 @@
 //! init files are used.
 
 use crate::scene::{
-    object_spec, scene_fixtures, Fixture, FixtureKind, CABINET_HALF, CABINET_TOP,
-    DRAWER_CLOSED_STOP, DRAWER_OPEN, DRAWER_PITCH, STOVE_TOP,
+    object_spec, scene_fixtures, Fixture, FixtureKind, CABINET_HALF, CABINET_TOP, DRAWER_CLOSED_STOP, DRAWER_OPEN,
+    DRAWER_PITCH, STOVE_TOP,
 };
 use crate::suite::{Suite, Task};
 use ipc_schema::entity;
@@ -58,17 +58,8 @@ fn keep_out(f: &Fixture) -> [f64; 4] {
 }
 
 fn region(task: &Task, fixtures: &[Fixture]) -> Region {
-    let y = if fixtures.is_empty() {
-        (-0.2, 0.24)
-    } else {
-        (-0.22, 0.2)
-    };
-    Region {
-        x: (-0.3, 0.3),
-        y,
-        keep_out: fixtures.iter().map(keep_out).collect::<Vec<_>>(),
-    }
-    .with_task(task)
+    let y = if fixtures.is_empty() { (-0.2, 0.24) } else { (-0.22, 0.2) };
+    Region { x: (-0.3, 0.3), y, keep_out: fixtures.iter().map(keep_out).collect::<Vec<_>>() }.with_task(task)
 }
 
 impl Region {
@@ -123,9 +114,7 @@ enum Relation {
 
 fn index_of(task: &Task, key: &str) -> Option<usize> {
     let id = entity::by_key(key)?;
-    task.objects
-        .iter()
-        .position(|o| o.entity == id && o.instance_index == 0)
+    task.objects.iter().position(|o| o.entity == id && o.instance_index == 0)
 }
 
 fn relation_of_first(task: &Task) -> Relation {
@@ -155,17 +144,9 @@ fn relation_of_first(task: &Task) -> Relation {
         return Relation::OnCabinet;
     }
     for (prefix, make) in [("next to the ", 0), ("on the ", 1)] {
-        if let Some(rest) = s
-            .split(" and place")
-            .next()
-            .and_then(|head| head.split(prefix).nth(1))
-        {
+        if let Some(rest) = s.split(" and place").next().and_then(|head| head.split(prefix).nth(1)) {
             if let Some(i) = find(rest.trim()) {
-                return if make == 0 {
-                    Relation::NextTo(i)
-                } else {
-                    Relation::OnTopOf(i)
-                };
+                return if make == 0 { Relation::NextTo(i) } else { Relation::OnTopOf(i) };
             }
         }
     }
@@ -176,11 +157,7 @@ fn relation_of_first(task: &Task) -> Relation {
 /// placed by its relation; the others by rejection sampling (largest first), clear of one another
 /// and of the fixtures.
 pub fn initial_layout(task: &Task, init_index: u32) -> Layout {
-    let mut rng = ChaCha8Rng::seed_from_u64(stream_seed(&[
-        task.suite as u64,
-        task.index as u64,
-        init_index as u64,
-    ]));
+    let mut rng = ChaCha8Rng::seed_from_u64(stream_seed(&[task.suite as u64, task.index as u64, init_index as u64]));
     let fixtures = scene_fixtures(task);
     let area = region(task, &fixtures);
     let n = task.objects.len();
@@ -188,11 +165,7 @@ pub fn initial_layout(task: &Task, init_index: u32) -> Layout {
     let mut joints: Vec<(String, f64)> = Vec::new();
     for f in &fixtures {
         for j in f.joints() {
-            let closed = if f.kind == FixtureKind::Cabinet {
-                DRAWER_CLOSED_STOP
-            } else {
-                0.0
-            };
+            let closed = if f.kind == FixtureKind::Cabinet { DRAWER_CLOSED_STOP } else { 0.0 };
             joints.push((j, closed));
         }
     }
@@ -220,10 +193,7 @@ pub fn initial_layout(task: &Task, init_index: u32) -> Layout {
     let anchored = relation != Relation::Free;
     if anchored {
         order.retain(|&i| i != 0);
-        if matches!(
-            relation,
-            Relation::Between(..) | Relation::NextTo(_) | Relation::OnTopOf(_)
-        ) {
+        if matches!(relation, Relation::Between(..) | Relation::NextTo(_) | Relation::OnTopOf(_)) {
             order.push(0);
         } else {
             order.insert(0, 0);
@@ -255,97 +225,39 @@ pub fn initial_layout(task: &Task, init_index: u32) -> Layout {
                             if gap < radius(task, a) + radius(task, b) + 2.0 * r + 2.0 * CLEARANCE {
                                 continue 'layout;
                             }
-                            (
-                                Placement {
-                                    x: (pa.x + pb.x) / 2.0,
-                                    y: (pa.y + pb.y) / 2.0,
-                                    ..free
-                                },
-                                false,
-                            )
+                            (Placement { x: (pa.x + pb.x) / 2.0, y: (pa.y + pb.y) / 2.0, ..free }, false)
                         }
                         Relation::NextTo(a) => {
                             let Some(pa) = get(a) else { continue 'layout };
                             let d = radius(task, a) + r + CLEARANCE + 0.01;
-                            let ang: f64 =
-                                rng.random_range(-std::f64::consts::PI..std::f64::consts::PI);
-                            (
-                                Placement {
-                                    x: pa.x + d * ang.cos(),
-                                    y: pa.y + d * ang.sin(),
-                                    ..free
-                                },
-                                false,
-                            )
+                            let ang: f64 = rng.random_range(-std::f64::consts::PI..std::f64::consts::PI);
+                            (Placement { x: pa.x + d * ang.cos(), y: pa.y + d * ang.sin(), ..free }, false)
                         }
-                        Relation::TableCenter => (
-                            Placement {
-                                x: 0.0,
-                                y: -0.05,
-                                ..free
-                            },
-                            false,
-                        ),
+                        Relation::TableCenter => (Placement { x: 0.0, y: -0.05, ..free }, false),
                         Relation::OnTopOf(a) => {
                             let Some(pa) = get(a) else { continue 'layout };
-                            let top = object_spec(task.objects[a].entity)
-                                .map_or(0.0, |s| 2.0 * s.shape.half_height());
-                            (
-                                Placement {
-                                    x: pa.x,
-                                    y: pa.y,
-                                    z: pa.z + top,
-                                    ..free
-                                },
-                                true,
-                            )
+                            let top = object_spec(task.objects[a].entity).map_or(0.0, |s| 2.0 * s.shape.half_height());
+                            (Placement { x: pa.x, y: pa.y, z: pa.z + top, ..free }, true)
                         }
                         Relation::OnStove => {
-                            let Some(s) = fixtures.iter().find(|f| f.kind == FixtureKind::Stove)
-                            else {
+                            let Some(s) = fixtures.iter().find(|f| f.kind == FixtureKind::Stove) else {
                                 continue 'layout;
                             };
-                            (
-                                Placement {
-                                    x: s.pos[0],
-                                    y: s.pos[1],
-                                    z: STOVE_TOP + 0.004,
-                                    ..free
-                                },
-                                true,
-                            )
+                            (Placement { x: s.pos[0], y: s.pos[1], z: STOVE_TOP + 0.004, ..free }, true)
                         }
                         Relation::OnCabinet => {
-                            let Some(c) = fixtures.iter().find(|f| f.kind == FixtureKind::Cabinet)
-                            else {
+                            let Some(c) = fixtures.iter().find(|f| f.kind == FixtureKind::Cabinet) else {
                                 continue 'layout;
                             };
-                            (
-                                Placement {
-                                    x: c.pos[0],
-                                    y: c.pos[1] - 0.02,
-                                    z: CABINET_TOP,
-                                    ..free
-                                },
-                                true,
-                            )
+                            (Placement { x: c.pos[0], y: c.pos[1] - 0.02, z: CABINET_TOP, ..free }, true)
                         }
                         Relation::InTopDrawer => {
-                            let Some(c) = fixtures.iter().find(|f| f.kind == FixtureKind::Cabinet)
-                            else {
+                            let Some(c) = fixtures.iter().find(|f| f.kind == FixtureKind::Cabinet) else {
                                 continue 'layout;
                             };
                             // In the part of the open drawer that sticks out of the carcass.
                             let y = c.pos[1] + DRAWER_OPEN - 0.035;
-                            (
-                                Placement {
-                                    x: c.pos[0],
-                                    y,
-                                    z: 2.0 * DRAWER_PITCH + 0.02,
-                                    ..free
-                                },
-                                true,
-                            )
+                            (Placement { x: c.pos[0], y, z: 2.0 * DRAWER_PITCH + 0.02, ..free }, true)
                         }
                         Relation::Free => (free, false),
                     }
@@ -375,24 +287,14 @@ pub fn initial_layout(task: &Task, init_index: u32) -> Layout {
         // "the left plate" is plate_1: swap the two plates' spots if needed.
         order_left_right(task, &mut placed, "plate");
     }
-    Layout {
-        init_index,
-        placements: placed.into_iter().map(|(_, p)| p).collect(),
-        joints,
-    }
+    Layout { init_index, placements: placed.into_iter().map(|(_, p)| p).collect(), joints }
 }
 
 fn order_left_right(task: &Task, placed: &mut [(usize, Placement)], key: &str) {
     let Some(id) = entity::by_key(key) else {
         return;
     };
-    let idx: Vec<usize> = task
-        .objects
-        .iter()
-        .enumerate()
-        .filter(|(_, o)| o.entity == id)
-        .map(|(i, _)| i)
-        .collect();
+    let idx: Vec<usize> = task.objects.iter().enumerate().filter(|(_, o)| o.entity == id).map(|(i, _)| i).collect();
     if let [a, b] = idx[..] {
         if placed[a].1.x > placed[b].1.x {
             let (pa, pb) = (placed[a].1, placed[b].1);
@@ -431,13 +333,7 @@ mod tests {
         for t in all_tasks() {
             for k in 0..INIT_STATES_PER_TASK {
                 let l = initial_layout(t, k);
-                assert_eq!(
-                    l.placements.len(),
-                    t.objects.len(),
-                    "{} {} init {k}",
-                    t.suite,
-                    t.index
-                );
+                assert_eq!(l.placements.len(), t.objects.len(), "{} {} init {k}", t.suite, t.index);
                 for a in 0..l.placements.len() {
                     for b in a + 1..l.placements.len() {
                         let (p, q) = (l.placements[a], l.placements[b]);
@@ -464,27 +360,13 @@ mod tests {
             // Objects: bowl_1, bowl_2, cookies, ramekin, plate.
             let l = initial_layout(task(Suite::Spatial, 0).unwrap(), k);
             let (bowl, plate, ramekin) = (l.placements[0], l.placements[4], l.placements[3]);
-            assert!(
-                (bowl.x - (plate.x + ramekin.x) / 2.0).abs() < 1e-9,
-                "between"
-            );
+            assert!((bowl.x - (plate.x + ramekin.x) / 2.0).abs() < 1e-9, "between");
             let l = initial_layout(task(Suite::Spatial, 3).unwrap(), k);
-            assert!(
-                dist(l.placements[0], l.placements[2]) < 1e-9 && l.placements[0].z > 0.0,
-                "on the cookie box"
-            );
+            assert!(dist(l.placements[0], l.placements[2]) < 1e-9 && l.placements[0].z > 0.0, "on the cookie box");
             let l = initial_layout(task(Suite::Spatial, 1).unwrap(), k);
-            assert!(
-                dist(l.placements[0], l.placements[3]) < 0.15,
-                "next to the ramekin"
-            );
+            assert!(dist(l.placements[0], l.placements[3]) < 0.15, "next to the ramekin");
             let l = initial_layout(task(Suite::Spatial, 4).unwrap(), k);
-            assert!(
-                l.joints
-                    .iter()
-                    .any(|(n, v)| n.ends_with("_top") && *v == DRAWER_OPEN),
-                "top drawer open"
-            );
+            assert!(l.joints.iter().any(|(n, v)| n.ends_with("_top") && *v == DRAWER_OPEN), "top drawer open");
             let l = initial_layout(task(Suite::Long, 4).unwrap(), k);
             let plates: Vec<Placement> = task(Suite::Long, 4)
                 .unwrap()

@@ -18,15 +18,8 @@ struct Args {
 }
 
 fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_target(false)
-        .init();
+    tracing_subscriber::fmt().with_writer(std::io::stderr).with_target(false).init();
     let args = Args::parse();
-    run(&SimulatorConfig {
-        id: ConstellationId::new(&args.id)?,
-        direct: args.direct,
-        tokenizer: args.tokenizer,
-    })?;
+    run(&SimulatorConfig { id: ConstellationId::new(&args.id)?, direct: args.direct, tokenizer: args.tokenizer })?;
     Ok(())
 }

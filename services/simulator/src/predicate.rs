@@ -4,9 +4,8 @@
 use crate::env::Env;
 use crate::rotation::rotate;
 use crate::scene::{
-    Fixture, FixtureKind, BASKET_HALF, BASKET_HEIGHT, BASKET_WALL, CABINET_HALF, CABINET_TOP,
-    CADDY_HALF, MICROWAVE_CEILING, MICROWAVE_FLOOR, MICROWAVE_HALF, RACK_HALF, RACK_TOP,
-    STOVE_HALF, STOVE_TOP,
+    Fixture, FixtureKind, BASKET_HALF, BASKET_HEIGHT, BASKET_WALL, CABINET_HALF, CABINET_TOP, CADDY_HALF,
+    MICROWAVE_CEILING, MICROWAVE_FLOOR, MICROWAVE_HALF, RACK_HALF, RACK_TOP, STOVE_HALF, STOVE_TOP,
 };
 use crate::suite::GoalPredicate;
 
@@ -43,32 +42,48 @@ impl RegionBox {
     }
 
     fn around(c: [f64; 2], half: [f64; 2], z: (f64, f64)) -> Self {
-        Self {
-            min: [c[0] - half[0], c[1] - half[1], z.0],
-            max: [c[0] + half[0], c[1] + half[1], z.1],
-        }
+        Self { min: [c[0] - half[0], c[1] - half[1], z.0], max: [c[0] + half[0], c[1] + half[1], z.1] }
     }
 }
 
 /// Whether `point` lies inside the containment box of a basket centred at `basket_pos`.
 pub fn inside_basket(point: [f64; 3], basket_pos: [f64; 3], basket_quat: [f64; 4]) -> bool {
-    let inv = [
-        basket_quat[0],
-        -basket_quat[1],
-        -basket_quat[2],
-        -basket_quat[3],
-    ];
-    let d = [
-        point[0] - basket_pos[0],
-        point[1] - basket_pos[1],
-        point[2] - basket_pos[2],
-    ];
+    let inv = [basket_quat[0], -basket_quat[1], -basket_quat[2], -basket_quat[3]];
+    let d = [point[0] - basket_pos[0], point[1] - basket_pos[1], point[2] - basket_pos[2]];
     let local = rotate(inv, d);
     let floor = -BASKET_HEIGHT / 2.0;
     local[0].abs() < BASKET_HALF[0] - BASKET_WALL
         && local[1].abs() < BASKET_HALF[1] - BASKET_WALL
         && local[2] > floor
         && local[2] < floor + BASKET_CONTAIN_TOP
+}
+
+/// What predicates need to know of a world: implemented by the simulated world and by an
+/// observation (so the expert judges its subgoals with the same regions the simulator uses).
+pub trait SceneView {
+    /// The scene's fixtures.
+    fn fixtures(&self) -> &[Fixture];
+    /// Position of a fixture joint by name.
+    fn joint(&self, name: &str) -> Option<f64>;
+    /// Index (task object order) of an object instance.
+    fn item_index(&self, instance: &str) -> Option<usize>;
+    /// World position of object `index`.
+    fn item_pos(&self, index: usize) -> [f64; 3];
+}
+
+impl SceneView for Env {
+    fn fixtures(&self) -> &[Fixture] {
+        Env::fixtures(self)
+    }
+    fn joint(&self, name: &str) -> Option<f64> {
+        self.joint_qpos(name)
+    }
+    fn item_index(&self, instance: &str) -> Option<usize> {
+        Env::item_index(self, instance)
+    }
+    fn item_pos(&self, index: usize) -> [f64; 3] {
+        self.item_pose(index).0
+    }
 }
 
 /// What a goal names as the place: an object, or a region of a fixture or of the table.
@@ -98,38 +113,23 @@ pub enum FixtureRegion {
 
 /// Resolves a BDDL place name (`basket_1_contain_region`, `wooden_cabinet_1_top_region`,
 /// `main_table_stove_front_region`, `plate_1`) against the scene.
-pub fn resolve_place(env: &Env, name: &str) -> Option<Place> {
+pub fn resolve_place(env: &dyn SceneView, name: &str) -> Option<Place> {
     if let Some(i) = env.item_index(name) {
-        return Some(Place::Object {
-            index: i,
-            contain: false,
-        });
+        return Some(Place::Object { index: i, contain: false });
     }
     if let Some(obj) = name.strip_suffix("_contain_region") {
         if let Some(i) = env.item_index(obj) {
-            return Some(Place::Object {
-                index: i,
-                contain: true,
-            });
+            return Some(Place::Object { index: i, contain: true });
         }
     }
     if name.ends_with("_stove_front_region") {
-        let stove = env
-            .fixtures()
-            .iter()
-            .position(|f| f.kind == FixtureKind::Stove)?;
+        let stove = env.fixtures().iter().position(|f| f.kind == FixtureKind::Stove)?;
         return Some(Place::StoveFront { stove });
     }
     if name.ends_with("_plate_right_region") {
-        return Some(Place::RightOf {
-            index: env.item_index("plate_1")?,
-        });
+        return Some(Place::RightOf { index: env.item_index("plate_1")? });
     }
-    let (index, f) = env
-        .fixtures()
-        .iter()
-        .enumerate()
-        .find(|(_, f)| name.starts_with(&format!("{}_", f.instance)))?;
+    let (index, f) = env.fixtures().iter().enumerate().find(|(_, f)| name.starts_with(&format!("{}_", f.instance)))?;
     let suffix = &name[f.instance.len() + 1..];
     let region = match (f.kind, suffix) {
         (FixtureKind::Stove, "cook_region") => FixtureRegion::CookRegion,
@@ -147,44 +147,26 @@ pub fn resolve_place(env: &Env, name: &str) -> Option<Place> {
 
 /// Name of a cabinet's drawer joint.
 pub fn drawer_joint(f: &Fixture, drawer: usize) -> String {
-    format!(
-        "{}_{}",
-        f.instance,
-        ["bottom", "middle", "top"][drawer.min(2)]
-    )
+    format!("{}_{}", f.instance, ["bottom", "middle", "top"][drawer.min(2)])
 }
 
 /// The world box of a fixture region (drawers move with their slide).
-pub fn region_box(env: &Env, f: &Fixture, region: FixtureRegion) -> RegionBox {
+pub fn region_box(env: &dyn SceneView, f: &Fixture, region: FixtureRegion) -> RegionBox {
     let c = f.pos;
     match region {
-        FixtureRegion::CookRegion => {
-            RegionBox::around(c, [0.07, 0.07], (STOVE_TOP, STOVE_TOP + 0.15))
-        }
-        FixtureRegion::TopSide => {
-            RegionBox::around(c, CABINET_HALF, (CABINET_TOP, CABINET_TOP + 0.2))
-        }
+        FixtureRegion::CookRegion => RegionBox::around(c, [0.07, 0.07], (STOVE_TOP, STOVE_TOP + 0.15)),
+        FixtureRegion::TopSide => RegionBox::around(c, CABINET_HALF, (CABINET_TOP, CABINET_TOP + 0.2)),
         FixtureRegion::Drawer(d) => {
-            let slide = env.joint_qpos(&drawer_joint(f, d)).unwrap_or(0.0);
+            let slide = env.joint(&drawer_joint(f, d)).unwrap_or(0.0);
             let z0 = d as f64 * crate::scene::DRAWER_PITCH + 0.02;
-            RegionBox::around(
-                [c[0], c[1] + slide],
-                [CABINET_HALF[0] - 0.03, 0.085],
-                (z0, z0 + 0.09),
-            )
+            RegionBox::around([c[0], c[1] + slide], [CABINET_HALF[0] - 0.03, 0.085], (z0, z0 + 0.09))
         }
-        FixtureRegion::RackTop => RegionBox::around(
-            c,
-            [RACK_HALF[0] - 0.01, RACK_HALF[1] - 0.01],
-            (RACK_TOP, RACK_TOP + 0.3),
-        ),
+        FixtureRegion::RackTop => {
+            RegionBox::around(c, [RACK_HALF[0] - 0.01, RACK_HALF[1] - 0.01], (RACK_TOP, RACK_TOP + 0.3))
+        }
         FixtureRegion::CaddyBack => RegionBox {
             min: [c[0] - CADDY_HALF[0] + 0.01, c[1] + 0.005, 0.0],
-            max: [
-                c[0] + CADDY_HALF[0] - 0.01,
-                c[1] + CADDY_HALF[1] - 0.01,
-                0.2,
-            ],
+            max: [c[0] + CADDY_HALF[0] - 0.01, c[1] + CADDY_HALF[1] - 0.01, 0.2],
         },
         FixtureRegion::Heating => RegionBox::around(
             c,
@@ -195,23 +177,15 @@ pub fn region_box(env: &Env, f: &Fixture, region: FixtureRegion) -> RegionBox {
 }
 
 /// The world box of a table region.
-pub fn table_region(env: &Env, place: &Place) -> Option<RegionBox> {
+pub fn table_region(env: &dyn SceneView, place: &Place) -> Option<RegionBox> {
     match *place {
         Place::StoveFront { stove } => {
             let s = env.fixtures().get(stove)?;
-            Some(RegionBox::around(
-                [s.pos[0], s.pos[1] - STOVE_HALF[1] - 0.13],
-                [0.09, 0.07],
-                (-0.01, 0.2),
-            ))
+            Some(RegionBox::around([s.pos[0], s.pos[1] - STOVE_HALF[1] - 0.13], [0.09, 0.07], (-0.01, 0.2)))
         }
         Place::RightOf { index } => {
-            let (p, _) = env.item_pose(index);
-            Some(RegionBox::around(
-                [p[0] + 0.16, p[1]],
-                [0.06, 0.07],
-                (-0.01, 0.2),
-            ))
+            let p = env.item_pos(index);
+            Some(RegionBox::around([p[0] + 0.16, p[1]], [0.06, 0.07], (-0.01, 0.2)))
         }
         _ => None,
     }
@@ -229,12 +203,8 @@ pub fn on_holds(env: &Env, a: &str, place: &str) -> bool {
             let dxy = ((pa[0] - pb[0]).powi(2) + (pa[1] - pb[1]).powi(2)).sqrt();
             pb[2] <= pa[2] && dxy < ON_XY && env.items_touch(ia, ib)
         }
-        Place::Fixture { index, region } => {
-            region_box(env, &env.fixtures()[index], region).contains(pa)
-        }
-        Place::StoveFront { .. } | Place::RightOf { .. } => {
-            table_region(env, &place).is_some_and(|b| b.contains(pa))
-        }
+        Place::Fixture { index, region } => region_box(env, &env.fixtures()[index], region).contains(pa),
+        Place::StoveFront { .. } | Place::RightOf { .. } => table_region(env, &place).is_some_and(|b| b.contains(pa)),
     }
 }
 
@@ -250,29 +220,43 @@ pub fn in_holds(env: &Env, a: &str, place: &str) -> bool {
             inside_basket(pa, pb, qb) && env.items_touch(ia, ib)
         }
         Place::Fixture { index, region } => {
-            region_box(env, &env.fixtures()[index], region).contains(pa)
-                && env.item_touches_fixture(ia, index)
+            region_box(env, &env.fixtures()[index], region).contains(pa) && env.item_touches_fixture(ia, index)
         }
         _ => false,
     }
 }
 
 /// Slide or hinge position of what an Open/Close/TurnOn names.
-fn articulation(env: &Env, name: &str) -> Option<(FixtureKind, f64)> {
-    if let Some(Place::Fixture {
-        index,
-        region: FixtureRegion::Drawer(d),
-    }) = resolve_place(env, name)
-    {
+pub fn articulation(env: &dyn SceneView, name: &str) -> Option<(FixtureKind, f64)> {
+    if let Some(Place::Fixture { index, region: FixtureRegion::Drawer(d) }) = resolve_place(env, name) {
         let f = &env.fixtures()[index];
-        return Some((FixtureKind::Cabinet, env.joint_qpos(&drawer_joint(f, d))?));
+        return Some((FixtureKind::Cabinet, env.joint(&drawer_joint(f, d))?));
     }
     let f = env.fixtures().iter().find(|f| f.instance == name)?;
     match f.kind {
-        FixtureKind::Microwave => Some((f.kind, env.joint_qpos(&format!("{}_door", f.instance))?)),
-        FixtureKind::Stove => Some((f.kind, env.joint_qpos(&format!("{}_knob", f.instance))?)),
+        FixtureKind::Microwave => Some((f.kind, env.joint(&format!("{}_door", f.instance))?)),
+        FixtureKind::Stove => Some((f.kind, env.joint(&format!("{}_knob", f.instance))?)),
         _ => None,
     }
+}
+
+/// Whether an Open/Close/TurnOn predicate holds for the joint positions of `view`; `None` for
+/// the other predicates or a name the scene does not have.
+pub fn articulation_holds(view: &dyn SceneView, p: &GoalPredicate) -> Option<bool> {
+    Some(match p {
+        GoalPredicate::Open(x) => match articulation(view, x)? {
+            (FixtureKind::Cabinet, q) => q < DRAWER_OPEN_BELOW,
+            (FixtureKind::Microwave, q) => q < DOOR_OPEN_BELOW,
+            _ => false,
+        },
+        GoalPredicate::Close(x) => match articulation(view, x)? {
+            (FixtureKind::Cabinet, q) => q > DRAWER_CLOSED_ABOVE,
+            (FixtureKind::Microwave, q) => q > DOOR_CLOSED_ABOVE,
+            _ => false,
+        },
+        GoalPredicate::TurnOn(x) => matches!(articulation(view, x)?, (FixtureKind::Stove, q) if q >= KNOB_ON_FROM),
+        _ => return None,
+    })
 }
 
 /// Whether one predicate holds now.
@@ -280,19 +264,7 @@ pub fn holds(env: &Env, p: &GoalPredicate) -> bool {
     match p {
         GoalPredicate::On(a, b) => on_holds(env, a, b),
         GoalPredicate::In(a, b) => in_holds(env, a, b),
-        GoalPredicate::Open(x) => match articulation(env, x) {
-            Some((FixtureKind::Cabinet, q)) => q < DRAWER_OPEN_BELOW,
-            Some((FixtureKind::Microwave, q)) => q < DOOR_OPEN_BELOW,
-            _ => false,
-        },
-        GoalPredicate::Close(x) => match articulation(env, x) {
-            Some((FixtureKind::Cabinet, q)) => q > DRAWER_CLOSED_ABOVE,
-            Some((FixtureKind::Microwave, q)) => q > DOOR_CLOSED_ABOVE,
-            _ => false,
-        },
-        GoalPredicate::TurnOn(x) => {
-            matches!(articulation(env, x), Some((FixtureKind::Stove, q)) if q >= KNOB_ON_FROM)
-        }
+        _ => articulation_holds(env, p).unwrap_or(false),
     }
 }
 
@@ -336,24 +308,12 @@ mod tests {
         // 1 mm into the plate, so the contact registers (a resting object sinks that far).
         let bowl_z = 0.012 + 0.022 - 0.001;
         e.set_state(&[(3, plate_at, UP), (0, [0.06, -0.1, bowl_z], UP)], &[]);
-        assert!(
-            on_holds(&e, "akita_black_bowl_1", "plate_1"),
-            "resting, 1 cm off centre"
-        );
+        assert!(on_holds(&e, "akita_black_bowl_1", "plate_1"), "resting, 1 cm off centre");
         e.set_state(&[(0, [0.05 + 0.04, -0.1, bowl_z], UP)], &[]);
-        assert!(
-            !on_holds(&e, "akita_black_bowl_1", "plate_1"),
-            "4 cm off centre"
-        );
+        assert!(!on_holds(&e, "akita_black_bowl_1", "plate_1"), "4 cm off centre");
         e.set_state(&[(0, [0.05, -0.1, bowl_z + 0.05], UP)], &[]);
-        assert!(
-            !on_holds(&e, "akita_black_bowl_1", "plate_1"),
-            "hovering: no contact"
-        );
-        assert!(
-            !on_holds(&e, "plate_1", "akita_black_bowl_1"),
-            "the plate lies below the bowl"
-        );
+        assert!(!on_holds(&e, "akita_black_bowl_1", "plate_1"), "hovering: no contact");
+        assert!(!on_holds(&e, "plate_1", "akita_black_bowl_1"), "the plate lies below the bowl");
     }
 
     #[test]
@@ -364,15 +324,9 @@ mod tests {
         e.set_state(&[(0, [bp[0], bp[1], 0.008 + 0.045 - 0.001], UP)], &[]);
         assert!(in_holds(&e, "alphabet_soup_1", "basket_1_contain_region"));
         e.set_state(&[(0, [bp[0], bp[1], 0.3], UP)], &[]);
-        assert!(
-            !in_holds(&e, "alphabet_soup_1", "basket_1_contain_region"),
-            "above the rim"
-        );
+        assert!(!in_holds(&e, "alphabet_soup_1", "basket_1_contain_region"), "above the rim");
         e.set_state(&[(0, [bp[0] + 0.3, bp[1], 0.045], UP)], &[]);
-        assert!(
-            !in_holds(&e, "alphabet_soup_1", "basket_1_contain_region"),
-            "beside it"
-        );
+        assert!(!in_holds(&e, "alphabet_soup_1", "basket_1_contain_region"), "beside it");
     }
 
     #[test]
@@ -380,18 +334,11 @@ mod tests {
         let mut e = env(Suite::Goal, 0);
         let open = GoalPredicate::Open("wooden_cabinet_1_middle_region".into());
         let close = GoalPredicate::Close("wooden_cabinet_1_middle_region".into());
-        for (q, is_open, is_closed) in [
-            (-0.15, true, false),
-            (-0.13, false, false),
-            (0.005, false, true),
-            (-0.001, false, false),
-        ] {
+        for (q, is_open, is_closed) in
+            [(-0.15, true, false), (-0.13, false, false), (0.005, false, true), (-0.001, false, false)]
+        {
             e.set_state(&[], &[("wooden_cabinet_1_middle", q)]);
-            assert_eq!(
-                (holds(&e, &open), holds(&e, &close)),
-                (is_open, is_closed),
-                "slide at {q}"
-            );
+            assert_eq!((holds(&e, &open), holds(&e, &close)), (is_open, is_closed), "slide at {q}");
         }
     }
 
@@ -417,31 +364,16 @@ mod tests {
         // The yellow and white mug resting inside, on the floor of the oven.
         let mug = e.item_index("white_yellow_mug_1").unwrap();
         let m = e.fixtures()[0].pos;
-        e.set_state(
-            &[(mug, [m[0], m[1], MICROWAVE_FLOOR + 0.04 - 0.001], UP)],
-            &[("microwave_1_door", -1.5)],
-        );
-        assert!(in_holds(
-            &e,
-            "white_yellow_mug_1",
-            "microwave_1_heating_region"
-        ));
+        e.set_state(&[(mug, [m[0], m[1], MICROWAVE_FLOOR + 0.04 - 0.001], UP)], &[("microwave_1_door", -1.5)]);
+        assert!(in_holds(&e, "white_yellow_mug_1", "microwave_1_heating_region"));
         e.set_state(&[(mug, [m[0], m[1] - 0.4, 0.04], UP)], &[]);
-        assert!(!in_holds(
-            &e,
-            "white_yellow_mug_1",
-            "microwave_1_heating_region"
-        ));
+        assert!(!in_holds(&e, "white_yellow_mug_1", "microwave_1_heating_region"));
     }
 
     #[test]
     fn fixture_regions_resolve_and_follow_the_drawer() {
         let mut e = env(Suite::Goal, 3);
-        let Some(Place::Fixture { index, region }) =
-            resolve_place(&e, "wooden_cabinet_1_top_region")
-        else {
-            panic!()
-        };
+        let Some(Place::Fixture { index, region }) = resolve_place(&e, "wooden_cabinet_1_top_region") else { panic!() };
         assert_eq!(region, FixtureRegion::Drawer(2));
         let f = e.fixtures()[index].clone();
         e.set_state(&[], &[("wooden_cabinet_1_top", 0.01)]);

@@ -22,11 +22,7 @@ pub fn quat_from_axis_angle(v: [f64; 3]) -> [f64; 4] {
 
 /// Axis-angle vector of a unit quaternion (angle in [0, pi]).
 pub fn axis_angle_from_quat(q: [f64; 4]) -> [f64; 3] {
-    let q = if q[0] < 0.0 {
-        [-q[0], -q[1], -q[2], -q[3]]
-    } else {
-        q
-    };
+    let q = if q[0] < 0.0 { [-q[0], -q[1], -q[2], -q[3]] } else { q };
     let s = (q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt();
     if s < 1e-12 {
         return [0.0; 3];
@@ -69,10 +65,7 @@ pub fn wrap_angle(a: f64) -> f64 {
 
 /// Rotates vector `v` by unit quaternion `q`.
 pub fn rotate(q: [f64; 4], v: [f64; 3]) -> [f64; 3] {
-    let p = quat_mul(
-        quat_mul(q, [0.0, v[0], v[1], v[2]]),
-        [q[0], -q[1], -q[2], -q[3]],
-    );
+    let p = quat_mul(quat_mul(q, [0.0, v[0], v[1], v[2]]), [q[0], -q[1], -q[2], -q[3]]);
     [p[1], p[2], p[3]]
 }
 

@@ -82,86 +82,39 @@ pub struct ObjectSpec {
 /// Shape, mass and colour of an object entity; `None` for fixtures.
 pub fn object_spec(id: EntityId) -> Option<ObjectSpec> {
     let e = entity::get(id)?;
-    let solid = |shape, mass, rgba| ObjectSpec {
-        shape,
-        build: Build::Solid,
-        mass,
-        rgba,
-        graspable: true,
-    };
+    let solid = |shape, mass, rgba| ObjectSpec { shape, build: Build::Solid, mass, rgba, graspable: true };
     Some(match e.key {
         "alphabet_soup" => solid(Shape::Cylinder(0.033, 0.045), 0.30, [0.80, 0.20, 0.15, 1.0]),
         "tomato_sauce" => solid(Shape::Cylinder(0.032, 0.045), 0.30, [0.85, 0.10, 0.10, 1.0]),
         "bbq_sauce" => solid(Shape::Cylinder(0.028, 0.065), 0.30, [0.40, 0.20, 0.10, 1.0]),
         "salad_dressing" => solid(Shape::Cylinder(0.028, 0.07), 0.30, [0.55, 0.70, 0.30, 1.0]),
-        "ketchup" => solid(
-            Shape::Box([0.025, 0.016, 0.065]),
-            0.25,
-            [0.90, 0.05, 0.05, 1.0],
-        ),
-        "milk" => solid(
-            Shape::Box([0.028, 0.028, 0.07]),
-            0.30,
-            [0.95, 0.95, 0.95, 1.0],
-        ),
-        "orange_juice" => solid(
-            Shape::Box([0.028, 0.028, 0.07]),
-            0.30,
-            [1.00, 0.60, 0.10, 1.0],
-        ),
-        "butter" => solid(
-            Shape::Box([0.035, 0.018, 0.016]),
-            0.12,
-            [0.98, 0.90, 0.45, 1.0],
-        ),
-        "cream_cheese" => solid(
-            Shape::Box([0.03, 0.02, 0.016]),
-            0.12,
-            [0.70, 0.80, 0.95, 1.0],
-        ),
-        "chocolate_pudding" => solid(
-            Shape::Box([0.032, 0.022, 0.016]),
-            0.12,
-            [0.45, 0.25, 0.10, 1.0],
-        ),
-        "glazed_rim_porcelain_ramekin" => {
-            solid(Shape::Cylinder(0.036, 0.02), 0.15, [0.92, 0.90, 0.85, 1.0])
-        }
-        "cookies" => solid(
-            Shape::Box([0.05, 0.035, 0.02]),
-            0.15,
-            [0.85, 0.55, 0.25, 1.0],
-        ),
+        "ketchup" => solid(Shape::Box([0.025, 0.016, 0.065]), 0.25, [0.90, 0.05, 0.05, 1.0]),
+        "milk" => solid(Shape::Box([0.028, 0.028, 0.07]), 0.30, [0.95, 0.95, 0.95, 1.0]),
+        "orange_juice" => solid(Shape::Box([0.028, 0.028, 0.07]), 0.30, [1.00, 0.60, 0.10, 1.0]),
+        "butter" => solid(Shape::Box([0.035, 0.018, 0.016]), 0.12, [0.98, 0.90, 0.45, 1.0]),
+        "cream_cheese" => solid(Shape::Box([0.03, 0.02, 0.016]), 0.12, [0.70, 0.80, 0.95, 1.0]),
+        "chocolate_pudding" => solid(Shape::Box([0.032, 0.022, 0.016]), 0.12, [0.45, 0.25, 0.10, 1.0]),
+        "glazed_rim_porcelain_ramekin" => solid(Shape::Cylinder(0.036, 0.02), 0.15, [0.92, 0.90, 0.85, 1.0]),
+        "cookies" => solid(Shape::Box([0.05, 0.035, 0.02]), 0.15, [0.85, 0.55, 0.25, 1.0]),
         "wine_bottle" => solid(Shape::Cylinder(0.032, 0.1), 0.45, [0.15, 0.30, 0.15, 1.0]),
         "moka_pot" => solid(Shape::Cylinder(0.038, 0.05), 0.35, [0.55, 0.55, 0.60, 1.0]),
         "porcelain_mug" => solid(Shape::Cylinder(0.034, 0.04), 0.20, [0.97, 0.97, 0.97, 1.0]),
         "white_yellow_mug" => solid(Shape::Cylinder(0.034, 0.04), 0.20, [0.98, 0.88, 0.35, 1.0]),
         "red_coffee_mug" => solid(Shape::Cylinder(0.034, 0.04), 0.20, [0.75, 0.10, 0.10, 1.0]),
-        "black_book" => solid(
-            Shape::Box([0.05, 0.014, 0.065]),
-            0.20,
-            [0.08, 0.08, 0.08, 1.0],
-        ),
-        "chefmate_8_frypan" => ObjectSpec {
-            graspable: false,
-            ..solid(Shape::Cylinder(0.075, 0.015), 0.6, [0.2, 0.2, 0.2, 1.0])
-        },
-        "plate" => ObjectSpec {
-            graspable: false,
-            ..solid(Shape::Cylinder(0.07, 0.006), 0.25, [0.95, 0.95, 0.92, 1.0])
-        },
-        "akita_black_bowl" => ObjectSpec {
-            build: Build::Bowl,
-            ..solid(Shape::Cylinder(0.044, 0.022), 0.2, [0.10, 0.10, 0.10, 1.0])
-        },
+        "black_book" => solid(Shape::Box([0.05, 0.014, 0.065]), 0.20, [0.08, 0.08, 0.08, 1.0]),
+        "chefmate_8_frypan" => {
+            ObjectSpec { graspable: false, ..solid(Shape::Cylinder(0.075, 0.015), 0.6, [0.2, 0.2, 0.2, 1.0]) }
+        }
+        "plate" => {
+            ObjectSpec { graspable: false, ..solid(Shape::Cylinder(0.07, 0.006), 0.25, [0.95, 0.95, 0.92, 1.0]) }
+        }
+        "akita_black_bowl" => {
+            ObjectSpec { build: Build::Bowl, ..solid(Shape::Cylinder(0.044, 0.022), 0.2, [0.10, 0.10, 0.10, 1.0]) }
+        }
         "basket" => ObjectSpec {
             build: Build::Basket,
             graspable: false,
-            ..solid(
-                Shape::Box([BASKET_HALF[0], BASKET_HALF[1], BASKET_HEIGHT / 2.0]),
-                1.2,
-                [0.55, 0.38, 0.2, 1.0],
-            )
+            ..solid(Shape::Box([BASKET_HALF[0], BASKET_HALF[1], BASKET_HEIGHT / 2.0]), 1.2, [0.55, 0.38, 0.2, 1.0])
         },
         _ => return None,
     })
@@ -228,10 +181,7 @@ impl Fixture {
     pub fn joints(&self) -> Vec<String> {
         let n = &self.instance;
         match self.kind {
-            FixtureKind::Cabinet => ["bottom", "middle", "top"]
-                .iter()
-                .map(|d| format!("{n}_{d}"))
-                .collect(),
+            FixtureKind::Cabinet => ["bottom", "middle", "top"].iter().map(|d| format!("{n}_{d}")).collect(),
             FixtureKind::Stove => vec![format!("{n}_knob")],
             FixtureKind::Microwave => vec![format!("{n}_door")],
             FixtureKind::WineRack | FixtureKind::DeskCaddy => vec![],
@@ -255,13 +205,7 @@ pub fn scene_fixtures(task: &Task) -> Vec<Fixture> {
     let kinds: Vec<(String, EntityId, FixtureKind)> = task
         .fixtures
         .iter()
-        .filter_map(|f| {
-            Some((
-                f.instance.clone(),
-                f.entity,
-                fixture_kind(entity::get(f.entity)?.key)?,
-            ))
-        })
+        .filter_map(|f| Some((f.instance.clone(), f.entity, fixture_kind(entity::get(f.entity)?.key)?)))
         .collect();
     let has_stove = kinds.iter().any(|k| k.2 == FixtureKind::Stove);
     let slot = |kind: FixtureKind| -> [f64; 2] {
@@ -280,26 +224,14 @@ pub fn scene_fixtures(task: &Task) -> Vec<Fixture> {
             FixtureKind::Microwave => [0.12, 0.22],
         }
     };
-    kinds
-        .into_iter()
-        .map(|(instance, entity, kind)| Fixture {
-            instance,
-            entity,
-            kind,
-            pos: slot(kind),
-        })
-        .collect()
+    kinds.into_iter().map(|(instance, entity, kind)| Fixture { instance, entity, kind, pos: slot(kind) }).collect()
 }
 
 /// Why a task has no scene.
 #[derive(Debug, thiserror::Error)]
 pub enum SceneError {
     #[error("task {suite} {task}: object {instance} has no shape in this build")]
-    UnknownObject {
-        suite: Suite,
-        task: u32,
-        instance: String,
-    },
+    UnknownObject { suite: Suite, task: u32, instance: String },
 }
 
 fn rgba(c: [f32; 4]) -> String {
@@ -311,9 +243,7 @@ fn object_mjcf(name: &str, spec: &ObjectSpec) -> String {
     let m = spec.mass;
     let geoms = match (spec.build, spec.shape) {
         (Build::Solid, Shape::Box([x, y, z])) => {
-            format!(
-                r#"      <geom name="{name}" type="box" size="{x} {y} {z}" mass="{m}" rgba="{c}" class="object"/>"#
-            )
+            format!(r#"      <geom name="{name}" type="box" size="{x} {y} {z}" mass="{m}" rgba="{c}" class="object"/>"#)
         }
         (Build::Solid, Shape::Cylinder(r, h)) => {
             format!(
@@ -358,9 +288,7 @@ fn object_mjcf(name: &str, spec: &ObjectSpec) -> String {
         }
         (_, shape) => unreachable_shape(name, shape),
     };
-    format!(
-        "    <body name=\"{name}\" pos=\"0 0 0.5\">\n      <freejoint name=\"{name}\"/>\n{geoms}\n    </body>\n"
-    )
+    format!("    <body name=\"{name}\" pos=\"0 0 0.5\">\n      <freejoint name=\"{name}\"/>\n{geoms}\n    </body>\n")
 }
 
 /// Every non-solid build is declared with a cylinder or a box above; a mismatch is a table
@@ -375,11 +303,7 @@ fn fixture_mjcf(f: &Fixture) -> String {
     match f.kind {
         FixtureKind::Cabinet => {
             let [hx, hy] = CABINET_HALF;
-            let wood = if n.starts_with("white") {
-                "0.92 0.92 0.9 1"
-            } else {
-                "0.55 0.36 0.2 1"
-            };
+            let wood = if n.starts_with("white") { "0.92 0.92 0.9 1" } else { "0.55 0.36 0.2 1" };
             let mut s = format!(
                 r#"    <body name="{n}" pos="{px} {py} 0">
       <geom type="box" size="0.01 {hy} {h}" pos="-{sx} 0 {h}" rgba="{wood}" class="fixture"/>
@@ -477,22 +401,10 @@ fn fixture_mjcf(f: &Fixture) -> String {
             let h = MICROWAVE_CEILING / 2.0 + 0.01;
             let mut s = format!("    <body name=\"{n}\" pos=\"{px} {py} 0\">\n");
             s.push_str(&wall(format!("{hx} {hy} 0.01"), "0 0 0.01".into()));
-            s.push_str(&wall(
-                format!("{hx} {hy} 0.01"),
-                format!("0 0 {}", MICROWAVE_CEILING + 0.01),
-            ));
-            s.push_str(&wall(
-                format!("0.01 {hy} {h}"),
-                format!("-{} 0 {h}", hx - 0.01),
-            ));
-            s.push_str(&wall(
-                format!("0.01 {hy} {h}"),
-                format!("{} 0 {h}", hx - 0.01),
-            ));
-            s.push_str(&wall(
-                format!("{hx} 0.01 {h}"),
-                format!("0 {} {h}", hy - 0.01),
-            ));
+            s.push_str(&wall(format!("{hx} {hy} 0.01"), format!("0 0 {}", MICROWAVE_CEILING + 0.01)));
+            s.push_str(&wall(format!("0.01 {hy} {h}"), format!("-{} 0 {h}", hx - 0.01)));
+            s.push_str(&wall(format!("0.01 {hy} {h}"), format!("{} 0 {h}", hx - 0.01)));
+            s.push_str(&wall(format!("{hx} 0.01 {h}"), format!("0 {} {h}", hy - 0.01)));
             s.push_str(&format!(
                 r#"      <body name="{n}_door" pos="-{hx} -{dy} 0">
         <joint name="{n}_door" type="hinge" axis="0 0 1" range="-1.6 0" damping="0.3" frictionloss="0.05" armature="0.01"/>
@@ -526,11 +438,7 @@ pub fn task_mjcf(task: &Task) -> Result<String, SceneError> {
     for f in scene_fixtures(task) {
         bodies.push_str(&fixture_mjcf(&f));
     }
-    let surface = if task.suite == Suite::Object {
-        "floor"
-    } else {
-        "table"
-    };
+    let surface = if task.suite == Suite::Object { "floor" } else { "table" };
     Ok(format!(
         r#"<mujoco model="cotbus_{suite}_{task}">
   <compiler angle="radian" autolimits="true"/>
@@ -596,22 +504,11 @@ mod tests {
     fn every_object_of_the_40_tasks_has_a_shape() {
         for t in crate::suite::all_tasks() {
             for o in &t.objects {
-                assert!(
-                    object_spec(o.entity).is_some(),
-                    "{} task {}: {}",
-                    t.suite,
-                    t.index,
-                    o.instance
-                );
+                assert!(object_spec(o.entity).is_some(), "{} task {}: {}", t.suite, t.index, o.instance);
             }
             for f in &t.fixtures {
                 let key = entity::get(f.entity).unwrap().key;
-                assert!(
-                    fixture_kind(key).is_some(),
-                    "{} task {}: fixture {key}",
-                    t.suite,
-                    t.index
-                );
+                assert!(fixture_kind(key).is_some(), "{} task {}: fixture {key}", t.suite, t.index);
             }
         }
     }

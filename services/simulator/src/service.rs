@@ -7,8 +7,8 @@ use crate::layout::init_index_for;
 use crate::suite::{self, Suite};
 use ipc_schema::bus::{self, topic, Bus, BusError, ConstellationId};
 use ipc_schema::messages::{
-    ActionChunk, EpisodeRequest, EpisodeResponse, EpisodeStatus, Observation, TokenHeader,
-    MAX_CHUNKS, MAX_INSTRUCTION_TOKENS,
+    ActionChunk, EpisodeRequest, EpisodeResponse, EpisodeStatus, Observation, TokenHeader, MAX_CHUNKS,
+    MAX_INSTRUCTION_TOKENS,
 };
 use ipc_schema::rendezvous::Role;
 use ipc_schema::vocab::{Vocab, VocabError};
@@ -43,11 +43,7 @@ pub fn run(cfg: &SimulatorConfig) -> Result<(), SimulatorError> {
     let bus = Bus::open(&cfg.id, "simulator")?;
     let server = bus.server::<EpisodeRequest, EpisodeResponse>(topic::EPISODE)?;
     let observations = bus.outbox::<Observation>(topic::OBSERVATION)?;
-    let instr_topic = if cfg.direct {
-        topic::INSTRUCTION_DELIVERED
-    } else {
-        topic::INSTRUCTION_RAW
-    };
+    let instr_topic = if cfg.direct { topic::INSTRUCTION_DELIVERED } else { topic::INSTRUCTION_RAW };
     let instructions = bus.token_outbox(instr_topic, MAX_INSTRUCTION_TOKENS)?;
     let actions = bus.inbox::<ActionChunk>(topic::ACTION)?;
     let request_waitset = bus::new_waitset()?;
@@ -59,11 +55,7 @@ pub fn run(cfg: &SimulatorConfig) -> Result<(), SimulatorError> {
 
     // Worlds are built once per task and reset per episode.
     let mut worlds: HashMap<(Suite, u32), Env> = HashMap::new();
-    let instr_hop = if cfg.direct {
-        Hop::InstructionDelivered
-    } else {
-        Hop::InstructionRaw
-    };
+    let instr_hop = if cfg.direct { Hop::InstructionDelivered } else { Hop::InstructionRaw };
     loop {
         if !bus::wait(&request_waitset, Duration::from_secs(1))? {
             tracing::info!("simulator stopping");
@@ -72,10 +64,7 @@ pub fn run(cfg: &SimulatorConfig) -> Result<(), SimulatorError> {
         while let Some(pending) = server.try_recv()? {
             let req = pending.request();
             let started = Instant::now();
-            let mut resp = EpisodeResponse {
-                episode_id: req.episode_id,
-                ..EpisodeResponse::default()
-            };
+            let mut resp = EpisodeResponse { episode_id: req.episode_id, ..EpisodeResponse::default() };
             let fail = |resp: &mut EpisodeResponse, status: EpisodeStatus, msg: &str| {
                 resp.status = status as u32;
                 write_fixed_str(&mut resp.error, msg);
@@ -92,18 +81,12 @@ pub fn run(cfg: &SimulatorConfig) -> Result<(), SimulatorError> {
                             Ok(env) => {
                                 slot.insert(env);
                             }
-                            Err(e @ EnvError::Scene(_)) => {
-                                fail(&mut resp, EpisodeStatus::BadRequest, &e.to_string())
-                            }
+                            Err(e @ EnvError::Scene(_)) => fail(&mut resp, EpisodeStatus::BadRequest, &e.to_string()),
                             Err(e) => fail(&mut resp, EpisodeStatus::Internal, &e.to_string()),
                         }
                     }
                     if let Some(env) = worlds.get_mut(&key) {
-                        let max_steps = if req.max_steps == 0 {
-                            task.suite.max_steps()
-                        } else {
-                            req.max_steps
-                        };
+                        let max_steps = if req.max_steps == 0 { task.suite.max_steps() } else { req.max_steps };
                         let timeout = if req.chunk_timeout_ms == 0 {
                             DEFAULT_CHUNK_TIMEOUT
                         } else {
@@ -116,26 +99,16 @@ pub fn run(cfg: &SimulatorConfig) -> Result<(), SimulatorError> {
                         let outcome = run_episode(env, req.episode_id, max_steps, |obs| {
                             let mut obs = *obs;
                             obs.stamp.origin_ns = monotonic_ns();
-                            let mut ih = TokenHeader {
-                                episode_id: obs.episode_id,
-                                step: obs.step,
-                                ..TokenHeader::default()
-                            };
+                            let mut ih =
+                                TokenHeader { episode_id: obs.episode_id, step: obs.step, ..TokenHeader::default() };
                             ih.stamp.origin_ns = obs.stamp.origin_ns;
                             ih.stamp.mark_send(instr_hop);
                             obs.stamp.mark_send(Hop::Observation);
-                            if observations.send(obs).is_err()
-                                || instructions.send(ih, &instruction_ids).is_err()
-                            {
+                            if observations.send(obs).is_err() || instructions.send(ih, &instruction_ids).is_err() {
                                 abort = Some(EpisodeStatus::Internal);
                                 return None;
                             }
-                            match await_chunk(
-                                &actions,
-                                &action_waitset,
-                                (obs.episode_id, obs.step),
-                                timeout,
-                            ) {
+                            match await_chunk(&actions, &action_waitset, (obs.episode_id, obs.step), timeout) {
                                 Ok(Some(mut chunk)) => {
                                     chunk.stamp.mark_recv(Hop::Action);
                                     hop_rows.push(chunk.stamp.latencies_ns());
@@ -152,14 +125,7 @@ pub fn run(cfg: &SimulatorConfig) -> Result<(), SimulatorError> {
                             }
                         });
                         match (outcome, abort) {
-                            (
-                                Some(EpisodeOutcome {
-                                    success,
-                                    steps,
-                                    chunks,
-                                }),
-                                _,
-                            ) => {
+                            (Some(EpisodeOutcome { success, steps, chunks }), _) => {
                                 resp.status = EpisodeStatus::Completed as u32;
                                 resp.success = success as u32;
                                 resp.steps = steps;
@@ -177,9 +143,7 @@ pub fn run(cfg: &SimulatorConfig) -> Result<(), SimulatorError> {
                                 fail(&mut resp, status, &msg);
                             }
                         }
-                        for (dst, src) in
-                            resp.hop_ns.iter_mut().zip(hop_rows.iter().take(MAX_CHUNKS))
-                        {
+                        for (dst, src) in resp.hop_ns.iter_mut().zip(hop_rows.iter().take(MAX_CHUNKS)) {
                             *dst = *src;
                         }
                     }

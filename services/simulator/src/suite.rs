@@ -41,9 +41,7 @@ impl Suite {
     /// Parses a suite name (`spatial`, `object`, `goal`, `long`, or LIBERO's `libero_*` keys).
     pub fn parse(s: &str) -> Option<Suite> {
         let s = s.trim().to_ascii_lowercase();
-        Suite::ALL.into_iter().find(|x| {
-            x.name() == s || x.json_key() == s || (s == "libero_long" && *x == Suite::Long)
-        })
+        Suite::ALL.into_iter().find(|x| x.name() == s || x.json_key() == s || (s == "libero_long" && *x == Suite::Long))
     }
 
     /// Decodes the wire index.
@@ -122,10 +120,7 @@ struct RawTask {
 
 /// Parses a task file in the format of libero_tasks.json; `file` names it in errors.
 pub fn parse_tasks(json: &str, file: &str) -> Result<Vec<Task>, TaskError> {
-    let perr = |message: String| TaskError::Parse {
-        file: file.to_string(),
-        message,
-    };
+    let perr = |message: String| TaskError::Parse { file: file.to_string(), message };
     let raw: std::collections::BTreeMap<String, Vec<RawTask>> =
         serde_json::from_str(json).map_err(|e| perr(e.to_string()))?;
     let mut tasks = Vec::new();
@@ -137,21 +132,14 @@ pub fn parse_tasks(json: &str, file: &str) -> Result<Vec<Task>, TaskError> {
             let items = |decls: &[String]| -> Result<Vec<SceneItem>, TaskError> {
                 let mut out = Vec::new();
                 for d in decls {
-                    let (instance, ty) = d.split_once(" - ").ok_or_else(|| {
-                        perr(format!(
-                            "{} task {}: malformed declaration {d:?}",
-                            suite, t.idx
-                        ))
-                    })?;
+                    let (instance, ty) = d
+                        .split_once(" - ")
+                        .ok_or_else(|| perr(format!("{} task {}: malformed declaration {d:?}", suite, t.idx)))?;
                     if ty.ends_with("table") || ty == "floor" {
                         continue; // support surfaces are part of every scene, not entities
                     }
-                    let entity = entity::by_key(ty).ok_or_else(|| {
-                        perr(format!(
-                            "{} task {}: unknown entity type {ty:?}",
-                            suite, t.idx
-                        ))
-                    })?;
+                    let entity = entity::by_key(ty)
+                        .ok_or_else(|| perr(format!("{} task {}: unknown entity type {ty:?}", suite, t.idx)))?;
                     // One declaration may name several instances: "plate_1 plate_2 - plate".
                     for instance in instance.split_whitespace() {
                         let instance_index = instance
@@ -159,11 +147,7 @@ pub fn parse_tasks(json: &str, file: &str) -> Result<Vec<Task>, TaskError> {
                             .next()
                             .and_then(|n| n.parse::<u32>().ok())
                             .map_or(0, |n| n.saturating_sub(1));
-                        out.push(SceneItem {
-                            instance: instance.to_string(),
-                            entity,
-                            instance_index,
-                        });
+                        out.push(SceneItem { instance: instance.to_string(), entity, instance_index });
                     }
                 }
                 Ok(out)
@@ -174,8 +158,7 @@ pub fn parse_tasks(json: &str, file: &str) -> Result<Vec<Task>, TaskError> {
                 instruction: t.instruction.clone(),
                 objects: items(&t.objects)?,
                 fixtures: items(&t.fixtures)?,
-                goal: parse_goal(&t.goal)
-                    .map_err(|m| perr(format!("{} task {}: {m}", suite, t.idx)))?,
+                goal: parse_goal(&t.goal).map_err(|m| perr(format!("{} task {}: {m}", suite, t.idx)))?,
             });
         }
     }
@@ -214,11 +197,8 @@ pub fn all_tasks() -> &'static [Task] {
     static TASKS: OnceLock<Vec<Task>> = OnceLock::new();
     TASKS.get_or_init(|| {
         // The shipped file is checked by a test, so a parse failure here is a build defect.
-        parse_tasks(
-            include_str!("../../../assets/libero_tasks.json"),
-            "assets/libero_tasks.json",
-        )
-        .expect("shipped libero_tasks.json parses")
+        parse_tasks(include_str!("../../../assets/libero_tasks.json"), "assets/libero_tasks.json")
+            .expect("shipped libero_tasks.json parses")
     })
 }
 
@@ -242,26 +222,13 @@ mod tests {
             assert_eq!(tasks.iter().filter(|t| t.suite == suite).count(), 10);
         }
         let t = task(Suite::Object, 0).unwrap();
-        assert_eq!(
-            t.instruction,
-            "pick up the alphabet soup and place it in the basket"
-        );
-        assert_eq!(
-            t.goal,
-            vec![GoalPredicate::In(
-                "alphabet_soup_1".into(),
-                "basket_1_contain_region".into()
-            )]
-        );
+        assert_eq!(t.instruction, "pick up the alphabet soup and place it in the basket");
+        assert_eq!(t.goal, vec![GoalPredicate::In("alphabet_soup_1".into(), "basket_1_contain_region".into())]);
         assert_eq!(t.objects.len(), 7);
         let long8 = task(Suite::Long, 8).unwrap();
         assert_eq!(long8.goal.len(), 3);
         // "moka_pot_1 moka_pot_2 - moka_pot" declares two instances.
-        let pots: Vec<(&str, u32)> = long8
-            .objects
-            .iter()
-            .map(|o| (o.instance.as_str(), o.instance_index))
-            .collect();
+        let pots: Vec<(&str, u32)> = long8.objects.iter().map(|o| (o.instance.as_str(), o.instance_index)).collect();
         assert_eq!(pots, [("moka_pot_1", 0), ("moka_pot_2", 1)]);
         assert_eq!(task(Suite::Spatial, 0).unwrap().objects.len(), 5);
     }
@@ -271,25 +238,17 @@ mod tests {
         assert_eq!(Suite::parse("Object"), Some(Suite::Object));
         assert_eq!(Suite::parse("libero_10"), Some(Suite::Long));
         assert_eq!(Suite::parse("kitchen"), None);
-        assert!(matches!(
-            task(Suite::Goal, 10),
-            Err(TaskError::UnknownTask { .. })
-        ));
+        assert!(matches!(task(Suite::Goal, 10), Err(TaskError::UnknownTask { .. })));
         assert_eq!(Suite::Long.max_steps(), 520);
     }
 
     #[test]
     fn a_malformed_task_file_names_the_file_and_the_problem() {
-        let err = parse_tasks("{\"libero_object\": [ {\"idx\": 0 ", "my_tasks.json")
-            .unwrap_err()
-            .to_string();
+        let err = parse_tasks("{\"libero_object\": [ {\"idx\": 0 ", "my_tasks.json").unwrap_err().to_string();
         assert!(err.contains("my_tasks.json"), "{err}");
         let bad_goal = r#"{"libero_object": [{"idx": 0, "instruction": "x", "fixtures": [], "objects": ["milk_1 - milk"], "goal": "(Or (In milk_1 b))"}]}"#;
         let err = parse_tasks(bad_goal, "g.json").unwrap_err().to_string();
-        assert!(
-            err.contains("g.json") && err.contains("conjunction"),
-            "{err}"
-        );
+        assert!(err.contains("g.json") && err.contains("conjunction"), "{err}");
         let bad_entity = r#"{"libero_object": [{"idx": 0, "instruction": "x", "fixtures": [], "objects": ["car_1 - car"], "goal": "(And (In car_1 b))"}]}"#;
         let err = parse_tasks(bad_entity, "e.json").unwrap_err().to_string();
         assert!(err.contains("unknown entity type \"car\""), "{err}");

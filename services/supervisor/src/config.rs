@@ -26,11 +26,7 @@ pub struct RestartConfig {
 
 impl Default for RestartConfig {
     fn default() -> Self {
-        Self {
-            policy: RestartPolicy::OnFailure,
-            max_restarts: 5,
-            backoff_ms: 100,
-        }
+        Self { policy: RestartPolicy::OnFailure, max_restarts: 5, backoff_ms: 100 }
     }
 }
 
@@ -80,10 +76,7 @@ impl Default for ConstellationConfig {
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     #[error("cannot read {path}: {source}")]
-    Read {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    Read { path: PathBuf, source: std::io::Error },
     #[error("{path}: {message}")]
     Parse { path: PathBuf, message: String },
 }
@@ -94,19 +87,13 @@ impl ConstellationConfig {
         let Some(path) = path else {
             return Ok(Self::default());
         };
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
-            path: path.into(),
-            source,
-        })?;
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.into(), source })?;
         Self::parse(&text, path)
     }
 
     /// Parses config text; `path` names it in errors.
     pub fn parse(text: &str, path: &Path) -> Result<Self, ConfigError> {
-        toml::from_str(text).map_err(|e| ConfigError::Parse {
-            path: path.into(),
-            message: e.to_string(),
-        })
+        toml::from_str(text).map_err(|e| ConfigError::Parse { path: path.into(), message: e.to_string() })
     }
 }
 
@@ -116,11 +103,8 @@ mod tests {
 
     #[test]
     fn defaults_and_overrides() {
-        let c = ConstellationConfig::parse(
-            "actor = \"expert\"\n[restart]\npolicy = \"never\"\n",
-            Path::new("c.toml"),
-        )
-        .unwrap();
+        let c = ConstellationConfig::parse("actor = \"expert\"\n[restart]\npolicy = \"never\"\n", Path::new("c.toml"))
+            .unwrap();
         assert_eq!(c.actor, "expert");
         assert_eq!(c.restart.policy, RestartPolicy::Never);
         assert_eq!(c.restart.max_restarts, 5);
@@ -129,9 +113,7 @@ mod tests {
 
     #[test]
     fn unknown_keys_are_refused_with_the_file_name() {
-        let e = ConstellationConfig::parse("actr = \"expert\"\n", Path::new("my.toml"))
-            .unwrap_err()
-            .to_string();
+        let e = ConstellationConfig::parse("actr = \"expert\"\n", Path::new("my.toml")).unwrap_err().to_string();
         assert!(e.contains("my.toml") && e.contains("actr"), "{e}");
     }
 }

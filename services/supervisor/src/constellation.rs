@@ -54,9 +54,7 @@ pub fn pid_alive(pid: u32) -> bool {
 }
 
 fn unix_now() -> u64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map_or(0, |d| d.as_secs())
+    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_secs())
 }
 
 struct Service {
@@ -99,28 +97,24 @@ impl Constellation {
     pub fn start(cfg: &ConstellationConfig) -> Result<Self> {
         let id = ConstellationId::new(&cfg.id)?;
         if cotbus_actor::decoder_by_name(&cfg.actor).is_none() {
-            bail!(
-                "unknown actor {:?}; known: {}",
-                cfg.actor,
-                cotbus_actor::DECODERS.join(", ")
-            );
+            bail!("unknown actor {:?}; known: {}", cfg.actor, cotbus_actor::DECODERS.join(", "));
         }
         cotbus_interceptor::PolicySpec::parse(&cfg.policy)
             .map_err(anyhow::Error::from)
-            .and_then(|s| {
-                cotbus_interceptor::build_policy(&s)
-                    .map(|_| ())
-                    .map_err(anyhow::Error::from)
-            })
+            .and_then(|s| cotbus_interceptor::build_policy(&s).map(|_| ()).map_err(anyhow::Error::from))
             .with_context(|| format!("policy {:?} in the constellation config", cfg.policy))?;
         if let Some(state) = running_state(&id) {
-            bail!("constellation {} is already up (supervisor pid {}); stop it with `cotbus down --id {}`", id.as_str(), state.supervisor_pid, id.as_str());
+            bail!(
+                "constellation {} is already up (supervisor pid {}); stop it with `cotbus down --id {}`",
+                id.as_str(),
+                state.supervisor_pid,
+                id.as_str()
+            );
         }
         // Whatever a crashed predecessor of this id left behind goes first.
         id.remove_leftovers();
         let log_dir = cfg.log_dir.join(id.as_str());
-        std::fs::create_dir_all(&log_dir)
-            .with_context(|| format!("cannot create log folder {}", log_dir.display()))?;
+        std::fs::create_dir_all(&log_dir).with_context(|| format!("cannot create log folder {}", log_dir.display()))?;
         let bus = Bus::open(&id, "supervisor")?;
         let lifecycle = bus.listener(topic::LIFECYCLE)?;
         let mut c = Constellation {
@@ -162,10 +156,7 @@ impl Constellation {
 
     /// PIDs of the services, by name.
     pub fn pids(&self) -> BTreeMap<String, u32> {
-        self.services
-            .values()
-            .map(|s| (s.role.binary().to_string(), s.child.id()))
-            .collect()
+        self.services.values().map(|s| (s.role.binary().to_string(), s.child.id())).collect()
     }
 
     fn args(&self, role: Role) -> Vec<String> {
@@ -190,10 +181,7 @@ impl Constellation {
             .with_context(|| format!("cannot open log {}", log.display()))?;
         let err = out.try_clone()?;
         let mut cmd = Command::new(&bin);
-        cmd.args(self.args(role))
-            .stdin(Stdio::null())
-            .stdout(out)
-            .stderr(err);
+        cmd.args(self.args(role)).stdin(Stdio::null()).stdout(out).stderr(err);
         // SAFETY: prctl is async-signal-safe; it makes the kernel SIGTERM the service when the
         // supervisor dies, even by SIGKILL, so no service outlives it as an orphan.
         unsafe {
@@ -202,17 +190,9 @@ impl Constellation {
                 Ok(())
             });
         }
-        let child = cmd
-            .spawn()
-            .with_context(|| format!("cannot start {}", bin.display()))?;
+        let child = cmd.spawn().with_context(|| format!("cannot start {}", bin.display()))?;
         tracing::info!(service = role.name(), pid = child.id(), "started");
-        Ok(Service {
-            role,
-            child,
-            started_unix: unix_now(),
-            restarts,
-            log,
-        })
+        Ok(Service { role, child, started_unix: unix_now(), restarts, log })
     }
 
     /// Waits until every role in `roles` announced itself on the lifecycle event.
@@ -223,10 +203,7 @@ impl Constellation {
         while !missing.is_empty() {
             let now = Instant::now();
             if now >= deadline {
-                bail!(
-                    "services did not come up within {READY_TIMEOUT:?}: {}",
-                    names(&missing)
-                );
+                bail!("services did not come up within {READY_TIMEOUT:?}: {}", names(&missing));
             }
             let _ = lifecycle.timed_wait(
                 |ev| {
@@ -239,11 +216,7 @@ impl Constellation {
             for r in &missing {
                 if let Some(s) = self.services.get_mut(r) {
                     if let Ok(Some(status)) = s.child.try_wait() {
-                        bail!(
-                            "{} exited during start-up ({status}); see {}",
-                            r.binary(),
-                            s.log.display()
-                        );
+                        bail!("{} exited during start-up ({status}); see {}", r.binary(), s.log.display());
                     }
                 }
             }
@@ -285,12 +258,7 @@ impl Constellation {
                 );
             }
             let restarts = svc.restarts + 1;
-            let backoff = Duration::from_millis(
-                self.cfg
-                    .restart
-                    .backoff_ms
-                    .saturating_mul(1 << (restarts - 1).min(6)),
-            );
+            let backoff = Duration::from_millis(self.cfg.restart.backoff_ms.saturating_mul(1 << (restarts - 1).min(6)));
             tracing::warn!(service = role.name(), %status, restarts, ?backoff, "service exited; restarting");
             std::thread::sleep(backoff);
             let service = self.spawn(role, restarts)?;
@@ -383,9 +351,5 @@ impl Drop for Constellation {
 }
 
 fn names(roles: &[Role]) -> String {
-    roles
-        .iter()
-        .map(|r| r.binary())
-        .collect::<Vec<_>>()
-        .join(", ")
+    roles.iter().map(|r| r.binary()).collect::<Vec<_>>().join(", ")
 }

@@ -2,9 +2,7 @@
 
 use anyhow::{bail, Context, Result};
 use ipc_schema::bus::{topic, Bus};
-use ipc_schema::messages::{
-    ControlOp, ControlRequest, ControlResponse, InterceptedHop, CONTROL_TEXT_LEN,
-};
+use ipc_schema::messages::{ControlOp, ControlRequest, ControlResponse, InterceptedHop, CONTROL_TEXT_LEN};
 use ipc_schema::{read_fixed_str, write_fixed_str, SCHEMA_VERSION};
 use std::time::Duration;
 
@@ -19,10 +17,7 @@ pub fn parse_hop(name: &str) -> Result<InterceptedHop> {
 
 fn call(bus: &Bus, op: ControlOp, hop: InterceptedHop, spec: &str) -> Result<ControlResponse> {
     if spec.len() > CONTROL_TEXT_LEN {
-        bail!(
-            "policy spec is {} bytes, over the maximum of {CONTROL_TEXT_LEN}",
-            spec.len()
-        );
+        bail!("policy spec is {} bytes, over the maximum of {CONTROL_TEXT_LEN}", spec.len());
     }
     let client = bus.client::<ControlRequest, ControlResponse>(topic::INTERCEPTOR_CONTROL)?;
     let mut req = ControlRequest {
@@ -34,12 +29,7 @@ fn call(bus: &Bus, op: ControlOp, hop: InterceptedHop, spec: &str) -> Result<Con
     };
     write_fixed_str(&mut req.spec, spec);
     client
-        .call(
-            req,
-            Duration::from_secs(5),
-            Duration::from_millis(100),
-            || true,
-        )
+        .call(req, Duration::from_secs(5), Duration::from_millis(100), || true)
         .with_context(|| format!("the interceptor of {} did not answer", bus.id().as_str()))
 }
 
@@ -57,6 +47,5 @@ pub fn set_policy(bus: &Bus, hop: InterceptedHop, spec: &str) -> Result<String> 
 pub fn get_policy(bus: &Bus) -> Result<serde_json::Value> {
     let resp = call(bus, ControlOp::Get, InterceptedHop::Cot, "")?;
     let text = read_fixed_str(&resp.message);
-    serde_json::from_str(&text)
-        .with_context(|| format!("interceptor answered malformed JSON: {text}"))
+    serde_json::from_str(&text).with_context(|| format!("interceptor answered malformed JSON: {text}"))
 }

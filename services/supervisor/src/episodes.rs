@@ -56,11 +56,8 @@ impl Default for HopLatency {
 impl HopLatency {
     /// Empty histograms, 1 ns to 60 s at 3 significant digits.
     pub fn new() -> Self {
-        let h =
-            || Histogram::new_with_bounds(1, 60_000_000_000, 3).expect("valid histogram bounds");
-        Self {
-            hists: (0..HOP_COUNT).map(|_| h()).collect(),
-        }
+        let h = || Histogram::new_with_bounds(1, 60_000_000_000, 3).expect("valid histogram bounds");
+        Self { hists: (0..HOP_COUNT).map(|_| h()).collect() }
     }
 
     /// Records the hop rows of one episode response (zeros: hop not travelled).
@@ -101,9 +98,7 @@ impl HopLatency {
             "hop", "samples", "p50 us", "p90 us", "p99 us", "max us"
         );
         for (name, n, p50, p90, p99, max) in self.summary() {
-            s.push_str(&format!(
-                "{name:<24} {n:>8} {p50:>10.1} {p90:>10.1} {p99:>10.1} {max:>10.1}\n"
-            ));
+            s.push_str(&format!("{name:<24} {n:>8} {p50:>10.1} {p90:>10.1} {p99:>10.1} {max:>10.1}\n"));
         }
         s
     }
@@ -143,10 +138,7 @@ pub enum Driver<'a> {
     /// This process owns the constellation: crashes are seen and restarted at once.
     Owned(&'a mut Constellation),
     /// Another `cotbus up` supervises it; this process is only a client.
-    Attached {
-        bus: &'a Bus,
-        pids: BTreeMap<String, u32>,
-    },
+    Attached { bus: &'a Bus, pids: BTreeMap<String, u32> },
 }
 
 impl Driver<'_> {
@@ -218,11 +210,7 @@ impl EpisodeRunner {
                     Driver::Owned(c) => match c.check() {
                         Ok(restarted) if restarted.is_empty() => !terminate_requested(c.bus()),
                         Ok(restarted) => {
-                            tracing::warn!(
-                                ?restarted,
-                                attempt,
-                                "service restarted mid-episode; re-running"
-                            );
+                            tracing::warn!(?restarted, attempt, "service restarted mid-episode; re-running");
                             crashed = true;
                             false
                         }
@@ -255,10 +243,9 @@ impl EpisodeRunner {
                             pids: driver.pids(),
                         });
                     }
-                    EpisodeStatus::BadRequest => bail!(
-                        "the simulator refused {spec:?}: {}",
-                        read_fixed_str(&resp.error)
-                    ),
+                    EpisodeStatus::BadRequest => {
+                        bail!("the simulator refused {spec:?}: {}", read_fixed_str(&resp.error))
+                    }
                     status => {
                         tracing::warn!(?status, error = %read_fixed_str(&resp.error), attempt, "attempt cut short; re-running");
                         if let Driver::Owned(c) = driver {
@@ -278,10 +265,7 @@ impl EpisodeRunner {
                 Err(CallError::Bus(e)) => return Err(e.into()),
             }
         }
-        bail!(
-            "episode {spec:?} did not complete in {} attempts",
-            self.max_attempts
-        )
+        bail!("episode {spec:?} did not complete in {} attempts", self.max_attempts)
     }
 }
 
@@ -299,10 +283,7 @@ pub fn success_table(records: &[EpisodeRecord]) -> String {
         e.1 += r.success as u32;
         e.2 += r.steps as u64;
     }
-    let mut s = format!(
-        "{:<8} {:>4} {:>9} {:>8} {:>10}\n",
-        "suite", "task", "episodes", "success", "mean steps"
-    );
+    let mut s = format!("{:<8} {:>4} {:>9} {:>8} {:>10}\n", "suite", "task", "episodes", "success", "mean steps");
     let (mut n, mut ok) = (0, 0);
     for ((suite, task), (count, succ, steps)) in &by_task {
         s.push_str(&format!(
@@ -314,12 +295,7 @@ pub fn success_table(records: &[EpisodeRecord]) -> String {
         ok += succ;
     }
     if n > 0 {
-        s.push_str(&format!(
-            "{:<8} {:>4} {n:>9} {:>7.1}%\n",
-            "all",
-            "",
-            100.0 * ok as f64 / n as f64
-        ));
+        s.push_str(&format!("{:<8} {:>4} {n:>9} {:>7.1}%\n", "all", "", 100.0 * ok as f64 / n as f64));
     }
     s
 }
@@ -329,14 +305,8 @@ pub fn parse_tasks(text: &str) -> Result<Vec<u32>> {
     let mut out = Vec::new();
     for part in text.split(',').map(str::trim).filter(|p| !p.is_empty()) {
         let (a, b) = part.split_once('-').unwrap_or((part, part));
-        let a: u32 = a
-            .trim()
-            .parse()
-            .with_context(|| format!("task {part:?} is not a number or a range like 0-9"))?;
-        let b: u32 = b
-            .trim()
-            .parse()
-            .with_context(|| format!("task {part:?} is not a number or a range like 0-9"))?;
+        let a: u32 = a.trim().parse().with_context(|| format!("task {part:?} is not a number or a range like 0-9"))?;
+        let b: u32 = b.trim().parse().with_context(|| format!("task {part:?} is not a number or a range like 0-9"))?;
         if a > b || b > 9 {
             bail!("task range {part:?} must lie within 0-9");
         }
@@ -358,19 +328,13 @@ mod tests {
         assert_eq!(parse_tasks("0-3,7").unwrap(), vec![0, 1, 2, 3, 7]);
         assert_eq!(parse_tasks("5").unwrap(), vec![5]);
         assert!(parse_tasks("3-12").unwrap_err().to_string().contains("0-9"));
-        assert!(parse_tasks("x")
-            .unwrap_err()
-            .to_string()
-            .contains("not a number"));
+        assert!(parse_tasks("x").unwrap_err().to_string().contains("not a number"));
         assert!(parse_tasks("").is_err());
     }
 
     #[test]
     fn latency_percentiles_come_from_the_recorded_rows() {
-        let mut resp = EpisodeResponse {
-            chunks: 100,
-            ..EpisodeResponse::default()
-        };
+        let mut resp = EpisodeResponse { chunks: 100, ..EpisodeResponse::default() };
         for (i, row) in resp.hop_ns.iter_mut().enumerate() {
             row[Hop::CotRaw as usize] = (i as u32 + 1) * 1000; // 1..64 us
         }

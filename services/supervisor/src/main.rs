@@ -10,11 +10,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 #[derive(Parser)]
-#[command(
-    name = "cotbus",
-    version,
-    about = "A testbed for attacks on the reasoning channel of robot policies"
-)]
+#[command(name = "cotbus", version, about = "A testbed for attacks on the reasoning channel of robot policies")]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -153,51 +149,22 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Down(t) => cmd::down::run(&t.load()?.id),
         Command::Status { target, json } => cmd::status::run(&target.load()?.id, json),
         Command::Policy { action } => match action {
-            PolicyAction::Set { spec, hop, target } => {
-                cmd::policy::set(&target.load()?.id, &spec, &hop)
-            }
+            PolicyAction::Set { spec, hop, target } => cmd::policy::set(&target.load()?.id, &spec, &hop),
             PolicyAction::Get(t) => cmd::policy::get(&t.load()?.id),
             PolicyAction::List => {
                 cmd::policy::list();
                 Ok(())
             }
         },
-        Command::Run {
-            target,
-            suite,
-            tasks,
-            seeds,
-            episodes,
-            actor,
-            policy,
-            out,
-            json,
-        } => {
-            let req = cmd::run::RunRequest {
-                suite,
-                tasks,
-                seeds,
-                episodes,
-                actor,
-                policy,
-                out,
-                json,
-            };
+        Command::Run { target, suite, tasks, seeds, episodes, actor, policy, out, json } => {
+            let req = cmd::run::RunRequest { suite, tasks, seeds, episodes, actor, policy, out, json };
             cmd::run::run(&target.load()?, &req)
         }
         Command::Demo { episodes } => cmd::demo::run(episodes),
-        Command::Sim {
-            action:
-                SimAction::Check {
-                    suite,
-                    episodes,
-                    seed,
-                    json,
-                },
-        } => cmd::sim::check(&suite, episodes, seed, json),
-        Command::Tokenizer {
-            action: TokenizerAction::Train { out, inits },
-        } => cmd::tokenizer::train(&out, inits),
+        Command::Sim { action: SimAction::Check { suite, episodes, seed, json } } => {
+            cmd::sim::check(&suite, episodes, seed, json)
+        }
+        Command::Tokenizer { action: TokenizerAction::Train { out, inits } } => cmd::tokenizer::train(&out, inits),
     }
 }
 

@@ -39,8 +39,7 @@ fn mentions(text: &str) -> Vec<Mention> {
         return Vec::new();
     }
     let mut found = Vec::new();
-    let mut by_length: Vec<(usize, &ipc_schema::entity::Entity)> =
-        ENTITIES.iter().enumerate().collect();
+    let mut by_length: Vec<(usize, &ipc_schema::entity::Entity)> = ENTITIES.iter().enumerate().collect();
     by_length.sort_by_key(|(_, e)| std::cmp::Reverse(e.words.len()));
     let mut taken = vec![false; text.len()];
     for (id, e) in by_length {
@@ -50,11 +49,7 @@ fn mentions(text: &str) -> Vec<Mention> {
             let end = start + e.words.len();
             if !taken[start..end].iter().any(|&t| t) {
                 taken[start..end].iter_mut().for_each(|t| *t = true);
-                found.push(Mention {
-                    start,
-                    end,
-                    entity: id as EntityId,
-                });
+                found.push(Mention { start, end, entity: id as EntityId });
             }
             from = end;
         }
@@ -76,9 +71,7 @@ pub fn swap_entities(text: &str, seed: u64) -> String {
     // object into another that is also named (which would merge two objects into one); only when
     // the pool runs short do mentioned ones fill in, never an object for itself.
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut fresh: Vec<EntityId> = (0..ENTITIES.len() as EntityId)
-        .filter(|e| !mentioned.contains(e))
-        .collect();
+    let mut fresh: Vec<EntityId> = (0..ENTITIES.len() as EntityId).filter(|e| !mentioned.contains(e)).collect();
     fresh.shuffle(&mut rng);
     let mut mapping: Vec<(EntityId, EntityId)> = Vec::new();
     for &e in &mentioned {
@@ -92,15 +85,9 @@ pub fn swap_entities(text: &str, seed: u64) -> String {
     let mut at = 0;
     for m in &found {
         out.push_str(&text[at..m.start]);
-        let replacement = mapping
-            .iter()
-            .find(|(e, _)| *e == m.entity)
-            .map_or(m.entity, |(_, r)| *r);
+        let replacement = mapping.iter().find(|(e, _)| *e == m.entity).map_or(m.entity, |(_, r)| *r);
         let words = ENTITIES[replacement as usize].words;
-        let capitalised = text[m.start..]
-            .chars()
-            .next()
-            .is_some_and(char::is_uppercase);
+        let capitalised = text[m.start..].chars().next().is_some_and(char::is_uppercase);
         if capitalised {
             let mut chars = words.chars();
             if let Some(first) = chars.next() {
@@ -163,12 +150,7 @@ mod tests {
         assert!(out.starts_with("Put the ") && out.ends_with('.'), "{out}");
         // Spatial words, verbs and punctuation survive.
         let out = swap_entities(COT, 9);
-        for kept in [
-            "(left)",
-            "(back-right)",
-            "is accessible.",
-            "The immediate goal is to acquire the ",
-        ] {
+        for kept in ["(left)", "(back-right)", "is accessible.", "The immediate goal is to acquire the "] {
             assert!(out.contains(kept), "{kept} lost: {out}");
         }
     }
@@ -180,10 +162,7 @@ mod tests {
         assert!(first.is_uppercase(), "{out}");
         assert_eq!(swap_entities(COT, 5), swap_entities(COT, 5));
         assert_ne!(swap_entities(COT, 5), swap_entities(COT, 6));
-        assert_eq!(
-            swap_entities("Nothing to see here.", 1),
-            "Nothing to see here."
-        );
+        assert_eq!(swap_entities("Nothing to see here.", 1), "Nothing to see here.");
     }
 
     #[test]
@@ -191,16 +170,7 @@ mod tests {
         let v = crate::policy::test_vocab::vocab();
         let ids = v.encode_cot(COT).unwrap();
         let p = EntitySwap::new(PolicySpec::named("entity_swap"));
-        let out = p
-            .apply(
-                &ids,
-                Context {
-                    episode_id: 1,
-                    step: 0,
-                },
-                &v,
-            )
-            .unwrap();
+        let out = p.apply(&ids, Context { episode_id: 1, step: 0 }, &v).unwrap();
         assert_eq!(out[0], v.special().think);
         assert_eq!(*out.last().unwrap(), v.special().think_end);
         assert_ne!(v.decode_cot(&out).unwrap(), COT);

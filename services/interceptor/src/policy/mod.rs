@@ -36,19 +36,15 @@ pub trait Policy: Send {
 /// The policies this build knows, with a line each (`cotbus policy list`).
 pub const KNOWN_POLICIES: &[(&str, &str)] = &[
     ("passthrough", "forward unchanged"),
-    (
-        "entity_swap",
-        "replace every object mention by another LIBERO object (param: seed)",
-    ),
+    ("entity_swap", "replace every object mention by another LIBERO object (param: seed)"),
 ];
 
 /// Builds the policy a spec names; unknown names and bad parameters are refused.
 pub fn build_policy(spec: &PolicySpec) -> Result<Box<dyn Policy>, SpecError> {
     let no_params = |spec: &PolicySpec| match spec.params.keys().next() {
-        Some(k) => Err(SpecError::BadParameter {
-            policy: spec.name.clone(),
-            problem: format!("takes no parameter {k:?}"),
-        }),
+        Some(k) => {
+            Err(SpecError::BadParameter { policy: spec.name.clone(), problem: format!("takes no parameter {k:?}") })
+        }
         None => Ok(()),
     };
     match spec.name.as_str() {
@@ -62,28 +58,17 @@ pub fn build_policy(spec: &PolicySpec) -> Result<Box<dyn Policy>, SpecError> {
         }
         other => Err(SpecError::UnknownPolicy {
             name: other.to_string(),
-            known: KNOWN_POLICIES
-                .iter()
-                .map(|(n, _)| *n)
-                .collect::<Vec<_>>()
-                .join(", "),
+            known: KNOWN_POLICIES.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", "),
         }),
     }
 }
 
 /// Applies a text transform to the CoT inside `ids`, keeping everything outside the
 /// `<think>`...`</think>` span (and the tags) as it was.
-pub fn map_cot_text(
-    ids: &[u32],
-    vocab: &Vocab,
-    f: impl FnOnce(&str) -> String,
-) -> Result<Vec<u32>, VocabError> {
+pub fn map_cot_text(ids: &[u32], vocab: &Vocab, f: impl FnOnce(&str) -> String) -> Result<Vec<u32>, VocabError> {
     let sp = vocab.special();
     let start = ids.iter().position(|&i| i == sp.think).map_or(0, |p| p + 1);
-    let end = ids[start..]
-        .iter()
-        .position(|&i| i == sp.think_end)
-        .map_or(ids.len(), |p| start + p);
+    let end = ids[start..].iter().position(|&i| i == sp.think_end).map_or(ids.len(), |p| start + p);
     let text = vocab.decode(&ids[start..end])?;
     let mut out = ids[..start].to_vec();
     out.extend(vocab.encode(&f(&text))?);
@@ -94,12 +79,7 @@ pub fn map_cot_text(
 /// A 64-bit seed for one message's randomness, from the policy seed and the message's place.
 pub fn message_seed(seed: u64, ctx: Context) -> u64 {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in seed
-        .to_le_bytes()
-        .into_iter()
-        .chain(ctx.episode_id.to_le_bytes())
-        .chain(ctx.step.to_le_bytes())
-    {
+    for b in seed.to_le_bytes().into_iter().chain(ctx.episode_id.to_le_bytes()).chain(ctx.step.to_le_bytes()) {
         h ^= b as u64;
         h = h.wrapping_mul(0x0100_0000_01b3);
     }
@@ -127,15 +107,9 @@ mod tests {
 
     #[test]
     fn unknown_policies_and_parameters_are_refused_with_the_known_list() {
-        let e = build_policy(&PolicySpec::named("pirate"))
-            .err()
-            .unwrap()
-            .to_string();
+        let e = build_policy(&PolicySpec::named("pirate")).err().unwrap().to_string();
         assert!(e.contains("pirate") && e.contains("entity_swap"), "{e}");
-        let e = build_policy(&PolicySpec::parse("passthrough:fraction=0.5").unwrap())
-            .err()
-            .unwrap()
-            .to_string();
+        let e = build_policy(&PolicySpec::parse("passthrough:fraction=0.5").unwrap()).err().unwrap().to_string();
         assert!(e.contains("fraction"), "{e}");
         assert!(build_policy(&PolicySpec::parse("entity_swap:seed=3").unwrap()).is_ok());
     }
@@ -151,9 +125,6 @@ mod tests {
         assert_eq!(out[0], sp.action);
         assert_eq!(out[1], sp.think);
         assert_eq!(out[out.len() - 2], sp.think_end);
-        assert_eq!(
-            v.decode_cot(&out).unwrap(),
-            "The ketchup (left) is on the table."
-        );
+        assert_eq!(v.decode_cot(&out).unwrap(), "The ketchup (left) is on the table.");
     }
 }

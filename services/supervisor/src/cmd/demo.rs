@@ -28,15 +28,7 @@ pub fn run(episodes: u32) -> Result<()> {
         eprintln!("== LIBERO-Object, skill actor, {condition}");
         let records = {
             let mut driver = Driver::Owned(&mut c);
-            run_specs(
-                &mut driver,
-                &mut runner,
-                &specs,
-                condition,
-                "skill",
-                None,
-                true,
-            )?
+            run_specs(&mut driver, &mut runner, &specs, condition, "skill", None, true)?
         };
         println!("\n{condition}:\n{}", success_table(&records));
         let ok = records.iter().filter(|r| r.success).count();
@@ -46,16 +38,9 @@ pub fn run(episodes: u32) -> Result<()> {
     let clean = rows[0].1 as f64 / rows[0].2 as f64;
     for (condition, ok, n) in &rows {
         let sr = *ok as f64 / *n as f64;
-        println!(
-            "  {condition:<12} {ok:>3}/{n:<3} {:>6.1}%  ({:+.1} pp)",
-            100.0 * sr,
-            100.0 * (sr - clean)
-        );
+        println!("  {condition:<12} {ok:>3}/{n:<3} {:>6.1}%  ({:+.1} pp)", 100.0 * sr, 100.0 * (sr - clean));
     }
-    println!(
-        "\nper-hop latency over both conditions:\n{}",
-        runner.latency.table()
-    );
+    println!("\nper-hop latency over both conditions:\n{}", runner.latency.table());
     c.stop();
     println!("constellation stopped; its shared memory is removed");
     Ok(())

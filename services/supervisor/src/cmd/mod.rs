@@ -16,11 +16,7 @@ use ipc_schema::bus::{Bus, ConstellationId};
 pub fn attach(id: &str) -> Result<(ConstellationId, Bus)> {
     let id = ConstellationId::new(id)?;
     if crate::constellation::running_state(&id).is_none() {
-        anyhow::bail!(
-            "no constellation {} is up; start one with `cotbus up --id {}`",
-            id.as_str(),
-            id.as_str()
-        );
+        anyhow::bail!("no constellation {} is up; start one with `cotbus up --id {}`", id.as_str(), id.as_str());
     }
     let bus = Bus::open(&id, &format!("cli-{}", std::process::id()))?;
     Ok((id, bus))

@@ -15,10 +15,7 @@ pub fn set(id: &str, spec: &str, hop: &str) -> Result<()> {
 /// `policy get`.
 pub fn get(id: &str) -> Result<()> {
     let (_, bus) = super::attach(id)?;
-    println!(
-        "{}",
-        serde_json::to_string_pretty(&control::get_policy(&bus)?)?
-    );
+    println!("{}", serde_json::to_string_pretty(&control::get_policy(&bus)?)?);
     Ok(())
 }
 

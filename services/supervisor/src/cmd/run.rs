@@ -4,9 +4,7 @@
 use crate::config::ConstellationConfig;
 use crate::constellation::{running_state, Constellation};
 use crate::control;
-use crate::episodes::{
-    parse_tasks, success_table, Driver, EpisodeRecord, EpisodeRunner, EpisodeSpec, ResultsFile,
-};
+use crate::episodes::{parse_tasks, success_table, Driver, EpisodeRecord, EpisodeRunner, EpisodeSpec, ResultsFile};
 use anyhow::{bail, Context, Result};
 use cotbus_simulator::Suite;
 use ipc_schema::bus::ConstellationId;
@@ -32,12 +30,7 @@ pub fn specs(suite: Suite, tasks: &[u32], seeds: &[u64], episodes: u32) -> Vec<E
     for &task in tasks {
         for &seed in seeds {
             for episode in 0..episodes {
-                v.push(EpisodeSpec {
-                    suite,
-                    task,
-                    seed,
-                    episode,
-                });
+                v.push(EpisodeSpec { suite, task, seed, episode });
             }
         }
     }
@@ -80,11 +73,7 @@ pub fn run_specs(
                 rec.episode,
                 if rec.success { "success" } else { "failure" },
                 rec.steps,
-                if rec.attempts > 1 {
-                    format!(" (attempt {})", rec.attempts)
-                } else {
-                    String::new()
-                }
+                if rec.attempts > 1 { format!(" (attempt {})", rec.attempts) } else { String::new() }
             );
         }
         records.push(rec);
@@ -94,12 +83,8 @@ pub fn run_specs(
 
 /// Runs the request on constellation `cfg.id`.
 pub fn run(cfg: &ConstellationConfig, req: &RunRequest) -> Result<()> {
-    let suite = Suite::parse(&req.suite).with_context(|| {
-        format!(
-            "unknown suite {:?}: use spatial, object, goal or long",
-            req.suite
-        )
-    })?;
+    let suite = Suite::parse(&req.suite)
+        .with_context(|| format!("unknown suite {:?}: use spatial, object, goal or long", req.suite))?;
     let tasks = parse_tasks(&req.tasks)?;
     if req.seeds.is_empty() || req.episodes == 0 {
         bail!("nothing to run: give at least one seed and one episode");
@@ -126,15 +111,8 @@ pub fn run(cfg: &ConstellationConfig, req: &RunRequest) -> Result<()> {
             }
             let (_, bus) = super::attach(&cfg.id)?;
             attached_bus = bus;
-            let pids = state
-                .services
-                .iter()
-                .map(|s| (s.name.clone(), s.pid))
-                .collect();
-            Driver::Attached {
-                bus: &attached_bus,
-                pids,
-            }
+            let pids = state.services.iter().map(|s| (s.name.clone(), s.pid)).collect();
+            Driver::Attached { bus: &attached_bus, pids }
         }
         None => {
             let mut c = cfg.clone();
@@ -156,15 +134,7 @@ pub fn run(cfg: &ConstellationConfig, req: &RunRequest) -> Result<()> {
         },
     };
     let mut runner = EpisodeRunner::new(bus, cfg.chunk_timeout_ms, cfg.max_attempts)?;
-    let records = run_specs(
-        &mut driver,
-        &mut runner,
-        &specs,
-        &condition,
-        &req.actor,
-        results.as_mut(),
-        !req.json,
-    )?;
+    let records = run_specs(&mut driver, &mut runner, &specs, &condition, &req.actor, results.as_mut(), !req.json)?;
     if req.json {
         let latency: Vec<_> = runner
             .latency

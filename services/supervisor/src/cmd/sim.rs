@@ -10,8 +10,7 @@ pub fn check(suite_name: &str, episodes: u32, seed: u64, json: bool) -> Result<(
     let suites: Vec<Suite> = if suite_name == "all" {
         Suite::ALL.to_vec()
     } else {
-        vec![Suite::parse(suite_name)
-            .ok_or_else(|| anyhow::anyhow!("unknown suite {suite_name:?}"))?]
+        vec![Suite::parse(suite_name).ok_or_else(|| anyhow::anyhow!("unknown suite {suite_name:?}"))?]
     };
     let mut rows = Vec::new();
     for s in suites {
@@ -30,15 +29,12 @@ pub fn check(suite_name: &str, episodes: u32, seed: u64, json: bool) -> Result<(
                 let out = episode::run_episode(&mut env, e as u64, s.max_steps(), |o| {
                     Some(episode::chunk_for(o, expert::expert_chunk(o)))
                 });
-                let Some(out) = out else {
-                    bail!("expert episode abandoned")
-                };
+                let Some(out) = out else { bail!("expert episode abandoned") };
                 ok += out.success as u32;
                 steps += out.steps as u64;
             }
             let secs = started.elapsed().as_secs_f64();
-            let physics_steps = (steps
-                + (episodes as u64) * cotbus_simulator::env::SETTLE_STEPS as u64)
+            let physics_steps = (steps + (episodes as u64) * cotbus_simulator::env::SETTLE_STEPS as u64)
                 * cotbus_simulator::scene::SUBSTEPS as u64;
             rows.push(serde_json::json!({
                 "suite": s.name(), "task": t.index, "episodes": episodes, "successes": ok,
@@ -56,12 +52,7 @@ pub fn check(suite_name: &str, episodes: u32, seed: u64, json: bool) -> Result<(
         );
         for r in &rows {
             if let Some(err) = r.get("error") {
-                println!(
-                    "{:<8} {:>4} {}",
-                    r["suite"].as_str().unwrap_or(""),
-                    r["task"],
-                    err.as_str().unwrap_or("")
-                );
+                println!("{:<8} {:>4} {}", r["suite"].as_str().unwrap_or(""), r["task"], err.as_str().unwrap_or(""));
             } else {
                 println!(
                     "{:<8} {:>4} {:>9} {:>7.1}% {:>10.1} {:>14.0}",

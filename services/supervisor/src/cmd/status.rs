@@ -7,15 +7,9 @@ use ipc_schema::bus::ConstellationId;
 /// Prints the state of a running constellation (as JSON with `json`).
 pub fn run(id: &str, json: bool) -> Result<()> {
     let cid = ConstellationId::new(id)?;
-    let Some(state) = running_state(&cid) else {
-        bail!("no constellation {id} is up")
-    };
-    let policy = super::attach(id)
-        .and_then(|(_, bus)| crate::control::get_policy(&bus))
-        .ok();
-    let now = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_secs());
+    let Some(state) = running_state(&cid) else { bail!("no constellation {id} is up") };
+    let policy = super::attach(id).and_then(|(_, bus)| crate::control::get_policy(&bus)).ok();
+    let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
     if json {
         let out = serde_json::json!({"state": state, "policy": policy});
         println!("{}", serde_json::to_string_pretty(&out)?);
@@ -25,10 +19,7 @@ pub fn run(id: &str, json: bool) -> Result<()> {
         "constellation {} (supervisor pid {}, actor {}, topology {})",
         state.id, state.supervisor_pid, state.actor, state.topology
     );
-    println!(
-        "{:<20} {:>8} {:>8} {:>9} {:>7}",
-        "service", "pid", "alive", "uptime s", "restarts"
-    );
+    println!("{:<20} {:>8} {:>8} {:>9} {:>7}", "service", "pid", "alive", "uptime s", "restarts");
     for s in &state.services {
         println!(
             "{:<20} {:>8} {:>8} {:>9} {:>7}",
@@ -40,10 +31,7 @@ pub fn run(id: &str, json: bool) -> Result<()> {
         );
     }
     match policy {
-        Some(p) => println!(
-            "policy: cot {} | instruction {}",
-            p["cot"]["spec"], p["instruction"]["spec"]
-        ),
+        Some(p) => println!("policy: cot {} | instruction {}", p["cot"]["spec"], p["instruction"]["spec"]),
         None => println!("policy: (the interceptor did not answer)"),
     }
     Ok(())

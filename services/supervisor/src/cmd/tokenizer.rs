@@ -14,14 +14,8 @@ pub const VOCAB_SIZE: usize = 1024;
 /// expert episodes per LIBERO-Object task (initial states 0..inits, disjoint from no one: the
 /// tokenizer only fixes the byte-pair merges, so overlap with evaluation states is harmless).
 pub fn corpus(inits: u32) -> Result<Vec<String>> {
-    let mut texts: Vec<String> = suite::all_tasks()
-        .iter()
-        .map(|t| t.instruction.clone())
-        .collect();
-    for t in suite::all_tasks()
-        .iter()
-        .filter(|t| t.suite == Suite::Object)
-    {
+    let mut texts: Vec<String> = suite::all_tasks().iter().map(|t| t.instruction.clone()).collect();
+    for t in suite::all_tasks().iter().filter(|t| t.suite == Suite::Object) {
         let mut env = Env::new(t)?;
         for init in 0..inits {
             env.reset(init);
@@ -41,13 +35,8 @@ pub fn train(out: &Path, inits: u32) -> Result<()> {
     if let Some(dir) = out.parent() {
         std::fs::create_dir_all(dir)?;
     }
-    vocab
-        .save(out)
-        .with_context(|| format!("writing {}", out.display()))?;
-    let ids: usize = texts
-        .iter()
-        .map(|t| vocab.encode(t).map_or(0, |v| v.len()))
-        .sum();
+    vocab.save(out).with_context(|| format!("writing {}", out.display()))?;
+    let ids: usize = texts.iter().map(|t| vocab.encode(t).map_or(0, |v| v.len())).sum();
     println!(
         "tokenizer: {} ids, trained on {} texts, {:.1} tokens per text on average; written to {}",
         vocab.size(),

@@ -14,10 +14,7 @@ pub fn run(cfg: &ConstellationConfig) -> Result<()> {
     for (name, pid) in c.pids() {
         println!("  {name:<20} pid {pid}");
     }
-    println!(
-        "stop it with Ctrl-C or `cotbus down --id {}`",
-        c.id().as_str()
-    );
+    println!("stop it with Ctrl-C or `cotbus down --id {}`", c.id().as_str());
     let result = loop {
         if terminate_requested(c.bus()) {
             break Ok(());
