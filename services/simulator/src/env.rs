@@ -159,7 +159,19 @@ impl Env {
             let half_h = scene::object_spec(item.entity).map_or(0.0, |s| s.shape.half_height());
             let q = quat_from_yaw(p.yaw);
             let qpos = self.data.qpos_mut();
-            qpos[idx.qpos_adr..idx.qpos_adr + 7].copy_from_slice(&[p.x, p.y, half_h + 0.001, q[0], q[1], q[2], q[3]]);
+            qpos[idx.qpos_adr..idx.qpos_adr + 7].copy_from_slice(&[
+                p.x,
+                p.y,
+                p.z + half_h + 0.001,
+                q[0],
+                q[1],
+                q[2],
+                q[3],
+            ]);
+        }
+        for (name, adr) in &self.fixture_joints {
+            let v = layout.joints.iter().find(|(n, _)| n == name).map_or(0.0, |(_, v)| *v);
+            self.data.qpos_mut()[*adr] = v;
         }
         self.target_pos = HOME;
         self.target_quat = [1.0, 0.0, 0.0, 0.0];

@@ -554,7 +554,10 @@ fn drawer_skill(view: &ObsScene<'_>, hand: &mut Hand, f: &Fixture, drawer: usize
             }
         } else {
             while !hand.full() {
-                let in_front = hand.pos[1] < handle[1] - 0.05 && (hand.pos[2] - grip_z).abs() < 0.01;
+                // On the line in front of the handle, anywhere between the staging point and it.
+                let in_front = hand.pos[1] > stage[1] - 0.01
+                    && hand.pos[1] < handle[1] + 0.01
+                    && (hand.pos[2] - grip_z).abs() < 0.01;
                 if hand.near([handle[0], handle[1], grip_z], 0.006) {
                     for _ in 0..CLOSE_STEPS {
                         hand.push([0.0; 3], 0.0, 1.0);

@@ -435,8 +435,18 @@ pub fn task_mjcf(task: &Task) -> Result<String, SceneError> {
         })?;
         bodies.push_str(&object_mjcf(&item.instance, &spec));
     }
+    let mut excludes = String::new();
     for f in scene_fixtures(task) {
         bodies.push_str(&fixture_mjcf(&f));
+        let parts: Vec<String> = match f.kind {
+            FixtureKind::Cabinet => ["bottom", "middle", "top"].iter().map(|d| format!("{}_{d}", f.instance)).collect(),
+            FixtureKind::Stove => vec![format!("{}_knob", f.instance)],
+            FixtureKind::Microwave => vec![format!("{}_door", f.instance)],
+            FixtureKind::WineRack | FixtureKind::DeskCaddy => vec![],
+        };
+        for part in parts {
+            excludes.push_str(&format!("    <exclude body1=\"{}\" body2=\"{part}\"/>\n", f.instance));
+        }
     }
     let surface = if task.suite == Suite::Object { "floor" } else { "table" };
     Ok(format!(
@@ -449,8 +459,8 @@ pub fn task_mjcf(task: &Task) -> Result<String, SceneError> {
     <geom condim="4" friction="1.0 0.01 0.0005" solref="0.004 1"/>
     <default class="object"><geom condim="6" friction="1.2 0.02 0.001"/></default>
     <default class="fixture"><geom condim="4" friction="0.8 0.01 0.0005"/></default>
-    <!-- Drawers, knobs and doors are child bodies of their fixture, so MuJoCo's parent filter
-         keeps them from colliding with their own carcass; the joint holds them. -->
+    <!-- Drawers, knobs and doors never touch their own carcass (excluded below): the joint holds
+         them. MuJoCo's parent filter does not apply, as a static fixture is welded to the world. -->
     <default class="drawer"><geom condim="4" friction="1.0 0.01 0.0005"/></default>
     <default class="finger"><geom condim="6" friction="2.0 0.05 0.001" solref="0.004 1" rgba="0.15 0.15 0.15 1"/></default>
   </default>
@@ -484,7 +494,7 @@ pub fn task_mjcf(task: &Task) -> Result<String, SceneError> {
   <contact>
     <exclude body1="hand" body2="finger_left"/>
     <exclude body1="hand" body2="finger_right"/>
-  </contact>
+{excludes}  </contact>
   <actuator>
     <position name="finger_left" joint="finger_left" kp="1500" ctrlrange="0 {FINGER_OPEN}" forcerange="-40 40"/>
     <position name="finger_right" joint="finger_right" kp="1500" ctrlrange="0 {FINGER_OPEN}" forcerange="-40 40"/>
