@@ -402,7 +402,7 @@ pub fn chunk_for_subgoal(view: &ObsScene<'_>, subgoal: &Subgoal) -> [[f32; ACTIO
     let obs = view.obs;
     let mut hand = Hand::new(obs, view);
     match *subgoal {
-        Subgoal::PickPlace { item, dest, .. } => pick_place(obs, &mut hand, item, dest),
+        Subgoal::PickPlace { item, dest, .. } => pick_place(view, &mut hand, item, dest),
         Subgoal::OpenDrawer { fixture, drawer } => drawer_skill(view, &mut hand, &view.fixtures[fixture], drawer, true),
         Subgoal::CloseDrawer { fixture, drawer } => {
             drawer_skill(view, &mut hand, &view.fixtures[fixture], drawer, false)
@@ -414,11 +414,12 @@ pub fn chunk_for_subgoal(view: &ObsScene<'_>, subgoal: &Subgoal) -> [[f32; ACTIO
     hand.finish()
 }
 
-fn pick_place(obs: &Observation, hand: &mut Hand, slot: usize, dest: Dest) {
+fn pick_place(view: &ObsScene<'_>, hand: &mut Hand, slot: usize, dest: Dest) {
+    let obs = view.obs;
     let Some(item) = item_state(obs, slot) else { return };
     let held = holding(obs, hand.pos, &item);
     if held {
-        return carry(hand, &item, dest);
+        return carry(view, hand, &item, dest);
     }
     if gripper_closed(obs) {
         // Missed or dropped, or still holding a handle: open and back up.
@@ -450,13 +451,21 @@ fn pick_place(obs: &Observation, hand: &mut Hand, slot: usize, dest: Dest) {
     }
 }
 
-fn carry(hand: &mut Hand, item: &ItemState, dest: Dest) {
+fn carry(view: &ObsScene<'_>, hand: &mut Hand, item: &ItemState, dest: Dest) {
     let h = item.shape.half_height();
+    // An item in or on a fixture (a drawer, the cabinet top) first goes up clear of it.
+    let clear_of_fixture = view
+        .fixtures
+        .iter()
+        .map(|f| f.bounds())
+        .filter(|(b, _)| item.pos[0] > b[0] && item.pos[0] < b[1] && item.pos[1] > b[2] && item.pos[1] < b[3])
+        .map(|(_, top)| top + 0.04)
+        .fold(0.0, f64::max);
     // Hand height above the item's bottom, fixed while held.
     let above_bottom = hand.pos[2] - (item.pos[2] - h);
     let offset = [hand.pos[0] - item.pos[0], hand.pos[1] - item.pos[1]];
     let base = if hand.travel_z > 0.3 { 0.2 } else { 0.12 };
-    let carry_z = (dest.release_bottom + 0.05).max(base) + above_bottom;
+    let carry_z = (dest.release_bottom + 0.05).max(base).max(clear_of_fixture) + above_bottom;
     let release_z = dest.release_bottom + above_bottom;
     let item_yaw0 = item.yaw;
     let hand_yaw0 = hand.yaw;
@@ -503,7 +512,10 @@ fn carry(hand: &mut Hand, item: &ItemState, dest: Dest) {
                 let p = hand.pos;
                 hand.step_to([p[0], p[1], carry_z + 0.01], (0.2 * lift_rows as f64).min(FAST), dyaw, 1.0);
             } else {
-                hand.step_to([goal[0], goal[1], carry_z], FAST, dyaw, 1.0);
+                // Never lower the item on the way: it may start up on a fixture, whose edge it
+                // would catch. Lowering happens over the destination.
+                let z = carry_z.max(hand.pos[2]);
+                hand.step_to([goal[0], goal[1], z], FAST, dyaw, 1.0);
             }
         } else if hand.pos[2] > release_z + 0.005 {
             hand.step_to([goal[0], goal[1], release_z], SLOW, 0.0, 1.0);

@@ -177,6 +177,21 @@ impl Fixture {
         }
     }
 
+    /// Its bounds on the table (x0, x1, y0, y1), with the space its drawers or door take when
+    /// open, and its height: an item inside them is lifted clear of it before it is carried off.
+    pub fn bounds(&self) -> ([f64; 4], f64) {
+        let [x, y] = self.pos;
+        match self.kind {
+            FixtureKind::Cabinet => {
+                ([x - 0.13, x + 0.13, y - CABINET_HALF[1] + DRAWER_OPEN - 0.06, y + 0.11], CABINET_TOP)
+            }
+            FixtureKind::Stove => ([x - 0.11, x + 0.11, y - 0.17, y + 0.11], STOVE_TOP + 0.03),
+            FixtureKind::WineRack => ([x - 0.08, x + 0.08, y - 0.08, y + 0.08], RACK_TOP + 0.04),
+            FixtureKind::DeskCaddy => ([x - 0.13, x + 0.13, y - 0.11, y + 0.11], CADDY_HEIGHT),
+            FixtureKind::Microwave => ([x - 0.16, x + 0.16, y - 0.13, y + 0.13], MICROWAVE_CEILING + 0.02),
+        }
+    }
+
     /// Names of its articulated joints, in the order they appear in `Observation::fixture_qpos`.
     pub fn joints(&self) -> Vec<String> {
         let n = &self.instance;
