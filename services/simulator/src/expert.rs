@@ -123,11 +123,11 @@ pub enum Subgoal {
 }
 
 fn offset_for(k: usize) -> [f64; 2] {
-    // Items sharing a place are set side by side.
-    match k {
-        0 => [0.0, 0.0],
-        1 => [0.05, 0.03],
-        _ => [-0.05, -0.03],
+    // Items sharing a place are set side by side, a hand's width apart.
+    if k % 2 == 0 {
+        [-0.045, -0.02]
+    } else {
+        [0.045, 0.02]
     }
 }
 
@@ -142,7 +142,7 @@ fn dest_for(view: &ObsScene<'_>, place: &Place, k: usize, multi: bool) -> Option
             let top = p[2] + spec.shape.half_height();
             if contain {
                 let floor = p[2] - BASKET_HEIGHT / 2.0;
-                plain([p[0] + off[0], p[1] + off[1] * 0.6], floor + BASKET_HEIGHT + 0.015)
+                plain([p[0] + off[0], p[1]], floor + BASKET_HEIGHT + 0.015)
             } else {
                 plain([p[0], p[1]], top + 0.008)
             }
@@ -152,7 +152,7 @@ fn dest_for(view: &ObsScene<'_>, place: &Place, k: usize, multi: bool) -> Option
             let b = region_box(view, f, region);
             let c = b.center();
             match region {
-                FixtureRegion::CookRegion => plain([c[0] + off[0] * 0.8, c[1] + off[1]], STOVE_TOP + 0.01),
+                FixtureRegion::CookRegion => plain([c[0] + off[0] * 0.8, c[1] + off[1] * 1.5], STOVE_TOP + 0.01),
                 FixtureRegion::TopSide => plain([c[0], c[1] - 0.02], b.min[2] + 0.01),
                 FixtureRegion::RackTop => plain([c[0], c[1]], RACK_TOP + 0.05),
                 FixtureRegion::Drawer(d) => {
