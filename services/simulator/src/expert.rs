@@ -14,8 +14,8 @@ use crate::predicate::{
 use crate::rotation::{quat_from_axis_angle, wrap_angle, yaw_of};
 use crate::scene::{
     object_spec, scene_fixtures, Fixture, Shape, BASKET_HEIGHT, CABINET_HALF, DRAWER_OPEN, DRAWER_PITCH,
-    FINGERTIP_DROP, FINGER_OPEN, KNOB_LEVER, KNOB_POS, MICROWAVE_CEILING, MICROWAVE_DOOR, MICROWAVE_HALF, RACK_TOP,
-    STOVE_TOP,
+    FINGERTIP_DROP, FINGER_OPEN, HANDLE_DEPTH, HANDLE_OFFSET, KNOB_LEVER, KNOB_POS, MICROWAVE_CEILING, MICROWAVE_DOOR,
+    MICROWAVE_HALF, RACK_TOP, STOVE_TOP,
 };
 use crate::suite::{self, GoalPredicate, Suite, Task};
 use ipc_schema::entity::EntityId;
@@ -158,7 +158,7 @@ fn dest_for(view: &ObsScene<'_>, place: &Place, k: usize, multi: bool) -> Option
                 FixtureRegion::Drawer(d) => {
                     // Into the part of the open drawer that sticks out of the carcass.
                     let slide = view.joint(&drawer_joint(f, d)).unwrap_or(DRAWER_OPEN);
-                    let y = f.pos[1] + slide - 0.085 + 0.055;
+                    let y = f.pos[1] + slide - 0.085 + 0.045;
                     plain([c[0], y], d as f64 * DRAWER_PITCH + 0.1)
                 }
                 FixtureRegion::CaddyBack => Dest {
@@ -191,14 +191,16 @@ pub fn plan(view: &ObsScene<'_>) -> Vec<(Subgoal, bool)> {
                 let (Some(item), Some(place)) = (view.item_index(a), resolve_place(view, b)) else { continue };
                 let k = seen_place.iter().filter(|s| *s == b).count();
                 seen_place.push(b.clone());
-                if let Place::Fixture { index, region: FixtureRegion::Drawer(d) } = place {
-                    let open = GoalPredicate::Open(b.clone());
-                    let is_open = articulation_holds(view, &open).unwrap_or(false);
-                    first.push((Subgoal::OpenDrawer { fixture: index, drawer: d }, is_open));
-                }
                 let held = holds_slot(obs, item);
                 let spec = object_spec(obs.entities().get(item).map_or(u32::MAX, |e| e.entity));
                 let there = placed(view, item, &place);
+                if let Place::Fixture { index, region: FixtureRegion::Drawer(d) } = place {
+                    // The drawer must be open to put something in; once it is in, the drawer
+                    // may close (it is the next subgoal in "... and close it").
+                    let open = GoalPredicate::Open(b.clone());
+                    let is_open = articulation_holds(view, &open).unwrap_or(false);
+                    first.push((Subgoal::OpenDrawer { fixture: index, drawer: d }, is_open || (there && !held)));
+                }
                 if spec.is_some_and(|s| !s.graspable) {
                     let Some(target) = table_region(view, &place).map(|b| b.center()) else { continue };
                     first.push((Subgoal::Push { item, target: [target[0], target[1]], place }, there));
@@ -544,7 +546,7 @@ fn drawer_skill(view: &ObsScene<'_>, hand: &mut Hand, f: &Fixture, drawer: usize
     let slide = view.joint(&drawer_joint(f, drawer)).unwrap_or(0.0);
     let body_z = drawer as f64 * DRAWER_PITCH + 0.055;
     let face_y = f.pos[1] - CABINET_HALF[1] + slide;
-    let handle = [f.pos[0], face_y - 0.031, body_z + 0.01];
+    let handle = [f.pos[0], face_y - HANDLE_OFFSET, body_z + 0.01];
     // Fingertips 1 cm below the handle's centre: the fingers cover it, the palm stays between the
     // handles of this drawer and the one above.
     let grip_z = handle[2] - 0.01 + FINGERTIP_DROP;
@@ -554,7 +556,7 @@ fn drawer_skill(view: &ObsScene<'_>, hand: &mut Hand, f: &Fixture, drawer: usize
         let stage = [handle[0], handle[1] - 0.1, grip_z];
         if gripper_closed(obs) && at_handle {
             // Pull: the hand goes where the handle will be when the drawer is open.
-            let target = [handle[0], f.pos[1] - CABINET_HALF[1] + DRAWER_OPEN - 0.031 - 0.005, grip_z];
+            let target = [handle[0], f.pos[1] - CABINET_HALF[1] + DRAWER_OPEN - HANDLE_OFFSET - 0.005, grip_z];
             while !hand.full() {
                 hand.step_to(target, 0.4, 0.0, 1.0);
             }
@@ -585,13 +587,15 @@ fn drawer_skill(view: &ObsScene<'_>, hand: &mut Hand, f: &Fixture, drawer: usize
     } else {
         // Push the handle (and with it the face) in with the closed gripper, from the front.
         let push_z = handle[2] - 0.02 + FINGERTIP_DROP;
-        let contact_y = handle[1] - 0.025 - 0.014;
+        let contact_y = handle[1] - HANDLE_DEPTH / 2.0 - 0.014;
         let stage = [handle[0], contact_y - 0.06, push_z];
         while !hand.full() {
             let lined_up = (hand.pos[0] - handle[0]).abs() < 0.01 && (hand.pos[2] - push_z).abs() < 0.01;
             if lined_up && hand.pos[1] > stage[1] - 0.01 {
-                let closed_contact_y =
-                    f.pos[1] - CABINET_HALF[1] + crate::scene::DRAWER_CLOSED_STOP - 0.031 - 0.025 - 0.014;
+                let closed_contact_y = f.pos[1] - CABINET_HALF[1] + crate::scene::DRAWER_CLOSED_STOP
+                    - HANDLE_OFFSET
+                    - HANDLE_DEPTH / 2.0
+                    - 0.014;
                 hand.step_to([handle[0], closed_contact_y + 0.012, push_z], SLOW, 0.0, 1.0);
             } else {
                 hand.travel_to(stage, dyaw, 1.0);

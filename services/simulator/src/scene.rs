@@ -136,6 +136,11 @@ pub const DRAWER_PITCH: f64 = 0.1;
 /// A drawer's slide travel (open is negative: toward the robot) and its closed end stop.
 pub const DRAWER_OPEN: f64 = -0.16;
 pub const DRAWER_CLOSED_STOP: f64 = 0.01;
+/// How far a drawer handle stands out of the drawer's face (its centre is half that plus the
+/// face's half thickness in front of the face's centre).
+pub const HANDLE_DEPTH: f64 = 0.03;
+/// Offset of a handle's centre in front of its drawer face's centre plane.
+pub const HANDLE_OFFSET: f64 = 0.006 + HANDLE_DEPTH / 2.0;
 /// Height of the cabinet's top surface.
 pub const CABINET_TOP: f64 = 3.0 * DRAWER_PITCH + 0.02;
 /// Stove base half-extents and top height; knob position (stove frame) and lever length.
@@ -343,14 +348,15 @@ fn fixture_mjcf(f: &Fixture) -> String {
         <geom type="box" size="0.005 0.085 0.035" pos="{wx} 0 0" mass="0.05" rgba="{wood}" class="drawer"/>
         <geom type="box" size="{ix} 0.005 0.035" pos="0 0.08 0" mass="0.05" rgba="{wood}" class="drawer"/>
         <geom name="{n}_{d}_face" type="box" size="{fx} 0.006 0.043" pos="0 -{fy} 0.003" mass="0.1" rgba="{wood}" class="drawer"/>
-        <geom name="{n}_{d}_handle" type="box" size="0.012 0.025 0.012" pos="0 -{hdy} 0.01" mass="0.02" rgba="0.75 0.75 0.75 1" class="drawer"/>
+        <geom name="{n}_{d}_handle" type="box" size="0.012 {hh} 0.012" pos="0 -{hdy} 0.01" mass="0.02" rgba="0.75 0.75 0.75 1" class="drawer"/>
       </body>
 "#,
                     ix = hx - 0.025,
                     wx = hx - 0.03,
                     fx = hx - 0.012,
                     fy = hy,
-                    hdy = hy + 0.031,
+                    hdy = hy + HANDLE_OFFSET,
+                    hh = HANDLE_DEPTH / 2.0,
                 ));
             }
             s.push_str("    </body>\n");
