@@ -32,6 +32,8 @@ pub enum EnvError {
     Model { name: String, message: String },
     #[error("scene {name} lacks {what}")]
     Missing { name: String, what: String },
+    #[error("cannot read scene file {path}: {message}")]
+    Read { path: String, message: String },
 }
 
 /// Body and joint addresses of one scene item.
@@ -67,6 +69,18 @@ impl Env {
     pub fn new(task: &Task) -> Result<Self, EnvError> {
         let xml = scene::task_mjcf(task)?;
         Self::from_mjcf(task, &xml, &format!("{} task {}", task.suite, task.index))
+    }
+
+    /// Builds the world of `task` from an MJCF file (a scene a user wrote or edited).
+    pub fn from_file(task: &Task, path: &std::path::Path) -> Result<Self, EnvError> {
+        let xml = std::fs::read_to_string(path)
+            .map_err(|e| EnvError::Read { path: path.display().to_string(), message: e.to_string() })?;
+        Self::from_mjcf(task, &xml, &path.display().to_string())
+    }
+
+    /// The MuJoCo state, for the renderer.
+    pub fn data_mut(&mut self) -> &mut MjData<Arc<MjModel>> {
+        &mut self.data
     }
 
     /// Builds the world of `task` from MJCF text; `name` identifies it in errors (a file name).
@@ -373,4 +387,53 @@ fn nlerp(a: [f64; 4], b: [f64; 4], f: f64) -> [f64; 4] {
     let dot: f64 = a.iter().zip(b.iter()).map(|(x, y)| x * y).sum();
     let s = if dot < 0.0 { -1.0 } else { 1.0 };
     [0, 1, 2, 3].map(|k| a[k] * (1.0 - f) + s * b[k] * f)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::suite::{task, Suite};
+    use crate::{episode, expert, layout};
+
+    fn run(env: &mut Env, seed: u64, episode_index: u32) -> (episode::EpisodeOutcome, Vec<f64>) {
+        env.reset(layout::init_index_for(seed, episode_index));
+        let out = episode::run_episode(env, 7, 300, |o| Some(episode::chunk_for(o, expert::expert_chunk(o)))).unwrap();
+        (out, env.data.qpos().to_vec())
+    }
+
+    #[test]
+    fn a_seeded_episode_replays_exactly() {
+        let t = task(Suite::Goal, 7).unwrap();
+        let mut a = Env::new(t).unwrap();
+        let mut b = Env::new(t).unwrap();
+        let first = run(&mut a, 42, 3);
+        // The same world reused after another episode, and a fresh world, give the same outcome,
+        // step count and final state, bit for bit.
+        let _ = run(&mut a, 123, 0);
+        let again = run(&mut a, 42, 3);
+        let fresh = run(&mut b, 42, 3);
+        assert!(first.0.success);
+        assert_eq!(first, again);
+        assert_eq!(first, fresh);
+    }
+
+    #[test]
+    fn a_broken_scene_is_refused_with_mujocos_message_and_the_file_name() {
+        let t = task(Suite::Object, 0).unwrap();
+        let err =
+            Env::from_mjcf(t, "<mujoco><worldbody><geom type=\"box\"", "broken_scene.xml").err().unwrap().to_string();
+        assert!(err.contains("broken_scene.xml") && err.contains("MuJoCo refused"), "{err}");
+        assert!(err.to_lowercase().contains("xml") || err.contains("Error"), "MuJoCo's own text: {err}");
+        let err = Env::from_mjcf(
+            t,
+            "<mujoco><worldbody><geom type=\"sphere\" size=\"0.1\"/></worldbody></mujoco>",
+            "empty.xml",
+        )
+        .err()
+        .unwrap()
+        .to_string();
+        assert!(err.contains("empty.xml") && err.contains("alphabet_soup_1"), "{err}");
+        let err = Env::from_file(t, std::path::Path::new("/no/such/scene.xml")).err().unwrap().to_string();
+        assert!(err.contains("/no/such/scene.xml"), "{err}");
+    }
 }

@@ -392,7 +392,7 @@ fn half_turn(d: f64) -> f64 {
 fn grasp_hand_z(item: &ItemState) -> f64 {
     let h = item.shape.half_height();
     let (bottom, top) = (item.pos[2] - h, item.pos[2] + h);
-    (item.pos[2] - 0.03).max(top - 0.062).max(bottom + 0.006) + FINGERTIP_DROP
+    (item.pos[2] - 0.03).max(top - 0.062).max(bottom + 0.011) + FINGERTIP_DROP
 }
 
 fn gripper_closed(obs: &Observation) -> bool {

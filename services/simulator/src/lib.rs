@@ -6,6 +6,7 @@ pub mod episode;
 pub mod expert;
 pub mod layout;
 pub mod predicate;
+pub mod render;
 pub mod rotation;
 pub mod scene;
 pub mod service;

@@ -283,9 +283,11 @@ fn object_mjcf(name: &str, spec: &ObjectSpec) -> String {
             for k in 0..n {
                 let a = 2.0 * std::f64::consts::PI * k as f64 / n as f64;
                 let (x, y) = ((r - 0.003) * a.cos(), (r - 0.003) * a.sin());
+                // The walls stop 4 mm above the floor disc's underside, so only the disc touches
+                // the table: 10 walls on the table would make 40 contacts a step.
                 g.push_str(&format!(
-                    "\n      <geom type=\"box\" size=\"0.003 {seg:.4} {hh}\" pos=\"{x:.4} {y:.4} 0\" euler=\"0 0 {a:.4}\" mass=\"{mm:.4}\" rgba=\"{c}\" class=\"object\"/>",
-                    hh = h,
+                    "\n      <geom type=\"box\" size=\"0.003 {seg:.4} {hh:.4}\" pos=\"{x:.4} {y:.4} 0.002\" euler=\"0 0 {a:.4}\" mass=\"{mm:.4}\" rgba=\"{c}\" class=\"object\"/>",
+                    hh = h - 0.002,
                     mm = m * 0.6 / n as f64
                 ));
             }

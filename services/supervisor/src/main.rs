@@ -92,6 +92,25 @@ enum Command {
         #[command(subcommand)]
         action: SimAction,
     },
+    /// Draw a task's scene to a PNG (offscreen, EGL).
+    Render {
+        #[arg(long, default_value = "object")]
+        suite: String,
+        #[arg(long, default_value_t = 0)]
+        task: u32,
+        #[arg(long, default_value_t = 42)]
+        seed: u64,
+        #[arg(long, default_value_t = 0)]
+        episode: u32,
+        /// agentview or wrist.
+        #[arg(long, default_value = "agentview")]
+        camera: String,
+        /// Expert steps to run before drawing (0: the initial state).
+        #[arg(long, default_value_t = 0)]
+        steps: u32,
+        #[arg(long, default_value = "scene.png")]
+        out: PathBuf,
+    },
     /// The project's tokenizer.
     Tokenizer {
         #[command(subcommand)]
@@ -163,6 +182,9 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Demo { episodes } => cmd::demo::run(episodes),
         Command::Sim { action: SimAction::Check { suite, episodes, seed, json } } => {
             cmd::sim::check(&suite, episodes, seed, json)
+        }
+        Command::Render { suite, task, seed, episode, camera, steps, out } => {
+            cmd::render::run(&suite, task, seed, episode, &camera, steps, &out)
         }
         Command::Tokenizer { action: TokenizerAction::Train { out, inits } } => cmd::tokenizer::train(&out, inits),
     }

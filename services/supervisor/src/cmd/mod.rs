@@ -3,6 +3,7 @@
 pub mod demo;
 pub mod down;
 pub mod policy;
+pub mod render;
 pub mod run;
 pub mod sim;
 pub mod status;
