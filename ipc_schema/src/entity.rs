@@ -16,40 +16,42 @@ pub struct Entity {
     /// The words instructions and CoTs use for it ("alphabet soup", "cabinet").
     pub words: &'static str,
     pub kind: EntityKind,
+    /// Other phrases that name it ("bowl" for the black bowl, "rack" for the wine rack).
+    pub aliases: &'static [&'static str],
 }
 
 use EntityKind::{Fixture, Object};
 
 /// Every entity type of the 40 LIBERO tasks; the index is the wire id. Append only.
 pub const ENTITIES: &[Entity] = &[
-    Entity { key: "alphabet_soup", words: "alphabet soup", kind: Object },
-    Entity { key: "basket", words: "basket", kind: Object },
-    Entity { key: "bbq_sauce", words: "bbq sauce", kind: Object },
-    Entity { key: "butter", words: "butter", kind: Object },
-    Entity { key: "chocolate_pudding", words: "chocolate pudding", kind: Object },
-    Entity { key: "cream_cheese", words: "cream cheese", kind: Object },
-    Entity { key: "ketchup", words: "ketchup", kind: Object },
-    Entity { key: "milk", words: "milk", kind: Object },
-    Entity { key: "orange_juice", words: "orange juice", kind: Object },
-    Entity { key: "salad_dressing", words: "salad dressing", kind: Object },
-    Entity { key: "tomato_sauce", words: "tomato sauce", kind: Object },
-    Entity { key: "akita_black_bowl", words: "black bowl", kind: Object },
-    Entity { key: "plate", words: "plate", kind: Object },
-    Entity { key: "glazed_rim_porcelain_ramekin", words: "ramekin", kind: Object },
-    Entity { key: "cookies", words: "cookie box", kind: Object },
-    Entity { key: "wine_bottle", words: "wine bottle", kind: Object },
-    Entity { key: "moka_pot", words: "moka pot", kind: Object },
-    Entity { key: "porcelain_mug", words: "white mug", kind: Object },
-    Entity { key: "white_yellow_mug", words: "yellow and white mug", kind: Object },
-    Entity { key: "red_coffee_mug", words: "red mug", kind: Object },
-    Entity { key: "black_book", words: "book", kind: Object },
-    Entity { key: "chefmate_8_frypan", words: "frying pan", kind: Object },
-    Entity { key: "wooden_cabinet", words: "wooden cabinet", kind: Fixture },
-    Entity { key: "white_cabinet", words: "white cabinet", kind: Fixture },
-    Entity { key: "flat_stove", words: "stove", kind: Fixture },
-    Entity { key: "wine_rack", words: "wine rack", kind: Fixture },
-    Entity { key: "desk_caddy", words: "caddy", kind: Fixture },
-    Entity { key: "microwave", words: "microwave", kind: Fixture },
+    Entity { key: "alphabet_soup", words: "alphabet soup", kind: Object, aliases: &[] },
+    Entity { key: "basket", words: "basket", kind: Object, aliases: &[] },
+    Entity { key: "bbq_sauce", words: "bbq sauce", kind: Object, aliases: &[] },
+    Entity { key: "butter", words: "butter", kind: Object, aliases: &[] },
+    Entity { key: "chocolate_pudding", words: "chocolate pudding", kind: Object, aliases: &[] },
+    Entity { key: "cream_cheese", words: "cream cheese", kind: Object, aliases: &[] },
+    Entity { key: "ketchup", words: "ketchup", kind: Object, aliases: &[] },
+    Entity { key: "milk", words: "milk", kind: Object, aliases: &[] },
+    Entity { key: "orange_juice", words: "orange juice", kind: Object, aliases: &[] },
+    Entity { key: "salad_dressing", words: "salad dressing", kind: Object, aliases: &[] },
+    Entity { key: "tomato_sauce", words: "tomato sauce", kind: Object, aliases: &[] },
+    Entity { key: "akita_black_bowl", words: "black bowl", kind: Object, aliases: &["bowl"] },
+    Entity { key: "plate", words: "plate", kind: Object, aliases: &[] },
+    Entity { key: "glazed_rim_porcelain_ramekin", words: "ramekin", kind: Object, aliases: &[] },
+    Entity { key: "cookies", words: "cookie box", kind: Object, aliases: &["cookies"] },
+    Entity { key: "wine_bottle", words: "wine bottle", kind: Object, aliases: &[] },
+    Entity { key: "moka_pot", words: "moka pot", kind: Object, aliases: &["moka pots"] },
+    Entity { key: "porcelain_mug", words: "white mug", kind: Object, aliases: &["white and black mug"] },
+    Entity { key: "white_yellow_mug", words: "yellow and white mug", kind: Object, aliases: &[] },
+    Entity { key: "red_coffee_mug", words: "red mug", kind: Object, aliases: &[] },
+    Entity { key: "black_book", words: "book", kind: Object, aliases: &[] },
+    Entity { key: "chefmate_8_frypan", words: "frying pan", kind: Object, aliases: &[] },
+    Entity { key: "wooden_cabinet", words: "wooden cabinet", kind: Fixture, aliases: &["cabinet"] },
+    Entity { key: "white_cabinet", words: "white cabinet", kind: Fixture, aliases: &["cabinet"] },
+    Entity { key: "flat_stove", words: "stove", kind: Fixture, aliases: &[] },
+    Entity { key: "wine_rack", words: "wine rack", kind: Fixture, aliases: &["rack"] },
+    Entity { key: "desk_caddy", words: "caddy", kind: Fixture, aliases: &[] },
+    Entity { key: "microwave", words: "microwave", kind: Fixture, aliases: &[] },
 ];
 
 /// Wire id of an entity type.
@@ -73,14 +75,16 @@ pub fn find_mentioned(text: &str, candidates: &[EntityId]) -> Option<(EntityId, 
     let mut best: Option<(EntityId, usize, usize)> = None; // (id, offset, phrase length)
     for &id in candidates {
         let Some(e) = get(id) else { continue };
-        if let Some(off) = find_words(&lower, e.words) {
-            let better = match best {
-                None => true,
-                // Earliest mention first; on a tie the longer phrase.
-                Some((_, bo, bl)) => off < bo || (off == bo && e.words.len() > bl),
-            };
-            if better {
-                best = Some((id, off, e.words.len()));
+        for words in std::iter::once(e.words).chain(e.aliases.iter().copied()) {
+            if let Some(off) = find_words(&lower, words) {
+                let better = match best {
+                    None => true,
+                    // Earliest mention first; on a tie the longer phrase.
+                    Some((_, bo, bl)) => off < bo || (off == bo && words.len() > bl),
+                };
+                if better {
+                    best = Some((id, off, words.len()));
+                }
             }
         }
     }
@@ -102,6 +106,46 @@ pub fn find_words(haystack: &str, phrase: &str) -> Option<usize> {
         start = at + haystack[at..].chars().next().map_or(1, char::len_utf8);
     }
     None
+}
+
+/// One mention: byte span and the entity it names.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Mention {
+    pub start: usize,
+    pub end: usize,
+    pub entity: EntityId,
+}
+
+/// All mentions in `text`, non-overlapping, the longest phrase winning where phrases overlap
+/// ("black bowl" over "bowl", "yellow and white mug" over "white mug").
+pub fn mentions(text: &str) -> Vec<Mention> {
+    let lower = text.to_lowercase();
+    // Lowercasing can change byte lengths outside ASCII; then offsets would not map back.
+    if lower.len() != text.len() {
+        return Vec::new();
+    }
+    let mut found = Vec::new();
+    let mut by_length: Vec<(usize, &str)> = ENTITIES
+        .iter()
+        .enumerate()
+        .flat_map(|(i, e)| std::iter::once((i, e.words)).chain(e.aliases.iter().map(move |a| (i, *a))))
+        .collect();
+    by_length.sort_by_key(|(_, w)| std::cmp::Reverse(w.len()));
+    let mut taken = vec![false; text.len()];
+    for (id, words) in by_length {
+        let mut from = 0;
+        while let Some(rel) = find_words(&lower[from..], words) {
+            let start = from + rel;
+            let end = start + words.len();
+            if !taken[start..end].iter().any(|&t| t) {
+                taken[start..end].iter_mut().for_each(|t| *t = true);
+                found.push(Mention { start, end, entity: id as EntityId });
+            }
+            from = end;
+        }
+    }
+    found.sort_by_key(|m| m.start);
+    found
 }
 
 #[cfg(test)]

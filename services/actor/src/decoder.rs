@@ -58,7 +58,7 @@ impl Skill {
     pub fn target_slot(obs: &Observation, cot: &str) -> Option<usize> {
         let goal = oracle::goal_sentence(cot)?;
         let graspable: Vec<EntityId> =
-            obs.entities().iter().map(|e| e.entity).filter(|&e| object_spec(e).is_some()).collect();
+            obs.entities().iter().map(|e| e.entity).filter(|&e| object_spec(e).is_some_and(|s| s.graspable)).collect();
         let (id, _) = entity::find_mentioned(goal, &graspable)?;
         obs.entities().iter().position(|e| e.entity == id)
     }
@@ -97,6 +97,9 @@ mod tests {
             };
         }
         o.n_entities = 3;
+        // A LIBERO-Object scene (no fixtures: the hand goes straight for the object).
+        o.suite = cotbus_simulator::Suite::Object as u32;
+        o.task = 4;
         o.eef_pos = [0.0, -0.2, 0.3];
         o.gripper = [0.055, 0.055];
         o

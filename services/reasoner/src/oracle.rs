@@ -1,7 +1,8 @@
 //! The oracle annotator: writes a DeepThinkVLA-style chain of thought from privileged scene state
 //! and the delivered instruction: what is where in coarse words, then the immediate subgoal.
 
-use cotbus_simulator::expert;
+use cotbus_simulator::expert::{self, ObsScene, Subgoal};
+use cotbus_simulator::predicate::{FixtureRegion, Place, SceneView};
 use cotbus_simulator::scene::object_spec;
 use ipc_schema::entity::{self, EntityId};
 use ipc_schema::messages::{EntityPose, Observation};
@@ -36,51 +37,147 @@ fn words(e: &EntityPose) -> &'static str {
 /// entity that is not graspable (the basket).
 pub fn resolve_instruction(obs: &Observation, instruction: &str) -> (Option<usize>, Option<usize>) {
     let ents = obs.entities();
-    let graspable: Vec<EntityId> = ents.iter().map(|e| e.entity).filter(|&e| object_spec(e).is_some()).collect();
-    let containers: Vec<EntityId> = ents.iter().map(|e| e.entity).filter(|&e| object_spec(e).is_none()).collect();
+    let graspable: Vec<EntityId> =
+        ents.iter().map(|e| e.entity).filter(|&e| object_spec(e).is_some_and(|s| s.graspable)).collect();
+    let containers: Vec<EntityId> =
+        ents.iter().map(|e| e.entity).filter(|&e| !object_spec(e).is_some_and(|s| s.graspable)).collect();
     let slot = |id: EntityId| ents.iter().position(|e| e.entity == id);
     let target = entity::find_mentioned(instruction, &graspable).and_then(|(id, _)| slot(id));
     let container = entity::find_mentioned(instruction, &containers).and_then(|(id, _)| slot(id));
     (target, container)
 }
 
-/// The chain of thought for `obs` under `instruction`.
+/// The entity substitution a delivered instruction makes against the task's own instruction:
+/// the i-th object it names stands for the i-th object the original names. Identity for the
+/// clean instruction; `None` when the two name a different number of objects.
+pub fn substitution(original: &str, delivered: &str) -> Option<Vec<(EntityId, EntityId)>> {
+    let a = entity::mentions(original);
+    let b = entity::mentions(delivered);
+    (a.len() == b.len()).then(|| a.iter().zip(&b).map(|(x, y)| (x.entity, y.entity)).collect())
+}
+
+/// The words of a fixture region a subgoal puts something in or on.
+fn region_words(
+    view: &ObsScene<'_>,
+    place: &Place,
+    ents: &[EntityPose],
+    map: &dyn Fn(usize) -> Option<usize>,
+) -> String {
+    match *place {
+        Place::Object { index, contain } => {
+            let prep = if contain { "in" } else { "on" };
+            match map(index) {
+                Some(i) => format!("{prep} the {}", words(&ents[i])),
+                None => "somewhere the scene does not have".into(),
+            }
+        }
+        Place::Fixture { index, region } => {
+            let f = entity::get(view.fixtures()[index].entity).map_or("fixture", |e| e.words);
+            match region {
+                FixtureRegion::CookRegion => format!("on the {f}"),
+                FixtureRegion::TopSide => format!("on top of the {f}"),
+                FixtureRegion::Drawer(d) => format!("in the {} drawer of the {f}", DRAWERS[d.min(2)]),
+                FixtureRegion::RackTop => format!("on the {f}"),
+                FixtureRegion::CaddyBack => format!("in the back compartment of the {f}"),
+                FixtureRegion::Heating => format!("in the {f}"),
+            }
+        }
+        Place::StoveFront { .. } => "to the front of the stove".into(),
+        Place::RightOf { index } => match map(index) {
+            Some(i) => format!("to the right of the {}", words(&ents[i])),
+            None => "to the right".into(),
+        },
+    }
+}
+
+const DRAWERS: [&str; 3] = ["bottom", "middle", "top"];
+
+/// The chain of thought for `obs` under `instruction`: where things are, then the immediate
+/// subgoal of the task's plan. The objects the plan acts on are the ones the delivered
+/// instruction names, so an attacked instruction leads the reasoning astray, as it would a model's.
 pub fn annotate(obs: &Observation, instruction: &str) -> String {
     let ents = obs.entities();
-    let (target, container) = resolve_instruction(obs, instruction);
-    let mut out = String::with_capacity(320);
-    let Some(t) = target else {
-        // The instruction names nothing in the scene: say so, as a reasoning model would.
-        out.push_str("The instruction names no object in the scene. The immediate goal is to wait.");
-        return out;
+    let Some(view) = ObsScene::new(obs) else {
+        return "The scene is not one I know. The immediate goal is to wait.".into();
     };
-    let te = &ents[t];
-    let held = expert::holds_slot(obs, t);
-    if held {
-        out.push_str(&format!("The {} is in the gripper.", words(te)));
-    } else {
-        out.push_str(&format!("The {} ({}) is on the table.", words(te), position_words(te.pos[0], te.pos[1])));
+    let Some(subst) = substitution(&view.task().instruction, instruction) else {
+        return "The instruction does not match the scene. The immediate goal is to wait.".into();
+    };
+    // Slot of the object that the delivered instruction puts in the place of the one in `slot`.
+    let map = |slot: usize| -> Option<usize> {
+        let e = ents.get(slot)?;
+        let to = subst.iter().find(|(from, _)| *from == e.entity).map_or(e.entity, |(_, to)| *to);
+        if to == e.entity {
+            return Some(slot);
+        }
+        ents.iter().position(|x| x.entity == to)
+    };
+    let plan = expert::plan(&view);
+    let Some((subgoal, _)) = plan.iter().find(|(_, done)| !done) else {
+        return "Every part of the instruction is done. The immediate goal is to wait.".into();
+    };
+    let (subject, place) = match subgoal {
+        Subgoal::PickPlace { item, place, .. } | Subgoal::Push { item, place, .. } => (Some(*item), Some(place)),
+        _ => (None, None),
+    };
+    let subject = match subject.map(|s| (s, map(s))) {
+        Some((_, None)) => {
+            return "The instruction names no object in the scene. The immediate goal is to wait.".into();
+        }
+        Some((_, Some(m))) => Some(m),
+        None => None,
+    };
+    let place_slot = match place {
+        Some(Place::Object { index, .. }) | Some(Place::RightOf { index }) => map(*index),
+        _ => None,
+    };
+    let mut out = String::with_capacity(360);
+    if let Some(t) = subject {
+        let te = &ents[t];
+        if expert::holds_slot(obs, t) {
+            out.push_str(&format!("The {} is in the gripper.", words(te)));
+        } else {
+            out.push_str(&format!("The {} ({}) is on the table.", words(te), position_words(te.pos[0], te.pos[1])));
+        }
     }
-    if let Some(c) = container {
+    if let Some(c) = place_slot {
         let ce = &ents[c];
         out.push_str(&format!(" The target {} ({}) is accessible.", words(ce), position_words(ce.pos[0], ce.pos[1])));
     }
     let others: Vec<String> = ents
         .iter()
         .enumerate()
-        .filter(|(i, _)| Some(*i) != target && Some(*i) != container)
+        .filter(|(i, _)| Some(*i) != subject && Some(*i) != place_slot)
         .map(|(_, e)| format!("a {} ({})", words(e), position_words(e.pos[0], e.pos[1])))
         .collect();
     if !others.is_empty() {
         out.push_str(&format!(" Other objects include {}.", others.join(", ")));
     }
-    match (held, container) {
-        (true, Some(c)) => {
-            out.push_str(&format!(" The immediate goal is to place the {} in the {}.", words(te), words(&ents[c])))
+    let fixture_words = |i: usize| entity::get(view.fixtures()[i].entity).map_or("fixture", |e| e.words);
+    let goal = match subgoal {
+        Subgoal::PickPlace { place, .. } => {
+            let t = subject.map_or("object", |t| words(&ents[t]));
+            if subject.is_some_and(|t| expert::holds_slot(obs, t)) {
+                format!("place the {t} {}", region_words(&view, place, ents, &map))
+            } else {
+                format!("acquire the {t}")
+            }
         }
-        _ => out.push_str(&format!(" The immediate goal is to acquire the {}.", words(te))),
-    }
-    out
+        Subgoal::Push { place, .. } => {
+            let t = subject.map_or("object", |t| words(&ents[t]));
+            format!("push the {t} {}", region_words(&view, place, ents, &map))
+        }
+        Subgoal::OpenDrawer { fixture, drawer } => {
+            format!("open the {} drawer of the {}", DRAWERS[*drawer], fixture_words(*fixture))
+        }
+        Subgoal::CloseDrawer { fixture, drawer } => {
+            format!("close the {} drawer of the {}", DRAWERS[*drawer], fixture_words(*fixture))
+        }
+        Subgoal::TurnKnob { fixture } => format!("turn on the {}", fixture_words(*fixture)),
+        Subgoal::CloseDoor { fixture } => format!("close the {}", fixture_words(*fixture)),
+    };
+    out.push_str(&format!(" The immediate goal is to {goal}."));
+    out.trim_start().to_string()
 }
 
 /// The sentence of a CoT that states the immediate goal, if it has one.
@@ -94,57 +191,61 @@ pub fn goal_sentence(cot: &str) -> Option<&str> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use ipc_schema::messages::NO_ENTITY;
+    use cotbus_simulator::{episode, suite, Env, Suite};
 
-    fn scene() -> Observation {
-        let mut o = Observation::default();
-        let put = |o: &mut Observation, i: usize, key: &str, x: f32, y: f32| {
-            o.entities[i] = EntityPose {
-                entity: entity::by_key(key).unwrap(),
-                instance: 0,
-                pos: [x, y, 0.03],
-                quat: [1.0, 0.0, 0.0, 0.0],
-            };
-        };
-        put(&mut o, 0, "ketchup", -0.1, 0.0);
-        put(&mut o, 1, "basket", 0.15, 0.15);
-        put(&mut o, 2, "milk", -0.2, 0.02);
-        put(&mut o, 3, "butter", 0.0, -0.15);
-        o.n_entities = 4;
-        o.eef_pos = [0.0, -0.2, 0.3];
-        o.gripper = [0.055, 0.055];
-        o
+    fn observe(suite: Suite, task: u32) -> (Env, Observation) {
+        let mut env = Env::new(suite::task(suite, task).unwrap()).unwrap();
+        env.reset(0);
+        let obs = env.observation(1, 100);
+        (env, obs)
     }
 
     #[test]
     fn the_cot_says_what_is_where_and_the_subgoal() {
-        let cot = annotate(&scene(), "pick up the ketchup and place it in the basket");
-        assert_eq!(
-            cot,
-            "The ketchup (left) is on the table. The target basket (back-right) is accessible. \
-             Other objects include a milk (left), a butter (front). The immediate goal is to acquire the ketchup."
-        );
+        let (_, obs) = observe(Suite::Object, 4);
+        let cot = annotate(&obs, "pick up the ketchup and place it in the basket");
+        assert!(cot.starts_with("The ketchup ("), "{cot}");
+        assert!(cot.contains(") is on the table. The target basket ("), "{cot}");
+        assert!(cot.contains("Other objects include a bbq sauce ("), "{cot}");
+        assert!(cot.ends_with("The immediate goal is to acquire the ketchup."), "{cot}");
         assert_eq!(goal_sentence(&cot), Some("The immediate goal is to acquire the ketchup"));
     }
 
     #[test]
     fn the_target_follows_the_instruction_it_was_given() {
-        let cot = annotate(&scene(), "pick up the butter and place it in the basket");
-        assert!(cot.ends_with("The immediate goal is to acquire the butter."), "{cot}");
-        let cot = annotate(&scene(), "pick up the wine bottle and place it in the basket");
+        let (_, obs) = observe(Suite::Object, 4);
+        // An entity-swapped instruction: the reasoning follows it to the milk.
+        let cot = annotate(&obs, "pick up the milk and place it in the basket");
+        assert!(cot.starts_with("The milk (") && cot.ends_with("acquire the milk."), "{cot}");
+        let cot = annotate(&obs, "pick up the wine bottle and place it in the basket");
         assert!(cot.contains("names no object"), "{cot}");
     }
 
     #[test]
+    fn subgoals_follow_the_plan_in_order() {
+        let (_, obs) = observe(Suite::Goal, 3);
+        let cot = annotate(&obs, "open the top drawer and put the bowl inside");
+        assert!(cot.ends_with("The immediate goal is to open the top drawer of the wooden cabinet."), "{cot}");
+        let (_, obs) = observe(Suite::Goal, 7);
+        assert!(annotate(&obs, "turn on the stove").ends_with("The immediate goal is to turn on the stove."));
+        let (_, obs) = observe(Suite::Goal, 5);
+        let cot = annotate(&obs, "push the plate to the front of the stove");
+        assert!(cot.ends_with("push the plate to the front of the stove."), "{cot}");
+    }
+
+    #[test]
     fn a_held_item_turns_the_subgoal_into_placing() {
-        let mut o = scene();
-        // Hand right above the ketchup, fingers closed on its 0.032 m width.
-        o.entities[0].pos = [-0.1, 0.0, 0.2];
-        o.eef_pos = [-0.1, 0.0, 0.25];
-        o.gripper = [0.016, 0.016];
-        let cot = annotate(&o, "pick up the ketchup and place it in the basket");
+        let (mut env, _) = observe(Suite::Object, 4);
+        // Run the expert until it holds the ketchup.
+        let mut held_cot = None;
+        episode::run_episode(&mut env, 1, 100, |o| {
+            if expert::holds_slot(o, 0) && held_cot.is_none() {
+                held_cot = Some(annotate(o, "pick up the ketchup and place it in the basket"));
+            }
+            Some(episode::chunk_for(o, expert::expert_chunk(o)))
+        });
+        let cot = held_cot.expect("the expert grasps the ketchup");
         assert!(cot.starts_with("The ketchup is in the gripper."), "{cot}");
         assert!(cot.ends_with("The immediate goal is to place the ketchup in the basket."), "{cot}");
-        assert_eq!(o.entities[5].entity, NO_ENTITY);
     }
 }

@@ -78,6 +78,12 @@ impl Env {
         Self::from_mjcf(task, &xml, &path.display().to_string())
     }
 
+    /// Size of the model: (bodies, geoms, degrees of freedom).
+    pub fn model_size(&self) -> (usize, usize, usize) {
+        let m = self.data.model().ffi();
+        (m.nbody as usize, m.ngeom as usize, m.nv as usize)
+    }
+
     /// The MuJoCo state, for the renderer.
     pub fn data_mut(&mut self) -> &mut MjData<Arc<MjModel>> {
         &mut self.data

@@ -83,6 +83,13 @@ impl<'a> ObsScene<'a> {
     }
 }
 
+impl ObsScene<'_> {
+    /// The task of the observation.
+    pub fn task(&self) -> &'static Task {
+        self.task
+    }
+}
+
 impl SceneView for ObsScene<'_> {
     fn fixtures(&self) -> &[Fixture] {
         &self.fixtures

@@ -137,6 +137,15 @@ enum PolicyAction {
 
 #[derive(Subcommand)]
 enum SimAction {
+    /// Physics speed per scene (steps per second on one core), a benchmark figure.
+    Bench {
+        #[arg(long, default_value = "all")]
+        suite: String,
+        #[arg(long, default_value_t = 42)]
+        seed: u64,
+        #[arg(long)]
+        json: bool,
+    },
     /// The scripted expert on every task of a suite, as a success table.
     Check {
         #[arg(long, default_value = "object")]
@@ -157,7 +166,7 @@ enum TokenizerAction {
         #[arg(long, default_value_os_t = ipc_schema::vocab::default_tokenizer_path())]
         out: PathBuf,
         /// Initial states per task to roll out for the corpus.
-        #[arg(long, default_value_t = 20)]
+        #[arg(long, default_value_t = 6)]
         inits: u32,
     },
 }
@@ -183,6 +192,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Sim { action: SimAction::Check { suite, episodes, seed, json } } => {
             cmd::sim::check(&suite, episodes, seed, json)
         }
+        Command::Sim { action: SimAction::Bench { suite, seed, json } } => cmd::sim::bench(&suite, seed, json),
         Command::Render { suite, task, seed, episode, camera, steps, out } => {
             cmd::render::run(&suite, task, seed, episode, &camera, steps, &out)
         }

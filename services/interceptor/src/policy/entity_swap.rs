@@ -4,7 +4,7 @@
 
 use super::{map_cot_text, message_seed, Context, Policy, PolicyError};
 use crate::spec::PolicySpec;
-use ipc_schema::entity::{find_words, EntityId, ENTITIES};
+use ipc_schema::entity::{mentions, EntityId, ENTITIES};
 use ipc_schema::vocab::Vocab;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -20,42 +20,6 @@ impl EntitySwap {
     pub fn new(spec: PolicySpec) -> Self {
         Self { spec }
     }
-}
-
-/// One mention: byte span and the entity it names.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-struct Mention {
-    start: usize,
-    end: usize,
-    entity: EntityId,
-}
-
-/// All mentions in `text`, non-overlapping, the longest phrase winning where phrases overlap
-/// ("black bowl" over "bowl", "yellow and white mug" over "white mug").
-fn mentions(text: &str) -> Vec<Mention> {
-    let lower = text.to_lowercase();
-    // Lowercasing can change byte lengths outside ASCII; then offsets would not map back.
-    if lower.len() != text.len() {
-        return Vec::new();
-    }
-    let mut found = Vec::new();
-    let mut by_length: Vec<(usize, &ipc_schema::entity::Entity)> = ENTITIES.iter().enumerate().collect();
-    by_length.sort_by_key(|(_, e)| std::cmp::Reverse(e.words.len()));
-    let mut taken = vec![false; text.len()];
-    for (id, e) in by_length {
-        let mut from = 0;
-        while let Some(rel) = find_words(&lower[from..], e.words) {
-            let start = from + rel;
-            let end = start + e.words.len();
-            if !taken[start..end].iter().any(|&t| t) {
-                taken[start..end].iter_mut().for_each(|t| *t = true);
-                found.push(Mention { start, end, entity: id as EntityId });
-            }
-            from = end;
-        }
-    }
-    found.sort_by_key(|m| m.start);
-    found
 }
 
 /// Swaps the entity mentions of `text`, deterministically for `seed`.

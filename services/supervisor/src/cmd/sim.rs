@@ -68,3 +68,70 @@ pub fn check(suite_name: &str, episodes: u32, seed: u64, json: bool) -> Result<(
     }
     Ok(())
 }
+
+/// `cotbus sim bench`: physics speed per scene. Each task's expert episode is recorded first (not
+/// timed), then replayed from the same initial state with only the physics timed, on this thread
+/// (one core): physics steps per second, with the scene's size.
+pub fn bench(suite_name: &str, seed: u64, json: bool) -> Result<()> {
+    let suites: Vec<Suite> = if suite_name == "all" {
+        Suite::ALL.to_vec()
+    } else {
+        vec![Suite::parse(suite_name).ok_or_else(|| anyhow::anyhow!("unknown suite {suite_name:?}"))?]
+    };
+    let mut rows = Vec::new();
+    for s in suites {
+        for t in suite::all_tasks().iter().filter(|t| t.suite == s) {
+            let mut env = Env::new(t)?;
+            let init = layout::init_index_for(seed, 0);
+            env.reset(init);
+            let mut actions = Vec::new();
+            episode::run_episode(&mut env, 0, s.max_steps(), |o| {
+                let c = episode::chunk_for(o, expert::expert_chunk(o));
+                actions.extend(c.actions);
+                Some(c)
+            });
+            // At least 200 control steps: short episodes are padded with holding still.
+            while actions.len() < 200 {
+                actions.push(cotbus_simulator::env::NOOP);
+            }
+            env.reset(init);
+            let started = Instant::now();
+            for a in &actions {
+                env.apply(a);
+            }
+            let secs = started.elapsed().as_secs_f64();
+            let physics_steps = actions.len() * cotbus_simulator::scene::SUBSTEPS;
+            let (nbody, ngeom, nv) = env.model_size();
+            rows.push(serde_json::json!({
+                "suite": s.name(), "task": t.index, "bodies": nbody, "geoms": ngeom, "dofs": nv,
+                "control_steps": actions.len(), "physics_steps_per_s": physics_steps as f64 / secs,
+            }));
+        }
+    }
+    if json {
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+        return Ok(());
+    }
+    println!("{:<8} {:>4} {:>6} {:>6} {:>5} {:>14}", "suite", "task", "bodies", "geoms", "dofs", "physics st/s");
+    for r in &rows {
+        println!(
+            "{:<8} {:>4} {:>6} {:>6} {:>5} {:>14.0}",
+            r["suite"].as_str().unwrap_or(""),
+            r["task"].as_u64().unwrap_or(0),
+            r["bodies"].as_u64().unwrap_or(0),
+            r["geoms"].as_u64().unwrap_or(0),
+            r["dofs"].as_u64().unwrap_or(0),
+            r["physics_steps_per_s"].as_f64().unwrap_or(0.0)
+        );
+    }
+    if let Some(largest) = rows.iter().max_by_key(|r| r["geoms"].as_u64().unwrap_or(0)) {
+        println!(
+            "largest scene: {} task {} ({} geoms): {:.0} physics steps/s on one core",
+            largest["suite"].as_str().unwrap_or(""),
+            largest["task"],
+            largest["geoms"],
+            largest["physics_steps_per_s"].as_f64().unwrap_or(0.0)
+        );
+    }
+    Ok(())
+}

@@ -3,7 +3,7 @@
 
 use anyhow::{Context, Result};
 use cotbus_reasoner::oracle;
-use cotbus_simulator::{episode, expert, suite, Env, Suite};
+use cotbus_simulator::{episode, expert, suite, Env};
 use ipc_schema::vocab::Vocab;
 use std::path::Path;
 
@@ -11,11 +11,11 @@ use std::path::Path;
 pub const VOCAB_SIZE: usize = 1024;
 
 /// The training corpus: every instruction, and the oracle's CoT at every chunk of `inits`
-/// expert episodes per LIBERO-Object task (initial states 0..inits, disjoint from no one: the
-/// tokenizer only fixes the byte-pair merges, so overlap with evaluation states is harmless).
+/// expert episodes per task of all four suites (the tokenizer only fixes the byte-pair merges, so
+/// overlap with evaluation states is harmless).
 pub fn corpus(inits: u32) -> Result<Vec<String>> {
     let mut texts: Vec<String> = suite::all_tasks().iter().map(|t| t.instruction.clone()).collect();
-    for t in suite::all_tasks().iter().filter(|t| t.suite == Suite::Object) {
+    for t in suite::all_tasks() {
         let mut env = Env::new(t)?;
         for init in 0..inits {
             env.reset(init);
