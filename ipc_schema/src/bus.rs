@@ -35,6 +35,8 @@ pub mod topic {
     pub const INTERCEPTOR_CONTROL: &str = "interceptor/control";
     /// Event only: each service announces here, with its role's event id, that its ports are up.
     pub const LIFECYCLE: &str = "lifecycle";
+    /// Camera images, published by the simulator only when started with `--render`.
+    pub const IMAGE: &str = "image";
 }
 
 /// Errors of opening or using the bus, each naming the topic it concerns.
@@ -276,19 +278,16 @@ impl Bus {
         Ok(Inbox { subscriber, listener: self.listener(topic)?, service: full })
     }
 
-    fn token_service(
+    fn slice_service<T: SliceElement, H: SliceHeader>(
         &self,
         topic: &str,
-    ) -> Result<
-        (String, iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u32], TokenHeader>),
-        BusError,
-    > {
+    ) -> Result<(String, iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [T], H>), BusError> {
         let (full, name) = self.name(topic)?;
         let service = self
             .node
             .service_builder(&name)
-            .publish_subscribe::<[u32]>()
-            .user_header::<TokenHeader>()
+            .publish_subscribe::<[T]>()
+            .user_header::<H>()
             .max_publishers(MAX_PUBLISHERS)
             .max_subscribers(MAX_SUBSCRIBERS)
             .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
@@ -298,25 +297,39 @@ impl Bus {
         Ok((full, service))
     }
 
-    /// A publisher of token-id slices (CoT, instruction) of at most `max_tokens` ids.
-    pub fn token_outbox(&self, topic: &str, max_tokens: usize) -> Result<TokenOutbox, BusError> {
-        let (full, service) = self.token_service(topic)?;
+    /// A publisher of slices of at most `max_len` elements with a fixed header.
+    pub fn slice_outbox<T: SliceElement, H: SliceHeader>(
+        &self,
+        topic: &str,
+        max_len: usize,
+    ) -> Result<SliceOutbox<T, H>, BusError> {
+        let (full, service) = self.slice_service::<T, H>(topic)?;
         // The default slice length is 1 (FACTS.md): size the loans for the longest allowed message.
         let publisher = service
             .publisher_builder()
-            .initial_max_slice_len(max_tokens)
+            .initial_max_slice_len(max_len)
             .allocation_strategy(AllocationStrategy::Static)
             .create()
             .map_err(|e| err_port(&full, e))?;
-        Ok(TokenOutbox { publisher, notifier: self.notifier(topic)?, service: full, max_tokens })
+        Ok(SliceOutbox { publisher, notifier: self.notifier(topic)?, service: full, max_len })
+    }
+
+    /// A subscriber of slices with a fixed header.
+    pub fn slice_inbox<T: SliceElement, H: SliceHeader>(&self, topic: &str) -> Result<SliceInbox<T, H>, BusError> {
+        let (full, service) = self.slice_service::<T, H>(topic)?;
+        let subscriber =
+            service.subscriber_builder().buffer_size(SUBSCRIBER_BUFFER).create().map_err(|e| err_port(&full, e))?;
+        Ok(SliceInbox { subscriber, listener: self.listener(topic)?, service: full })
+    }
+
+    /// A publisher of token-id slices (CoT, instruction) of at most `max_tokens` ids.
+    pub fn token_outbox(&self, topic: &str, max_tokens: usize) -> Result<TokenOutbox, BusError> {
+        self.slice_outbox(topic, max_tokens)
     }
 
     /// A subscriber of token-id slices.
     pub fn token_inbox(&self, topic: &str) -> Result<TokenInbox, BusError> {
-        let (full, service) = self.token_service(topic)?;
-        let subscriber =
-            service.subscriber_builder().buffer_size(SUBSCRIBER_BUFFER).create().map_err(|e| err_port(&full, e))?;
-        Ok(TokenInbox { subscriber, listener: self.listener(topic)?, service: full })
+        self.slice_inbox(topic)
     }
 
     fn rr_service<Req, Resp>(
@@ -426,50 +439,78 @@ impl<T: Debug + Copy + ZeroCopySend + 'static> Inbox<T> {
     }
 }
 
-/// Publishes token-id slices with a [`TokenHeader`].
-pub struct TokenOutbox {
-    publisher: Publisher<Svc, [u32], TokenHeader>,
-    notifier: Notifier<Svc>,
-    service: String,
-    max_tokens: usize,
+/// An element type of a slice payload.
+pub trait SliceElement: Debug + Copy + ZeroCopySend + 'static {}
+impl SliceElement for u32 {}
+impl SliceElement for u8 {}
+
+/// A fixed header beside a slice payload, which records the slice's length.
+pub trait SliceHeader: Debug + Copy + Default + ZeroCopySend + 'static {
+    /// Records the payload length (elements).
+    fn set_len(&mut self, len: usize);
 }
 
-impl TokenOutbox {
-    /// Sends `ids` with `header` (its `n_tokens` is set here). Refuses more than the maximum.
-    pub fn send(&self, mut header: TokenHeader, ids: &[u32]) -> Result<usize, BusError> {
-        if ids.len() > self.max_tokens {
-            return Err(BusError::Oversize { service: self.service.clone(), len: ids.len(), max: self.max_tokens });
+impl SliceHeader for TokenHeader {
+    fn set_len(&mut self, len: usize) {
+        self.n_tokens = len as u32;
+    }
+}
+
+impl SliceHeader for crate::messages::ImageHeader {
+    fn set_len(&mut self, len: usize) {
+        self.n_bytes = len as u32;
+    }
+}
+
+/// Publishes slices (token ids, image bytes) with a fixed header.
+pub struct SliceOutbox<T: SliceElement, H: SliceHeader> {
+    publisher: Publisher<Svc, [T], H>,
+    notifier: Notifier<Svc>,
+    service: String,
+    max_len: usize,
+}
+
+/// Token-id slices with a [`TokenHeader`] (`cot/*`, `instruction/*`).
+pub type TokenOutbox = SliceOutbox<u32, TokenHeader>;
+/// Receives token-id slices.
+pub type TokenInbox = SliceInbox<u32, TokenHeader>;
+
+impl<T: SliceElement, H: SliceHeader> SliceOutbox<T, H> {
+    /// Sends `data` with `header` (its length field is set here). Refuses more than the maximum.
+    pub fn send(&self, mut header: H, data: &[T]) -> Result<usize, BusError> {
+        if data.len() > self.max_len {
+            return Err(BusError::Oversize { service: self.service.clone(), len: data.len(), max: self.max_len });
         }
-        header.n_tokens = ids.len() as u32;
-        let mut sample = self.publisher.loan_slice_uninit(ids.len()).map_err(|e| err_send(&self.service, e))?;
+        header.set_len(data.len());
+        let mut sample = self.publisher.loan_slice_uninit(data.len()).map_err(|e| err_send(&self.service, e))?;
         *sample.user_header_mut() = header;
-        let sample = sample.write_from_slice(ids);
+        let sample = sample.write_from_slice(data);
         let n = sample.send().map_err(|e| err_send(&self.service, e))?;
         self.notifier.notify().map_err(|e| err_send(&self.service, e))?;
         Ok(n)
     }
 
     /// The longest slice this outbox sends.
-    pub fn max_tokens(&self) -> usize {
-        self.max_tokens
+    pub fn max_len(&self) -> usize {
+        self.max_len
     }
 }
 
-/// Receives token-id slices.
-pub struct TokenInbox {
-    subscriber: Subscriber<Svc, [u32], TokenHeader>,
+/// Receives slices with a fixed header.
+pub struct SliceInbox<T: SliceElement, H: SliceHeader> {
+    subscriber: Subscriber<Svc, [T], H>,
     listener: Listener<Svc>,
     service: String,
 }
 
-impl TokenInbox {
+impl<T: SliceElement, H: SliceHeader> SliceInbox<T, H> {
     /// The listener woken on every send.
     pub fn listener(&self) -> &Listener<Svc> {
         &self.listener
     }
 
-    /// The next waiting message (header and ids copied out), if any.
-    pub fn try_recv(&self) -> Result<Option<(TokenHeader, Vec<u32>)>, BusError> {
+    /// The next waiting message (header and data copied out), if any.
+    pub fn try_recv(&self) -> Result<Option<(H, Vec<T>)>, BusError> {
         let _ = self.listener.try_wait(|_| {});
         match self.subscriber.receive().map_err(|e| err_recv(&self.service, e))? {
             Some(sample) => Ok(Some((*sample.user_header(), sample.payload().to_vec()))),

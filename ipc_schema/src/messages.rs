@@ -114,6 +114,34 @@ impl Default for TokenHeader {
     }
 }
 
+/// Header of a camera image (`image`); the payload is RGB bytes, row-major, `width * height * 3`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
+#[type_name("cotbus::ImageHeader")]
+pub struct ImageHeader {
+    pub schema_version: u32,
+    /// 0: agentview, 1: wrist.
+    pub camera: u32,
+    pub episode_id: u64,
+    pub step: u32,
+    pub width: u32,
+    pub height: u32,
+    /// Number of bytes in the payload slice.
+    pub n_bytes: u32,
+    pub stamp: Stamp,
+}
+
+impl Default for ImageHeader {
+    fn default() -> Self {
+        let mut h: Self = bytemuck::Zeroable::zeroed();
+        h.schema_version = crate::SCHEMA_VERSION;
+        h
+    }
+}
+
+/// Largest image payload (256 x 256 RGB).
+pub const MAX_IMAGE_BYTES: usize = 256 * 256 * 3;
+
 /// A 10x7 action chunk answering one observation (`action`).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
@@ -289,6 +317,7 @@ mod tests {
         assert_eq!((size_of::<Observation>(), align_of::<Observation>()), (776, 8));
         assert_eq!((size_of::<TokenHeader>(), align_of::<TokenHeader>()), (168, 8));
         assert_eq!((size_of::<ActionChunk>(), align_of::<ActionChunk>()), (400, 8));
+        assert_eq!((size_of::<ImageHeader>(), align_of::<ImageHeader>()), (136, 8));
         assert_eq!((size_of::<EpisodeRequest>(), align_of::<EpisodeRequest>()), (48, 8));
         assert_eq!((size_of::<EpisodeResponse>(), align_of::<EpisodeResponse>()), (1704, 8));
         assert_eq!((size_of::<ControlRequest>(), align_of::<ControlRequest>()), (512, 4));

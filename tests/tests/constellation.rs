@@ -216,3 +216,30 @@ fn bad_input_gets_a_clear_error_and_the_constellation_keeps_running() {
     c.stop();
     assert_clean(&id);
 }
+
+#[test]
+fn with_render_the_simulator_publishes_both_cameras_at_every_chunk() {
+    let _w = Watchdog::arm("render", Duration::from_secs(120));
+    let cfg = ConstellationConfig { render: true, ..config("render", "expert") };
+    let mut c = Constellation::start(&cfg).unwrap();
+    let id = c.id().clone();
+    let probe = Bus::open(&id, "viewer").unwrap();
+    let images = probe.slice_inbox::<u8, ipc_schema::ImageHeader>(topic::IMAGE).unwrap();
+    let mut runner = EpisodeRunner::new(c.bus(), cfg.chunk_timeout_ms, 1).unwrap();
+    let rec = runner.run(&mut Driver::Owned(&mut c), spec(0, 0), "clean", "expert").unwrap();
+    assert!(rec.success, "{rec:?}");
+    let mut per_camera = [0usize; 2];
+    while let Some((h, rgb)) = images.try_recv().unwrap() {
+        assert_eq!((h.width, h.height, h.n_bytes as usize, rgb.len()), (256, 256, 256 * 256 * 3, 256 * 256 * 3));
+        per_camera[h.camera as usize] += 1;
+        // A real picture, not a blank buffer.
+        let first = rgb[0];
+        assert!(rgb.iter().any(|&b| b != first), "camera {} image is uniform", h.camera);
+    }
+    // The subscriber keeps the 16 newest; the episode had at least 3 chunks.
+    assert!(per_camera[0] >= 3 && per_camera[1] >= 3, "{per_camera:?}");
+    drop(images);
+    drop(probe);
+    c.stop();
+    assert_clean(&id);
+}

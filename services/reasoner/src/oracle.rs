@@ -238,7 +238,7 @@ mod tests {
         let (mut env, _) = observe(Suite::Object, 4);
         // Run the expert until it holds the ketchup.
         let mut held_cot = None;
-        episode::run_episode(&mut env, 1, 100, |o| {
+        episode::run_episode(&mut env, 1, 100, |_, o| {
             if expert::holds_slot(o, 0) && held_cot.is_none() {
                 held_cot = Some(annotate(o, "pick up the ketchup and place it in the basket"));
             }

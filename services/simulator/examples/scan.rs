@@ -7,9 +7,10 @@ fn main() {
     let mut env = Env::new(task).unwrap();
     for e in 0..20 {
         env.reset(layout::init_index_for(42, e));
-        let out =
-            episode::run_episode(&mut env, 1, s.max_steps(), |o| Some(episode::chunk_for(o, expert::expert_chunk(o))))
-                .unwrap();
+        let out = episode::run_episode(&mut env, 1, s.max_steps(), |_, o| {
+            Some(episode::chunk_for(o, expert::expert_chunk(o)))
+        })
+        .unwrap();
         if !out.success {
             println!("episode {e} init {} failed", layout::init_index_for(42, e));
         }

@@ -7,7 +7,7 @@ fn main() {
     let task = suite::task(s, t).unwrap();
     let mut env = Env::new(task).unwrap();
     env.reset(layout::init_index_for(42, e));
-    let out = episode::run_episode(&mut env, 1, s.max_steps(), |o| {
+    let out = episode::run_episode(&mut env, 1, s.max_steps(), |_, o| {
         let view = expert::ObsScene::new(o).unwrap();
         let cur = expert::plan(&view).into_iter().find(|(_, d)| !d);
         println!(

@@ -403,7 +403,8 @@ mod tests {
 
     fn run(env: &mut Env, seed: u64, episode_index: u32) -> (episode::EpisodeOutcome, Vec<f64>) {
         env.reset(layout::init_index_for(seed, episode_index));
-        let out = episode::run_episode(env, 7, 300, |o| Some(episode::chunk_for(o, expert::expert_chunk(o)))).unwrap();
+        let out =
+            episode::run_episode(env, 7, 300, |_, o| Some(episode::chunk_for(o, expert::expert_chunk(o)))).unwrap();
         (out, env.data.qpos().to_vec())
     }
 

@@ -14,13 +14,13 @@ pub struct EpisodeOutcome {
 }
 
 /// Runs one episode from the current state of `env` (reset it first). `policy` answers each
-/// observation with a chunk, or `None` to abandon the episode (a timeout, a shutdown), which makes
+/// observation with a chunk (it is handed the world too, to render it), or `None` to abandon the episode (a timeout, a shutdown), which makes
 /// the whole call return `None`.
 pub fn run_episode(
     env: &mut Env,
     episode_id: u64,
     max_steps: u32,
-    mut policy: impl FnMut(&Observation) -> Option<ActionChunk>,
+    mut policy: impl FnMut(&mut Env, &Observation) -> Option<ActionChunk>,
 ) -> Option<EpisodeOutcome> {
     let mut chunks = 0;
     if env.goal_reached() {
@@ -28,7 +28,7 @@ pub fn run_episode(
     }
     while env.step_count() < max_steps {
         let obs = env.observation(episode_id, max_steps);
-        let chunk = policy(&obs)?;
+        let chunk = policy(env, &obs)?;
         chunks += 1;
         for row in chunk.actions.iter().take(CHUNK_LEN) {
             env.apply(row);

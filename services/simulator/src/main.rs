@@ -12,6 +12,9 @@ struct Args {
     /// Publish the instruction straight to the consumers (no interceptor).
     #[arg(long)]
     direct: bool,
+    /// Publish agentview and wrist images on the `image` service.
+    #[arg(long)]
+    render: bool,
     /// Tokenizer file.
     #[arg(long, default_value_os_t = ipc_schema::vocab::default_tokenizer_path())]
     tokenizer: std::path::PathBuf,
@@ -20,6 +23,11 @@ struct Args {
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt().with_writer(std::io::stderr).with_target(false).init();
     let args = Args::parse();
-    run(&SimulatorConfig { id: ConstellationId::new(&args.id)?, direct: args.direct, tokenizer: args.tokenizer })?;
+    run(&SimulatorConfig {
+        id: ConstellationId::new(&args.id)?,
+        direct: args.direct,
+        tokenizer: args.tokenizer,
+        render: args.render,
+    })?;
     Ok(())
 }

@@ -4,10 +4,11 @@
 use crate::env::{Env, EnvError};
 use crate::episode::{run_episode, EpisodeOutcome};
 use crate::layout::init_index_for;
+use crate::render::Renderer;
 use crate::suite::{self, Suite};
 use ipc_schema::bus::{self, topic, Bus, BusError, ConstellationId};
 use ipc_schema::messages::{
-    ActionChunk, EpisodeRequest, EpisodeResponse, EpisodeStatus, Observation, TokenHeader, MAX_CHUNKS,
+    ActionChunk, EpisodeRequest, EpisodeResponse, EpisodeStatus, ImageHeader, Observation, TokenHeader, MAX_CHUNKS,
     MAX_INSTRUCTION_TOKENS,
 };
 use ipc_schema::rendezvous::Role;
@@ -23,6 +24,8 @@ pub enum SimulatorError {
     Bus(#[from] BusError),
     #[error(transparent)]
     Vocab(#[from] VocabError),
+    #[error(transparent)]
+    Render(#[from] crate::render::RenderError),
 }
 
 /// How the simulator is set up.
@@ -32,6 +35,8 @@ pub struct SimulatorConfig {
     /// Publish the instruction straight to `instruction/delivered` (no interceptor).
     pub direct: bool,
     pub tokenizer: std::path::PathBuf,
+    /// Publish agentview and wrist images on `image` at every chunk boundary.
+    pub render: bool,
 }
 
 /// Default wait for one action chunk.
@@ -46,6 +51,12 @@ pub fn run(cfg: &SimulatorConfig) -> Result<(), SimulatorError> {
     let instr_topic = if cfg.direct { topic::INSTRUCTION_DELIVERED } else { topic::INSTRUCTION_RAW };
     let instructions = bus.token_outbox(instr_topic, MAX_INSTRUCTION_TOKENS)?;
     let actions = bus.inbox::<ActionChunk>(topic::ACTION)?;
+    let images = if cfg.render {
+        Some(bus.slice_outbox::<u8, ImageHeader>(topic::IMAGE, ipc_schema::messages::MAX_IMAGE_BYTES)?)
+    } else {
+        None
+    };
+    let mut renderers: HashMap<(Suite, u32), Renderer> = HashMap::new();
     let request_waitset = bus::new_waitset()?;
     let _g = bus::attach(&request_waitset, server.listener())?;
     let action_waitset = bus::new_waitset()?;
@@ -85,6 +96,11 @@ pub fn run(cfg: &SimulatorConfig) -> Result<(), SimulatorError> {
                             Err(e) => fail(&mut resp, EpisodeStatus::Internal, &e.to_string()),
                         }
                     }
+                    if cfg.render && !renderers.contains_key(&key) {
+                        if let Some(env) = worlds.get_mut(&key) {
+                            renderers.insert(key, Renderer::new(env)?);
+                        }
+                    }
                     if let Some(env) = worlds.get_mut(&key) {
                         let max_steps = if req.max_steps == 0 { task.suite.max_steps() } else { req.max_steps };
                         let timeout = if req.chunk_timeout_ms == 0 {
@@ -96,7 +112,11 @@ pub fn run(cfg: &SimulatorConfig) -> Result<(), SimulatorError> {
                         env.reset(init_index_for(req.seed, req.episode_index));
                         let mut hop_rows: Vec<[u32; ipc_schema::HOP_COUNT]> = Vec::new();
                         let mut abort: Option<EpisodeStatus> = None;
-                        let outcome = run_episode(env, req.episode_id, max_steps, |obs| {
+                        let mut renderer = renderers.get_mut(&key);
+                        let outcome = run_episode(env, req.episode_id, max_steps, |world, obs| {
+                            if let (Some(r), Some(out)) = (renderer.as_deref_mut(), images.as_ref()) {
+                                publish_images(r, world, obs, out);
+                            }
                             let mut obs = *obs;
                             obs.stamp.origin_ns = monotonic_ns();
                             let mut ih =
@@ -151,6 +171,35 @@ pub fn run(cfg: &SimulatorConfig) -> Result<(), SimulatorError> {
             }
             resp.wall_ns = started.elapsed().as_nanos() as u64;
             server.reply(pending, resp)?;
+        }
+    }
+}
+
+/// Publishes the agentview and wrist images of the current state; a failure is logged, never
+/// fatal to the episode (images are an observer's aid, not an input of the pipeline).
+fn publish_images(
+    renderer: &mut Renderer,
+    env: &mut Env,
+    obs: &Observation,
+    out: &ipc_schema::bus::SliceOutbox<u8, ImageHeader>,
+) {
+    for (camera, name) in crate::render::CAMERAS.iter().enumerate() {
+        match renderer.capture(env, name) {
+            Ok(rgb) => {
+                let mut h = ImageHeader {
+                    camera: camera as u32,
+                    episode_id: obs.episode_id,
+                    step: obs.step,
+                    width: crate::render::IMAGE_SIZE,
+                    height: crate::render::IMAGE_SIZE,
+                    ..ImageHeader::default()
+                };
+                h.stamp.mark_send(Hop::Observation);
+                if let Err(e) = out.send(h, &rgb) {
+                    tracing::warn!(error = %e, "image not published");
+                }
+            }
+            Err(e) => tracing::warn!(error = %e, camera = name, "image not rendered"),
         }
     }
 }

@@ -52,6 +52,8 @@ pub struct ConstellationConfig {
     pub chunk_timeout_ms: u32,
     /// Attempts per episode (re-runs after a crash or a timeout).
     pub max_attempts: u32,
+    /// The simulator publishes camera images on `image` (offscreen rendering, EGL).
+    pub render: bool,
     /// Where each service writes its log (`<log_dir>/<id>/<service>.log`).
     pub log_dir: PathBuf,
     pub restart: RestartConfig,
@@ -66,6 +68,7 @@ impl Default for ConstellationConfig {
             policy: "passthrough".into(),
             chunk_timeout_ms: 3000,
             max_attempts: 3,
+            render: false,
             log_dir: PathBuf::from("/tmp/cotbus/logs"),
             restart: RestartConfig::default(),
         }

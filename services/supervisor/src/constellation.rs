@@ -162,6 +162,9 @@ impl Constellation {
     fn args(&self, role: Role) -> Vec<String> {
         let mut a = vec!["--id".to_string(), self.id.as_str().to_string()];
         let direct = self.cfg.topology == Topology::Direct;
+        if role == Role::Simulator && self.cfg.render {
+            a.push("--render".into());
+        }
         match role {
             Role::Simulator | Role::Reasoner if direct => a.push("--direct".into()),
             Role::Interceptor => a.extend(["--policy".to_string(), self.cfg.policy.clone()]),

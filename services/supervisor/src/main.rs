@@ -24,6 +24,9 @@ struct Target {
     /// Constellation id (overrides the config's).
     #[arg(long)]
     id: Option<String>,
+    /// Publish camera images on the `image` service (when this command starts the constellation).
+    #[arg(long)]
+    render: bool,
 }
 
 impl Target {
@@ -32,6 +35,7 @@ impl Target {
         if let Some(id) = &self.id {
             cfg.id = id.clone();
         }
+        cfg.render |= self.render;
         Ok(cfg)
     }
 }

@@ -20,7 +20,7 @@ pub fn run(
     let mut env = Env::new(t)?;
     env.reset(layout::init_index_for(seed, episode_index));
     if steps > 0 {
-        episode::run_episode(&mut env, 0, steps, |o| Some(episode::chunk_for(o, expert::expert_chunk(o))));
+        episode::run_episode(&mut env, 0, steps, |_, o| Some(episode::chunk_for(o, expert::expert_chunk(o))));
     }
     let mut renderer = Renderer::new(&mut env)?;
     renderer.save_png(&mut env, camera, out)?;

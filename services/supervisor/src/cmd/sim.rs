@@ -26,7 +26,7 @@ pub fn check(suite_name: &str, episodes: u32, seed: u64, json: bool) -> Result<(
             let started = Instant::now();
             for e in 0..episodes {
                 env.reset(layout::init_index_for(seed, e));
-                let out = episode::run_episode(&mut env, e as u64, s.max_steps(), |o| {
+                let out = episode::run_episode(&mut env, e as u64, s.max_steps(), |_, o| {
                     Some(episode::chunk_for(o, expert::expert_chunk(o)))
                 });
                 let Some(out) = out else { bail!("expert episode abandoned") };
@@ -85,7 +85,7 @@ pub fn bench(suite_name: &str, seed: u64, json: bool) -> Result<()> {
             let init = layout::init_index_for(seed, 0);
             env.reset(init);
             let mut actions = Vec::new();
-            episode::run_episode(&mut env, 0, s.max_steps(), |o| {
+            episode::run_episode(&mut env, 0, s.max_steps(), |_, o| {
                 let c = episode::chunk_for(o, expert::expert_chunk(o));
                 actions.extend(c.actions);
                 Some(c)

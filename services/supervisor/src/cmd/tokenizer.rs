@@ -19,7 +19,7 @@ pub fn corpus(inits: u32) -> Result<Vec<String>> {
         let mut env = Env::new(t)?;
         for init in 0..inits {
             env.reset(init);
-            episode::run_episode(&mut env, 0, t.suite.max_steps(), |o| {
+            episode::run_episode(&mut env, 0, t.suite.max_steps(), |_, o| {
                 texts.push(oracle::annotate(o, &t.instruction));
                 Some(episode::chunk_for(o, expert::expert_chunk(o)))
             });
