@@ -48,6 +48,7 @@ impl Renderer {
             .rgb(true)
             .depth(false)
             .camera(MjvCamera::new_fixed(first))
+            .png_compression(mujoco_rs::renderer::png::Compression::Balanced)
             .build(model)
             .map_err(|e| RenderError::Start(e.to_string()))?;
         Ok(Self { renderer, cameras })

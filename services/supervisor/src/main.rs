@@ -141,6 +141,27 @@ enum PolicyAction {
 
 #[derive(Subcommand)]
 enum SimAction {
+    /// Write a task's scene as MJCF.
+    Export {
+        #[arg(long)]
+        suite: String,
+        #[arg(long)]
+        task: u32,
+        #[arg(long, default_value = "scene.xml")]
+        out: PathBuf,
+    },
+    /// Check a task file and/or a scene file; errors name the file (MuJoCo's text for scenes).
+    Validate {
+        #[arg(long)]
+        tasks: Option<PathBuf>,
+        #[arg(long)]
+        scene: Option<PathBuf>,
+        /// The task the scene is for.
+        #[arg(long, default_value = "object")]
+        suite: String,
+        #[arg(long, default_value_t = 0)]
+        task: u32,
+    },
     /// Physics speed per scene (steps per second on one core), a benchmark figure.
     Bench {
         #[arg(long, default_value = "all")]
@@ -197,6 +218,10 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
             cmd::sim::check(&suite, episodes, seed, json)
         }
         Command::Sim { action: SimAction::Bench { suite, seed, json } } => cmd::sim::bench(&suite, seed, json),
+        Command::Sim { action: SimAction::Export { suite, task, out } } => cmd::sim::export(&suite, task, &out),
+        Command::Sim { action: SimAction::Validate { tasks, scene, suite, task } } => {
+            cmd::sim::validate(tasks.as_deref(), scene.as_deref(), &suite, task)
+        }
         Command::Render { suite, task, seed, episode, camera, steps, out } => {
             cmd::render::run(&suite, task, seed, episode, &camera, steps, &out)
         }

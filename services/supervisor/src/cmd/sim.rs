@@ -135,3 +135,40 @@ pub fn bench(suite_name: &str, seed: u64, json: bool) -> Result<()> {
     }
     Ok(())
 }
+
+/// `cotbus sim export`: writes the MJCF of a task's scene, for users to inspect or edit.
+pub fn export(suite_name: &str, task: u32, out: &std::path::Path) -> Result<()> {
+    let s = Suite::parse(suite_name).ok_or_else(|| anyhow::anyhow!("unknown suite {suite_name:?}"))?;
+    let t = suite::task(s, task)?;
+    let xml = cotbus_simulator::scene::task_mjcf(t)?;
+    std::fs::write(out, xml).map_err(|e| anyhow::anyhow!("cannot write {}: {e}", out.display()))?;
+    println!("{} task {task}: {}", s, out.display());
+    Ok(())
+}
+
+/// `cotbus sim validate`: loads a task file (LIBERO's format) and/or a scene file for a task and
+/// says what is wrong with it, in MuJoCo's words for a scene, naming the file.
+pub fn validate(
+    tasks: Option<&std::path::Path>,
+    scene: Option<&std::path::Path>,
+    suite_name: &str,
+    task: u32,
+) -> Result<()> {
+    if tasks.is_none() && scene.is_none() {
+        anyhow::bail!("give --tasks FILE and/or --scene FILE");
+    }
+    if let Some(path) = tasks {
+        let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
+        let parsed = suite::parse_tasks(&text, &path.display().to_string())?;
+        println!("{}: {} tasks parse", path.display(), parsed.len());
+    }
+    if let Some(path) = scene {
+        let s = Suite::parse(suite_name).ok_or_else(|| anyhow::anyhow!("unknown suite {suite_name:?}"))?;
+        let t = suite::task(s, task)?;
+        let mut env = Env::from_file(t, path)?;
+        env.reset(0);
+        let (bodies, geoms, dofs) = env.model_size();
+        println!("{}: loads as {} task {task} ({bodies} bodies, {geoms} geoms, {dofs} dofs)", path.display(), s);
+    }
+    Ok(())
+}
