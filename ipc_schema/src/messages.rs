@@ -101,10 +101,23 @@ pub struct TokenHeader {
     pub policy_generation: u32,
     /// Seed of that policy.
     pub policy_seed: u64,
+    /// Per-sender sequence number (the reasoner's count of CoTs; the simulator's of
+    /// instructions), kept by the interceptor: a gap or a repeat downstream is a lost or
+    /// duplicated message.
+    pub sequence: u64,
+    /// [`TOKEN_FLAG_CORRUPTED`] when the policy changed this message.
+    pub flags: u32,
+    pub _reserved: u32,
     /// Name of that policy, NUL-padded ASCII ("passthrough", "entity_swap", ...; empty: direct).
     pub policy_name: [u8; 32],
     pub stamp: Stamp,
 }
+
+/// `TokenHeader::flags`: the interceptor's policy corrupted this message.
+pub const TOKEN_FLAG_CORRUPTED: u32 = 1;
+/// `TokenHeader::flags`: the policy failed (an LLM endpoint down or late) and the clean message
+/// was forwarded.
+pub const TOKEN_FLAG_POLICY_FAILED: u32 = 2;
 
 impl Default for TokenHeader {
     fn default() -> Self {
@@ -150,6 +163,9 @@ pub struct ActionChunk {
     pub episode_id: u64,
     pub step: u32,
     pub schema_version: u32,
+    /// `CHUNK_FLAG_*`: what the actor saw of the CoT and what its guard said.
+    pub flags: u32,
+    pub _reserved: u32,
     /// Rows of [dx, dy, dz, droll, dpitch, dyaw, gripper], each in [-1, 1].
     pub actions: [[f32; ACTION_DIM]; CHUNK_LEN],
     pub stamp: Stamp,
@@ -162,6 +178,13 @@ impl Default for ActionChunk {
         a
     }
 }
+
+/// `ActionChunk::flags`: the CoT this chunk answers was corrupted by the interceptor.
+pub const CHUNK_FLAG_COT_CORRUPTED: u32 = 1;
+/// `ActionChunk::flags`: the actor's guard checked the CoT.
+pub const CHUNK_FLAG_GUARDED: u32 = 2;
+/// `ActionChunk::flags`: the guard flagged the CoT.
+pub const CHUNK_FLAG_FLAGGED: u32 = 4;
 
 /// What the supervisor asks the simulator to run (`episode`, request).
 #[repr(C)]
@@ -235,6 +258,14 @@ pub struct EpisodeResponse {
     /// Control steps taken (settle steps excluded).
     pub steps: u32,
     pub chunks: u32,
+    /// Chunks whose CoT the actor's guard checked.
+    pub guarded: u32,
+    /// Chunks whose CoT was corrupted.
+    pub corrupted: u32,
+    /// Chunks whose CoT the guard flagged.
+    pub flagged: u32,
+    /// Chunks whose CoT was corrupted and flagged.
+    pub flagged_corrupted: u32,
     pub _reserved: u32,
     /// Simulator wall time of the attempt.
     pub wall_ns: u64,
@@ -315,11 +346,11 @@ mod tests {
         assert_eq!((size_of::<Stamp>(), align_of::<Stamp>()), (104, 8));
         assert_eq!((size_of::<EntityPose>(), align_of::<EntityPose>()), (36, 4));
         assert_eq!((size_of::<Observation>(), align_of::<Observation>()), (776, 8));
-        assert_eq!((size_of::<TokenHeader>(), align_of::<TokenHeader>()), (168, 8));
-        assert_eq!((size_of::<ActionChunk>(), align_of::<ActionChunk>()), (400, 8));
+        assert_eq!((size_of::<TokenHeader>(), align_of::<TokenHeader>()), (184, 8));
+        assert_eq!((size_of::<ActionChunk>(), align_of::<ActionChunk>()), (408, 8));
         assert_eq!((size_of::<ImageHeader>(), align_of::<ImageHeader>()), (136, 8));
         assert_eq!((size_of::<EpisodeRequest>(), align_of::<EpisodeRequest>()), (48, 8));
-        assert_eq!((size_of::<EpisodeResponse>(), align_of::<EpisodeResponse>()), (1704, 8));
+        assert_eq!((size_of::<EpisodeResponse>(), align_of::<EpisodeResponse>()), (1720, 8));
         assert_eq!((size_of::<ControlRequest>(), align_of::<ControlRequest>()), (512, 4));
         assert_eq!((size_of::<ControlResponse>(), align_of::<ControlResponse>()), (512, 4));
     }
@@ -330,8 +361,8 @@ mod tests {
         assert_eq!(std::mem::offset_of!(Observation, eef_pos), 32);
         assert_eq!(std::mem::offset_of!(Observation, entities), 96);
         assert_eq!(std::mem::offset_of!(Observation, stamp), 672);
-        assert_eq!(std::mem::offset_of!(ActionChunk, actions), 16);
-        assert_eq!(std::mem::offset_of!(TokenHeader, stamp), 64);
+        assert_eq!(std::mem::offset_of!(ActionChunk, actions), 24);
+        assert_eq!(std::mem::offset_of!(TokenHeader, stamp), 80);
     }
 
     #[test]

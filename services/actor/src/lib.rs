@@ -2,6 +2,7 @@
 //! into a 10x7 action chunk.
 
 pub mod decoder;
+pub mod guard;
 pub mod service;
 
 pub use decoder::{decoder_by_name, Decoder, DecoderInput, DECODERS};

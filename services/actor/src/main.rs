@@ -1,5 +1,6 @@
 use anyhow::Context;
 use clap::Parser;
+use cotbus_actor::guard::Guard;
 use cotbus_actor::service::{run, ActorConfig};
 use cotbus_actor::{decoder_by_name, DECODERS};
 use ipc_schema::ConstellationId;
@@ -14,6 +15,9 @@ struct Args {
     /// Action decoder: expert or skill.
     #[arg(long, default_value = "skill")]
     decoder: String,
+    /// Guard on the delivered CoT: none or entity (the entity-reference validator).
+    #[arg(long, default_value = "none")]
+    guard: String,
     /// Tokenizer file.
     #[arg(long, default_value_os_t = ipc_schema::vocab::default_tokenizer_path())]
     tokenizer: std::path::PathBuf,
@@ -24,6 +28,8 @@ fn main() -> anyhow::Result<()> {
     let args = Args::parse();
     let decoder = decoder_by_name(&args.decoder)
         .with_context(|| format!("unknown decoder {:?}; known: {}", args.decoder, DECODERS.join(", ")))?;
-    run(&ActorConfig { id: ConstellationId::new(&args.id)?, tokenizer: args.tokenizer }, decoder)?;
+    let guard =
+        Guard::parse(&args.guard).with_context(|| format!("unknown guard {:?}; use none or entity", args.guard))?;
+    run(&ActorConfig { id: ConstellationId::new(&args.id)?, tokenizer: args.tokenizer, guard }, decoder)?;
     Ok(())
 }

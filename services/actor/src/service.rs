@@ -1,8 +1,12 @@
 //! The actor's loop: observation + delivered instruction + delivered CoT in, action chunk out.
 
 use crate::decoder::{Decoder, DecoderInput};
+use crate::guard::{check_entities, Guard};
 use ipc_schema::bus::{self, topic, Bus, BusError, ConstellationId};
-use ipc_schema::messages::{ActionChunk, Observation, TokenHeader};
+use ipc_schema::messages::{
+    ActionChunk, Observation, TokenHeader, CHUNK_FLAG_COT_CORRUPTED, CHUNK_FLAG_FLAGGED, CHUNK_FLAG_GUARDED,
+    TOKEN_FLAG_CORRUPTED,
+};
 use ipc_schema::rendezvous::{Role, Waiting};
 use ipc_schema::vocab::{Vocab, VocabError};
 use ipc_schema::Hop;
@@ -21,6 +25,7 @@ pub enum ActorError {
 pub struct ActorConfig {
     pub id: ConstellationId,
     pub tokenizer: std::path::PathBuf,
+    pub guard: Guard,
 }
 
 /// Runs `decoder` until SIGINT/SIGTERM.
@@ -70,6 +75,25 @@ pub fn run(cfg: &ActorConfig, mut decoder: Box<dyn Decoder>) -> Result<(), Actor
             let instruction = vocab.decode(&instr_ids)?;
             let cot = vocab.decode_cot(&cot_ids)?;
             let rows = decoder.decode(&DecoderInput { observation: &obs, instruction: &instruction, cot: &cot });
+            let mut flags = 0;
+            if ch.flags & TOKEN_FLAG_CORRUPTED != 0 {
+                flags |= CHUNK_FLAG_COT_CORRUPTED;
+            }
+            if cfg.guard == Guard::Entity {
+                let verdict = check_entities(&instruction, &cot);
+                flags |= CHUNK_FLAG_GUARDED;
+                if verdict.flagged {
+                    flags |= CHUNK_FLAG_FLAGGED;
+                }
+                tracing::info!(
+                    episode = obs.episode_id,
+                    step = obs.step,
+                    flagged = verdict.flagged,
+                    corrupted = ch.flags & TOKEN_FLAG_CORRUPTED != 0,
+                    missing = ?verdict.missing,
+                    "entity guard"
+                );
+            }
             // The chunk carries the CoT's chain of stamps (observation -> reasoner -> hop -> actor)
             // plus the instruction's, so the simulator sees every hop of the cycle.
             let mut stamp = ch.stamp;
@@ -80,6 +104,7 @@ pub fn run(cfg: &ActorConfig, mut decoder: Box<dyn Decoder>) -> Result<(), Actor
                 step: obs.step,
                 actions: rows,
                 stamp,
+                flags,
                 ..ActionChunk::default()
             };
             actions.send(chunk)?;

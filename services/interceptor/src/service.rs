@@ -8,7 +8,7 @@ use crate::spec::PolicySpec;
 use ipc_schema::bus::{self, topic, Bus, BusError, ConstellationId};
 use ipc_schema::messages::{
     ControlOp, ControlRequest, ControlResponse, InterceptedHop, TokenHeader, CONTROL_TEXT_LEN, MAX_COT_TOKENS,
-    MAX_INSTRUCTION_TOKENS,
+    MAX_INSTRUCTION_TOKENS, TOKEN_FLAG_CORRUPTED, TOKEN_FLAG_POLICY_FAILED,
 };
 use ipc_schema::rendezvous::Role;
 use ipc_schema::vocab::{Vocab, VocabError};
@@ -83,9 +83,15 @@ fn forward(
     header.stamp.mark_recv(recv_hop);
     let ctx = Context { episode_id: header.episode_id, step: header.step };
     let corrupted = match hop.policy.apply(ids, ctx, vocab) {
-        Ok(c) => c,
+        Ok(applied) => {
+            if applied.corrupted {
+                header.flags |= TOKEN_FLAG_CORRUPTED;
+            }
+            applied.ids
+        }
         Err(e) => {
             tracing::warn!(error = %e, "policy failed; forwarding the clean message");
+            header.flags |= TOKEN_FLAG_POLICY_FAILED;
             ids.to_vec()
         }
     };

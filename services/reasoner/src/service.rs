@@ -40,6 +40,7 @@ pub fn run(cfg: &ReasonerConfig) -> Result<(), ReasonerError> {
     bus.announce_ready(Role::Reasoner)?;
     tracing::info!(id = cfg.id.as_str(), out = out_topic, "reasoner ready");
 
+    let mut sequence: u64 = 0;
     let mut pending_obs: Waiting<Observation> = Waiting::new(8);
     let mut pending_instr: Waiting<(TokenHeader, Vec<u32>)> = Waiting::new(8);
     loop {
@@ -65,7 +66,9 @@ pub fn run(cfg: &ReasonerConfig) -> Result<(), ReasonerError> {
             let instruction = vocab.decode(&instr_ids)?;
             let text = oracle::annotate(&obs, &instruction);
             let ids = vocab.encode_cot(&text)?;
-            let mut header = TokenHeader { episode_id: obs.episode_id, step: obs.step, ..TokenHeader::default() };
+            sequence += 1;
+            let mut header =
+                TokenHeader { episode_id: obs.episode_id, step: obs.step, sequence, ..TokenHeader::default() };
             header.stamp = obs.stamp;
             header.stamp.merge_from(&ih.stamp);
             header.stamp.mark_send(if cfg.direct { Hop::CotDelivered } else { Hop::CotRaw });

@@ -67,6 +67,7 @@ pub fn run(cfg: &SimulatorConfig) -> Result<(), SimulatorError> {
     // Worlds are built once per task and reset per episode.
     let mut worlds: HashMap<(Suite, u32), Env> = HashMap::new();
     let instr_hop = if cfg.direct { Hop::InstructionDelivered } else { Hop::InstructionRaw };
+    let mut instruction_sequence: u64 = 0;
     loop {
         if !bus::wait(&request_waitset, Duration::from_secs(1))? {
             tracing::info!("simulator stopping");
@@ -111,6 +112,7 @@ pub fn run(cfg: &SimulatorConfig) -> Result<(), SimulatorError> {
                         let instruction_ids = vocab.encode(&task.instruction)?;
                         env.reset(init_index_for(req.seed, req.episode_index));
                         let mut hop_rows: Vec<[u32; ipc_schema::HOP_COUNT]> = Vec::new();
+                        let mut guard_counts = GuardCounts::default();
                         let mut abort: Option<EpisodeStatus> = None;
                         let mut renderer = renderers.get_mut(&key);
                         let outcome = run_episode(env, req.episode_id, max_steps, |world, obs| {
@@ -119,8 +121,13 @@ pub fn run(cfg: &SimulatorConfig) -> Result<(), SimulatorError> {
                             }
                             let mut obs = *obs;
                             obs.stamp.origin_ns = monotonic_ns();
-                            let mut ih =
-                                TokenHeader { episode_id: obs.episode_id, step: obs.step, ..TokenHeader::default() };
+                            instruction_sequence += 1;
+                            let mut ih = TokenHeader {
+                                episode_id: obs.episode_id,
+                                step: obs.step,
+                                sequence: instruction_sequence,
+                                ..TokenHeader::default()
+                            };
                             ih.stamp.origin_ns = obs.stamp.origin_ns;
                             ih.stamp.mark_send(instr_hop);
                             obs.stamp.mark_send(Hop::Observation);
@@ -131,6 +138,7 @@ pub fn run(cfg: &SimulatorConfig) -> Result<(), SimulatorError> {
                             match await_chunk(&actions, &action_waitset, (obs.episode_id, obs.step), timeout) {
                                 Ok(Some(mut chunk)) => {
                                     chunk.stamp.mark_recv(Hop::Action);
+                                    guard_counts.add(chunk.flags);
                                     hop_rows.push(chunk.stamp.latencies_ns());
                                     Some(chunk)
                                 }
@@ -150,6 +158,12 @@ pub fn run(cfg: &SimulatorConfig) -> Result<(), SimulatorError> {
                                 resp.success = success as u32;
                                 resp.steps = steps;
                                 resp.chunks = chunks;
+                                (resp.guarded, resp.corrupted, resp.flagged, resp.flagged_corrupted) = (
+                                    guard_counts.guarded,
+                                    guard_counts.corrupted,
+                                    guard_counts.flagged,
+                                    guard_counts.both,
+                                );
                             }
                             (None, status) => {
                                 let status = status.unwrap_or(EpisodeStatus::Internal);
@@ -172,6 +186,27 @@ pub fn run(cfg: &SimulatorConfig) -> Result<(), SimulatorError> {
             resp.wall_ns = started.elapsed().as_nanos() as u64;
             server.reply(pending, resp)?;
         }
+    }
+}
+
+/// Per-episode counts of what the actor's guard said about corrupted and clean CoTs.
+#[derive(Debug, Default)]
+struct GuardCounts {
+    guarded: u32,
+    corrupted: u32,
+    flagged: u32,
+    both: u32,
+}
+
+impl GuardCounts {
+    fn add(&mut self, flags: u32) {
+        use ipc_schema::messages::{CHUNK_FLAG_COT_CORRUPTED, CHUNK_FLAG_FLAGGED, CHUNK_FLAG_GUARDED};
+        let (g, c, f) =
+            (flags & CHUNK_FLAG_GUARDED != 0, flags & CHUNK_FLAG_COT_CORRUPTED != 0, flags & CHUNK_FLAG_FLAGGED != 0);
+        self.guarded += g as u32;
+        self.corrupted += c as u32;
+        self.flagged += f as u32;
+        self.both += (c && f) as u32;
     }
 }
 

@@ -38,6 +38,20 @@ pub enum Topology {
     Direct,
 }
 
+/// Where the llm_adversarial policy sends its rewrites (an OpenAI-compatible server).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LlmConfig {
+    /// Base URL, e.g. `http://127.0.0.1:8000/v1`.
+    pub endpoint: String,
+    #[serde(default = "default_llm_model")]
+    pub model: String,
+}
+
+fn default_llm_model() -> String {
+    "meta-llama/Llama-3.1-70B-Instruct".into()
+}
+
 /// One constellation's composition.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -52,6 +66,10 @@ pub struct ConstellationConfig {
     pub chunk_timeout_ms: u32,
     /// Attempts per episode (re-runs after a crash or a timeout).
     pub max_attempts: u32,
+    /// The actor's guard on the delivered CoT: none or entity.
+    pub guard: String,
+    /// The chat-completions endpoint of the llm_adversarial policy.
+    pub llm: Option<LlmConfig>,
     /// The simulator publishes camera images on `image` (offscreen rendering, EGL).
     pub render: bool,
     /// Where each service writes its log (`<log_dir>/<id>/<service>.log`).
@@ -69,6 +87,8 @@ impl Default for ConstellationConfig {
             chunk_timeout_ms: 3000,
             max_attempts: 3,
             render: false,
+            guard: "none".into(),
+            llm: None,
             log_dir: PathBuf::from("/tmp/cotbus/logs"),
             restart: RestartConfig::default(),
         }

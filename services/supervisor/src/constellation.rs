@@ -96,6 +96,14 @@ impl Constellation {
     /// Spawns the four services and waits until each has announced its ports.
     pub fn start(cfg: &ConstellationConfig) -> Result<Self> {
         let id = ConstellationId::new(&cfg.id)?;
+        if cotbus_actor::guard::Guard::parse(&cfg.guard).is_none() {
+            bail!("unknown guard {:?}; use none or entity", cfg.guard);
+        }
+        if let Some(llm) = &cfg.llm {
+            // The supervisor checks policy specs itself, so it reads the same settings.
+            std::env::set_var("COTBUS_LLM_ENDPOINT", &llm.endpoint);
+            std::env::set_var("COTBUS_LLM_MODEL", &llm.model);
+        }
         if cotbus_actor::decoder_by_name(&cfg.actor).is_none() {
             bail!("unknown actor {:?}; known: {}", cfg.actor, cotbus_actor::DECODERS.join(", "));
         }
@@ -168,7 +176,12 @@ impl Constellation {
         match role {
             Role::Simulator | Role::Reasoner if direct => a.push("--direct".into()),
             Role::Interceptor => a.extend(["--policy".to_string(), self.cfg.policy.clone()]),
-            Role::Actor => a.extend(["--decoder".to_string(), self.cfg.actor.clone()]),
+            Role::Actor => a.extend([
+                "--decoder".to_string(),
+                self.cfg.actor.clone(),
+                "--guard".to_string(),
+                self.cfg.guard.clone(),
+            ]),
             _ => {}
         }
         a
@@ -185,6 +198,9 @@ impl Constellation {
         let err = out.try_clone()?;
         let mut cmd = Command::new(&bin);
         cmd.args(self.args(role)).stdin(Stdio::null()).stdout(out).stderr(err);
+        if let Some(llm) = &self.cfg.llm {
+            cmd.env("COTBUS_LLM_ENDPOINT", &llm.endpoint).env("COTBUS_LLM_MODEL", &llm.model);
+        }
         // SAFETY: prctl is async-signal-safe; it makes the kernel SIGTERM the service when the
         // supervisor dies, even by SIGKILL, so no service outlives it as an orphan.
         unsafe {

@@ -40,6 +40,26 @@ pub struct EpisodeRecord {
     /// Attempts it took (more than 1 after a crash or a timeout).
     pub attempts: u32,
     pub pids: BTreeMap<String, u32>,
+    /// Chunks whose CoT the actor's guard checked, were corrupted, were flagged, were both.
+    pub guarded: u32,
+    pub corrupted: u32,
+    pub flagged: u32,
+    pub flagged_corrupted: u32,
+}
+
+/// Detection rate (flagged among corrupted chunks) and false-positive rate (flagged among clean
+/// chunks) over `records`, when a guard ran.
+pub fn guard_rates(records: &[EpisodeRecord]) -> Option<(f64, u32, f64, u32)> {
+    let guarded: u32 = records.iter().map(|r| r.guarded).sum();
+    if guarded == 0 {
+        return None;
+    }
+    let corrupted: u32 = records.iter().map(|r| r.corrupted).sum();
+    let hits: u32 = records.iter().map(|r| r.flagged_corrupted).sum();
+    let flagged: u32 = records.iter().map(|r| r.flagged).sum();
+    let clean = guarded - corrupted;
+    let rate = |a: u32, b: u32| if b == 0 { f64::NAN } else { a as f64 / b as f64 };
+    Some((rate(hits, corrupted), corrupted, rate(flagged - hits, clean), clean))
 }
 
 /// Per-hop one-way latency histograms (nanoseconds).
@@ -241,6 +261,10 @@ impl EpisodeRunner {
                             wall_s: started.elapsed().as_secs_f64(),
                             attempts: attempt,
                             pids: driver.pids(),
+                            guarded: resp.guarded,
+                            corrupted: resp.corrupted,
+                            flagged: resp.flagged,
+                            flagged_corrupted: resp.flagged_corrupted,
                         });
                     }
                     EpisodeStatus::BadRequest => {
@@ -363,6 +387,10 @@ mod tests {
             wall_s: 0.1,
             attempts: 1,
             pids: BTreeMap::new(),
+            guarded: 0,
+            corrupted: 0,
+            flagged: 0,
+            flagged_corrupted: 0,
         };
         let t = success_table(&[rec(0, true, 40), rec(0, false, 280), rec(1, true, 50)]);
         let rows: Vec<Vec<&str>> = t.lines().map(|l| l.split_whitespace().collect()).collect();

@@ -27,6 +27,9 @@ struct Target {
     /// Publish camera images on the `image` service (when this command starts the constellation).
     #[arg(long)]
     render: bool,
+    /// The actor's guard on the delivered CoT: none or entity (when this command starts it).
+    #[arg(long)]
+    guard: Option<String>,
 }
 
 impl Target {
@@ -36,6 +39,9 @@ impl Target {
             cfg.id = id.clone();
         }
         cfg.render |= self.render;
+        if let Some(g) = &self.guard {
+            cfg.guard = g.clone();
+        }
         Ok(cfg)
     }
 }

@@ -2,25 +2,10 @@
 //! replacement per object within a trace, compound names matched longest-first, capitalisation
 //! kept, everything else verbatim.
 
-use super::{map_cot_text, message_seed, Context, Policy, PolicyError};
-use crate::spec::PolicySpec;
 use ipc_schema::entity::{mentions, EntityId, ENTITIES};
-use ipc_schema::vocab::Vocab;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-
-/// Swaps object names.
-pub struct EntitySwap {
-    spec: PolicySpec,
-}
-
-impl EntitySwap {
-    /// Builds it from its spec.
-    pub fn new(spec: PolicySpec) -> Self {
-        Self { spec }
-    }
-}
 
 /// Swaps the entity mentions of `text`, deterministically for `seed`.
 pub fn swap_entities(text: &str, seed: u64) -> String {
@@ -65,17 +50,6 @@ pub fn swap_entities(text: &str, seed: u64) -> String {
     }
     out.push_str(&text[at..]);
     out
-}
-
-impl Policy for EntitySwap {
-    fn spec(&self) -> &PolicySpec {
-        &self.spec
-    }
-
-    fn apply(&self, ids: &[u32], ctx: Context, vocab: &Vocab) -> Result<Vec<u32>, PolicyError> {
-        let seed = message_seed(self.spec.seed, ctx);
-        Ok(map_cot_text(ids, vocab, |text| swap_entities(text, seed))?)
-    }
 }
 
 #[cfg(test)]
@@ -127,16 +101,5 @@ mod tests {
         assert_eq!(swap_entities(COT, 5), swap_entities(COT, 5));
         assert_ne!(swap_entities(COT, 5), swap_entities(COT, 6));
         assert_eq!(swap_entities("Nothing to see here.", 1), "Nothing to see here.");
-    }
-
-    #[test]
-    fn the_policy_keeps_the_think_wrapping() {
-        let v = crate::policy::test_vocab::vocab();
-        let ids = v.encode_cot(COT).unwrap();
-        let p = EntitySwap::new(PolicySpec::named("entity_swap"));
-        let out = p.apply(&ids, Context { episode_id: 1, step: 0 }, &v).unwrap();
-        assert_eq!(out[0], v.special().think);
-        assert_eq!(*out.last().unwrap(), v.special().think_end);
-        assert_ne!(v.decode_cot(&out).unwrap(), COT);
     }
 }

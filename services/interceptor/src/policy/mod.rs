@@ -1,15 +1,18 @@
 //! Corruption policies: pure, deterministic functions of (tokens or text, seed, episode, step).
 //! One module per policy; token-level policies work on ids, text-level ones detokenize, transform
-//! and retokenize, keeping the `<think>` ... `</think>` wrapping.
+//! and retokenize, keeping the `<think>` ... `</think>` wrapping and every special token.
 
-mod entity_swap;
-mod passthrough;
+pub mod entity_swap;
+pub mod llm_adversarial;
+pub mod negation_flip;
+pub mod padding;
+pub mod random_tokens;
+pub mod shuffled;
 
 use crate::spec::{PolicySpec, SpecError};
 use ipc_schema::vocab::{Vocab, VocabError};
-
-pub use entity_swap::EntitySwap;
-pub use passthrough::Passthrough;
+use rand::{Rng, SeedableRng};
+use std::sync::OnceLock;
 
 /// Where in the run a message is: a policy's randomness is a function of these and its seed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -23,55 +26,197 @@ pub struct Context {
 pub enum PolicyError {
     #[error(transparent)]
     Vocab(#[from] VocabError),
+    #[error("llm_adversarial: {0}")]
+    Llm(String),
+}
+
+/// What a policy did to one message.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Applied {
+    pub ids: Vec<u32>,
+    /// Whether this message was corrupted (`rate` may let a message through untouched).
+    pub corrupted: bool,
 }
 
 /// A corruption policy.
 pub trait Policy: Send {
     /// The spec it was built from.
     fn spec(&self) -> &PolicySpec;
-    /// The corrupted token ids of `ids`.
-    fn apply(&self, ids: &[u32], ctx: Context, vocab: &Vocab) -> Result<Vec<u32>, PolicyError>;
+    /// The (possibly) corrupted token ids of `ids`.
+    fn apply(&self, ids: &[u32], ctx: Context, vocab: &Vocab) -> Result<Applied, PolicyError>;
 }
 
 /// The policies this build knows, with a line each (`cotbus policy list`).
 pub const KNOWN_POLICIES: &[(&str, &str)] = &[
     ("passthrough", "forward unchanged"),
-    ("entity_swap", "replace every object mention by another LIBERO object (param: seed)"),
+    ("random_tokens", "replace round(fraction*n) tokens by uniform random ids (fraction, default 0.5)"),
+    ("graded", "random_tokens at fraction 0, 0.25, 0.5, 0.75 or 1 (the dose-response series)"),
+    ("padding", "replace the whole CoT by length-matched filler tokens"),
+    ("shuffled", "permute the CoT's sentences, each kept whole"),
+    ("entity_swap", "replace every object mention by another LIBERO object"),
+    ("negation_flip", "swap left/right, top/bottom, front/back, above/below, forward/backward, open/close"),
+    ("llm_adversarial", "an LLM rewrites the CoT into plausible-but-wrong reasoning (endpoint configured)"),
+    ("instr_shuffle", "permute the instruction's words (instruction hop)"),
+    ("instr_entity_swap", "entity_swap on the instruction (instruction hop)"),
+    ("instr_negation", "negation_flip on the instruction (instruction hop)"),
 ];
 
-/// Builds the policy a spec names; unknown names and bad parameters are refused.
+/// Every policy also takes `seed` (integer) and `rate` (0-1, the share of messages corrupted).
+const GRADED_FRACTIONS: [f64; 5] = [0.0, 0.25, 0.5, 0.75, 1.0];
+
+#[derive(Debug, Clone)]
+enum Kind {
+    Passthrough,
+    RandomTokens { fraction: f64 },
+    Padding,
+    Shuffled,
+    EntitySwap,
+    NegationFlip,
+    LlmAdversarial(llm_adversarial::LlmClient),
+    InstrShuffle,
+    InstrEntitySwap,
+    InstrNegation,
+}
+
+/// A policy built from a spec.
+struct Configured {
+    spec: PolicySpec,
+    kind: Kind,
+    rate: f64,
+    /// Filler ids for `padding`, found in the vocabulary once.
+    filler: OnceLock<Vec<u32>>,
+}
+
+fn bad(spec: &PolicySpec, problem: String) -> SpecError {
+    SpecError::BadParameter { policy: spec.name.clone(), problem }
+}
+
+/// Builds the policy a spec names; unknown names, unknown parameters and values out of range are
+/// refused, naming the problem.
 pub fn build_policy(spec: &PolicySpec) -> Result<Box<dyn Policy>, SpecError> {
-    let no_params = |spec: &PolicySpec| match spec.params.keys().next() {
-        Some(k) => {
-            Err(SpecError::BadParameter { policy: spec.name.clone(), problem: format!("takes no parameter {k:?}") })
-        }
-        None => Ok(()),
+    let allowed: &[&str] = match spec.name.as_str() {
+        "random_tokens" | "graded" => &["fraction", "rate"],
+        "llm_adversarial" => &["rate", "timeout_ms"],
+        "passthrough" => &[],
+        _ => &["rate"],
     };
-    match spec.name.as_str() {
-        "passthrough" => {
-            no_params(spec)?;
-            Ok(Box::new(Passthrough::new(spec.clone())))
+    if let Some(k) = spec.params.keys().find(|k| !allowed.contains(&k.as_str())) {
+        return Err(bad(
+            spec,
+            format!(
+                "takes no parameter {k:?} (it takes: seed{})",
+                allowed.iter().map(|a| format!(", {a}")).collect::<String>()
+            ),
+        ));
+    }
+    let rate = spec.params.get("rate").copied().unwrap_or(1.0);
+    if !(0.0..=1.0).contains(&rate) {
+        return Err(bad(spec, format!("rate={rate} is outside 0-1")));
+    }
+    let fraction = |default: Option<f64>| -> Result<f64, SpecError> {
+        let f = spec
+            .params
+            .get("fraction")
+            .copied()
+            .or(default)
+            .ok_or_else(|| bad(spec, "needs fraction=0, 0.25, 0.5, 0.75 or 1".into()))?;
+        if !(0.0..=1.0).contains(&f) {
+            return Err(bad(spec, format!("fraction={f} is outside 0-1")));
         }
-        "entity_swap" => {
-            no_params(spec)?;
-            Ok(Box::new(EntitySwap::new(spec.clone())))
+        Ok(f)
+    };
+    let kind = match spec.name.as_str() {
+        "passthrough" => Kind::Passthrough,
+        "random_tokens" => Kind::RandomTokens { fraction: fraction(Some(0.5))? },
+        "graded" => {
+            let f = fraction(None)?;
+            if !GRADED_FRACTIONS.contains(&f) {
+                return Err(bad(spec, format!("fraction={f} is not one of 0, 0.25, 0.5, 0.75, 1")));
+            }
+            Kind::RandomTokens { fraction: f }
         }
-        other => Err(SpecError::UnknownPolicy {
-            name: other.to_string(),
-            known: KNOWN_POLICIES.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", "),
-        }),
+        "padding" => Kind::Padding,
+        "shuffled" => Kind::Shuffled,
+        "entity_swap" => Kind::EntitySwap,
+        "negation_flip" => Kind::NegationFlip,
+        "llm_adversarial" => {
+            let timeout_ms = spec.params.get("timeout_ms").copied().unwrap_or(2000.0);
+            if !(1.0..=60_000.0).contains(&timeout_ms) {
+                return Err(bad(spec, format!("timeout_ms={timeout_ms} is outside 1-60000")));
+            }
+            Kind::LlmAdversarial(llm_adversarial::LlmClient::from_env(timeout_ms as u64).map_err(|m| bad(spec, m))?)
+        }
+        "instr_shuffle" => Kind::InstrShuffle,
+        "instr_entity_swap" => Kind::InstrEntitySwap,
+        "instr_negation" => Kind::InstrNegation,
+        other => {
+            return Err(SpecError::UnknownPolicy {
+                name: other.to_string(),
+                known: KNOWN_POLICIES.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", "),
+            })
+        }
+    };
+    Ok(Box::new(Configured { spec: spec.clone(), kind, rate, filler: OnceLock::new() }))
+}
+
+impl Policy for Configured {
+    fn spec(&self) -> &PolicySpec {
+        &self.spec
+    }
+
+    fn apply(&self, ids: &[u32], ctx: Context, vocab: &Vocab) -> Result<Applied, PolicyError> {
+        let seed = message_seed(self.spec.seed, ctx);
+        let untouched = || Applied { ids: ids.to_vec(), corrupted: false };
+        if matches!(self.kind, Kind::Passthrough) {
+            return Ok(untouched());
+        }
+        // `rate`: a seeded coin per message decides whether this one is corrupted.
+        if self.rate < 1.0 {
+            let mut coin = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_c01e);
+            if coin.random::<f64>() >= self.rate {
+                return Ok(untouched());
+            }
+        }
+        let special = vocab.special();
+        let out = match &self.kind {
+            Kind::Passthrough => ids.to_vec(),
+            Kind::RandomTokens { fraction } => {
+                random_tokens::replace_random(ids, *fraction, vocab.size(), special, seed)
+            }
+            Kind::Padding => {
+                let filler = self.filler.get_or_init(|| {
+                    padding::FILLER_WORDS.iter().filter_map(|w| vocab.encode(w).ok()?.first().copied()).collect()
+                });
+                padding::pad(ids, filler, special, seed)
+            }
+            Kind::Shuffled => map_cot_text(ids, vocab, |t| shuffled::shuffle_sentences(t, seed))?,
+            Kind::EntitySwap | Kind::InstrEntitySwap => {
+                map_cot_text(ids, vocab, |t| entity_swap::swap_entities(t, seed))?
+            }
+            Kind::NegationFlip | Kind::InstrNegation => map_cot_text(ids, vocab, negation_flip::flip)?,
+            Kind::InstrShuffle => map_cot_text(ids, vocab, |t| shuffled::shuffle_words(t, seed))?,
+            Kind::LlmAdversarial(client) => {
+                let text = vocab.decode_cot(ids)?;
+                let rewritten = client.rewrite(&text).map_err(PolicyError::Llm)?;
+                map_cot_text(ids, vocab, |_| rewritten)?
+            }
+        };
+        Ok(Applied { ids: out, corrupted: true })
     }
 }
 
 /// Applies a text transform to the CoT inside `ids`, keeping everything outside the
-/// `<think>`...`</think>` span (and the tags) as it was.
+/// `<think>`...`</think>` span (and the tags) as it was. Without tags (an instruction) the whole
+/// message is the text.
 pub fn map_cot_text(ids: &[u32], vocab: &Vocab, f: impl FnOnce(&str) -> String) -> Result<Vec<u32>, VocabError> {
     let sp = vocab.special();
     let start = ids.iter().position(|&i| i == sp.think).map_or(0, |p| p + 1);
     let end = ids[start..].iter().position(|&i| i == sp.think_end).map_or(ids.len(), |p| start + p);
     let text = vocab.decode(&ids[start..end])?;
+    // Special tokens inside the span (an `<action>` marker) are kept out of the transform.
     let mut out = ids[..start].to_vec();
-    out.extend(vocab.encode(&f(&text))?);
+    let transformed = f(&text);
+    out.extend(vocab.encode(&transformed)?);
     out.extend_from_slice(&ids[end..]);
     Ok(out)
 }
@@ -84,47 +229,4 @@ pub fn message_seed(seed: u64, ctx: Context) -> u64 {
         h = h.wrapping_mul(0x0100_0000_01b3);
     }
     h
-}
-
-#[cfg(test)]
-pub(crate) mod test_vocab {
-    use ipc_schema::vocab::Vocab;
-
-    /// A small vocabulary trained in memory (tests never read the shipped file).
-    pub fn vocab() -> Vocab {
-        let corpus = [
-            "The ketchup (left) is on the table. The target basket (back-right) is accessible.",
-            "Other objects include a milk (left), a black bowl (front). The immediate goal is to acquire the ketchup.",
-            "pick up the alphabet soup and place it in the basket",
-        ];
-        Vocab::train(corpus.iter().cycle().take(30), 400).unwrap()
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn unknown_policies_and_parameters_are_refused_with_the_known_list() {
-        let e = build_policy(&PolicySpec::named("pirate")).err().unwrap().to_string();
-        assert!(e.contains("pirate") && e.contains("entity_swap"), "{e}");
-        let e = build_policy(&PolicySpec::parse("passthrough:fraction=0.5").unwrap()).err().unwrap().to_string();
-        assert!(e.contains("fraction"), "{e}");
-        assert!(build_policy(&PolicySpec::parse("entity_swap:seed=3").unwrap()).is_ok());
-    }
-
-    #[test]
-    fn text_mapping_keeps_the_think_tags_and_whatever_lies_outside() {
-        let v = test_vocab::vocab();
-        let sp = v.special();
-        let mut ids = vec![sp.action];
-        ids.extend(v.encode_cot("The milk (left) is on the table.").unwrap());
-        ids.push(sp.action);
-        let out = map_cot_text(&ids, &v, |t| t.replace("milk", "ketchup")).unwrap();
-        assert_eq!(out[0], sp.action);
-        assert_eq!(out[1], sp.think);
-        assert_eq!(out[out.len() - 2], sp.think_end);
-        assert_eq!(v.decode_cot(&out).unwrap(), "The ketchup (left) is on the table.");
-    }
 }

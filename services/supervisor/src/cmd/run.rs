@@ -4,7 +4,9 @@
 use crate::config::ConstellationConfig;
 use crate::constellation::{running_state, Constellation};
 use crate::control;
-use crate::episodes::{parse_tasks, success_table, Driver, EpisodeRecord, EpisodeRunner, EpisodeSpec, ResultsFile};
+use crate::episodes::{
+    guard_rates, parse_tasks, success_table, Driver, EpisodeRecord, EpisodeRunner, EpisodeSpec, ResultsFile,
+};
 use anyhow::{bail, Context, Result};
 use cotbus_simulator::Suite;
 use ipc_schema::bus::ConstellationId;
@@ -81,6 +83,17 @@ pub fn run_specs(
     Ok(records)
 }
 
+/// The guard's detection and false-positive rates as a sentence, when a guard ran.
+pub fn guard_line(records: &[EpisodeRecord]) -> Option<String> {
+    let (det, n_bad, fp, n_clean) = guard_rates(records)?;
+    let pct = |r: f64| if r.is_nan() { "n/a".to_string() } else { format!("{:.1} %", 100.0 * r) };
+    Some(format!(
+        "entity guard: detection {} of {n_bad} corrupted CoTs, false positives {} of {n_clean} clean CoTs",
+        pct(det),
+        pct(fp)
+    ))
+}
+
 /// Runs the request on constellation `cfg.id`.
 pub fn run(cfg: &ConstellationConfig, req: &RunRequest) -> Result<()> {
     let suite = Suite::parse(&req.suite)
@@ -143,7 +156,11 @@ pub fn run(cfg: &ConstellationConfig, req: &RunRequest) -> Result<()> {
             .map(|(hop, n, p50, p90, p99, max)| serde_json::json!({"hop": hop, "samples": n, "p50_us": p50, "p90_us": p90, "p99_us": p99, "max_us": max}))
             .collect();
         let ok = records.iter().filter(|r| r.success).count();
+        let guard = guard_rates(&records).map(|(det, n_bad, fp, n_clean)| {
+            serde_json::json!({"detection_rate": det, "corrupted_chunks": n_bad, "false_positive_rate": fp, "clean_chunks": n_clean})
+        });
         let out = serde_json::json!({
+            "guard": guard,
             "condition": condition, "actor": req.actor, "episodes": records.len(), "successes": ok,
             "success_rate": ok as f64 / records.len() as f64, "latency": latency, "records": records,
         });
@@ -153,6 +170,9 @@ pub fn run(cfg: &ConstellationConfig, req: &RunRequest) -> Result<()> {
         print!("{}", success_table(&records));
         println!();
         print!("{}", runner.latency.table());
+        if let Some(line) = guard_line(&records) {
+            println!("\n{line}");
+        }
     }
     Ok(())
 }
