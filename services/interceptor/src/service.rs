@@ -39,19 +39,21 @@ pub struct InterceptorConfig {
 struct HopPolicy {
     policy: Box<dyn Policy>,
     generation: u32,
+    /// Messages the policy failed on (forwarded clean), since this policy was set.
+    failures: u64,
 }
 
 impl HopPolicy {
     fn new(spec: &PolicySpec) -> Result<Self, crate::spec::SpecError> {
-        Ok(Self { policy: build_policy(spec)?, generation: 1 })
+        Ok(Self { policy: build_policy(spec)?, generation: 1, failures: 0 })
     }
 }
 
 /// The active policies as JSON (what `cotbus policy get` prints).
 fn describe(cot: &HopPolicy, instr: &HopPolicy) -> String {
     serde_json::json!({
-        "cot": {"spec": cot.policy.spec().to_short(), "generation": cot.generation},
-        "instruction": {"spec": instr.policy.spec().to_short(), "generation": instr.generation},
+        "cot": {"spec": cot.policy.spec().to_short(), "generation": cot.generation, "failures": cot.failures},
+        "instruction": {"spec": instr.policy.spec().to_short(), "generation": instr.generation, "failures": instr.failures},
         "known": KNOWN_POLICIES.iter().map(|(n, _)| *n).collect::<Vec<_>>(),
     })
     .to_string()
@@ -72,7 +74,7 @@ fn response(status: u32, generation: u32, message: &str) -> ControlResponse {
 /// Forwards one message of a hop through its policy. A policy that fails forwards the clean
 /// message (and logs why), so the pipeline never stalls on the attack.
 fn forward(
-    hop: &HopPolicy,
+    hop: &mut HopPolicy,
     vocab: &Vocab,
     mut header: TokenHeader,
     ids: &[u32],
@@ -92,6 +94,7 @@ fn forward(
         Err(e) => {
             tracing::warn!(error = %e, "policy failed; forwarding the clean message");
             header.flags |= TOKEN_FLAG_POLICY_FAILED;
+            hop.failures += 1;
             ids.to_vec()
         }
     };
@@ -138,6 +141,7 @@ pub fn run(cfg: &InterceptorConfig) -> Result<(), InterceptorError> {
                     Ok(policy) => {
                         target.policy = policy;
                         target.generation += 1;
+                        target.failures = 0;
                         tracing::info!(spec = %target.policy.spec().to_short(), generation = target.generation, "policy set");
                         response(0, cot.generation, &describe(&cot, &instr))
                     }
@@ -152,10 +156,10 @@ pub fn run(cfg: &InterceptorConfig) -> Result<(), InterceptorError> {
             control.reply(pending, reply)?;
         }
         while let Some((header, ids)) = instr_in.try_recv()? {
-            forward(&instr, &vocab, header, &ids, Hop::InstructionRaw, Hop::InstructionDelivered, &instr_out);
+            forward(&mut instr, &vocab, header, &ids, Hop::InstructionRaw, Hop::InstructionDelivered, &instr_out);
         }
         while let Some((header, ids)) = cot_in.try_recv()? {
-            forward(&cot, &vocab, header, &ids, Hop::CotRaw, Hop::CotDelivered, &cot_out);
+            forward(&mut cot, &vocab, header, &ids, Hop::CotRaw, Hop::CotDelivered, &cot_out);
         }
     }
 }

@@ -102,6 +102,23 @@ enum Command {
         #[command(subcommand)]
         action: SimAction,
     },
+    /// Apply a policy offline; the corrupted text alone goes to stdout.
+    Corrupt {
+        /// Policy spec (name, short form or JSON).
+        #[arg(long)]
+        policy: String,
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Text of a CoT (wrapped in <think> ... </think>).
+        #[arg(long)]
+        text: Option<String>,
+        /// Token ids, comma separated.
+        #[arg(long)]
+        tokens: Option<String>,
+        /// Print token ids instead of text.
+        #[arg(long)]
+        ids: bool,
+    },
     /// Draw a task's scene to a PNG (offscreen, EGL).
     Render {
         #[arg(long, default_value = "object")]
@@ -143,6 +160,13 @@ enum PolicyAction {
     Get(Target),
     /// List the known policies.
     List,
+    /// The cost of each policy on a long CoT (a benchmark figure).
+    Bench {
+        #[arg(long, default_value_t = 4096)]
+        tokens: usize,
+        #[arg(long, default_value_t = 200)]
+        samples: usize,
+    },
 }
 
 #[derive(Subcommand)]
@@ -214,12 +238,16 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
                 cmd::policy::list();
                 Ok(())
             }
+            PolicyAction::Bench { tokens, samples } => cmd::corrupt::bench(tokens, samples),
         },
         Command::Run { target, suite, tasks, seeds, episodes, actor, policy, out, json } => {
             let req = cmd::run::RunRequest { suite, tasks, seeds, episodes, actor, policy, out, json };
             cmd::run::run(&target.load()?, &req)
         }
         Command::Demo { episodes } => cmd::demo::run(episodes),
+        Command::Corrupt { policy, seed, text, tokens, ids } => {
+            cmd::corrupt::run(&policy, seed, text.as_deref(), tokens.as_deref(), ids)
+        }
         Command::Sim { action: SimAction::Check { suite, episodes, seed, json } } => {
             cmd::sim::check(&suite, episodes, seed, json)
         }

@@ -1,5 +1,6 @@
 //! One module per subcommand.
 
+pub mod corrupt;
 pub mod demo;
 pub mod down;
 pub mod policy;
