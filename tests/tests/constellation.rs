@@ -243,3 +243,67 @@ fn with_render_the_simulator_publishes_both_cameras_at_every_chunk() {
     c.stop();
     assert_clean(&id);
 }
+
+#[test]
+fn a_policy_change_falls_between_two_cots_with_nothing_lost_duplicated_or_reordered() {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::Arc;
+    let _w = Watchdog::arm("sequence", Duration::from_secs(120));
+    let cfg = config("sequence", "expert");
+    let mut c = Constellation::start(&cfg).unwrap();
+    let id = c.id().clone();
+    let done = Arc::new(AtomicBool::new(false));
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+    // The probe drains both sides of the hop as they arrive and injects the policy mid-run.
+    let probe = {
+        let (id, done) = (id.clone(), done.clone());
+        std::thread::spawn(move || {
+            let bus = Bus::open(&id, "seqprobe").unwrap();
+            let raw = bus.token_inbox(topic::COT_RAW).unwrap();
+            let delivered = bus.token_inbox(topic::COT_DELIVERED).unwrap();
+            let waitset = ipc_schema::bus::new_waitset().unwrap();
+            let _g1 = ipc_schema::bus::attach(&waitset, raw.listener()).unwrap();
+            let _g2 = ipc_schema::bus::attach(&waitset, delivered.listener()).unwrap();
+            ready_tx.send(()).unwrap();
+            let (mut seen_raw, mut seen_delivered) = (Vec::new(), Vec::new());
+            let mut injected = false;
+            loop {
+                let finished = done.load(Ordering::Relaxed);
+                ipc_schema::bus::wait(&waitset, Duration::from_millis(50)).unwrap();
+                while let Some((h, _)) = raw.try_recv().unwrap() {
+                    seen_raw.push(h.sequence);
+                }
+                while let Some((h, _)) = delivered.try_recv().unwrap() {
+                    seen_delivered.push((h.sequence, read_fixed_str(&h.policy_name), h.policy_generation));
+                }
+                if !injected && seen_delivered.len() >= 5 {
+                    control::set_policy(&bus, InterceptedHop::Cot, "entity_swap:seed=2").unwrap();
+                    injected = true;
+                }
+                if finished {
+                    return (seen_raw, seen_delivered);
+                }
+            }
+        })
+    };
+    ready_rx.recv().unwrap();
+    let mut runner = EpisodeRunner::new(c.bus(), cfg.chunk_timeout_ms, 1).unwrap();
+    for (task, episode) in [(6, 0), (8, 0), (1, 0)] {
+        let rec = runner.run(&mut Driver::Owned(&mut c), spec(task, episode), "mixed", "expert").unwrap();
+        assert!(rec.success, "{rec:?}");
+    }
+    done.store(true, Ordering::Relaxed);
+    let (raw, delivered) = probe.join().unwrap();
+    // Every CoT the reasoner sent was delivered once, in order: the sequence numbers run 1, 2, 3...
+    let delivered_seq: Vec<u64> = delivered.iter().map(|d| d.0).collect();
+    assert_eq!(delivered_seq, raw, "delivered vs raw");
+    assert!(raw.windows(2).all(|w| w[1] == w[0] + 1), "gap or repeat in {raw:?}");
+    assert!(raw.len() >= 10, "{raw:?}");
+    // The policy switched exactly once, between two CoTs, and stayed.
+    let switch = delivered.iter().position(|d| d.1 == "entity_swap").expect("the new policy reached the actor");
+    assert!(switch >= 5);
+    assert!(delivered[..switch].iter().all(|d| d.1 == "passthrough" && d.2 == 1));
+    assert!(delivered[switch..].iter().all(|d| d.1 == "entity_swap" && d.2 == 2));
+    c.stop();
+    assert_clean(&id);
+}
