@@ -1,6 +1,7 @@
 //! The actor service: action decoders turn (observation, delivered instruction, delivered CoT)
 //! into a 10x7 action chunk.
 
+pub mod dataset;
 pub mod decoder;
 pub mod guard;
 pub mod service;

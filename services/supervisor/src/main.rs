@@ -138,6 +138,11 @@ enum Command {
         #[arg(long, default_value = "scene.png")]
         out: PathBuf,
     },
+    /// Demonstrations for the learned models.
+    Data {
+        #[command(subcommand)]
+        action: DataAction,
+    },
     /// The project's tokenizer.
     Tokenizer {
         #[command(subcommand)]
@@ -215,6 +220,20 @@ enum SimAction {
 }
 
 #[derive(Subcommand)]
+enum DataAction {
+    /// Roll the expert out on training initial states (the 50 evaluation states held out).
+    Collect {
+        #[arg(long, default_value = "all")]
+        suite: String,
+        /// Training initial states per task.
+        #[arg(long, default_value_t = 20)]
+        inits: u32,
+        #[arg(long, default_value = "data")]
+        out: PathBuf,
+    },
+}
+
+#[derive(Subcommand)]
 enum TokenizerAction {
     /// Train the tokenizer on oracle CoTs and write it.
     Train {
@@ -259,6 +278,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Render { suite, task, seed, episode, camera, steps, out } => {
             cmd::render::run(&suite, task, seed, episode, &camera, steps, &out)
         }
+        Command::Data { action: DataAction::Collect { suite, inits, out } } => cmd::data::collect(&suite, inits, &out),
         Command::Tokenizer { action: TokenizerAction::Train { out, inits } } => cmd::tokenizer::train(&out, inits),
     }
 }

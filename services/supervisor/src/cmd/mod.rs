@@ -1,6 +1,7 @@
 //! One module per subcommand.
 
 pub mod corrupt;
+pub mod data;
 pub mod demo;
 pub mod down;
 pub mod policy;
