@@ -4,6 +4,7 @@
 pub mod dataset;
 pub mod decoder;
 pub mod guard;
+pub mod model;
 pub mod service;
 
 pub use decoder::{decoder_by_name, Decoder, DecoderInput, DECODERS};
