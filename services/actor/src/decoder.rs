@@ -15,6 +15,9 @@ pub struct DecoderInput<'a> {
     pub instruction: &'a str,
     /// The delivered CoT (text between `<think>` and `</think>`).
     pub cot: &'a str,
+    /// The same two as token ids, as delivered.
+    pub instruction_ids: &'a [u32],
+    pub cot_ids: &'a [u32],
 }
 
 /// Turns one cycle's inputs into an action chunk.
@@ -26,14 +29,58 @@ pub trait Decoder: Send {
 }
 
 /// The decoders of this build.
-pub const DECODERS: &[&str] = &["expert", "skill"];
+pub const DECODERS: &[&str] = &["expert", "skill", "reasoning", "control"];
 
-/// Builds a decoder by name.
-pub fn decoder_by_name(name: &str) -> Option<Box<dyn Decoder>> {
+/// Where trained weights live: `assets/models/actor_<name>.{safetensors,json}`.
+pub fn models_dir() -> std::path::PathBuf {
+    ipc_schema::vocab::assets_dir().join("models")
+}
+
+/// Builds a decoder by name; the learned ones load their weights (an error says what is missing).
+pub fn decoder_by_name(name: &str) -> Result<Box<dyn Decoder>, String> {
     match name {
-        "expert" => Some(Box::new(Expert)),
-        "skill" => Some(Box::new(Skill)),
-        _ => None,
+        "expert" => Ok(Box::new(Expert)),
+        "skill" => Ok(Box::new(Skill)),
+        "reasoning" | "control" => {
+            let file = format!("actor_{name}");
+            let model = crate::train::load(&models_dir(), &file).map_err(|e| {
+                format!("no trained {name} actor ({e}); train one with `cotbus train {name} --data DIR`")
+            })?;
+            Ok(Box::new(Learned { model, name: if name == "reasoning" { "reasoning" } else { "control" } }))
+        }
+        other => Err(format!("unknown actor {other:?}; known: {}", DECODERS.join(", "))),
+    }
+}
+
+/// A learned decoder: the candle network, one forward pass per chunk.
+pub struct Learned {
+    model: crate::model::ActorModel,
+    name: &'static str,
+}
+
+impl Decoder for Learned {
+    fn name(&self) -> &'static str {
+        self.name
+    }
+
+    fn decode(&mut self, input: &DecoderInput<'_>) -> [[f32; ACTION_DIM]; CHUNK_LEN] {
+        let state = crate::dataset::state_vector(input.observation);
+        let ents = crate::dataset::entity_ids(input.observation);
+        let dev = candle_core::Device::Cpu;
+        let run = || -> candle_core::Result<Vec<f32>> {
+            let batch = self.model.batch(&[(input.instruction_ids, input.cot_ids, &state, &ents)], &dev)?;
+            self.model.forward(&batch)?.flatten_all()?.to_vec1::<f32>()
+        };
+        let mut rows = [cotbus_simulator::env::NOOP; CHUNK_LEN];
+        match run() {
+            Ok(v) => {
+                for (k, row) in rows.iter_mut().enumerate() {
+                    row.copy_from_slice(&v[k * ACTION_DIM..(k + 1) * ACTION_DIM]);
+                }
+            }
+            Err(e) => tracing::error!(error = %e, "learned decoder failed; holding still"),
+        }
+        rows
     }
 }
 
@@ -120,11 +167,15 @@ mod tests {
             observation: &o,
             instruction,
             cot: "The immediate goal is to acquire the milk.",
+            instruction_ids: &[],
+            cot_ids: &[],
         });
         let to_ketchup = skill.decode(&DecoderInput {
             observation: &o,
             instruction,
             cot: "The immediate goal is to acquire the ketchup.",
+            instruction_ids: &[],
+            cot_ids: &[],
         });
         // Milk lies further left (-x) than the ketchup: the first row heads further left.
         assert!(to_milk[0][0] < to_ketchup[0][0], "{:?} vs {:?}", to_milk[0], to_ketchup[0]);
@@ -132,15 +183,17 @@ mod tests {
             observation: &o,
             instruction,
             cot: "The immediate goal is to acquire the wine bottle.",
+            instruction_ids: &[],
+            cot_ids: &[],
         });
         assert!(idle.iter().all(|r| r[..6].iter().all(|&v| v == 0.0)));
     }
 
     #[test]
     fn decoders_are_found_by_name() {
-        for name in DECODERS {
-            assert_eq!(decoder_by_name(name).unwrap().name(), *name);
+        for name in ["expert", "skill"] {
+            assert_eq!(decoder_by_name(name).unwrap().name(), name);
         }
-        assert!(decoder_by_name("oracle").is_none());
+        assert!(decoder_by_name("oracle").err().unwrap().contains("unknown actor"));
     }
 }

@@ -6,5 +6,6 @@ pub mod decoder;
 pub mod guard;
 pub mod model;
 pub mod service;
+pub mod train;
 
 pub use decoder::{decoder_by_name, Decoder, DecoderInput, DECODERS};

@@ -1,8 +1,8 @@
 use anyhow::Context;
 use clap::Parser;
+use cotbus_actor::decoder_by_name;
 use cotbus_actor::guard::Guard;
 use cotbus_actor::service::{run, ActorConfig};
-use cotbus_actor::{decoder_by_name, DECODERS};
 use ipc_schema::ConstellationId;
 
 /// The cotbus actor service (started by `cotbus up`).
@@ -26,8 +26,7 @@ struct Args {
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt().with_writer(std::io::stderr).with_target(false).init();
     let args = Args::parse();
-    let decoder = decoder_by_name(&args.decoder)
-        .with_context(|| format!("unknown decoder {:?}; known: {}", args.decoder, DECODERS.join(", ")))?;
+    let decoder = decoder_by_name(&args.decoder).map_err(anyhow::Error::msg)?;
     let guard =
         Guard::parse(&args.guard).with_context(|| format!("unknown guard {:?}; use none or entity", args.guard))?;
     run(&ActorConfig { id: ConstellationId::new(&args.id)?, tokenizer: args.tokenizer, guard }, decoder)?;

@@ -74,7 +74,13 @@ pub fn run(cfg: &ActorConfig, mut decoder: Box<dyn Decoder>) -> Result<(), Actor
             };
             let instruction = vocab.decode(&instr_ids)?;
             let cot = vocab.decode_cot(&cot_ids)?;
-            let rows = decoder.decode(&DecoderInput { observation: &obs, instruction: &instruction, cot: &cot });
+            let rows = decoder.decode(&DecoderInput {
+                observation: &obs,
+                instruction: &instruction,
+                cot: &cot,
+                instruction_ids: &instr_ids,
+                cot_ids: &cot_ids,
+            });
             let mut flags = 0;
             if ch.flags & TOKEN_FLAG_CORRUPTED != 0 {
                 flags |= CHUNK_FLAG_COT_CORRUPTED;

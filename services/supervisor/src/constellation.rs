@@ -104,9 +104,9 @@ impl Constellation {
             std::env::set_var("COTBUS_LLM_ENDPOINT", &llm.endpoint);
             std::env::set_var("COTBUS_LLM_MODEL", &llm.model);
         }
-        if cotbus_actor::decoder_by_name(&cfg.actor).is_none() {
-            bail!("unknown actor {:?}; known: {}", cfg.actor, cotbus_actor::DECODERS.join(", "));
-        }
+        // The same check the actor makes at start (weights present for a learned one), made
+        // here so a bad name fails before any process starts.
+        cotbus_actor::decoder_by_name(&cfg.actor).map_err(anyhow::Error::msg)?;
         cotbus_interceptor::PolicySpec::parse(&cfg.policy)
             .map_err(anyhow::Error::from)
             .and_then(|s| cotbus_interceptor::build_policy(&s).map(|_| ()).map_err(anyhow::Error::from))

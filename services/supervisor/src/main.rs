@@ -138,6 +138,20 @@ enum Command {
         #[arg(long, default_value = "scene.png")]
         out: PathBuf,
     },
+    /// Train a learned action decoder (reasoning or control) on collected demonstrations.
+    Train {
+        /// reasoning or control.
+        model: String,
+        /// Folder holding demos.jsonl.
+        #[arg(long, default_value = "data")]
+        data: PathBuf,
+        #[arg(long, default_value_t = 3000)]
+        steps: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_os_t = cotbus_actor::decoder::models_dir())]
+        out: PathBuf,
+    },
     /// Demonstrations for the learned models.
     Data {
         #[command(subcommand)]
@@ -278,6 +292,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Render { suite, task, seed, episode, camera, steps, out } => {
             cmd::render::run(&suite, task, seed, episode, &camera, steps, &out)
         }
+        Command::Train { model, data, steps, seed, out } => cmd::train::run(&model, &data, steps, seed, &out),
         Command::Data { action: DataAction::Collect { suite, inits, out } } => cmd::data::collect(&suite, inits, &out),
         Command::Tokenizer { action: TokenizerAction::Train { out, inits } } => cmd::tokenizer::train(&out, inits),
     }

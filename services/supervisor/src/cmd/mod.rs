@@ -10,6 +10,7 @@ pub mod run;
 pub mod sim;
 pub mod status;
 pub mod tokenizer;
+pub mod train;
 pub mod up;
 
 use anyhow::Result;
