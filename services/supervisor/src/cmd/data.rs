@@ -2,18 +2,14 @@
 
 use anyhow::{Context, Result};
 use cotbus_actor::dataset::{collect_task, write_jsonl};
-use cotbus_simulator::{suite, Suite};
+use cotbus_simulator::suite;
 use ipc_schema::vocab::Vocab;
 use std::path::Path;
 
 /// Rolls the expert out on `inits` training initial states of every task of `suite_name` (or
 /// `all`) and writes `out/demos.jsonl`.
 pub fn collect(suite_name: &str, inits: u32, out: &Path) -> Result<()> {
-    let suites: Vec<Suite> = if suite_name == "all" {
-        Suite::ALL.to_vec()
-    } else {
-        vec![Suite::parse(suite_name).with_context(|| format!("unknown suite {suite_name:?}"))?]
-    };
+    let suites = super::suites_named(suite_name)?;
     let vocab = Vocab::load_default()?;
     let mut samples = Vec::new();
     for t in suite::all_tasks().iter().filter(|t| suites.contains(&t.suite)) {

@@ -16,6 +16,17 @@ pub mod up;
 use anyhow::Result;
 use ipc_schema::bus::{Bus, ConstellationId};
 
+/// The suites a `--suite` argument names: one suite, or `all`.
+pub fn suites_named(name: &str) -> Result<Vec<cotbus_simulator::Suite>> {
+    use cotbus_simulator::Suite;
+    if name == "all" {
+        return Ok(Suite::ALL.to_vec());
+    }
+    Suite::parse(name)
+        .map(|s| vec![s])
+        .ok_or_else(|| anyhow::anyhow!("unknown suite {name:?}: use spatial, object, goal, long or all"))
+}
+
 /// Opens a client node on a running constellation (for status, policy and attached runs).
 pub fn attach(id: &str) -> Result<(ConstellationId, Bus)> {
     let id = ConstellationId::new(id)?;

@@ -7,11 +7,7 @@ use std::time::Instant;
 
 /// Runs the expert `episodes` times per task of `suite_name` (or `all`).
 pub fn check(suite_name: &str, episodes: u32, seed: u64, json: bool) -> Result<()> {
-    let suites: Vec<Suite> = if suite_name == "all" {
-        Suite::ALL.to_vec()
-    } else {
-        vec![Suite::parse(suite_name).ok_or_else(|| anyhow::anyhow!("unknown suite {suite_name:?}"))?]
-    };
+    let suites = super::suites_named(suite_name)?;
     let mut rows = Vec::new();
     for s in suites {
         for t in suite::all_tasks().iter().filter(|t| t.suite == s) {
@@ -73,11 +69,7 @@ pub fn check(suite_name: &str, episodes: u32, seed: u64, json: bool) -> Result<(
 /// timed), then replayed from the same initial state with only the physics timed, on this thread
 /// (one core): physics steps per second, with the scene's size.
 pub fn bench(suite_name: &str, seed: u64, json: bool) -> Result<()> {
-    let suites: Vec<Suite> = if suite_name == "all" {
-        Suite::ALL.to_vec()
-    } else {
-        vec![Suite::parse(suite_name).ok_or_else(|| anyhow::anyhow!("unknown suite {suite_name:?}"))?]
-    };
+    let suites = super::suites_named(suite_name)?;
     let mut rows = Vec::new();
     for s in suites {
         for t in suite::all_tasks().iter().filter(|t| t.suite == s) {
