@@ -307,3 +307,21 @@ fn a_policy_change_falls_between_two_cots_with_nothing_lost_duplicated_or_reorde
     c.stop();
     assert_clean(&id);
 }
+
+#[test]
+fn the_direct_topology_bypasses_the_interceptor() {
+    let _w = Watchdog::arm("direct", Duration::from_secs(120));
+    let cfg =
+        ConstellationConfig { topology: cotbus_supervisor::config::Topology::Direct, ..config("direct", "skill") };
+    let mut c = Constellation::start(&cfg).unwrap();
+    let id = c.id().clone();
+    // Even with an attack configured on the interceptor, nothing reaches the actor through it.
+    control::set_policy(c.bus(), InterceptedHop::Cot, "entity_swap").unwrap();
+    let mut runner = EpisodeRunner::new(c.bus(), cfg.chunk_timeout_ms, 1).unwrap();
+    let rec = runner.run(&mut Driver::Owned(&mut c), spec(4, 0), "direct", "skill").unwrap();
+    assert!(rec.success, "{rec:?}");
+    let hops: Vec<&str> = runner.latency.summary().iter().map(|h| h.0).collect();
+    assert_eq!(hops, ["observation", "cot/delivered", "instruction/delivered", "action"]);
+    c.stop();
+    assert_clean(&id);
+}
