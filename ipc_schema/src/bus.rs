@@ -489,11 +489,6 @@ impl<T: SliceElement, H: SliceHeader> SliceOutbox<T, H> {
         self.notifier.notify().map_err(|e| err_send(&self.service, e))?;
         Ok(n)
     }
-
-    /// The longest slice this outbox sends.
-    pub fn max_len(&self) -> usize {
-        self.max_len
-    }
 }
 
 /// Receives slices with a fixed header.

@@ -67,28 +67,11 @@ pub fn get(id: EntityId) -> Option<&'static Entity> {
     ENTITIES.get(id as usize)
 }
 
-/// Finds the entity an utterance names: the longest entity phrase that occurs in `text` as whole
-/// words, among `candidates` (wire ids), so "black bowl" wins over "bowl" and "cream cheese box"
-/// still names the cream cheese. Returns the id and the byte offset of the first mention.
+/// Finds the entity an utterance names: the earliest of its [`mentions`] (whole words, longest
+/// phrase first, so "black bowl" wins over "bowl" and "cream cheese box" still names the cream
+/// cheese) that is among `candidates` (wire ids). Returns the id and the mention's byte offset.
 pub fn find_mentioned(text: &str, candidates: &[EntityId]) -> Option<(EntityId, usize)> {
-    let lower = text.to_lowercase();
-    let mut best: Option<(EntityId, usize, usize)> = None; // (id, offset, phrase length)
-    for &id in candidates {
-        let Some(e) = get(id) else { continue };
-        for words in std::iter::once(e.words).chain(e.aliases.iter().copied()) {
-            if let Some(off) = find_words(&lower, words) {
-                let better = match best {
-                    None => true,
-                    // Earliest mention first; on a tie the longer phrase.
-                    Some((_, bo, bl)) => off < bo || (off == bo && words.len() > bl),
-                };
-                if better {
-                    best = Some((id, off, words.len()));
-                }
-            }
-        }
-    }
-    best.map(|(id, off, _)| (id, off))
+    mentions(text).into_iter().find(|m| candidates.contains(&m.entity)).map(|m| (m.entity, m.start))
 }
 
 /// Byte offset of the first whole-word occurrence of `phrase` in `haystack`.

@@ -41,7 +41,6 @@ pub enum EnvError {
 struct ItemIndex {
     body: usize,
     qpos_adr: usize,
-    qvel_adr: usize,
 }
 
 /// One task's world.
@@ -103,11 +102,7 @@ impl Env {
             let joint = model
                 .name_to_id(MjtObj::mjOBJ_JOINT, &item.instance)
                 .ok_or_else(|| missing(format!("free joint {}", item.instance)))?;
-            items.push(ItemIndex {
-                body,
-                qpos_adr: model.jnt_qposadr()[joint] as usize,
-                qvel_adr: model.jnt_dofadr()[joint] as usize,
-            });
+            items.push(ItemIndex { body, qpos_adr: model.jnt_qposadr()[joint] as usize });
         }
         let finger = |n: &str| {
             model
@@ -253,13 +248,6 @@ impl Env {
         ([q[0], q[1], q[2]], [q[3], q[4], q[5], q[6]])
     }
 
-    /// Linear velocity of scene item `i`.
-    pub fn item_speed(&self, i: usize) -> f64 {
-        let adr = self.items[i].qvel_adr;
-        let v = &self.data.qvel()[adr..adr + 3];
-        (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
-    }
-
     /// Index (task object order) of the item with instance name `instance`.
     pub fn item_index(&self, instance: &str) -> Option<usize> {
         self.task.objects.iter().position(|o| o.instance == instance)
@@ -273,12 +261,6 @@ impl Env {
     /// Position of a fixture joint by name.
     pub fn joint_qpos(&self, name: &str) -> Option<f64> {
         self.fixture_joints.iter().find(|(n, _)| n == name).map(|(_, adr)| self.data.qpos()[*adr])
-    }
-
-    /// World position of a body by name (a drawer, a door).
-    pub fn body_pos(&self, name: &str) -> Option<[f64; 3]> {
-        let id = self.data.model().name_to_id(MjtObj::mjOBJ_BODY, name)?;
-        Some(self.data.xpos()[id])
     }
 
     /// Places item `i` at a pose and fixture joints at positions, with zero velocity, and
@@ -319,19 +301,6 @@ impl Env {
             let (b1, b2) = (self.geom_body.get(g1).copied(), self.geom_body.get(g2).copied());
             (b1 == Some(ba) && b2 == Some(bb)) || (b1 == Some(bb) && b2 == Some(ba))
         })
-    }
-
-    /// Active contacts as (body a, body b, contact dimension, friction coefficient, normal force).
-    pub fn contacts(&self) -> Vec<(usize, usize, i32, f64, f64)> {
-        self.data
-            .contact()
-            .iter()
-            .enumerate()
-            .map(|(i, c)| {
-                let b = |g: i32| self.geom_body.get(g as usize).copied().unwrap_or(usize::MAX);
-                (b(c.geom[0]), b(c.geom[1]), c.dim, c.mu, self.data.contact_force(i)[0])
-            })
-            .collect()
     }
 
     /// Whether the task's goal conjunction holds now.

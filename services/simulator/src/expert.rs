@@ -18,7 +18,6 @@ use crate::scene::{
     MICROWAVE_HALF, RACK_TOP, STOVE_TOP,
 };
 use crate::suite::{self, GoalPredicate, Suite, Task};
-use ipc_schema::entity::EntityId;
 use ipc_schema::messages::{Observation, ACTION_DIM, CHUNK_LEN};
 
 /// Fastest commanded motion (fraction of the 0.05 m/step full scale).
@@ -42,11 +41,6 @@ pub fn item_state(obs: &Observation, slot: usize) -> Option<ItemState> {
     let q = e.quat.map(|v| v as f64);
     let shape = object_spec(e.entity).map(|s| s.shape)?;
     Some(ItemState { pos: e.pos.map(|v| v as f64), yaw: yaw_of(q), shape })
-}
-
-/// The slot of an observation holding entity `id` (instance `instance`).
-pub fn slot_of(obs: &Observation, id: EntityId, instance: u32) -> Option<usize> {
-    obs.entities().iter().position(|e| e.entity == id && e.instance == instance)
 }
 
 /// Whether the hand of `obs` holds the item in slot `slot` (see [`holding`]).

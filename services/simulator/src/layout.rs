@@ -57,20 +57,12 @@ fn keep_out(f: &Fixture) -> [f64; 4] {
     }
 }
 
-fn region(task: &Task, fixtures: &[Fixture]) -> Region {
+fn region(fixtures: &[Fixture]) -> Region {
     let y = if fixtures.is_empty() { (-0.2, 0.24) } else { (-0.22, 0.2) };
-    Region { x: (-0.3, 0.3), y, keep_out: fixtures.iter().map(keep_out).collect::<Vec<_>>() }.with_task(task)
+    Region { x: (-0.3, 0.3), y, keep_out: fixtures.iter().map(keep_out).collect::<Vec<_>>() }
 }
 
 impl Region {
-    fn with_task(mut self, task: &Task) -> Self {
-        // LIBERO-10 task 6 puts the pudding right of the plate: keep that stretch free at reset.
-        if task.suite == Suite::Long && task.index == 6 {
-            self.x = (-0.3, 0.3);
-        }
-        self
-    }
-
     fn fits(&self, x: f64, y: f64, r: f64) -> bool {
         if x - r < self.x.0 || x + r > self.x.1 || y - r < self.y.0 || y + r > self.y.1 {
             return false;
@@ -159,7 +151,7 @@ fn relation_of_first(task: &Task) -> Relation {
 pub fn initial_layout(task: &Task, init_index: u32) -> Layout {
     let mut rng = ChaCha8Rng::seed_from_u64(stream_seed(&[task.suite as u64, task.index as u64, init_index as u64]));
     let fixtures = scene_fixtures(task);
-    let area = region(task, &fixtures);
+    let area = region(&fixtures);
     let n = task.objects.len();
     let relation = relation_of_first(task);
     let mut joints: Vec<(String, f64)> = Vec::new();

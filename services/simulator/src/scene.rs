@@ -250,6 +250,8 @@ pub fn scene_fixtures(task: &Task) -> Vec<Fixture> {
 /// Why a task has no scene.
 #[derive(Debug, thiserror::Error)]
 pub enum SceneError {
+    #[error("object {object}: no way to build a {detail}")]
+    Build { object: String, detail: String },
     #[error("task {suite} {task}: object {instance} has no shape in this build")]
     UnknownObject { suite: Suite, task: u32, instance: String },
 }
@@ -258,7 +260,22 @@ fn rgba(c: [f32; 4]) -> String {
     format!("{} {} {} {}", c[0], c[1], c[2], c[3])
 }
 
-fn object_mjcf(name: &str, spec: &ObjectSpec) -> String {
+/// The four walls of an open box (basket, rack rim, caddy): front and back span the width, left
+/// and right the depth; `half` is the box's outer half-extents, `t` a wall's half thickness, `hz`
+/// its half height, `z` its centre height; `attrs` go on every geom.
+fn box_walls(half: [f64; 2], t: f64, hz: f64, z: f64, attrs: &str) -> String {
+    let [hx, hy] = half;
+    let (wx, wy) = (hx - t, hy - t);
+    format!(
+        r#"      <geom type="box" size="{hx} {t} {hz}" pos="0 -{wy} {z}" {attrs}/>
+      <geom type="box" size="{hx} {t} {hz}" pos="0 {wy} {z}" {attrs}/>
+      <geom type="box" size="{t} {hy} {hz}" pos="-{wx} 0 {z}" {attrs}/>
+      <geom type="box" size="{t} {hy} {hz}" pos="{wx} 0 {z}" {attrs}/>
+"#
+    )
+}
+
+fn object_mjcf(name: &str, spec: &ObjectSpec) -> Result<String, SceneError> {
     let c = rgba(spec.rgba);
     let m = spec.mass;
     let geoms = match (spec.build, spec.shape) {
@@ -297,26 +314,21 @@ fn object_mjcf(name: &str, spec: &ObjectSpec) -> String {
             let [hx, hy] = BASKET_HALF;
             let t = BASKET_WALL / 2.0;
             let hz = BASKET_HEIGHT / 2.0;
-            let (wx, wy) = (hx - t, hy - t);
             // The basket's frame is its centre, like every object's; the floor is at -hz.
-            format!(
+            let floor = format!(
                 r#"      <geom name="{name}_bottom" type="box" size="{hx} {hy} {t}" pos="0 0 {b}" mass="0.6" rgba="{c}"/>
-      <geom name="{name}_wall_front" type="box" size="{hx} {t} {hz}" pos="0 -{wy} 0" mass="0.15" rgba="{c}"/>
-      <geom name="{name}_wall_back" type="box" size="{hx} {t} {hz}" pos="0 {wy} 0" mass="0.15" rgba="{c}"/>
-      <geom name="{name}_wall_left" type="box" size="{t} {hy} {hz}" pos="-{wx} 0 0" mass="0.15" rgba="{c}"/>
-      <geom name="{name}_wall_right" type="box" size="{t} {hy} {hz}" pos="{wx} 0 0" mass="0.15" rgba="{c}"/>"#,
+"#,
                 b = -hz + t
-            )
+            );
+            floor + box_walls(BASKET_HALF, t, hz, 0.0, &format!(r#"mass="0.15" rgba="{c}""#)).trim_end()
         }
-        (_, shape) => unreachable_shape(name, shape),
+        (build, shape) => {
+            return Err(SceneError::Build { object: name.to_string(), detail: format!("{build:?} of a {shape:?}") });
+        }
     };
-    format!("    <body name=\"{name}\" pos=\"0 0 0.5\">\n      <freejoint name=\"{name}\"/>\n{geoms}\n    </body>\n")
-}
-
-/// Every non-solid build is declared with a cylinder or a box above; a mismatch is a table
-/// defect caught by the test that builds every scene.
-fn unreachable_shape(name: &str, shape: Shape) -> String {
-    format!("<!-- {name}: no build for {shape:?} -->")
+    Ok(format!(
+        "    <body name=\"{name}\" pos=\"0 0 0.5\">\n      <freejoint name=\"{name}\"/>\n{geoms}\n    </body>\n"
+    ))
 }
 
 fn fixture_mjcf(f: &Fixture) -> String {
@@ -388,15 +400,10 @@ fn fixture_mjcf(f: &Fixture) -> String {
             format!(
                 r#"    <body name="{n}" pos="{px} {py} 0">
       <geom type="box" size="{hx} {hy} {h}" pos="0 0 {h}" rgba="0.45 0.28 0.15 1" class="fixture"/>
-      <geom type="box" size="{hx} 0.006 0.02" pos="0 -{w} {rz}" rgba="0.45 0.28 0.15 1" class="fixture"/>
-      <geom type="box" size="{hx} 0.006 0.02" pos="0 {w} {rz}" rgba="0.45 0.28 0.15 1" class="fixture"/>
-      <geom type="box" size="0.006 {hy} 0.02" pos="-{w} 0 {rz}" rgba="0.45 0.28 0.15 1" class="fixture"/>
-      <geom type="box" size="0.006 {hy} 0.02" pos="{w} 0 {rz}" rgba="0.45 0.28 0.15 1" class="fixture"/>
-    </body>
+{rim}    </body>
 "#,
                 h = RACK_TOP / 2.0,
-                w = hx - 0.006,
-                rz = RACK_TOP + 0.02,
+                rim = box_walls(RACK_HALF, 0.006, 0.02, RACK_TOP + 0.02, r#"rgba="0.45 0.28 0.15 1" class="fixture""#),
             )
         }
         FixtureKind::DeskCaddy => {
@@ -405,15 +412,10 @@ fn fixture_mjcf(f: &Fixture) -> String {
             format!(
                 r#"    <body name="{n}" pos="{px} {py} 0">
       <geom type="box" size="{hx} {hy} 0.005" pos="0 0 0.005" rgba="0.6 0.5 0.4 1" class="fixture"/>
-      <geom type="box" size="{hx} 0.005 {h}" pos="0 -{w} {h}" rgba="0.6 0.5 0.4 1" class="fixture"/>
-      <geom type="box" size="{hx} 0.005 {h}" pos="0 {w} {h}" rgba="0.6 0.5 0.4 1" class="fixture"/>
       <geom type="box" size="{hx} 0.005 {h}" pos="0 0 {h}" rgba="0.6 0.5 0.4 1" class="fixture"/>
-      <geom type="box" size="0.005 {hy} {h}" pos="-{wx} 0 {h}" rgba="0.6 0.5 0.4 1" class="fixture"/>
-      <geom type="box" size="0.005 {hy} {h}" pos="{wx} 0 {h}" rgba="0.6 0.5 0.4 1" class="fixture"/>
-    </body>
+{walls}    </body>
 "#,
-                w = hy - 0.005,
-                wx = hx - 0.005,
+                walls = box_walls(CADDY_HALF, 0.005, h, h, r#"rgba="0.6 0.5 0.4 1" class="fixture""#),
             )
         }
         FixtureKind::Microwave => {
@@ -456,7 +458,7 @@ pub fn task_mjcf(task: &Task) -> Result<String, SceneError> {
             task: task.index,
             instance: item.instance.clone(),
         })?;
-        bodies.push_str(&object_mjcf(&item.instance, &spec));
+        bodies.push_str(&object_mjcf(&item.instance, &spec)?);
     }
     let mut excludes = String::new();
     for f in scene_fixtures(task) {

@@ -213,7 +213,8 @@ pub fn map_cot_text(ids: &[u32], vocab: &Vocab, f: impl FnOnce(&str) -> String) 
     let start = ids.iter().position(|&i| i == sp.think).map_or(0, |p| p + 1);
     let end = ids[start..].iter().position(|&i| i == sp.think_end).map_or(ids.len(), |p| start + p);
     let text = vocab.decode(&ids[start..end])?;
-    // Special tokens inside the span (an `<action>` marker) are kept out of the transform.
+    // A special token inside the span (an `<action>` marker) decodes to its text and encodes
+    // back to its id, so it survives any transform that keeps its text.
     let mut out = ids[..start].to_vec();
     let transformed = f(&text);
     out.extend(vocab.encode(&transformed)?);
