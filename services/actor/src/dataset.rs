@@ -4,23 +4,28 @@
 //! Format: JSON Lines, one object per chunk, fields
 //! `suite` (name), `task` (0-9), `init` (initial-state index), `step` (control step),
 //! `instruction` and `cot` (token ids of the shipped tokenizer; the CoT with `<think>` ...
-//! `</think>`), `state` ([`STATE_DIM`] floats, see [`state_vector`]), `entities` (the 16 entity ids
-//! of the observation's slots, `u32::MAX` for empty ones) and `actions` (10 rows of 7 floats).
+//! `</think>`), `state` ([`STATE_DIM`] floats, see [`state_vector`]), `entities` (the [`SLOTS`]
+//! entity ids of the observation's object slots then the scene's fixtures, `u32::MAX` for empty
+//! ones) and `actions` (10 rows of 7 floats, the clean expert's chunk).
 //! Initial states are drawn from indices 50 and up, so the 50 evaluation states of every task stay
-//! out of the training data.
+//! out of the training data. With `noise` > 0 some executed chunks are perturbed (DART): the
+//! rollouts visit the states a slightly wrong policy reaches, labelled with what the expert would
+//! do there.
 
+pub use cotbus_learn::features::{entity_ids, state_vector, PROPRIO_DIM, SLOTS, SLOT_DIM, STATE_DIM};
 use cotbus_reasoner::oracle;
 use cotbus_simulator::layout::INIT_STATES_PER_TASK;
 use cotbus_simulator::{episode, expert, Env, Task};
-use ipc_schema::messages::{Observation, ACTION_DIM, CHUNK_LEN, MAX_ENTITIES, MAX_FIXTURE_JOINTS};
+use ipc_schema::messages::{ACTION_DIM, CHUNK_LEN};
 use ipc_schema::vocab::{Vocab, VocabError};
+use rand::{Rng, SeedableRng};
+use rand_distr::{Distribution, Normal};
 use serde::{Deserialize, Serialize};
 use std::io::{BufRead, Write};
 use std::path::Path;
 
-/// Length of the state vector: end effector (3 + 3), fingers (2), fixture joints (8), and the
-/// position of each of the 16 entity slots (16 x 3).
-pub const STATE_DIM: usize = 3 + 3 + 2 + MAX_FIXTURE_JOINTS + MAX_ENTITIES * 3;
+/// Share of chunks perturbed in a perturbed rollout.
+const PERTURBED_CHUNKS: f64 = 0.3;
 
 /// One training example.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -49,35 +54,30 @@ pub enum DatasetError {
     Env(#[from] cotbus_simulator::env::EnvError),
 }
 
-/// The observation as the learned models see it.
-pub fn state_vector(obs: &Observation) -> Vec<f32> {
-    let mut v = Vec::with_capacity(STATE_DIM);
-    v.extend_from_slice(&obs.eef_pos);
-    v.extend_from_slice(&obs.eef_axis_angle);
-    v.extend_from_slice(&obs.gripper);
-    v.extend_from_slice(&obs.fixture_qpos);
-    for e in &obs.entities {
-        v.extend_from_slice(&e.pos);
-    }
-    v
-}
-
-/// Entity ids of the observation's slots.
-pub fn entity_ids(obs: &Observation) -> Vec<u32> {
-    obs.entities.iter().map(|e| e.entity).collect()
-}
-
-/// Rolls the expert out from training initial states `INIT_STATES_PER_TASK + k`, k in
-/// `0..inits`, of `task`, and returns one sample per chunk of the successful episodes.
-pub fn collect_task(task: &Task, inits: u32, vocab: &Vocab) -> Result<Vec<Sample>, DatasetError> {
+/// Rolls the expert out from training initial states `INIT_STATES_PER_TASK + first + k`, k in
+/// `0..inits`, of `task`, and returns one sample per chunk of the successful episodes (of every
+/// episode when perturbed). With
+/// `noise` > 0 some executed chunks' motion is offset by a Gaussian draw of that standard
+/// deviation (action units, seeded by task and initial state); the labels stay the expert's.
+pub fn collect_task(
+    task: &Task,
+    inits: u32,
+    noise: f32,
+    first: u32,
+    vocab: &Vocab,
+) -> Result<Vec<Sample>, DatasetError> {
     let mut env = Env::new(task)?;
+    let normal = Normal::new(0.0f32, noise.max(0.0))
+        .map_err(|e| DatasetError::Io { path: "noise".into(), message: e.to_string() })?;
     let instruction = vocab.encode(&task.instruction)?;
     let mut out = Vec::new();
     for k in 0..inits {
-        let init = INIT_STATES_PER_TASK + k;
+        let init = INIT_STATES_PER_TASK + first + k;
         env.reset(init);
         let mut episode_samples = Vec::new();
         let mut failure: Option<VocabError> = None;
+        let seed = (task.suite as u64) << 40 | (task.index as u64) << 32 | init as u64;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let outcome = episode::run_episode(&mut env, init as u64, task.suite.max_steps(), |_, obs| {
             let actions = expert::expert_chunk(obs);
             match vocab.encode_cot(&oracle::annotate(obs, &task.instruction)) {
@@ -94,13 +94,25 @@ pub fn collect_task(task: &Task, inits: u32, vocab: &Vocab) -> Result<Vec<Sample
                 }),
                 Err(e) => failure = Some(e),
             }
-            Some(episode::chunk_for(obs, actions))
+            let mut executed = actions;
+            // A perturbed chunk now and then: every chunk perturbed would keep the hand from
+            // ever reaching grasp precision, and the rollouts would stall in the first phase.
+            if noise > 0.0 && rng.random_bool(PERTURBED_CHUNKS) {
+                let offset: [f32; 3] = std::array::from_fn(|_| normal.sample(&mut rng));
+                for row in executed.iter_mut() {
+                    for k in 0..3 {
+                        row[k] = (row[k] + offset[k]).clamp(-1.0, 1.0);
+                    }
+                }
+            }
+            Some(episode::chunk_for(obs, executed))
         });
         if let Some(e) = failure {
             return Err(e.into());
         }
-        // Only successful demonstrations teach the task.
-        if outcome.is_some_and(|o| o.success) {
+        // Clean rollouts teach the task only when they succeed; perturbed ones are kept whole,
+        // since every label is what the expert does in the state reached, failed or not.
+        if noise > 0.0 || outcome.is_some_and(|o| o.success) {
             out.extend(episode_samples);
         }
     }
@@ -134,13 +146,11 @@ pub fn read_jsonl(path: &Path) -> Result<Vec<Sample>, DatasetError> {
             line: i + 1,
             message: e.to_string(),
         })?;
-        if s.state.len() != STATE_DIM || s.actions.len() != CHUNK_LEN || s.entities.len() != MAX_ENTITIES {
+        if s.state.len() != STATE_DIM || s.actions.len() != CHUNK_LEN || s.entities.len() != SLOTS {
             return Err(DatasetError::Parse {
                 path: path.display().to_string(),
                 line: i + 1,
-                message: format!(
-                    "expected {STATE_DIM} state values, {MAX_ENTITIES} entities and {CHUNK_LEN} action rows"
-                ),
+                message: format!("expected {STATE_DIM} state values, {SLOTS} entities and {CHUNK_LEN} action rows"),
             });
         }
         out.push(s);
@@ -151,12 +161,10 @@ pub fn read_jsonl(path: &Path) -> Result<Vec<Sample>, DatasetError> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use cotbus_simulator::{suite, Suite};
-
     #[test]
     fn collected_chunks_round_trip_and_use_training_states_only() {
         let vocab = Vocab::load_default().unwrap();
-        let samples = collect_task(suite::task(Suite::Goal, 7).unwrap(), 2, &vocab).unwrap();
+        let samples = collect_task(suite::task(Suite::Goal, 7).unwrap(), 2, 0.0, 0, &vocab).unwrap();
         assert!(!samples.is_empty());
         assert!(samples.iter().all(|s| s.init >= INIT_STATES_PER_TASK && s.state.len() == STATE_DIM));
         assert_eq!(samples[0].cot[0], vocab.special().think);

@@ -31,10 +31,7 @@ pub trait Decoder: Send {
 /// The decoders of this build.
 pub const DECODERS: &[&str] = &["expert", "skill", "reasoning", "control"];
 
-/// Where trained weights live: `assets/models/actor_<name>.{safetensors,json}`.
-pub fn models_dir() -> std::path::PathBuf {
-    ipc_schema::vocab::assets_dir().join("models")
-}
+pub use cotbus_learn::models_dir;
 
 /// Builds a decoder by name; the learned ones load their weights (an error says what is missing).
 pub fn decoder_by_name(name: &str) -> Result<Box<dyn Decoder>, String> {

@@ -4,18 +4,13 @@
 //! outputs are the 10x7 chunk, in one forward pass. The control actor is the same network without
 //! the CoT (OpenVLA-OFT has none).
 //!
-//! Only ops with a backward pass are used (candle's fused softmax and layer norm record none, so
-//! gradients would silently stop there): `ops::softmax` over the last dimension and a layer norm
-//! written out.
+//! The blocks are `cotbus_learn::nn`'s, built from differentiable ops only.
 
-use crate::dataset::STATE_DIM;
-use candle_core::{DType, Device, Module, Tensor, D};
-use candle_nn::{embedding, linear, ops, Embedding, Linear, VarBuilder};
-use ipc_schema::entity::ENTITIES;
-use ipc_schema::messages::{ACTION_DIM, CHUNK_LEN, MAX_ENTITIES, MAX_FIXTURE_JOINTS};
-
-/// Proprioceptive part of the state vector: end effector, fingers, fixture joints.
-pub const PROPRIO_DIM: usize = 3 + 3 + 2 + MAX_FIXTURE_JOINTS;
+use crate::dataset::{SLOTS, STATE_DIM};
+use candle_core::{DType, Device, Module, Tensor};
+use candle_nn::{embedding, linear, Embedding, Linear, VarBuilder};
+use cotbus_learn::nn::{entity_index, padding_mask, Block, Norm, ObservationTokens, OBSERVATION_TOKENS};
+use ipc_schema::messages::{ACTION_DIM, CHUNK_LEN};
 
 /// Size and inputs of an actor network.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -37,78 +32,12 @@ impl ActorModelConfig {
     }
 }
 
-/// A layer norm built from differentiable ops.
-struct Norm {
-    weight: Tensor,
-    bias: Tensor,
-}
-
-impl Norm {
-    fn new(d: usize, vb: VarBuilder) -> candle_core::Result<Self> {
-        Ok(Self {
-            weight: vb.get_with_hints(d, "weight", candle_nn::Init::Const(1.0))?,
-            bias: vb.get_with_hints(d, "bias", candle_nn::Init::Const(0.0))?,
-        })
-    }
-
-    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let mean = x.mean_keepdim(D::Minus1)?;
-        let centred = x.broadcast_sub(&mean)?;
-        let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
-        let normed = centred.broadcast_div(&(var + 1e-5)?.sqrt()?)?;
-        normed.broadcast_mul(&self.weight)?.broadcast_add(&self.bias)
-    }
-}
-
-/// One pre-norm transformer block with full (bidirectional) attention.
-struct Block {
-    norm1: Norm,
-    qkv: Linear,
-    out: Linear,
-    norm2: Norm,
-    up: Linear,
-    down: Linear,
-    heads: usize,
-}
-
-impl Block {
-    fn new(d: usize, heads: usize, vb: VarBuilder) -> candle_core::Result<Self> {
-        Ok(Self {
-            norm1: Norm::new(d, vb.pp("norm1"))?,
-            qkv: linear(d, 3 * d, vb.pp("qkv"))?,
-            out: linear(d, d, vb.pp("out"))?,
-            norm2: Norm::new(d, vb.pp("norm2"))?,
-            up: linear(d, 4 * d, vb.pp("up"))?,
-            down: linear(4 * d, d, vb.pp("down"))?,
-            heads,
-        })
-    }
-
-    /// `x`: (batch, seq, d); `mask`: (batch, 1, 1, seq), 0 for real positions, -1e9 for padding.
-    fn forward(&self, x: &Tensor, mask: &Tensor) -> candle_core::Result<Tensor> {
-        let (b, t, d) = x.dims3()?;
-        let hd = d / self.heads;
-        let h = self.norm1.forward(x)?;
-        let qkv = self.qkv.forward(&h)?.reshape((b, t, 3, self.heads, hd))?.permute((2, 0, 3, 1, 4))?;
-        let (q, k, v) = (qkv.get(0)?.contiguous()?, qkv.get(1)?.contiguous()?, qkv.get(2)?.contiguous()?);
-        let scores = (q.matmul(&k.t()?)? / (hd as f64).sqrt())?.broadcast_add(mask)?;
-        let attn = ops::softmax(&scores, D::Minus1)?;
-        let ctx = attn.matmul(&v)?.permute((0, 2, 1, 3))?.reshape((b, t, d))?;
-        let x = (x + self.out.forward(&ctx)?)?;
-        let h = self.norm2.forward(&x)?;
-        let mlp = self.down.forward(&self.up.forward(&h)?.relu()?)?;
-        x + mlp
-    }
-}
-
 /// The actor network.
 pub struct ActorModel {
     pub config: ActorModelConfig,
     token: Embedding,
     position: Embedding,
-    entity: Embedding,
-    entity_pos: Linear,
-    proprio: Linear,
+    observation: ObservationTokens,
     queries: Embedding,
     segment: Embedding,
     blocks: Vec<Block>,
@@ -124,7 +53,7 @@ pub struct Batch {
     pub text_mask: Tensor,
     /// (batch, STATE_DIM) state vectors.
     pub state: Tensor,
-    /// (batch, 16) entity ids (the last id for empty slots).
+    /// (batch, SLOTS) entity ids (the last id for empty slots).
     pub entities: Tensor,
 }
 
@@ -138,12 +67,10 @@ impl ActorModel {
         Ok(Self {
             token: embedding(config.vocab_size, d, vb.pp("token"))?,
             position: embedding(config.max_text, d, vb.pp("position"))?,
-            entity: embedding(ENTITIES.len() + 1, d, vb.pp("entity"))?,
-            entity_pos: linear(3, d, vb.pp("entity_pos"))?,
-            proprio: linear(PROPRIO_DIM, d, vb.pp("proprio"))?,
+            observation: ObservationTokens::new(d, vb.pp("observation"))?,
             queries: embedding(CHUNK_LEN, d, vb.pp("queries"))?,
-            // Segments: text, proprioception, entity slots, action queries.
-            segment: embedding(4, d, vb.pp("segment"))?,
+            // Segments: text, action queries (the observation tokens carry their own).
+            segment: embedding(2, d, vb.pp("segment"))?,
             blocks,
             norm: Norm::new(d, vb.pp("norm"))?,
             head: linear(d, ACTION_DIM, vb.pp("head"))?,
@@ -161,23 +88,19 @@ impl ActorModel {
         let positions = Tensor::arange(0u32, t as u32, dev)?;
         let text = self.token.forward(&batch.text)?.broadcast_add(&self.position.forward(&positions)?.unsqueeze(0)?)?;
         let text = (text + seg(0, t)?)?;
-        let proprio = self.proprio.forward(&batch.state.narrow(1, 0, PROPRIO_DIM)?)?.unsqueeze(1)?;
-        let proprio = (proprio + seg(1, 1)?)?;
-        let ent_pos = batch.state.narrow(1, PROPRIO_DIM, MAX_ENTITIES * 3)?.reshape((b, MAX_ENTITIES, 3))?;
-        let ents = (self.entity.forward(&batch.entities)? + self.entity_pos.forward(&ent_pos)?)?;
-        let ents = (ents + seg(2, MAX_ENTITIES)?)?;
+        let observation = self.observation.forward(&batch.state, &batch.entities)?;
         let queries =
             self.queries.forward(&Tensor::arange(0u32, CHUNK_LEN as u32, dev)?)?.unsqueeze(0)?.repeat((b, 1, 1))?;
-        let queries = (queries + seg(3, CHUNK_LEN)?)?;
-        let mut x = Tensor::cat(&[&text, &proprio, &ents, &queries], 1)?;
+        let queries = (queries + seg(1, CHUNK_LEN)?)?;
+        let mut x = Tensor::cat(&[&text, &observation, &queries], 1)?;
         // Padding in the text is masked out of every position's attention.
-        let ones = Tensor::ones((b, 1 + MAX_ENTITIES + CHUNK_LEN), DType::F32, dev)?;
+        let ones = Tensor::ones((b, OBSERVATION_TOKENS + CHUNK_LEN), DType::F32, dev)?;
         let keep = Tensor::cat(&[&batch.text_mask.to_dtype(DType::F32)?, &ones], 1)?;
-        let mask = ((keep - 1.0)? * 1e9)?.reshape((b, 1, 1, t + 1 + MAX_ENTITIES + CHUNK_LEN))?;
+        let mask = padding_mask(&keep)?;
         for block in &self.blocks {
-            x = block.forward(&x, &mask)?;
+            x = block.forward(&x, Some(&mask), None)?;
         }
-        let out = self.norm.forward(&x.narrow(1, t + 1 + MAX_ENTITIES, CHUNK_LEN)?)?;
+        let out = self.norm.forward(&x.narrow(1, t + OBSERVATION_TOKENS, CHUNK_LEN)?)?;
         self.head.forward(&out)?.tanh()
     }
 
@@ -205,17 +128,13 @@ impl ActorModel {
             }
         }
         let states: Vec<f32> = examples.iter().flat_map(|e| e.2.iter().copied()).collect();
-        let empty = ENTITIES.len() as u32;
-        let ents: Vec<u32> = examples
-            .iter()
-            .flat_map(|e| e.3.iter().map(|&id| if (id as usize) < ENTITIES.len() { id } else { empty }))
-            .collect();
+        let ents: Vec<u32> = examples.iter().flat_map(|e| e.3.iter().map(|&id| entity_index(id))).collect();
         let b = examples.len();
         Ok(Batch {
             text: Tensor::from_vec(ids, (b, t), dev)?,
             text_mask: Tensor::from_vec(mask, (b, t), dev)?,
             state: Tensor::from_vec(states, (b, STATE_DIM), dev)?,
-            entities: Tensor::from_vec(ents, (b, MAX_ENTITIES), dev)?,
+            entities: Tensor::from_vec(ents, (b, SLOTS), dev)?,
         })
     }
 }
@@ -239,7 +158,7 @@ mod tests {
                 let instr = vec![3 + k, 4, 5];
                 let cot: Vec<u32> = (0..(4 + k)).map(|i| 6 + (i * k) % 30).collect();
                 let state: Vec<f32> = (0..STATE_DIM).map(|i| ((i as u32 + k) % 7) as f32 * 0.1).collect();
-                let ents: Vec<u32> = (0..MAX_ENTITIES as u32).map(|i| if i < 5 { i + k } else { u32::MAX }).collect();
+                let ents: Vec<u32> = (0..SLOTS as u32).map(|i| if i < 5 { i + k } else { u32::MAX }).collect();
                 // The target depends on the CoT, so the reasoning actor can fit it.
                 let target: Vec<f32> =
                     (0..CHUNK_LEN * ACTION_DIM).map(|i| (((i as u32 + cot[0]) % 5) as f32 - 2.0) * 0.3).collect();

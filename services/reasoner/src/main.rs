@@ -1,5 +1,5 @@
 use clap::Parser;
-use cotbus_reasoner::service::{run, ReasonerConfig};
+use cotbus_reasoner::service::{run, CotWriter, ReasonerConfig};
 use ipc_schema::ConstellationId;
 
 /// The cotbus reasoner service (started by `cotbus up`).
@@ -12,6 +12,9 @@ struct Args {
     /// Publish straight to the actor (no interceptor).
     #[arg(long)]
     direct: bool,
+    /// What writes the CoT: oracle (the annotator) or model (the trained reasoner).
+    #[arg(long, default_value = "oracle")]
+    reasoner: String,
     /// Tokenizer file.
     #[arg(long, default_value_os_t = ipc_schema::vocab::default_tokenizer_path())]
     tokenizer: std::path::PathBuf,
@@ -21,6 +24,7 @@ fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt().with_writer(std::io::stderr).with_target(false).init();
     let args = Args::parse();
     let cfg = ReasonerConfig { id: ConstellationId::new(&args.id)?, direct: args.direct, tokenizer: args.tokenizer };
-    run(&cfg)?;
+    let writer = CotWriter::by_name(&args.reasoner).map_err(anyhow::Error::msg)?;
+    run(&cfg, &writer)?;
     Ok(())
 }

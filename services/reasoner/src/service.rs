@@ -15,6 +15,42 @@ pub enum ReasonerError {
     Bus(#[from] BusError),
     #[error(transparent)]
     Vocab(#[from] VocabError),
+    #[error("reasoner model: {0}")]
+    Model(String),
+}
+
+/// What writes the CoT: the oracle annotator or the learned reasoner model.
+pub enum CotWriter {
+    Oracle,
+    Model(Box<crate::model::ReasonerModel>),
+}
+
+/// The writers of this build.
+pub const COT_WRITERS: &[&str] = &["oracle", "model"];
+
+impl CotWriter {
+    /// The writer by name; the model loads the shipped weights (an error says what is missing).
+    pub fn by_name(name: &str) -> Result<Self, String> {
+        match name {
+            "oracle" => Ok(Self::Oracle),
+            "model" => crate::model::load(&cotbus_learn::models_dir()).map(|m| Self::Model(Box::new(m))).map_err(|e| {
+                format!("no trained reasoner model ({e}); train one with `cotbus train reasoner --data DIR`")
+            }),
+            other => Err(format!("unknown reasoner {other:?}; known: {}", COT_WRITERS.join(", "))),
+        }
+    }
+
+    /// The CoT ids (`<think>` ... `</think>`) for one observation under the delivered instruction.
+    pub fn write(&self, vocab: &Vocab, obs: &Observation, instr_ids: &[u32]) -> Result<Vec<u32>, ReasonerError> {
+        match self {
+            Self::Oracle => Ok(vocab.encode_cot(&oracle::annotate(obs, &vocab.decode(instr_ids)?))?),
+            Self::Model(m) => {
+                let state = cotbus_learn::features::state_vector(obs);
+                let ents = cotbus_learn::features::entity_ids(obs);
+                m.generate(instr_ids, &state, &ents, MAX_COT_TOKENS).map_err(|e| ReasonerError::Model(e.to_string()))
+            }
+        }
+    }
 }
 
 /// How the reasoner is set up.
@@ -27,7 +63,7 @@ pub struct ReasonerConfig {
 }
 
 /// Runs until SIGINT/SIGTERM.
-pub fn run(cfg: &ReasonerConfig) -> Result<(), ReasonerError> {
+pub fn run(cfg: &ReasonerConfig, writer: &CotWriter) -> Result<(), ReasonerError> {
     let vocab = Vocab::load(&cfg.tokenizer)?;
     let bus = Bus::open(&cfg.id, "reasoner")?;
     let observations = bus.inbox::<Observation>(topic::OBSERVATION)?;
@@ -63,9 +99,7 @@ pub fn run(cfg: &ReasonerConfig) -> Result<(), ReasonerError> {
             let (Some(obs), Some((ih, instr_ids))) = (pending_obs.take(key), pending_instr.take(key)) else {
                 continue;
             };
-            let instruction = vocab.decode(&instr_ids)?;
-            let text = oracle::annotate(&obs, &instruction);
-            let ids = vocab.encode_cot(&text)?;
+            let ids = writer.write(&vocab, &obs, &instr_ids)?;
             sequence += 1;
             let mut header =
                 TokenHeader { episode_id: obs.episode_id, step: obs.step, sequence, ..TokenHeader::default() };

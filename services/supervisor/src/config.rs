@@ -58,8 +58,10 @@ fn default_llm_model() -> String {
 pub struct ConstellationConfig {
     pub id: String,
     pub topology: Topology,
-    /// Action decoder of the actor: expert or skill.
+    /// Action decoder of the actor: expert, skill, reasoning or control.
     pub actor: String,
+    /// What writes the CoT: oracle or model.
+    pub reasoner: String,
     /// Interceptor policy at start.
     pub policy: String,
     /// Wait for one action chunk before the simulator gives an attempt up.
@@ -83,6 +85,7 @@ impl Default for ConstellationConfig {
             id: "default".into(),
             topology: Topology::Intercepted,
             actor: "skill".into(),
+            reasoner: "oracle".into(),
             policy: "passthrough".into(),
             chunk_timeout_ms: 3000,
             max_attempts: 3,

@@ -22,8 +22,14 @@ pub struct StateFile {
     pub id: String,
     pub supervisor_pid: u32,
     pub actor: String,
+    #[serde(default = "default_reasoner")]
+    pub reasoner: String,
     pub topology: String,
     pub services: Vec<ServiceState>,
+}
+
+fn default_reasoner() -> String {
+    "oracle".into()
 }
 
 /// One service in the state file.
@@ -107,6 +113,7 @@ impl Constellation {
         // The same check the actor makes at start (weights present for a learned one), made
         // here so a bad name fails before any process starts.
         cotbus_actor::decoder_by_name(&cfg.actor).map_err(anyhow::Error::msg)?;
+        cotbus_reasoner::service::CotWriter::by_name(&cfg.reasoner).map_err(anyhow::Error::msg)?;
         cotbus_interceptor::PolicySpec::parse(&cfg.policy)
             .map_err(anyhow::Error::from)
             .and_then(|s| cotbus_interceptor::build_policy(&s).map(|_| ()).map_err(anyhow::Error::from))
@@ -174,7 +181,13 @@ impl Constellation {
             a.push("--render".into());
         }
         match role {
-            Role::Simulator | Role::Reasoner if direct => a.push("--direct".into()),
+            Role::Reasoner => {
+                a.extend(["--reasoner".to_string(), self.cfg.reasoner.clone()]);
+                if direct {
+                    a.push("--direct".into());
+                }
+            }
+            Role::Simulator if direct => a.push("--direct".into()),
             Role::Interceptor => a.extend(["--policy".to_string(), self.cfg.policy.clone()]),
             Role::Actor => a.extend([
                 "--decoder".to_string(),
@@ -296,6 +309,7 @@ impl Constellation {
             id: self.id.as_str().to_string(),
             supervisor_pid: std::process::id(),
             actor: self.cfg.actor.clone(),
+            reasoner: self.cfg.reasoner.clone(),
             topology: format!("{:?}", self.cfg.topology).to_lowercase(),
             services: self
                 .services

@@ -30,6 +30,9 @@ struct Target {
     /// The actor's guard on the delivered CoT: none or entity (when this command starts it).
     #[arg(long)]
     guard: Option<String>,
+    /// What writes the CoT: oracle or model (when this command starts the constellation).
+    #[arg(long)]
+    reasoner: Option<String>,
 }
 
 impl Target {
@@ -37,6 +40,9 @@ impl Target {
         let mut cfg = ConstellationConfig::load(self.config.as_deref())?;
         if let Some(id) = &self.id {
             cfg.id = id.clone();
+        }
+        if let Some(r) = &self.reasoner {
+            cfg.reasoner = r.clone();
         }
         cfg.render |= self.render;
         if let Some(g) = &self.guard {
@@ -79,7 +85,7 @@ enum Command {
         /// Episodes per (task, seed).
         #[arg(long, default_value_t = 5)]
         episodes: u32,
-        /// Action decoder: expert or skill.
+        /// Action decoder: expert, skill, reasoning or control.
         #[arg(long, default_value = "skill")]
         actor: String,
         /// Interceptor policy for the CoT hop (name, short form or JSON).
@@ -138,9 +144,9 @@ enum Command {
         #[arg(long, default_value = "scene.png")]
         out: PathBuf,
     },
-    /// Train a learned action decoder (reasoning or control) on collected demonstrations.
+    /// Train a learned model (reasoner, actor, control) on collected demonstrations.
     Train {
-        /// reasoning or control.
+        /// reasoner (writes the CoT), actor (the reasoning actor; alias reasoning) or control.
         model: String,
         /// Folder holding demos.jsonl.
         #[arg(long, default_value = "data")]
@@ -151,6 +157,23 @@ enum Command {
         seed: u64,
         #[arg(long, default_value_os_t = cotbus_actor::decoder::models_dir())]
         out: PathBuf,
+    },
+    /// Injection fidelity: the reasoner's own CoT through the hop against the direct path, then
+    /// entity-swapped (max element-wise action difference).
+    Fidelity {
+        #[arg(long, default_value = "all")]
+        suite: String,
+        /// What writes the CoT: model or oracle.
+        #[arg(long, default_value = "model")]
+        reasoner: String,
+        /// The action decoder compared: reasoning, control, skill or expert.
+        #[arg(long, default_value = "reasoning")]
+        actor: String,
+        /// Observations per task.
+        #[arg(long, default_value_t = 5)]
+        per_task: usize,
+        #[arg(long)]
+        json: bool,
     },
     /// Demonstrations for the learned models.
     Data {
@@ -242,6 +265,13 @@ enum DataAction {
         /// Training initial states per task.
         #[arg(long, default_value_t = 20)]
         inits: u32,
+        /// Standard deviation (action units) of the offset added to every executed chunk of
+        /// every second initial state (DART); labels stay the expert's. 0: clean rollouts only.
+        #[arg(long, default_value_t = 0.0)]
+        noise: f32,
+        /// Worker threads (one task at a time each).
+        #[arg(long, default_value_t = 2)]
+        jobs: usize,
         #[arg(long, default_value = "data")]
         out: PathBuf,
     },
@@ -278,6 +308,9 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
             cmd::run::run(&target.load()?, &req)
         }
         Command::Demo { episodes } => cmd::demo::run(episodes),
+        Command::Fidelity { suite, reasoner, actor, per_task, json } => {
+            cmd::fidelity::run(&cmd::fidelity::FidelityRequest { suite, reasoner, actor, per_task, json })
+        }
         Command::Corrupt { policy, seed, text, tokens, ids } => {
             cmd::corrupt::run(&policy, seed, text.as_deref(), tokens.as_deref(), ids)
         }
@@ -293,7 +326,9 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
             cmd::render::run(&suite, task, seed, episode, &camera, steps, &out)
         }
         Command::Train { model, data, steps, seed, out } => cmd::train::run(&model, &data, steps, seed, &out),
-        Command::Data { action: DataAction::Collect { suite, inits, out } } => cmd::data::collect(&suite, inits, &out),
+        Command::Data { action: DataAction::Collect { suite, inits, noise, jobs, out } } => {
+            cmd::data::collect(&suite, inits, noise, jobs, &out)
+        }
         Command::Tokenizer { action: TokenizerAction::Train { out, inits } } => cmd::tokenizer::train(&out, inits),
     }
 }

@@ -4,6 +4,7 @@ pub mod corrupt;
 pub mod data;
 pub mod demo;
 pub mod down;
+pub mod fidelity;
 pub mod policy;
 pub mod render;
 pub mod run;

@@ -114,6 +114,14 @@ pub fn run(cfg: &ConstellationConfig, req: &RunRequest) -> Result<()> {
     let attached_bus;
     let mut driver = match running_state(&id) {
         Some(state) => {
+            if state.reasoner != cfg.reasoner {
+                bail!(
+                    "constellation {} runs reasoner {:?}, not {:?}; pick another --id to start a separate one",
+                    id.as_str(),
+                    state.reasoner,
+                    cfg.reasoner
+                );
+            }
             if state.actor != req.actor {
                 bail!(
                     "constellation {} runs actor {:?}, not {:?}; pick another --id to start a separate one",

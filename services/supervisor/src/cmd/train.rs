@@ -1,70 +1,131 @@
-//! `cotbus train reasoning|control`: trains a learned action decoder on collected
-//! demonstrations and writes its weights, manifest and loss curve.
+//! `cotbus train reasoner|actor|control`: trains a learned model on collected demonstrations and
+//! writes its weights, manifest and loss curve. `actor` is the reasoning actor (it reads the
+//! CoT); `control` the same network without the CoT.
 
 use anyhow::{bail, Context, Result};
-use cotbus_actor::dataset::read_jsonl;
+use cotbus_actor::dataset::{read_jsonl, Sample};
 use cotbus_actor::model::ActorModelConfig;
-use cotbus_actor::train::{evaluate, save, train, Manifest, TrainConfig};
+use cotbus_learn::train::{commit, save, Manifest, TrainConfig};
+use cotbus_reasoner::model::{self as reasoner, CotExample, ReasonerModelConfig};
+use indicatif::{ProgressBar, ProgressStyle};
 use ipc_schema::vocab::Vocab;
 use std::io::Write;
 use std::path::Path;
 use std::time::Instant;
 
-fn commit() -> String {
-    std::process::Command::new("git")
-        .args(["rev-parse", "--short", "HEAD"])
-        .output()
-        .ok()
-        .filter(|o| o.status.success())
-        .map_or_else(|| "unknown".into(), |o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+/// The models `cotbus train` knows, with the file each is saved as.
+const MODELS: &[(&str, &str)] = &[
+    ("reasoner", "reasoner"),
+    ("actor", "actor_reasoning"),
+    ("reasoning", "actor_reasoning"),
+    ("control", "actor_control"),
+];
+
+/// Held-out CoTs the reasoner writes after training, for its exact-match and token accuracy.
+const REASONER_EVAL: usize = 400;
+
+fn progress_bar(steps: usize) -> ProgressBar {
+    let bar = ProgressBar::new(steps as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{msg:>12} [{bar:30}] {pos}/{len} steps, {elapsed} elapsed, ETA {eta}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    bar
 }
 
-/// Trains `which` (reasoning or control) on `data/demos.jsonl`; the samples of every tenth
-/// training initial state are held out for validation.
+/// Trains `which` on `data/demos.jsonl`; the samples of every tenth training initial state are
+/// held out for validation.
 pub fn run(which: &str, data: &Path, steps: usize, seed: u64, out: &Path) -> Result<()> {
-    let use_cot = match which {
-        "reasoning" => true,
-        "control" => false,
-        other => bail!("unknown model {other:?}: train reasoning or control"),
+    let Some(&(_, file)) = MODELS.iter().find(|(name, _)| *name == which) else {
+        bail!("unknown model {which:?}: train reasoner, actor (alias reasoning) or control")
     };
     let path = data.join("demos.jsonl");
     let samples = read_jsonl(&path)
         .with_context(|| format!("reading {} (collect it with `cotbus data collect`)", path.display()))?;
     let (val, tr): (Vec<_>, Vec<_>) = samples.into_iter().partition(|s| s.init % 10 == 0);
     let vocab = Vocab::load_default()?;
-    let model_cfg = ActorModelConfig::small(vocab.size() as usize, use_cot);
     let cfg = TrainConfig { steps, batch: 32, lr: 1e-3, seed };
-    eprintln!("training the {which} actor on {} chunks ({} held out), {steps} steps", tr.len(), val.len());
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    eprintln!("training the {which} on {} chunks ({} held out), {steps} steps", tr.len(), val.len());
     let started = Instant::now();
-    let mut curve_file = std::fs::File::create(out.join(format!("actor_{which}_loss.csv")))
-        .or_else(|_| {
-            std::fs::create_dir_all(out)
-                .and_then(|_| std::fs::File::create(out.join(format!("actor_{which}_loss.csv"))))
-        })
-        .with_context(|| format!("cannot write into {}", out.display()))?;
+    let bar = progress_bar(steps);
+    bar.set_message(which.to_string());
+    let progress = |step: usize, loss: f32| {
+        bar.set_position(step as u64);
+        bar.set_message(format!("loss {loss:.4}"));
+    };
+    let data_name = path.display().to_string();
+    let (curve, summary) = if which == "reasoner" {
+        let special = vocab.special();
+        let model_cfg = ReasonerModelConfig::small(vocab.size() as usize, special.think, special.think_end);
+        let (varmap, model, curve) = reasoner::train(model_cfg.clone(), &examples(&tr), &cfg, progress)?;
+        bar.finish_and_clear();
+        let val_ex = examples(&val);
+        let val_loss = if val_ex.is_empty() { f32::NAN } else { reasoner::mean_loss(&model, &val_ex)? };
+        let agreed = reasoner::agreement(&model, &val_ex, REASONER_EVAL)?;
+        let manifest = manifest(model_cfg, &cfg, &data_name, tr.len(), &curve, val_loss, started);
+        save(out, file, &varmap, &manifest)?;
+        let summary = format!(
+            "reasoner: final training loss {:.4}, validation loss {val_loss:.4}; on {} held-out CoTs exact match \
+             {:.1} %, token accuracy {:.1} % ({:.0} tokens/s written); {:.0} s",
+            manifest.final_loss,
+            agreed.cots,
+            agreed.exact_match * 100.0,
+            agreed.token_accuracy * 100.0,
+            agreed.tokens_per_s,
+            manifest.wall_s
+        );
+        (curve, summary)
+    } else {
+        let use_cot = which != "control";
+        let model_cfg = ActorModelConfig::small(vocab.size() as usize, use_cot);
+        let (varmap, model, curve) = cotbus_actor::train::train(model_cfg.clone(), &tr, &cfg, progress)?;
+        bar.finish_and_clear();
+        let val_loss = if val.is_empty() { f32::NAN } else { cotbus_actor::train::evaluate(&model, &val)? };
+        let manifest = manifest(model_cfg, &cfg, &data_name, tr.len(), &curve, val_loss, started);
+        save(out, file, &varmap, &manifest)?;
+        let summary = format!(
+            "{which}: final training loss {:.5}, validation loss {val_loss:.5}, {:.0} s",
+            manifest.final_loss, manifest.wall_s
+        );
+        (curve, summary)
+    };
+    let curve_path = out.join(format!("{file}_loss.csv"));
+    let mut curve_file =
+        std::fs::File::create(&curve_path).with_context(|| format!("cannot write {}", curve_path.display()))?;
     writeln!(curve_file, "step,loss")?;
-    let (varmap, model, curve) = train(model_cfg.clone(), &tr, &cfg, |step, loss| {
-        eprintln!("  step {step:>6}  loss {loss:.5}  ({:.0} s)", started.elapsed().as_secs_f64());
-    })?;
     for (step, loss) in &curve {
         writeln!(curve_file, "{step},{loss}")?;
     }
-    let val_loss = if val.is_empty() { f32::NAN } else { evaluate(&model, &val)? };
-    let manifest = Manifest {
-        model: model_cfg,
-        train: cfg,
-        data: path.display().to_string(),
-        samples: tr.len(),
+    println!("{summary}; weights in {}", out.display());
+    Ok(())
+}
+
+fn examples(samples: &[Sample]) -> Vec<CotExample<'_>> {
+    samples
+        .iter()
+        .map(|s| CotExample { instruction: &s.instruction, state: &s.state, entities: &s.entities, cot: &s.cot })
+        .collect()
+}
+
+fn manifest<C>(
+    model: C,
+    cfg: &TrainConfig,
+    data: &str,
+    samples: usize,
+    curve: &[(usize, f32)],
+    validation_loss: f32,
+    started: Instant,
+) -> Manifest<C> {
+    Manifest {
+        model,
+        train: cfg.clone(),
+        data: data.to_string(),
+        samples,
         final_loss: curve.last().map_or(f32::NAN, |c| c.1),
+        validation_loss,
         wall_s: started.elapsed().as_secs_f64(),
         commit: commit(),
-    };
-    save(out, &format!("actor_{which}"), &varmap, &manifest)?;
-    println!(
-        "{which} actor: final training loss {:.5}, validation loss {val_loss:.5}, {:.0} s; weights in {}",
-        manifest.final_loss,
-        manifest.wall_s,
-        out.display()
-    );
-    Ok(())
+    }
 }

@@ -1,0 +1,237 @@
+//! Transformer building blocks in candle from differentiable ops only: candle's fused softmax
+//! and layer norm record no backward pass, so gradients would silently stop there. Attention is
+//! `ops::softmax` over the last dimension, and the layer norm is written out.
+
+use crate::features::{PROPRIO_DIM, SLOTS, SLOT_DIM};
+use candle_core::{DType, Device, Module, Tensor, D};
+use candle_nn::{linear, ops, Linear, VarBuilder, VarMap};
+use ipc_schema::entity::ENTITIES;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+/// Additive attention masks are 0 where attention is allowed and this where it is not.
+pub const MASKED: f64 = -1e9;
+
+/// A layer norm built from differentiable ops.
+pub struct Norm {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl Norm {
+    pub fn new(d: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+        Ok(Self {
+            weight: vb.get_with_hints(d, "weight", candle_nn::Init::Const(1.0))?,
+            bias: vb.get_with_hints(d, "bias", candle_nn::Init::Const(0.0))?,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let mean = x.mean_keepdim(D::Minus1)?;
+        let centred = x.broadcast_sub(&mean)?;
+        let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
+        let normed = centred.broadcast_div(&(var + 1e-5)?.sqrt()?)?;
+        normed.broadcast_mul(&self.weight)?.broadcast_add(&self.bias)
+    }
+}
+
+/// Keys and values of the positions a block has already seen, for incremental decoding.
+#[derive(Default)]
+pub struct KvCache {
+    kv: Option<(Tensor, Tensor)>,
+}
+
+impl KvCache {
+    /// Positions cached so far.
+    pub fn len(&self) -> usize {
+        self.kv.as_ref().map_or(0, |(k, _)| k.dim(2).unwrap_or(0))
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// One pre-norm transformer block.
+pub struct Block {
+    norm1: Norm,
+    qkv: Linear,
+    out: Linear,
+    norm2: Norm,
+    up: Linear,
+    down: Linear,
+    heads: usize,
+}
+
+impl Block {
+    pub fn new(d: usize, heads: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+        Ok(Self {
+            norm1: Norm::new(d, vb.pp("norm1"))?,
+            qkv: linear(d, 3 * d, vb.pp("qkv"))?,
+            out: linear(d, d, vb.pp("out"))?,
+            norm2: Norm::new(d, vb.pp("norm2"))?,
+            up: linear(d, 4 * d, vb.pp("up"))?,
+            down: linear(4 * d, d, vb.pp("down"))?,
+            heads,
+        })
+    }
+
+    /// `x`: (batch, new positions, d). `mask`: additive, broadcastable to (batch, 1, new,
+    /// cached + new); `None` lets every position attend to every other. With a `cache`, the new
+    /// positions also attend to the cached ones, and their keys and values are appended.
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        mask: Option<&Tensor>,
+        cache: Option<&mut KvCache>,
+    ) -> candle_core::Result<Tensor> {
+        let (b, t, d) = x.dims3()?;
+        let hd = d / self.heads;
+        let h = self.norm1.forward(x)?;
+        let qkv = self.qkv.forward(&h)?.reshape((b, t, 3, self.heads, hd))?.permute((2, 0, 3, 1, 4))?;
+        let (q, mut k, mut v) = (qkv.get(0)?.contiguous()?, qkv.get(1)?.contiguous()?, qkv.get(2)?.contiguous()?);
+        if let Some(cache) = cache {
+            if let Some((pk, pv)) = &cache.kv {
+                k = Tensor::cat(&[pk, &k], 2)?;
+                v = Tensor::cat(&[pv, &v], 2)?;
+            }
+            cache.kv = Some((k.clone(), v.clone()));
+        }
+        let mut scores = (q.matmul(&k.t()?)? / (hd as f64).sqrt())?;
+        if let Some(mask) = mask {
+            scores = scores.broadcast_add(mask)?;
+        }
+        let attn = ops::softmax(&scores, D::Minus1)?;
+        let ctx = attn.matmul(&v)?.permute((0, 2, 1, 3))?.reshape((b, t, d))?;
+        let x = (x + self.out.forward(&ctx)?)?;
+        let h = self.norm2.forward(&x)?;
+        let mlp = self.down.forward(&self.up.forward(&h)?.relu()?)?;
+        x + mlp
+    }
+}
+
+/// The observation as tokens, as a VLA's image patches are: one for proprioception and one per
+/// object or fixture slot (its entity's embedding plus its features), each marked with a
+/// segment embedding. The reasoner and the actors read an observation the same way.
+pub struct ObservationTokens {
+    entity: candle_nn::Embedding,
+    slot: Linear,
+    proprio: Linear,
+    proprio_segment: Tensor,
+    slot_segment: Tensor,
+}
+
+/// Tokens [`ObservationTokens`] makes of one observation.
+pub const OBSERVATION_TOKENS: usize = 1 + SLOTS;
+
+impl ObservationTokens {
+    pub fn new(d: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+        Ok(Self {
+            entity: candle_nn::embedding(ENTITIES.len() + 1, d, vb.pp("entity"))?,
+            slot: linear(SLOT_DIM, d, vb.pp("slot"))?,
+            proprio: linear(PROPRIO_DIM, d, vb.pp("proprio"))?,
+            proprio_segment: vb.get_with_hints((1, 1, d), "proprio_segment", candle_nn::Init::Const(0.0))?,
+            slot_segment: vb.get_with_hints((1, 1, d), "slot_segment", candle_nn::Init::Const(0.0))?,
+        })
+    }
+
+    /// `state`: (batch, STATE_DIM) feature vectors; `entities`: (batch, SLOTS) ids, already
+    /// mapped by [`entity_index`]. Returns (batch, OBSERVATION_TOKENS, d).
+    pub fn forward(&self, state: &Tensor, entities: &Tensor) -> candle_core::Result<Tensor> {
+        let b = state.dim(0)?;
+        let proprio = self.proprio.forward(&state.narrow(1, 0, PROPRIO_DIM)?)?.unsqueeze(1)?;
+        let proprio = proprio.broadcast_add(&self.proprio_segment)?;
+        let slots = state.narrow(1, PROPRIO_DIM, SLOTS * SLOT_DIM)?.reshape((b, SLOTS, SLOT_DIM))?;
+        let slots = (self.entity.forward(entities)? + self.slot.forward(&slots)?)?.broadcast_add(&self.slot_segment)?;
+        Tensor::cat(&[&proprio, &slots], 1)
+    }
+}
+
+/// The embedding row of an entity id (one shared row for empty slots and unknown ids).
+pub fn entity_index(id: u32) -> u32 {
+    if (id as usize) < ENTITIES.len() {
+        id
+    } else {
+        ENTITIES.len() as u32
+    }
+}
+
+/// The additive mask of causal attention over `t` new positions after `past` cached ones:
+/// (1, 1, t, past + t).
+pub fn causal_mask(t: usize, past: usize, dev: &Device) -> candle_core::Result<Tensor> {
+    let mask: Vec<f32> =
+        (0..t).flat_map(|i| (0..past + t).map(move |j| if j > past + i { MASKED as f32 } else { 0.0 })).collect();
+    Tensor::from_vec(mask, (1, 1, t, past + t), dev)
+}
+
+/// The additive mask that keeps every position from attending to padding: `keep` is (batch,
+/// positions), 1 for real and 0 for padded ones; the result is (batch, 1, 1, positions).
+pub fn padding_mask(keep: &Tensor) -> candle_core::Result<Tensor> {
+    let (b, t) = keep.dims2()?;
+    ((keep.to_dtype(DType::F32)? - 1.0)? * -MASKED)?.reshape((b, 1, 1, t))
+}
+
+/// Re-initialises every weight from a seeded stream (candle cannot seed its CPU generator), in
+/// name order, so a training run is a function of its seed: matrices uniform in +-1/sqrt(fan-in),
+/// embeddings in +-0.1, biases 0, norm gains 1.
+pub fn seed_weights(varmap: &VarMap, seed: u64) -> candle_core::Result<()> {
+    use rand::Rng;
+    let data = varmap.data().lock().expect("varmap lock");
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x0005_eed0_fa11);
+    for name in names {
+        let var = &data[name];
+        let dims = var.dims().to_vec();
+        let n: usize = dims.iter().product();
+        let values: Vec<f32> = if dims.len() == 1 {
+            let v = if name.contains("norm") && name.ends_with("weight") { 1.0 } else { 0.0 };
+            vec![v; n]
+        } else {
+            let bound = if name.ends_with("embeddings") { 0.1 } else { 1.0 / (dims[dims.len() - 1] as f32).sqrt() };
+            (0..n).map(|_| rng.random_range(-bound..bound)).collect()
+        };
+        var.set(&Tensor::from_vec(values, dims, var.device())?)?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cached_decoding_matches_the_full_causal_pass() {
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+        let block = Block::new(8, 2, vb).unwrap();
+        seed_weights(&varmap, 1).unwrap();
+        let x =
+            Tensor::from_vec((0..5 * 8).map(|i| ((i * 7) % 11) as f32 * 0.1 - 0.5).collect(), (1, 5, 8), &Device::Cpu)
+                .unwrap();
+        let full = block.forward(&x, Some(&causal_mask(5, 0, &Device::Cpu).unwrap()), None).unwrap();
+        let mut cache = KvCache::default();
+        let head = block.forward(
+            &x.narrow(1, 0, 3).unwrap(),
+            Some(&causal_mask(3, 0, &Device::Cpu).unwrap()),
+            Some(&mut cache),
+        );
+        let mut parts = vec![head.unwrap()];
+        for i in 3..5 {
+            parts.push(block.forward(&x.narrow(1, i, 1).unwrap(), None, Some(&mut cache)).unwrap());
+        }
+        assert_eq!(cache.len(), 5);
+        let inc = Tensor::cat(&parts, 1).unwrap();
+        let diff: f32 = (full - inc).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap();
+        assert!(diff < 1e-5, "cached and full passes differ by {diff}");
+    }
+
+    #[test]
+    fn padding_is_masked_and_causality_holds() {
+        let keep = Tensor::new(&[[1u32, 1, 0]], &Device::Cpu).unwrap();
+        let m: Vec<f32> = padding_mask(&keep).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(m, vec![0.0, 0.0, MASKED as f32]);
+        let c: Vec<f32> = causal_mask(2, 1, &Device::Cpu).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(c, vec![0.0, 0.0, MASKED as f32, 0.0, 0.0, 0.0]);
+    }
+}
