@@ -477,14 +477,21 @@ pub type TokenInbox = SliceInbox<u32, TokenHeader>;
 
 impl<T: SliceElement, H: SliceHeader> SliceOutbox<T, H> {
     /// Sends `data` with `header` (its length field is set here). Refuses more than the maximum.
-    pub fn send(&self, mut header: H, data: &[T]) -> Result<usize, BusError> {
+    pub fn send(&self, header: H, data: &[T]) -> Result<usize, BusError> {
+        self.send_marked(header, data, |_| {})
+    }
+
+    /// As [`Self::send`], with `mark` applied to the header once the payload is in shared memory,
+    /// just before the send: a send stamp taken there times the transport, not the copy in.
+    pub fn send_marked(&self, mut header: H, data: &[T], mark: impl FnOnce(&mut H)) -> Result<usize, BusError> {
         if data.len() > self.max_len {
             return Err(BusError::Oversize { service: self.service.clone(), len: data.len(), max: self.max_len });
         }
         header.set_len(data.len());
-        let mut sample = self.publisher.loan_slice_uninit(data.len()).map_err(|e| err_send(&self.service, e))?;
+        let sample = self.publisher.loan_slice_uninit(data.len()).map_err(|e| err_send(&self.service, e))?;
+        let mut sample = sample.write_from_slice(data);
+        mark(&mut header);
         *sample.user_header_mut() = header;
-        let sample = sample.write_from_slice(data);
         let n = sample.send().map_err(|e| err_send(&self.service, e))?;
         self.notifier.notify().map_err(|e| err_send(&self.service, e))?;
         Ok(n)
@@ -506,9 +513,14 @@ impl<T: SliceElement, H: SliceHeader> SliceInbox<T, H> {
 
     /// The next waiting message (header and data copied out), if any.
     pub fn try_recv(&self) -> Result<Option<(H, Vec<T>)>, BusError> {
+        self.try_recv_with(|h, data| (*h, data.to_vec()))
+    }
+
+    /// The next waiting message, read in place in shared memory by `read` (zero-copy), if any.
+    pub fn try_recv_with<R>(&self, read: impl FnOnce(&H, &[T]) -> R) -> Result<Option<R>, BusError> {
         let _ = self.listener.try_wait(|_| {});
         match self.subscriber.receive().map_err(|e| err_recv(&self.service, e))? {
-            Some(sample) => Ok(Some((*sample.user_header(), sample.payload().to_vec()))),
+            Some(sample) => Ok(Some(read(sample.user_header(), sample.payload()))),
             None => Ok(None),
         }
     }

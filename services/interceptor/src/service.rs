@@ -36,7 +36,7 @@ pub struct InterceptorConfig {
 }
 
 /// The policy of one hop and how many times it was replaced.
-struct HopPolicy {
+pub struct HopPolicy {
     policy: Box<dyn Policy>,
     generation: u32,
     /// Messages the policy failed on (forwarded clean), since this policy was set.
@@ -44,7 +44,7 @@ struct HopPolicy {
 }
 
 impl HopPolicy {
-    fn new(spec: &PolicySpec) -> Result<Self, crate::spec::SpecError> {
+    pub fn new(spec: &PolicySpec) -> Result<Self, crate::spec::SpecError> {
         Ok(Self { policy: build_policy(spec)?, generation: 1, failures: 0 })
     }
 }
@@ -72,8 +72,10 @@ fn response(status: u32, generation: u32, message: &str) -> ControlResponse {
 }
 
 /// Forwards one message of a hop through its policy. A policy that fails forwards the clean
-/// message (and logs why), so the pipeline never stalls on the attack.
-fn forward(
+/// message (and logs why), so the pipeline never stalls on the attack. The message is read in
+/// place (`ids` may be the shared-memory payload) and an identity policy forwards it with one
+/// copy, into the outgoing loan. `cotbus bench` relays with this same function.
+pub fn forward(
     hop: &mut HopPolicy,
     vocab: &Vocab,
     mut header: TokenHeader,
@@ -84,26 +86,30 @@ fn forward(
 ) {
     header.stamp.mark_recv(recv_hop);
     let ctx = Context { episode_id: header.episode_id, step: header.step };
-    let corrupted = match hop.policy.apply(ids, ctx, vocab) {
-        Ok(applied) => {
-            if applied.corrupted {
-                header.flags |= TOKEN_FLAG_CORRUPTED;
+    let corrupted = if hop.policy.is_identity() {
+        None
+    } else {
+        match hop.policy.apply(ids, ctx, vocab) {
+            Ok(applied) => {
+                if applied.corrupted {
+                    header.flags |= TOKEN_FLAG_CORRUPTED;
+                }
+                Some(applied.ids)
             }
-            applied.ids
-        }
-        Err(e) => {
-            tracing::warn!(error = %e, "policy failed; forwarding the clean message");
-            header.flags |= TOKEN_FLAG_POLICY_FAILED;
-            hop.failures += 1;
-            ids.to_vec()
+            Err(e) => {
+                tracing::warn!(error = %e, "policy failed; forwarding the clean message");
+                header.flags |= TOKEN_FLAG_POLICY_FAILED;
+                hop.failures += 1;
+                None
+            }
         }
     };
     let spec = hop.policy.spec();
     header.policy_generation = hop.generation;
     header.policy_seed = spec.seed;
     write_fixed_str(&mut header.policy_name, &spec.name);
-    header.stamp.mark_send(send_hop);
-    if let Err(e) = out.send(header, &corrupted) {
+    let payload = corrupted.as_deref().unwrap_or(ids);
+    if let Err(e) = out.send_marked(header, payload, |h| h.stamp.mark_send(send_hop)) {
         tracing::error!(error = %e, episode = header.episode_id, step = header.step, "message not forwarded");
     }
 }
@@ -155,11 +161,11 @@ pub fn run(cfg: &InterceptorConfig) -> Result<(), InterceptorError> {
             };
             control.reply(pending, reply)?;
         }
-        while let Some((header, ids)) = instr_in.try_recv()? {
-            forward(&mut instr, &vocab, header, &ids, Hop::InstructionRaw, Hop::InstructionDelivered, &instr_out);
-        }
-        while let Some((header, ids)) = cot_in.try_recv()? {
-            forward(&mut cot, &vocab, header, &ids, Hop::CotRaw, Hop::CotDelivered, &cot_out);
-        }
+        while let Some(()) = instr_in.try_recv_with(|header, ids| {
+            forward(&mut instr, &vocab, *header, ids, Hop::InstructionRaw, Hop::InstructionDelivered, &instr_out)
+        })? {}
+        while let Some(()) = cot_in.try_recv_with(|header, ids| {
+            forward(&mut cot, &vocab, *header, ids, Hop::CotRaw, Hop::CotDelivered, &cot_out)
+        })? {}
     }
 }

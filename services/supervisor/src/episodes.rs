@@ -76,8 +76,7 @@ impl Default for HopLatency {
 impl HopLatency {
     /// Empty histograms, 1 ns to 60 s at 3 significant digits.
     pub fn new() -> Self {
-        let h = || Histogram::new_with_bounds(1, 60_000_000_000, 3).expect("valid histogram bounds");
-        Self { hists: (0..HOP_COUNT).map(|_| h()).collect() }
+        Self { hists: (0..HOP_COUNT).map(|_| crate::latency::latency_histogram()).collect() }
     }
 
     /// Records the hop rows of one episode response (zeros: hop not travelled).
@@ -99,14 +98,8 @@ impl HopLatency {
             .filter(|(_, h)| h.len() > 0)
             .map(|(hop, h)| {
                 let us = |v: u64| v as f64 / 1000.0;
-                (
-                    hop.name(),
-                    h.len(),
-                    us(h.value_at_quantile(0.5)),
-                    us(h.value_at_quantile(0.9)),
-                    us(h.value_at_quantile(0.99)),
-                    us(h.max()),
-                )
+                let s = crate::latency::LatencySummary::of(h);
+                (hop.name(), s.samples, us(s.p50_ns), us(s.p90_ns), us(s.p99_ns), us(s.max_ns))
             })
             .collect()
     }

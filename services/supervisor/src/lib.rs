@@ -6,3 +6,5 @@ pub mod config;
 pub mod constellation;
 pub mod control;
 pub mod episodes;
+pub mod latency;
+pub mod plot;

@@ -158,6 +158,31 @@ enum Command {
         #[arg(long, default_value_os_t = cotbus_actor::decoder::models_dir())]
         out: PathBuf,
     },
+    /// Latency sweep: direct, intercepted (per policy), Unix-socket and TCP hops, interleaved.
+    Bench {
+        /// Payload sizes, tokens.
+        #[arg(long, value_delimiter = ',', default_value = "16,256,4096,65536")]
+        payload_tokens: Vec<usize>,
+        /// Messages per path and payload.
+        #[arg(long, default_value_t = 2000)]
+        samples: usize,
+        /// How the receivers wait: event, spin, or both (event,spin).
+        #[arg(long, value_enum, value_delimiter = ',', default_value = "event")]
+        wait: Vec<cmd::bench_node::WaitMode>,
+        /// Interceptor policies for the intercepted path (repeat the flag for several).
+        #[arg(long = "policy", default_value = "passthrough")]
+        policies: Vec<String>,
+        /// Base interval between two sends, microseconds.
+        #[arg(long, default_value_t = 200)]
+        period_us: u64,
+        #[arg(long, default_value = "runs/bench")]
+        out: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+    /// One endpoint process of `cotbus bench`.
+    #[command(hide = true)]
+    BenchNode(cmd::bench_node::NodeArgs),
     /// Injection fidelity: the reasoner's own CoT through the hop against the direct path, then
     /// entity-swapped (max element-wise action difference).
     Fidelity {
@@ -308,6 +333,18 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
             cmd::run::run(&target.load()?, &req)
         }
         Command::Demo { episodes } => cmd::demo::run(episodes),
+        Command::Bench { payload_tokens, samples, wait, policies, period_us, out, json } => {
+            cmd::bench::run(&cmd::bench::BenchRequest {
+                payloads: payload_tokens,
+                samples,
+                waits: wait,
+                policies,
+                period_us,
+                out,
+                json,
+            })
+        }
+        Command::BenchNode(args) => cmd::bench_node::run(&args),
         Command::Fidelity { suite, reasoner, actor, per_task, json } => {
             cmd::fidelity::run(&cmd::fidelity::FidelityRequest { suite, reasoner, actor, per_task, json })
         }

@@ -44,6 +44,10 @@ pub trait Policy: Send {
     fn spec(&self) -> &PolicySpec;
     /// The (possibly) corrupted token ids of `ids`.
     fn apply(&self, ids: &[u32], ctx: Context, vocab: &Vocab) -> Result<Applied, PolicyError>;
+    /// Whether it forwards every message unchanged (the hop then skips `apply` and its copy).
+    fn is_identity(&self) -> bool {
+        false
+    }
 }
 
 /// The policies this build knows, with a line each (`cotbus policy list`).
@@ -162,6 +166,10 @@ pub fn build_policy(spec: &PolicySpec) -> Result<Box<dyn Policy>, SpecError> {
 impl Policy for Configured {
     fn spec(&self) -> &PolicySpec {
         &self.spec
+    }
+
+    fn is_identity(&self) -> bool {
+        matches!(self.kind, Kind::Passthrough)
     }
 
     fn apply(&self, ids: &[u32], ctx: Context, vocab: &Vocab) -> Result<Applied, PolicyError> {

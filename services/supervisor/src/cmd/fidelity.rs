@@ -97,7 +97,7 @@ pub fn run(req: &FidelityRequest) -> Result<()> {
     let mut decoder = decoder_by_name(&req.actor).map_err(anyhow::Error::msg)?;
     let passthrough = build_policy(&PolicySpec::parse("passthrough")?)?;
     let swap = build_policy(&PolicySpec::parse("entity_swap")?)?;
-    let id = ConstellationId::new(&format!("fidelity-{}", std::process::id()))?;
+    let id = ConstellationId::new(&format!("fid{}", std::process::id()))?;
     let bus = Bus::open(&id, "fidelity")?;
     let outbox = bus.token_outbox("fidelity/cot", MAX_COT_TOKENS)?;
     let inbox = bus.token_inbox("fidelity/cot")?;

@@ -1,5 +1,7 @@
 //! One module per subcommand.
 
+pub mod bench;
+pub mod bench_node;
 pub mod corrupt;
 pub mod data;
 pub mod demo;

@@ -54,6 +54,10 @@ pub fn run(which: &str, data: &Path, steps: usize, seed: u64, out: &Path) -> Res
     let progress = |step: usize, loss: f32| {
         bar.set_position(step as u64);
         bar.set_message(format!("loss {loss:.4}"));
+        // Without a terminal the bar is hidden; a log still shows where the run is.
+        if bar.is_hidden() && (step % 500 == 0 || step == steps) {
+            eprintln!("  step {step:>6}  loss {loss:.5}  ({:.0} s)", started.elapsed().as_secs_f64());
+        }
     };
     let data_name = path.display().to_string();
     let (curve, summary) = if which == "reasoner" {
