@@ -85,7 +85,7 @@ pub struct Constellation {
 
 /// The folder holding the service binaries: `$COTBUS_BIN_DIR`, else the one this binary runs
 /// from (its parent for a test binary in `target/<profile>/deps`).
-fn bin_dir() -> Result<PathBuf> {
+pub fn bin_dir() -> Result<PathBuf> {
     if let Some(dir) = std::env::var_os("COTBUS_BIN_DIR") {
         return Ok(PathBuf::from(dir));
     }

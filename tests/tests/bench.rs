@@ -1,0 +1,58 @@
+//! `cotbus bench` is tested for correctness, not speed: every message arrives on every path,
+//! once, in order and intact (or altered exactly where a corrupting policy sits), the figures and
+//! logs are written, and nothing is left in shared memory.
+
+use cotbus_e2e::Watchdog;
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+#[test]
+fn every_path_delivers_every_message_once_in_order_and_intact() {
+    let _w = Watchdog::arm("bench", Duration::from_secs(240));
+    let out = std::env::temp_dir().join(format!("cotbus-bench-test-{}", std::process::id()));
+    let exe = cotbus_supervisor::constellation::bin_dir().unwrap().join("cotbus");
+    let child = Command::new(exe)
+        .args(["bench", "--payload-tokens", "16,1024", "--samples", "40", "--policy", "passthrough"])
+        .args(["--policy", "random_tokens:fraction=0.5", "--wait", "event,spin", "--out"])
+        .arg(&out)
+        .arg("--json")
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let pid = child.id();
+    let output = child.wait_with_output().unwrap();
+    assert!(output.status.success(), "cotbus bench failed");
+    let rows: Vec<serde_json::Value> =
+        String::from_utf8(output.stdout).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    // 2 waits x 2 payloads x (direct, uds, tcp + intercepted under each of 2 policies).
+    assert_eq!(rows.len(), 2 * 2 * 5, "{rows:#?}");
+    for r in &rows {
+        let keys = ["path", "policy", "payload_tokens", "wait", "samples", "p50_ns", "p90_ns", "p99_ns", "p999_ns"];
+        for k in keys.iter().chain(&["max_ns", "mean_ns"]) {
+            assert!(r.get(*k).is_some(), "row lacks {k}: {r}");
+        }
+        let phases = if r["path"] == "intercepted" { 1 } else { 2 };
+        assert_eq!(r["sent"], 40 * phases, "{r}");
+        assert_eq!(r["delivered"], r["sent"], "lost messages: {r}");
+        assert_eq!(r["lost"], 0, "{r}");
+        assert_eq!(r["reordered"], 0, "{r}");
+        let corrupting = r["policy"].as_str().unwrap().starts_with("random_tokens");
+        if corrupting {
+            assert!(r["altered"].as_u64().unwrap() > 30, "random_tokens left payloads whole: {r}");
+        } else {
+            assert_eq!(r["altered"], 0, "payload damaged in transit: {r}");
+        }
+        let p = |k: &str| r[k].as_u64().unwrap();
+        assert!(p("p50_ns") > 0 && p("p50_ns") <= p("p99_ns") && p("p99_ns") <= p("max_ns"), "{r}");
+    }
+    for f in ["summary.json", "latency_vs_payload.svg", "cdf_1024.svg", "hdr/event_intercepted_passthrough_1024.hlog"] {
+        assert!(out.join(f).exists(), "{f} not written");
+    }
+    let leftovers: Vec<String> = std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .filter_map(|e| e.ok().map(|e| e.file_name().to_string_lossy().into_owned()))
+        .filter(|n| n.starts_with(&format!("iox2_cb_b{pid}-")))
+        .collect();
+    assert!(leftovers.is_empty(), "bench left shared memory behind: {leftovers:?}");
+    std::fs::remove_dir_all(&out).unwrap();
+}
