@@ -8,3 +8,4 @@ pub mod control;
 pub mod episodes;
 pub mod latency;
 pub mod plot;
+pub mod stats;
