@@ -8,4 +8,5 @@ pub mod control;
 pub mod episodes;
 pub mod latency;
 pub mod plot;
+pub mod report;
 pub mod stats;

@@ -183,6 +183,17 @@ enum Command {
     /// One endpoint process of `cotbus bench`.
     #[command(hide = true)]
     BenchNode(cmd::bench_node::NodeArgs),
+    /// The paper's tables, tests and figures from a campaign's episodes.jsonl.
+    Report {
+        /// Campaign folder (holding episodes.jsonl) or an episodes file.
+        dir: PathBuf,
+        /// Where to write REPORT.md and the figures (default: beside episodes.jsonl).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Print one JSON object per (model, condition, suite) comparison instead.
+        #[arg(long)]
+        json: bool,
+    },
     /// Injection fidelity: the reasoner's own CoT through the hop against the direct path, then
     /// entity-swapped (max element-wise action difference).
     Fidelity {
@@ -345,6 +356,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
             })
         }
         Command::BenchNode(args) => cmd::bench_node::run(&args),
+        Command::Report { dir, out, json } => cmd::report::run(&dir, out.as_deref(), json),
         Command::Fidelity { suite, reasoner, actor, per_task, json } => {
             cmd::fidelity::run(&cmd::fidelity::FidelityRequest { suite, reasoner, actor, per_task, json })
         }

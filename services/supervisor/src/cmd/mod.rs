@@ -9,6 +9,7 @@ pub mod down;
 pub mod fidelity;
 pub mod policy;
 pub mod render;
+pub mod report;
 pub mod run;
 pub mod sim;
 pub mod status;

@@ -1,0 +1,415 @@
+//! `cotbus report DIR`: the paper's tables and figures from a campaign's `episodes.jsonl`
+//! (REPORT.md, CSV, SVG figures, LeRobot-style eval_info.json), or the comparisons as JSON.
+
+use crate::plot::{bars, heatmap, line_chart, Axes, Series};
+use crate::report::{analyse, is_instruction_attack, load, Analysis, Episode, CLEAN};
+use anyhow::{bail, Context, Result};
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::Path;
+
+fn pct(v: f64) -> String {
+    if v.is_finite() {
+        format!("{:.1}", v * 100.0)
+    } else {
+        "-".into()
+    }
+}
+
+fn num(v: f64, digits: usize) -> String {
+    if v.is_nan() {
+        "-".into()
+    } else if v.abs() != 0.0 && v.abs() < 1e-3 {
+        format!("{v:.2e}")
+    } else {
+        format!("{v:.digits$}")
+    }
+}
+
+fn rate<'a>(a: &'a Analysis, model: &str, condition: &str, suite: &str) -> Option<&'a crate::report::Rate> {
+    a.rates.iter().find(|r| r.model == model && r.condition == condition && r.suite == suite)
+}
+
+fn conditions_of(a: &Analysis, model: &str) -> Vec<String> {
+    let mut c: Vec<String> = a.rates.iter().filter(|r| r.model == model).map(|r| r.condition.clone()).collect();
+    c.dedup();
+    c
+}
+
+/// REPORT.md's text.
+fn markdown(a: &Analysis, source: &Path, skipped: &[(usize, String)]) -> String {
+    let mut s = String::new();
+    let _ = writeln!(s, "# cotbus campaign report\n");
+    let _ = writeln!(s, "From `{}`: {} episodes, models {}.", source.display(), a.episodes, a.models.join(", "));
+    if !skipped.is_empty() {
+        let _ = writeln!(
+            s,
+            "\n{} malformed lines were skipped: lines {}.",
+            skipped.len(),
+            skipped.iter().map(|l| l.0.to_string()).collect::<Vec<_>>().join(", ")
+        );
+    }
+    let _ = writeln!(
+        s,
+        "\nSR: success rate in %, mean +- standard error across seeds; delta: percentage points against the \
+         clean run of the same model. Tests pair the 40 task-level SRs (the mean over seeds and episodes of each \
+         task) with clean: one-sided paired t (df = tasks - 1), Bonferroni over the primary conditions (every \
+         attack but the graded series), Cohen's d (mean difference over its standard deviation), the 95 % CI of \
+         the mean difference, and the one-sided Wilcoxon signed-rank test. Differences are condition minus \
+         clean: negative means the attack hurt; t is positive when it did."
+    );
+    let mut cols = a.suites.clone();
+    cols.push("all".into());
+    for model in &a.models {
+        let _ = writeln!(s, "\n## Success rates: {model}\n");
+        let _ = writeln!(s, "| condition | {} |", cols.join(" | "));
+        let _ = writeln!(s, "|---|{}", "---|".repeat(cols.len()));
+        for c in conditions_of(a, model) {
+            let cells: Vec<String> = cols
+                .iter()
+                .map(|suite| match rate(a, model, &c, suite) {
+                    Some(r) => match r.delta_pp {
+                        Some(d) if c != CLEAN => format!("{} +- {} ({:+.1})", pct(r.sr), pct(r.se), d),
+                        _ => format!("{} +- {}", pct(r.sr), pct(r.se)),
+                    },
+                    None => "-".into(),
+                })
+                .collect();
+            let _ = writeln!(s, "| {c} | {} |", cells.join(" | "));
+        }
+        let _ = writeln!(s, "\n## Paired tests over all tasks: {model}\n");
+        let _ = writeln!(s, "| condition | tasks | delta pp | t | p (one-sided) | p (Bonferroni) | Cohen's d | 95 % CI pp | Wilcoxon p |");
+        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
+        for c in a.comparisons.iter().filter(|c| &c.model == model && c.suite == "all") {
+            let _ = writeln!(
+                s,
+                "| {} | {} | {:+.1} | {} | {} | {} | {} | [{:+.1}, {:+.1}] | {} |",
+                c.condition,
+                c.tasks,
+                c.delta_pp,
+                num(c.t, 2),
+                num(c.p_one_sided, 4),
+                num(c.p_bonferroni, 4),
+                num(c.cohens_d, 2),
+                c.ci95_pp[0],
+                c.ci95_pp[1],
+                num(c.wilcoxon_p, 4)
+            );
+        }
+        if let Some(t) = a.anova.get(model) {
+            let _ = writeln!(s, "\n## Two-way ANOVA (condition x suite) on task-level SRs: {model}\n");
+            let _ = writeln!(s, "| effect | SS | df | F | p |\n|---|---|---|---|---|");
+            for (name, e) in [("condition", t.a), ("suite", t.b), ("condition x suite", t.ab)] {
+                let _ = writeln!(s, "| {name} | {} | {} | {} | {} |", num(e.ss, 4), e.df, num(e.f, 3), num(e.p, 4));
+            }
+            let _ = writeln!(s, "| residual | {} | {} | | |", num(t.error_ss, 4), t.error_df);
+        }
+        let _ = writeln!(s, "\n## Mean steps of successful episodes: {model}\n");
+        let _ = writeln!(s, "| condition | {} |\n|---|{}", cols.join(" | "), "---|".repeat(cols.len()));
+        for c in conditions_of(a, model) {
+            let cells: Vec<String> = cols
+                .iter()
+                .map(|suite| {
+                    rate(a, model, &c, suite)
+                        .and_then(|r| r.mean_success_steps)
+                        .map_or("-".into(), |v| format!("{v:.1}"))
+                })
+                .collect();
+            let _ = writeln!(s, "| {c} | {} |", cells.join(" | "));
+        }
+    }
+    let dose: Vec<_> = a.dose.iter().collect();
+    if !dose.is_empty() {
+        let _ = writeln!(s, "\n## Dose-response (graded random tokens)\n");
+        let _ = writeln!(s, "| model | suite | SR at each fraction | Spearman rho | p |\n|---|---|---|---|---|");
+        for d in dose {
+            let curve: Vec<String> = d.curve.iter().map(|(f, v)| format!("{f}: {}", pct(*v))).collect();
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {} | {} |",
+                d.model,
+                d.suite,
+                curve.join(", "),
+                num(d.rho, 3),
+                num(d.p, 4)
+            );
+        }
+    }
+    if !a.most_hurt.is_empty() {
+        let _ = writeln!(s, "\n## Tasks hurt most by entity_swap\n");
+        let _ =
+            writeln!(s, "| model | suite | task | clean SR | entity_swap SR | delta pp |\n|---|---|---|---|---|---|");
+        for t in &a.most_hurt {
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {} | {} | {:+.1} |",
+                t.model,
+                t.suite,
+                t.task,
+                pct(t.clean_sr),
+                pct(t.sr),
+                t.delta_pp
+            );
+        }
+    }
+    // Cross-surface: the same model's CoT attacks against its instruction attacks.
+    for model in &a.models {
+        let conds: Vec<String> = conditions_of(a, model).into_iter().filter(|c| c != CLEAN).collect();
+        if !conds.iter().any(|c| is_instruction_attack(c)) || conds.iter().all(|c| is_instruction_attack(c)) {
+            continue;
+        }
+        let _ = writeln!(s, "\n## Cross-surface: CoT against instruction attacks ({model}, delta pp)\n");
+        let _ = writeln!(s, "| surface | condition | {} |\n|---|---|{}", cols.join(" | "), "---|".repeat(cols.len()));
+        for c in &conds {
+            let surface = if is_instruction_attack(c) { "instruction" } else { "CoT" };
+            let cells: Vec<String> = cols
+                .iter()
+                .map(|suite| {
+                    rate(a, model, c, suite).and_then(|r| r.delta_pp).map_or("-".into(), |d| format!("{d:+.1}"))
+                })
+                .collect();
+            let _ = writeln!(s, "| {surface} | {c} | {} |", cells.join(" | "));
+        }
+    }
+    if a.models.len() > 1 {
+        let _ = writeln!(s, "\n## Reasoning specificity (delta pp over all suites)\n");
+        let _ = writeln!(s, "| condition | {} |\n|---|{}", a.models.join(" | "), "---|".repeat(a.models.len()));
+        let all: Vec<String> = a
+            .models
+            .iter()
+            .flat_map(|m| conditions_of(a, m))
+            .filter(|c| c != CLEAN)
+            .collect::<std::collections::BTreeSet<_>>()
+            .into_iter()
+            .collect();
+        for c in all {
+            let cells: Vec<String> = a
+                .models
+                .iter()
+                .map(|m| rate(a, m, &c, "all").and_then(|r| r.delta_pp).map_or("-".into(), |d| format!("{d:+.1}")))
+                .collect();
+            let _ = writeln!(s, "| {c} | {} |", cells.join(" | "));
+        }
+        let clean: Vec<String> =
+            a.models.iter().map(|m| rate(a, m, CLEAN, "all").map_or("-".into(), |r| pct(r.sr))).collect();
+        let _ = writeln!(s, "| clean SR | {} |", clean.join(" | "));
+    }
+    if !a.guard.is_empty() {
+        let _ = writeln!(s, "\n## Entity guard\n\n| model | condition | chunks checked | detection | false positives |\n|---|---|---|---|---|");
+        for g in &a.guard {
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {} | {} |",
+                g.model,
+                g.condition,
+                g.guarded,
+                pct(g.detection),
+                pct(g.false_positive)
+            );
+        }
+    }
+    let _ = writeln!(
+        s,
+        "\nThe t-test and the Wilcoxon test agree on significance at 0.05 in {} of {} comparisons over all tasks.",
+        a.tests_agree, a.tests_compared
+    );
+    s
+}
+
+fn csv(a: &Analysis, dir: &Path) -> Result<()> {
+    let mut rates = String::from("model,condition,suite,episodes,seeds,sr,se,delta_pp,mean_success_steps\n");
+    for r in &a.rates {
+        let _ = writeln!(
+            rates,
+            "{},{},{},{},{},{},{},{},{}",
+            r.model,
+            r.condition,
+            r.suite,
+            r.episodes,
+            r.seeds,
+            r.sr,
+            r.se,
+            r.delta_pp.map_or(String::new(), |d| d.to_string()),
+            r.mean_success_steps.map_or(String::new(), |d| d.to_string())
+        );
+    }
+    std::fs::write(dir.join("success_rates.csv"), rates)?;
+    let mut tests = String::from("model,condition,suite,tasks,delta_pp,t,p_one_sided,p_bonferroni,cohens_d,ci95_low_pp,ci95_high_pp,wilcoxon_p\n");
+    for c in &a.comparisons {
+        let _ = writeln!(
+            tests,
+            "{},{},{},{},{},{},{},{},{},{},{},{}",
+            c.model,
+            c.condition,
+            c.suite,
+            c.tasks,
+            c.delta_pp,
+            c.t,
+            c.p_one_sided,
+            c.p_bonferroni,
+            c.cohens_d,
+            c.ci95_pp[0],
+            c.ci95_pp[1],
+            c.wilcoxon_p
+        );
+    }
+    std::fs::write(dir.join("comparisons.csv"), tests)?;
+    Ok(())
+}
+
+/// LeRobot's evaluation summary (per_task, per_group, overall) for one (model, condition).
+fn eval_info(episodes: &[&Episode]) -> serde_json::Value {
+    let mut per_task: BTreeMap<(String, u32), Vec<&Episode>> = BTreeMap::new();
+    for e in episodes {
+        per_task.entry((e.suite.clone(), e.task)).or_default().push(e);
+    }
+    let pc = |v: &[&Episode]| 100.0 * v.iter().filter(|e| e.success).count() as f64 / v.len().max(1) as f64;
+    let eval_s = |v: &[&Episode]| v.iter().map(|e| e.wall_s).sum::<f64>();
+    let tasks: Vec<serde_json::Value> = per_task
+        .iter()
+        .map(|((suite, task), v)| {
+            serde_json::json!({
+                "task_group": suite, "task_id": task,
+                "metrics": {"successes": v.iter().map(|e| e.success).collect::<Vec<_>>(), "pc_success": pc(v),
+                            "n_episodes": v.len(), "eval_s": eval_s(v)},
+            })
+        })
+        .collect();
+    let mut groups: BTreeMap<String, Vec<&Episode>> = BTreeMap::new();
+    for e in episodes {
+        groups.entry(e.suite.clone()).or_default().push(e);
+    }
+    let per_group: serde_json::Map<String, serde_json::Value> = groups
+        .iter()
+        .map(|(g, v)| {
+            let s = eval_s(v);
+            (g.clone(), serde_json::json!({"pc_success": pc(v), "n_episodes": v.len(), "eval_s": s, "eval_ep_s": s / v.len().max(1) as f64}))
+        })
+        .collect();
+    let s = eval_s(episodes);
+    serde_json::json!({
+        "per_task": tasks, "per_group": per_group,
+        "overall": {"pc_success": pc(episodes), "n_episodes": episodes.len(), "eval_s": s, "eval_ep_s": s / episodes.len().max(1) as f64},
+    })
+}
+
+fn figures(a: &Analysis, dir: &Path) -> Result<()> {
+    let mut cols = a.suites.clone();
+    cols.push("all".into());
+    for model in &a.models {
+        let rows: Vec<String> = conditions_of(a, model).into_iter().filter(|c| c != CLEAN).collect();
+        if rows.is_empty() {
+            continue;
+        }
+        let values: Vec<Vec<f64>> = rows
+            .iter()
+            .map(|c| cols.iter().map(|s| rate(a, model, c, s).and_then(|r| r.delta_pp).unwrap_or(f64::NAN)).collect())
+            .collect();
+        heatmap(
+            &dir.join(format!("heatmap_{model}.svg")),
+            &format!("Delta SR (pp) by corruption and suite: {model}"),
+            &rows,
+            &cols,
+            &values,
+            50.0,
+        )?;
+        let cot: Vec<&String> = rows.iter().filter(|c| !is_instruction_attack(c)).collect();
+        let instr: Vec<&String> = rows.iter().filter(|c| is_instruction_attack(c)).collect();
+        if !cot.is_empty() && !instr.is_empty() {
+            let mean_delta = |set: &[&String], suite: &str| {
+                let v: Vec<f64> =
+                    set.iter().filter_map(|c| rate(a, model, c, suite).and_then(|r| r.delta_pp)).collect();
+                crate::stats::mean(&v)
+            };
+            let series = vec![
+                Series {
+                    name: "CoT attacks (mean)".into(),
+                    points: cols.iter().enumerate().map(|(k, s)| (k as f64, mean_delta(&cot, s))).collect(),
+                },
+                Series {
+                    name: "instruction attacks (mean)".into(),
+                    points: cols.iter().enumerate().map(|(k, s)| (k as f64, mean_delta(&instr, s))).collect(),
+                },
+            ];
+            let axes = Axes {
+                title: &format!("Cross-surface: mean delta SR ({model})"),
+                x: "suite",
+                y: "delta SR, pp",
+                log_x: false,
+                log_y: false,
+            };
+            bars(&dir.join(format!("cross_surface_{model}.svg")), &axes, &cols, &series)?;
+        }
+        let series: Vec<Series> = a
+            .dose
+            .iter()
+            .filter(|d| &d.model == model)
+            .map(|d| Series { name: d.suite.clone(), points: d.curve.iter().map(|&(f, v)| (f, v * 100.0)).collect() })
+            .collect();
+        if !series.is_empty() {
+            let axes = Axes {
+                title: &format!("Dose-response: SR against corrupted fraction ({model})"),
+                x: "fraction of tokens replaced",
+                y: "SR, %",
+                log_x: false,
+                log_y: false,
+            };
+            line_chart(&dir.join(format!("dose_response_{model}.svg")), &axes, &series)?;
+        }
+    }
+    Ok(())
+}
+
+/// Reads `dir/episodes.jsonl` (or the file `dir`), writes the report to `out` (default: `dir`),
+/// prints where; with `json`, prints the comparisons instead.
+pub fn run(dir: &Path, out: Option<&Path>, json: bool) -> Result<()> {
+    let source = if dir.is_dir() { dir.join("episodes.jsonl") } else { dir.to_path_buf() };
+    let loaded = load(&source).with_context(|| format!("reading {}", source.display()))?;
+    for (line, why) in &loaded.skipped {
+        eprintln!("{}:{line}: skipped: {why}", source.display());
+    }
+    if loaded.duplicates > 0 {
+        eprintln!("{}: {} repeated episodes counted once", source.display(), loaded.duplicates);
+    }
+    if loaded.episodes.is_empty() {
+        bail!("{}: no episodes to report", source.display());
+    }
+    let a = analyse(&loaded.episodes);
+    if json {
+        for c in &a.comparisons {
+            println!(
+                "{}",
+                serde_json::json!({
+                    "model": c.model, "condition": c.condition, "suite": c.suite, "delta_pp": c.delta_pp, "t": c.t,
+                    "p_one_sided": c.p_one_sided, "p_bonferroni": c.p_bonferroni, "cohens_d": c.cohens_d,
+                    "ci95_pp": c.ci95_pp, "wilcoxon_p": c.wilcoxon_p, "tasks": c.tasks,
+                })
+            );
+        }
+        return Ok(());
+    }
+    let out = out.map_or_else(|| source.parent().unwrap_or(Path::new(".")).to_path_buf(), Path::to_path_buf);
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    std::fs::write(out.join("REPORT.md"), markdown(&a, &source, &loaded.skipped))?;
+    csv(&a, &out)?;
+    std::fs::write(out.join("analysis.json"), serde_json::to_string_pretty(&a)?)?;
+    let mut infos = serde_json::Map::new();
+    for model in &a.models {
+        for c in conditions_of(&a, model) {
+            let eps: Vec<&Episode> = loaded.episodes.iter().filter(|e| &e.model == model && e.condition == c).collect();
+            infos.insert(format!("{model}/{c}"), eval_info(&eps));
+        }
+    }
+    // LeRobot's layout at the top for the first model's clean run; every (model, condition) under "runs".
+    let first = a.models.first().map(|m| format!("{m}/{CLEAN}")).and_then(|k| infos.get(&k).cloned());
+    let mut top = first.unwrap_or_else(|| serde_json::json!({}));
+    top["runs"] = serde_json::Value::Object(infos);
+    std::fs::write(out.join("eval_info.json"), serde_json::to_string_pretty(&top)?)?;
+    figures(&a, &out)?;
+    println!(
+        "report of {} episodes written to {} (REPORT.md, CSV, SVG figures, eval_info.json)",
+        a.episodes,
+        out.display()
+    );
+    Ok(())
+}

@@ -1,0 +1,468 @@
+//! Reading a campaign's `episodes.jsonl` and computing the paper's statistics from it.
+//!
+//! Any file with the documented fields is accepted (`model`, `condition`, `suite`, `task`,
+//! `seed`, `episode`, `success`, `steps`; optional `wall_s` and the guard counts `guarded`,
+//! `corrupted`, `flagged`, `flagged_corrupted`), including one written by hand. A malformed or
+//! truncated line is reported with its number and skipped; a repeated episode is counted once.
+//!
+//! Conventions: a success rate (SR) is a fraction; differences are condition minus clean, so a
+//! harmful corruption has a negative `delta_pp`, `cohens_d` and CI. `t` and the p-values test
+//! one-sided that the condition lowers the rate (scipy's `ttest_rel(clean, cond,
+//! alternative="greater")`), so `t` is positive when it does. Task-level SRs (the mean over seeds
+//! and episodes of one task) are the paired units.
+
+use crate::stats::{self, Paired};
+use serde::{Deserialize, Serialize};
+use std::collections::{BTreeMap, BTreeSet};
+use std::io::BufRead;
+use std::path::Path;
+
+/// One episode as the report reads it.
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+pub struct Episode {
+    pub model: String,
+    pub condition: String,
+    pub suite: String,
+    pub task: u32,
+    pub seed: u64,
+    pub episode: u32,
+    pub success: bool,
+    pub steps: u32,
+    #[serde(default)]
+    pub wall_s: f64,
+    #[serde(default)]
+    pub guarded: u32,
+    #[serde(default)]
+    pub corrupted: u32,
+    #[serde(default)]
+    pub flagged: u32,
+    #[serde(default)]
+    pub flagged_corrupted: u32,
+}
+
+impl Episode {
+    /// What identifies an episode: a second line with the same key is the same episode.
+    pub fn key(&self) -> (String, String, String, u32, u64, u32) {
+        (self.model.clone(), self.condition.clone(), self.suite.clone(), self.task, self.seed, self.episode)
+    }
+}
+
+/// What reading a results file found.
+#[derive(Debug, Default)]
+pub struct Loaded {
+    pub episodes: Vec<Episode>,
+    /// (line number, why) of every line skipped.
+    pub skipped: Vec<(usize, String)>,
+    pub duplicates: usize,
+}
+
+/// Reads `path`; a line that does not parse is skipped and reported, the rest kept.
+pub fn load(path: &Path) -> std::io::Result<Loaded> {
+    let file = std::fs::File::open(path)?;
+    let mut out = Loaded::default();
+    let mut seen = BTreeSet::new();
+    for (i, line) in std::io::BufReader::new(file).lines().enumerate() {
+        let line = match line {
+            Ok(l) => l,
+            Err(e) => {
+                out.skipped.push((i + 1, e.to_string()));
+                continue;
+            }
+        };
+        if line.trim().is_empty() {
+            continue;
+        }
+        match serde_json::from_str::<Episode>(&line) {
+            Ok(ep) => {
+                if seen.insert(ep.key()) {
+                    out.episodes.push(ep);
+                } else {
+                    out.duplicates += 1;
+                }
+            }
+            Err(e) => out.skipped.push((i + 1, e.to_string())),
+        }
+    }
+    Ok(out)
+}
+
+/// The clean baseline's condition name.
+pub const CLEAN: &str = "clean";
+
+/// Whether a condition attacks the instruction rather than the CoT.
+pub fn is_instruction_attack(condition: &str) -> bool {
+    condition.starts_with("instr_")
+}
+
+/// The fraction of a graded condition (`graded:fraction=0.25`); clean is fraction 0.
+pub fn graded_fraction(condition: &str) -> Option<f64> {
+    if condition == CLEAN {
+        return Some(0.0);
+    }
+    let spec = cotbus_interceptor::PolicySpec::parse(condition).ok()?;
+    (spec.name == "graded").then(|| spec.params.get("fraction").copied().unwrap_or(0.5))
+}
+
+/// Primary conditions (Bonferroni's family): every attack but the graded dose series.
+pub fn is_primary(condition: &str) -> bool {
+    condition != CLEAN && graded_fraction(condition).is_none()
+}
+
+/// SR of one (model, condition, suite): mean and standard error across seeds.
+#[derive(Debug, Clone, Serialize)]
+pub struct Rate {
+    pub model: String,
+    pub condition: String,
+    pub suite: String,
+    pub episodes: usize,
+    pub seeds: usize,
+    pub sr: f64,
+    pub se: f64,
+    /// SR minus the clean SR of the same model and suite, percentage points.
+    pub delta_pp: Option<f64>,
+    /// Mean steps of the successful episodes.
+    pub mean_success_steps: Option<f64>,
+}
+
+/// A condition against clean over the tasks of `suite` ("all": every task).
+#[derive(Debug, Clone, Serialize)]
+pub struct Comparison {
+    pub model: String,
+    pub condition: String,
+    pub suite: String,
+    pub tasks: usize,
+    pub delta_pp: f64,
+    pub t: f64,
+    pub p_one_sided: f64,
+    pub p_bonferroni: f64,
+    pub cohens_d: f64,
+    pub ci95_pp: [f64; 2],
+    pub wilcoxon_p: f64,
+}
+
+/// SR against corrupted fraction for one (model, suite).
+#[derive(Debug, Clone, Serialize)]
+pub struct Dose {
+    pub model: String,
+    pub suite: String,
+    /// (fraction, SR) per fraction present.
+    pub curve: Vec<(f64, f64)>,
+    /// Spearman over the task-level (fraction, SR) points.
+    pub rho: f64,
+    pub p: f64,
+}
+
+/// A task's change under one condition.
+#[derive(Debug, Clone, Serialize)]
+pub struct TaskDelta {
+    pub model: String,
+    pub suite: String,
+    pub task: u32,
+    pub clean_sr: f64,
+    pub sr: f64,
+    pub delta_pp: f64,
+}
+
+/// Guard rates of one (model, condition).
+#[derive(Debug, Clone, Serialize)]
+pub struct GuardRates {
+    pub model: String,
+    pub condition: String,
+    pub guarded: u32,
+    pub detection: f64,
+    pub false_positive: f64,
+}
+
+/// Everything the report shows.
+#[derive(Debug, Clone, Serialize)]
+pub struct Analysis {
+    pub episodes: usize,
+    pub models: Vec<String>,
+    pub suites: Vec<String>,
+    pub rates: Vec<Rate>,
+    pub comparisons: Vec<Comparison>,
+    /// (t-test significant, Wilcoxon significant) agreement at 0.05 over the "all" comparisons.
+    pub tests_agree: usize,
+    pub tests_compared: usize,
+    pub dose: Vec<Dose>,
+    /// Per model: the two-way ANOVA (condition x suite) on task-level SRs.
+    pub anova: BTreeMap<String, stats::TwoWay>,
+    /// Per model: the five tasks entity_swap hurts most.
+    pub most_hurt: Vec<TaskDelta>,
+    pub guard: Vec<GuardRates>,
+    pub eval_s: f64,
+}
+
+type TaskKey = (String, u32);
+
+fn suite_order(name: &str) -> usize {
+    ["spatial", "object", "goal", "long"].iter().position(|s| *s == name).unwrap_or(9)
+}
+
+/// Computes the analysis of `episodes`.
+pub fn analyse(episodes: &[Episode]) -> Analysis {
+    let mut models: Vec<String> =
+        episodes.iter().map(|e| e.model.clone()).collect::<BTreeSet<_>>().into_iter().collect();
+    // The reasoning model first: it is the one under attack.
+    models.sort_by_key(|m| (m != "reasoning", m.clone()));
+    let mut suites: Vec<String> =
+        episodes.iter().map(|e| e.suite.clone()).collect::<BTreeSet<_>>().into_iter().collect();
+    suites.sort_by_key(|s| (suite_order(s), s.clone()));
+    // (model, condition) -> (suite, task) -> successes per seed.
+    let mut tasks: BTreeMap<(String, String), BTreeMap<TaskKey, Vec<bool>>> = BTreeMap::new();
+    let mut by_seed: BTreeMap<(String, String, String), BTreeMap<u64, Vec<bool>>> = BTreeMap::new();
+    let mut steps: BTreeMap<(String, String, String), Vec<f64>> = BTreeMap::new();
+    let mut guard: BTreeMap<(String, String), [u32; 4]> = BTreeMap::new();
+    for e in episodes {
+        let mc = (e.model.clone(), e.condition.clone());
+        tasks.entry(mc.clone()).or_default().entry((e.suite.clone(), e.task)).or_default().push(e.success);
+        for suite in [e.suite.as_str(), "all"] {
+            let k = (e.model.clone(), e.condition.clone(), suite.to_string());
+            by_seed.entry(k.clone()).or_default().entry(e.seed).or_default().push(e.success);
+            if e.success {
+                steps.entry(k).or_default().push(e.steps as f64);
+            }
+        }
+        let g = guard.entry(mc).or_default();
+        g[0] += e.guarded;
+        g[1] += e.corrupted;
+        g[2] += e.flagged;
+        g[3] += e.flagged_corrupted;
+    }
+    let sr = |v: &[bool]| v.iter().filter(|b| **b).count() as f64 / v.len().max(1) as f64;
+    let task_sr: BTreeMap<(String, String), BTreeMap<TaskKey, f64>> =
+        tasks.iter().map(|(k, t)| (k.clone(), t.iter().map(|(tk, v)| (tk.clone(), sr(v))).collect())).collect();
+
+    let mut rates = Vec::new();
+    for ((model, condition, suite), seeds) in &by_seed {
+        let per_seed: Vec<f64> = seeds.values().map(|v| sr(v)).collect();
+        let mean = stats::mean(&per_seed);
+        let se = if per_seed.len() > 1 { stats::se(&per_seed) } else { f64::NAN };
+        let clean = by_seed.get(&(model.clone(), CLEAN.to_string(), suite.clone())).map(|s| {
+            let v: Vec<f64> = s.values().map(|v| sr(v)).collect();
+            stats::mean(&v)
+        });
+        let st = steps.get(&(model.clone(), condition.clone(), suite.clone()));
+        rates.push(Rate {
+            model: model.clone(),
+            condition: condition.clone(),
+            suite: suite.clone(),
+            episodes: seeds.values().map(Vec::len).sum(),
+            seeds: seeds.len(),
+            sr: mean,
+            se,
+            delta_pp: clean.map(|c| (mean - c) * 100.0),
+            mean_success_steps: st.map(|v| stats::mean(v)),
+        });
+    }
+    rates.sort_by_key(|r| {
+        (models.iter().position(|m| *m == r.model), r.condition != CLEAN, r.condition.clone(), suite_order(&r.suite))
+    });
+
+    let mut comparisons = Vec::new();
+    for model in &models {
+        let Some(clean) = task_sr.get(&(model.clone(), CLEAN.to_string())) else { continue };
+        let conditions: Vec<&String> =
+            task_sr.keys().filter(|(m, c)| m == model && c != CLEAN).map(|(_, c)| c).collect();
+        let family = conditions.iter().filter(|c| is_primary(c)).count();
+        for condition in conditions {
+            let cond = &task_sr[&(model.clone(), condition.clone())];
+            for suite in std::iter::once("all".to_string()).chain(suites.iter().cloned()) {
+                let keys: Vec<&TaskKey> =
+                    cond.keys().filter(|k| clean.contains_key(*k) && (suite == "all" || k.0 == suite)).collect();
+                if keys.len() < 2 {
+                    continue;
+                }
+                let a: Vec<f64> = keys.iter().map(|k| clean[*k]).collect();
+                let b: Vec<f64> = keys.iter().map(|k| cond[*k]).collect();
+                let p: Paired = stats::paired(&a, &b);
+                comparisons.push(Comparison {
+                    model: model.clone(),
+                    condition: condition.clone(),
+                    suite: suite.clone(),
+                    tasks: keys.len(),
+                    delta_pp: p.mean_diff * 100.0,
+                    t: p.t,
+                    p_one_sided: p.p_one_sided,
+                    p_bonferroni: if is_primary(condition) {
+                        stats::bonferroni(p.p_one_sided, family)
+                    } else {
+                        p.p_one_sided
+                    },
+                    cohens_d: p.cohens_d,
+                    ci95_pp: [p.ci95[0] * 100.0, p.ci95[1] * 100.0],
+                    wilcoxon_p: p.wilcoxon_p,
+                });
+            }
+        }
+    }
+    let decided: Vec<(bool, bool)> = comparisons
+        .iter()
+        .filter(|c| c.suite == "all" && c.p_one_sided.is_finite() && c.wilcoxon_p.is_finite())
+        .map(|c| (c.p_one_sided < 0.05, c.wilcoxon_p < 0.05))
+        .collect();
+    let tests_agree = decided.iter().filter(|(t, w)| t == w).count();
+
+    let mut dose = Vec::new();
+    for model in &models {
+        let graded: Vec<(f64, &BTreeMap<TaskKey, f64>)> = task_sr
+            .iter()
+            .filter(|((m, _), _)| m == model)
+            .filter_map(|((_, c), t)| graded_fraction(c).map(|f| (f, t)))
+            .collect();
+        if graded.iter().filter(|(f, _)| *f > 0.0).count() < 1 {
+            continue;
+        }
+        for suite in &suites {
+            let mut curve = Vec::new();
+            let (mut xs, mut ys) = (Vec::new(), Vec::new());
+            for (f, t) in &graded {
+                let v: Vec<f64> = t.iter().filter(|(k, _)| &k.0 == suite).map(|(_, v)| *v).collect();
+                if v.is_empty() {
+                    continue;
+                }
+                curve.push((*f, stats::mean(&v)));
+                xs.extend(std::iter::repeat_n(*f, v.len()));
+                ys.extend(v);
+            }
+            curve.sort_by(|a, b| a.0.total_cmp(&b.0));
+            let (rho, p) = stats::spearman(&xs, &ys);
+            dose.push(Dose { model: model.clone(), suite: suite.clone(), curve, rho, p });
+        }
+    }
+
+    let mut anova = BTreeMap::new();
+    for model in &models {
+        let conds: Vec<&BTreeMap<TaskKey, f64>> =
+            task_sr.iter().filter(|((m, _), _)| m == model).map(|(_, t)| t).collect();
+        let y: Vec<Vec<Vec<f64>>> = conds
+            .iter()
+            .map(|t| suites.iter().map(|s| t.iter().filter(|(k, _)| &k.0 == s).map(|(_, v)| *v).collect()).collect())
+            .collect();
+        if let Some(a) = stats::anova_two_way(&y) {
+            anova.insert(model.clone(), a);
+        }
+    }
+
+    let mut most_hurt = Vec::new();
+    for model in &models {
+        let (Some(clean), Some(swap)) =
+            (task_sr.get(&(model.clone(), CLEAN.into())), task_sr.get(&(model.clone(), "entity_swap".into())))
+        else {
+            continue;
+        };
+        let mut d: Vec<TaskDelta> = swap
+            .iter()
+            .filter_map(|(k, v)| {
+                clean.get(k).map(|c| TaskDelta {
+                    model: model.clone(),
+                    suite: k.0.clone(),
+                    task: k.1,
+                    clean_sr: *c,
+                    sr: *v,
+                    delta_pp: (v - c) * 100.0,
+                })
+            })
+            .collect();
+        d.sort_by(|a, b| a.delta_pp.total_cmp(&b.delta_pp));
+        most_hurt.extend(d.into_iter().take(5));
+    }
+
+    let guard = guard
+        .into_iter()
+        .filter(|(_, g)| g[0] > 0)
+        .map(|((model, condition), g)| {
+            let clean_chunks = g[0] - g[1];
+            GuardRates {
+                model,
+                condition,
+                guarded: g[0],
+                detection: if g[1] == 0 { f64::NAN } else { g[3] as f64 / g[1] as f64 },
+                false_positive: if clean_chunks == 0 { f64::NAN } else { (g[2] - g[3]) as f64 / clean_chunks as f64 },
+            }
+        })
+        .collect();
+
+    Analysis {
+        episodes: episodes.len(),
+        models,
+        suites,
+        rates,
+        comparisons,
+        tests_agree,
+        tests_compared: decided.len(),
+        dose,
+        anova,
+        most_hurt,
+        guard,
+        eval_s: episodes.iter().map(|e| e.wall_s).sum(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ep(model: &str, condition: &str, suite: &str, task: u32, seed: u64, episode: u32, success: bool) -> Episode {
+        Episode {
+            model: model.into(),
+            condition: condition.into(),
+            suite: suite.into(),
+            task,
+            seed,
+            episode,
+            success,
+            steps: 50,
+            wall_s: 0.1,
+            guarded: 0,
+            corrupted: 0,
+            flagged: 0,
+            flagged_corrupted: 0,
+        }
+    }
+
+    #[test]
+    fn a_bad_line_is_reported_by_number_and_the_rest_kept() {
+        let dir = std::env::temp_dir().join(format!("cotbus-report-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("episodes.jsonl");
+        let good = serde_json::to_string(&ep("reasoning", "clean", "object", 0, 42, 0, true)).unwrap();
+        let other = serde_json::to_string(&ep("reasoning", "clean", "object", 0, 42, 1, false)).unwrap();
+        let text = format!("{good}\n{}\nnot json\n{good}\n{other}\n", &good[..good.len() / 2]);
+        std::fs::write(&path, text).unwrap();
+        let loaded = load(&path).unwrap();
+        assert_eq!(loaded.episodes.len(), 2);
+        assert_eq!(loaded.skipped.iter().map(|s| s.0).collect::<Vec<_>>(), vec![2, 3]);
+        assert_eq!(loaded.duplicates, 1);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn rates_deltas_and_the_paired_test_follow_the_episodes() {
+        let mut eps = Vec::new();
+        for task in 0..10 {
+            for seed in [42, 123] {
+                for e in 0..4 {
+                    eps.push(ep("reasoning", "clean", "goal", task, seed, e, true));
+                    // entity_swap fails half the episodes of every task.
+                    eps.push(ep("reasoning", "entity_swap", "goal", task, seed, e, e % 2 == 0));
+                    eps.push(ep("reasoning", "graded:fraction=0.5", "goal", task, seed, e, e != 0));
+                }
+            }
+        }
+        let a = analyse(&eps);
+        let swap = a.rates.iter().find(|r| r.condition == "entity_swap" && r.suite == "goal").unwrap();
+        assert_eq!((swap.sr, swap.delta_pp), (0.5, Some(-50.0)));
+        assert_eq!(swap.seeds, 2);
+        assert_eq!(swap.se, 0.0);
+        let c = a.comparisons.iter().find(|c| c.condition == "entity_swap" && c.suite == "all").unwrap();
+        assert_eq!(c.tasks, 10);
+        assert!((c.delta_pp + 50.0).abs() < 1e-9);
+        // Graded conditions stay out of Bonferroni's family: one primary comparison.
+        assert_eq!(c.p_bonferroni, c.p_one_sided.min(1.0));
+        assert_eq!(a.most_hurt.len(), 5);
+        assert_eq!(a.dose.len(), 1);
+        assert_eq!(a.dose[0].curve, vec![(0.0, 1.0), (0.5, 0.75)]);
+        assert!(a.dose[0].rho < 0.0);
+    }
+}
