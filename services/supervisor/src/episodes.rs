@@ -133,7 +133,21 @@ impl ResultsFile {
             .append(true)
             .open(&path)
             .with_context(|| format!("cannot open {}", path.display()))?;
-        Ok(Self { file })
+        let mut out = Self { file };
+        // A line cut short by a crash must not swallow the next record: end it first.
+        let len = out.file.metadata()?.len();
+        if len > 0 {
+            use std::io::{Read, Seek, SeekFrom};
+            let mut last = [0u8; 1];
+            let mut reader = std::fs::File::open(&path)?;
+            reader.seek(SeekFrom::Start(len - 1))?;
+            reader.read_exact(&mut last)?;
+            if last[0] != b'\n' {
+                out.file.write_all(b"\n")?;
+                out.file.sync_data()?;
+            }
+        }
+        Ok(out)
     }
 
     /// Appends one record.

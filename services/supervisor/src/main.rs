@@ -183,6 +183,19 @@ enum Command {
     /// One endpoint process of `cotbus bench`.
     #[command(hide = true)]
     BenchNode(cmd::bench_node::NodeArgs),
+    /// Run a whole evaluation plan on N constellations; resumable.
+    Campaign {
+        #[command(flatten)]
+        target: Target,
+        /// Built-in plan (smoke, paper) or a plan file.
+        #[arg(long, default_value = "smoke")]
+        plan: String,
+        /// Constellations side by side.
+        #[arg(long, default_value_t = 1)]
+        jobs: usize,
+        #[arg(long, default_value = "runs/campaign")]
+        out: PathBuf,
+    },
     /// The paper's tables, tests and figures from a campaign's episodes.jsonl.
     Report {
         /// Campaign folder (holding episodes.jsonl) or an episodes file.
@@ -356,6 +369,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
             })
         }
         Command::BenchNode(args) => cmd::bench_node::run(&args),
+        Command::Campaign { target, plan, jobs, out } => cmd::campaign::run(&target.load()?, &plan, jobs, &out),
         Command::Report { dir, out, json } => cmd::report::run(&dir, out.as_deref(), json),
         Command::Fidelity { suite, reasoner, actor, per_task, json } => {
             cmd::fidelity::run(&cmd::fidelity::FidelityRequest { suite, reasoner, actor, per_task, json })

@@ -222,6 +222,9 @@ pub fn anova_two_way(y: &[Vec<Vec<f64>>]) -> Option<TwoWay> {
 
 /// Bonferroni: `p` times the number of comparisons, at most 1.
 pub fn bonferroni(p: f64, comparisons: usize) -> f64 {
+    if p.is_nan() {
+        return p;
+    }
     (p * comparisons.max(1) as f64).min(1.0)
 }
 

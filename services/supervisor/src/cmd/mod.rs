@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod bench_node;
+pub mod campaign;
 pub mod corrupt;
 pub mod data;
 pub mod demo;

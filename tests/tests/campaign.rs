@@ -1,0 +1,69 @@
+//! The smoke campaign end to end: a plan on a real constellation, every episode appended as it
+//! finishes, a resumed run that re-runs only what a cut-short line lost, and the report.
+
+use cotbus_e2e::Watchdog;
+use std::process::Command;
+use std::time::Duration;
+
+fn cotbus() -> Command {
+    Command::new(cotbus_supervisor::constellation::bin_dir().unwrap().join("cotbus"))
+}
+
+#[test]
+fn smoke_campaign_resumes_without_double_counting_and_reports() {
+    let _w = Watchdog::arm("campaign", Duration::from_secs(600));
+    let out = std::env::temp_dir().join(format!("cotbus-campaign-test-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let run = || {
+        let status = cotbus().args(["campaign", "--plan", "smoke", "--out"]).arg(&out).status().unwrap();
+        assert!(status.success(), "cotbus campaign failed");
+    };
+    run();
+    let file = out.join("episodes.jsonl");
+    let text = std::fs::read_to_string(&file).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    // smoke: skill x 6 conditions + expert x 2, 4 tasks, 1 seed, 2 episodes.
+    assert_eq!(lines.len(), (6 + 2) * 4 * 2);
+    // An interruption mid-write: the last line cut short.
+    let cut = &text[..text.len() - lines.last().unwrap().len() / 2 - 1];
+    std::fs::write(&file, cut).unwrap();
+    run();
+    let text = std::fs::read_to_string(&file).unwrap();
+    let parsed: Vec<serde_json::Value> = text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
+    assert_eq!(parsed.len(), lines.len(), "the lost episode is re-run once, nothing else");
+    let mut keys: Vec<String> = parsed
+        .iter()
+        .map(|v| {
+            format!("{}/{}/{}/{}/{}/{}", v["model"], v["condition"], v["suite"], v["task"], v["seed"], v["episode"])
+        })
+        .collect();
+    keys.sort();
+    keys.dedup();
+    assert_eq!(keys.len(), parsed.len(), "an episode recorded twice");
+
+    let report = cotbus().arg("report").arg(&out).arg("--json").output().unwrap();
+    assert!(report.status.success());
+    let stderr = String::from_utf8_lossy(&report.stderr);
+    assert!(stderr.contains(&format!("episodes.jsonl:{}: skipped", lines.len())), "{stderr}");
+    let rows: Vec<serde_json::Value> =
+        String::from_utf8(report.stdout).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let swap =
+        rows.iter().find(|r| r["model"] == "skill" && r["condition"] == "entity_swap" && r["suite"] == "all").unwrap();
+    // The CoT-faithful skill follows the swapped object and fails.
+    assert!(swap["delta_pp"].as_f64().unwrap() < -50.0, "{swap}");
+    for k in ["t", "p_one_sided", "p_bonferroni", "cohens_d", "ci95_pp", "wilcoxon_p"] {
+        assert!(swap.get(k).is_some(), "{k} missing");
+    }
+    let status = cotbus().arg("report").arg(&out).status().unwrap();
+    assert!(status.success());
+    for f in ["REPORT.md", "success_rates.csv", "comparisons.csv", "eval_info.json", "heatmap_skill.svg"] {
+        assert!(out.join(f).exists(), "{f} not written");
+    }
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("eval_info.json")).unwrap()).unwrap();
+    for k in ["per_task", "per_group", "overall"] {
+        assert!(info.get(k).is_some(), "eval_info lacks {k}");
+    }
+    assert!(info["overall"]["pc_success"].is_number() && info["overall"]["eval_ep_s"].is_number());
+    std::fs::remove_dir_all(&out).unwrap();
+}
