@@ -106,13 +106,21 @@ pub fn run(req: &FidelityRequest) -> Result<()> {
         let (mut all_hop, mut all_swap_max, mut all_swap_sum, mut all_n, mut all_changed) =
             (0f32, 0f32, 0f64, 0usize, 0usize);
         let mut seq = 0;
+        // Inference cost: each CoT written, each actor forward pass, timed alone.
+        let (mut cot_s, mut cot_tokens, mut decode_s, mut decodes) = (0f64, 0usize, Vec::new(), 0usize);
         for s in &suites {
             let (mut hop_max, mut swap_max, mut swap_sum, mut n, mut changed) = (0f32, 0f32, 0f64, 0usize, 0usize);
             for task in suite::all_tasks().iter().filter(|t| t.suite == *s) {
                 let instr_ids = vocab.encode(&task.instruction)?;
                 for obs in observations(task, req.per_task)? {
+                    let t0 = Instant::now();
                     let cot = writer.write(&vocab, &obs, &instr_ids)?;
+                    cot_s += t0.elapsed().as_secs_f64();
+                    cot_tokens += cot.len();
+                    let t0 = Instant::now();
                     let direct = decode(decoder.as_mut(), &vocab, &obs, &task.instruction, &instr_ids, &cot)?;
+                    decode_s.push(t0.elapsed().as_secs_f64());
+                    decodes += 1;
                     seq += 1;
                     let arrived = through_hop(&outbox, &inbox, &cot, seq)?;
                     let ctx = PolicyContext { episode_id: seq, step: obs.step };
@@ -139,8 +147,14 @@ pub fn run(req: &FidelityRequest) -> Result<()> {
             all_n += n;
             all_changed += changed;
         }
+        decode_s.sort_by(f64::total_cmp);
+        let cost = serde_json::json!({
+            "cots": all_n, "reasoner_tokens_per_s": cot_tokens as f64 / cot_s.max(1e-9),
+            "reasoner_ms_per_cot": 1000.0 * cot_s / all_n.max(1) as f64,
+            "actor_ms_per_chunk_median": 1000.0 * decode_s.get(decodes / 2).copied().unwrap_or(f64::NAN),
+        });
         Ok(serde_json::json!({
-            "reasoner": req.reasoner, "actor": req.actor, "per_suite": rows,
+            "reasoner": req.reasoner, "actor": req.actor, "per_suite": rows, "inference": cost,
             "all": { "observations": all_n, "passthrough_max_diff": all_hop, "entity_swap_max_diff": all_swap_max,
                      "entity_swap_mean_max_diff": all_swap_sum / all_n.max(1) as f64, "cots_changed_by_swap": all_changed },
         }))
@@ -171,5 +185,12 @@ pub fn run(req: &FidelityRequest) -> Result<()> {
         line(r["suite"].as_str().unwrap_or("?"), r);
     }
     line("all", &report["all"]);
+    let c = &report["inference"];
+    println!(
+        "inference, one observation at a time: reasoner {:.0} tokens/s ({:.1} ms per CoT), actor {:.2} ms per chunk (median)",
+        c["reasoner_tokens_per_s"].as_f64().unwrap_or(f64::NAN),
+        c["reasoner_ms_per_cot"].as_f64().unwrap_or(f64::NAN),
+        c["actor_ms_per_chunk_median"].as_f64().unwrap_or(f64::NAN)
+    );
     Ok(())
 }
