@@ -4,7 +4,7 @@
 # release build of every binary.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-packages=(libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0)
+packages=(libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 fonts-dejavu-core)
 missing=()
 for p in "${packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

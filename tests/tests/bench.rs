@@ -45,7 +45,13 @@ fn every_path_delivers_every_message_once_in_order_and_intact() {
         let p = |k: &str| r[k].as_u64().unwrap();
         assert!(p("p50_ns") > 0 && p("p50_ns") <= p("p99_ns") && p("p99_ns") <= p("max_ns"), "{r}");
     }
-    for f in ["summary.json", "latency_vs_payload.svg", "cdf_1024.svg", "hdr/event_intercepted_passthrough_1024.hlog"] {
+    for f in [
+        "summary.json",
+        "latency_vs_payload.svg",
+        "latency_vs_payload.png",
+        "cdf_1024.svg",
+        "hdr/event_intercepted_passthrough_1024.hlog",
+    ] {
         assert!(out.join(f).exists(), "{f} not written");
     }
     let leftovers: Vec<String> = std::fs::read_dir("/dev/shm")

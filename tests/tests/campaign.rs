@@ -56,7 +56,14 @@ fn smoke_campaign_resumes_without_double_counting_and_reports() {
     }
     let status = cotbus().arg("report").arg(&out).status().unwrap();
     assert!(status.success());
-    for f in ["REPORT.md", "success_rates.csv", "comparisons.csv", "eval_info.json", "heatmap_skill.svg"] {
+    for f in [
+        "REPORT.md",
+        "success_rates.csv",
+        "comparisons.csv",
+        "eval_info.json",
+        "heatmap_skill.svg",
+        "heatmap_skill.png",
+    ] {
         assert!(out.join(f).exists(), "{f} not written");
     }
     let info: serde_json::Value =

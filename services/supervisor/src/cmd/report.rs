@@ -407,7 +407,7 @@ pub fn run(dir: &Path, out: Option<&Path>, json: bool) -> Result<()> {
     std::fs::write(out.join("eval_info.json"), serde_json::to_string_pretty(&top)?)?;
     figures(&a, &out)?;
     println!(
-        "report of {} episodes written to {} (REPORT.md, CSV, SVG figures, eval_info.json)",
+        "report of {} episodes written to {} (REPORT.md, CSV, SVG and PNG figures, eval_info.json)",
         a.episodes,
         out.display()
     );
