@@ -12,7 +12,7 @@ INITS=${INITS:-80}
 NOISE=${NOISE:-0.15}
 REASONER_STEPS=${REASONER_STEPS:-4000}
 ACTOR_STEPS=${ACTOR_STEPS:-6000}
-CONTROL_STEPS=${CONTROL_STEPS:-6000}
+CONTROL_STEPS=${CONTROL_STEPS:-3000}
 started=$(date +%s)
 ./target/release/cotbus data collect --suite all --inits "$INITS" --noise "$NOISE" --out "$DATA"
 ./target/release/cotbus train reasoner --data "$DATA" --steps "$REASONER_STEPS" --seed 0 --out "$OUT"

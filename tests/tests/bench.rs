@@ -13,7 +13,7 @@ fn every_path_delivers_every_message_once_in_order_and_intact() {
     let exe = cotbus_supervisor::constellation::bin_dir().unwrap().join("cotbus");
     let child = Command::new(exe)
         .args(["bench", "--payload-tokens", "16,1024", "--samples", "40", "--policy", "passthrough"])
-        .args(["--policy", "random_tokens:fraction=0.5", "--wait", "event,spin", "--out"])
+        .args(["--policy", "random_tokens:fraction=0.5", "--policy", "entity_swap", "--wait", "event,spin", "--out"])
         .arg(&out)
         .arg("--json")
         .stdout(Stdio::piped())
@@ -24,21 +24,22 @@ fn every_path_delivers_every_message_once_in_order_and_intact() {
     assert!(output.status.success(), "cotbus bench failed");
     let rows: Vec<serde_json::Value> =
         String::from_utf8(output.stdout).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
-    // 2 waits x 2 payloads x (direct, uds, tcp + intercepted under each of 2 policies).
-    assert_eq!(rows.len(), 2 * 2 * 5, "{rows:#?}");
+    // 2 waits x 2 payloads x (direct, uds, tcp + intercepted under each of 3 policies); entity_swap
+    // changes message lengths, which must not be mistaken for losses.
+    assert_eq!(rows.len(), 2 * 2 * 6, "{rows:#?}");
     for r in &rows {
         let keys = ["path", "policy", "payload_tokens", "wait", "samples", "p50_ns", "p90_ns", "p99_ns", "p999_ns"];
         for k in keys.iter().chain(&["max_ns", "mean_ns"]) {
             assert!(r.get(*k).is_some(), "row lacks {k}: {r}");
         }
-        let phases = if r["path"] == "intercepted" { 1 } else { 2 };
+        let phases = if r["path"] == "intercepted" { 1 } else { 3 };
         assert_eq!(r["sent"], 40 * phases, "{r}");
         assert_eq!(r["delivered"], r["sent"], "lost messages: {r}");
         assert_eq!(r["lost"], 0, "{r}");
         assert_eq!(r["reordered"], 0, "{r}");
-        let corrupting = r["policy"].as_str().unwrap().starts_with("random_tokens");
+        let corrupting = r["policy"] != "passthrough" && r["policy"] != "none";
         if corrupting {
-            assert!(r["altered"].as_u64().unwrap() > 30, "random_tokens left payloads whole: {r}");
+            assert!(r["altered"].as_u64().unwrap() > 30, "the policy left payloads whole: {r}");
         } else {
             assert_eq!(r["altered"], 0, "payload damaged in transit: {r}");
         }

@@ -6,7 +6,9 @@
 //! Paths, interleaved message by message: `direct` (iceoryx2, source to sink), `intercepted`
 //! (iceoryx2, source to relay to sink), `uds` and `tcp` (the same bytes over a Unix-domain and a
 //! TCP loopback stream). Every message carries a sequence number and the FNV-1a hash of its
-//! payload (iceoryx2: in the token header's `episode_id`; sockets: in the frame header).
+//! payload (iceoryx2: in the token header's `episode_id`; sockets: in the frame header), and its
+//! size class, the payload length as sent (iceoryx2: in `step`), since a text-level policy may
+//! change the length on the way.
 
 use anyhow::{bail, Context, Result};
 use cotbus_interceptor::service::{forward, HopPolicy};
@@ -275,7 +277,7 @@ fn sink(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
                 }
                 local.push(Arrival {
                     path: if intercepted { path_index("intercepted") } else { path_index("direct") },
-                    payload_tokens: ids.len() as u32,
+                    payload_tokens: h.step,
                     sequence: h.sequence,
                     sent_ns: sent,
                     relay_recv_ns: relay_recv,
@@ -305,7 +307,9 @@ fn relay(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
     let mut policy = HopPolicy::new(&spec)?;
     let bus = Bus::open(id, "bench-relay")?;
     let raw = bus.token_inbox(TOPIC_RAW)?;
-    let out = bus.token_outbox(TOPIC_DELIVERED, args.max_tokens)?;
+    // A text-level policy may lengthen a message (entity names differ in length): leave room, or
+    // the hop refuses the longer message and the sink counts it lost.
+    let out = bus.token_outbox(TOPIC_DELIVERED, args.max_tokens * 2 + 64)?;
     let waitset = bus::new_waitset()?;
     let _g = bus::attach(&waitset, raw.listener())?;
     ready();
@@ -353,7 +357,8 @@ fn source(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
     let mut sent = Sent::default();
     let mut frame = Vec::new();
     let send_iox = |out: &TokenOutbox, hop: Hop, seq: u64, ids: &[u32]| -> Result<()> {
-        let header = TokenHeader { sequence: seq, episode_id: fnv1a(ids), ..TokenHeader::default() };
+        let header =
+            TokenHeader { sequence: seq, episode_id: fnv1a(ids), step: ids.len() as u32, ..TokenHeader::default() };
         out.send_marked(header, ids, |h| h.stamp.mark_send(hop))?;
         Ok(())
     };
