@@ -19,6 +19,7 @@ use ipc_schema::messages::InterceptedHop;
 use serde::Deserialize;
 use std::collections::{BTreeSet, VecDeque};
 use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Mutex;
 
 /// A campaign plan.
@@ -182,11 +183,20 @@ pub fn run(base: &ConstellationConfig, plan_name: &str, jobs: usize, out: &Path)
             .progress_chars("=> "),
     );
     let started = std::time::Instant::now();
+    // Set when any worker stops on an error or an interruption (the termination request is seen
+    // by one bus node only): the others stop at their next episode boundary.
+    let stop = AtomicBool::new(false);
     std::thread::scope(|scope| -> Result<()> {
         let workers: Vec<_> = (0..jobs.max(1))
             .map(|k| {
-                let (queue, results, bar) = (&queue, &results, &bar);
-                scope.spawn(move || worker(base, k, queue, results, bar))
+                let (queue, results, bar, stop) = (&queue, &results, &bar, &stop);
+                scope.spawn(move || {
+                    let outcome = worker(base, k, queue, results, bar, stop);
+                    if outcome.is_err() {
+                        stop.store(true, Ordering::Relaxed);
+                    }
+                    outcome
+                })
             })
             .collect();
         let mut first_error = None;
@@ -217,9 +227,10 @@ fn worker(
     queue: &Mutex<VecDeque<Block>>,
     results: &Mutex<ResultsFile>,
     bar: &ProgressBar,
+    stop: &AtomicBool,
 ) -> Result<()> {
     let mut current: Option<(String, String, Constellation)> = None;
-    loop {
+    while !stop.load(Ordering::Relaxed) {
         let Some(block) = queue.lock().expect("queue lock").pop_front() else { break };
         if current.as_ref().is_none_or(|(m, r, _)| *m != block.model || *r != block.reasoner) {
             if let Some((_, _, mut c)) = current.take() {
@@ -242,6 +253,9 @@ fn worker(
         let mut driver = Driver::Owned(c);
         bar.set_message(format!("{} {}", block.model, block.condition));
         for spec in &block.specs {
+            if stop.load(Ordering::Relaxed) {
+                break;
+            }
             let record = runner.run(&mut driver, *spec, &block.condition, &block.model)?;
             results.lock().expect("results lock").append(&record)?;
             bar.inc(1);
