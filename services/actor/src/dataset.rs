@@ -161,6 +161,7 @@ pub fn read_jsonl(path: &Path) -> Result<Vec<Sample>, DatasetError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use cotbus_simulator::{suite, Suite};
     #[test]
     fn collected_chunks_round_trip_and_use_training_states_only() {
         let vocab = Vocab::load_default().unwrap();
