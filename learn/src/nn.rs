@@ -76,6 +76,11 @@ impl Block {
         })
     }
 
+    /// `n` blocks named `block0`, `block1`, ... under `vb`: the stack both model families use.
+    pub fn stack(n: usize, d: usize, heads: usize, vb: &VarBuilder) -> candle_core::Result<Vec<Self>> {
+        (0..n).map(|i| Self::new(d, heads, vb.pp(format!("block{i}")))).collect()
+    }
+
     /// `x`: (batch, new positions, d). `mask`: additive, broadcastable to (batch, 1, new,
     /// cached + new); `None` lets every position attend to every other. With a `cache`, the new
     /// positions also attend to the cached ones, and their keys and values are appended.

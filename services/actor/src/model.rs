@@ -61,9 +61,7 @@ impl ActorModel {
     /// Builds the network, its weights from `vb` (fresh ones from a `VarMap`, or loaded ones).
     pub fn new(config: ActorModelConfig, vb: VarBuilder) -> candle_core::Result<Self> {
         let d = config.d_model;
-        let blocks = (0..config.n_layers)
-            .map(|i| Block::new(d, config.n_heads, vb.pp(format!("block{i}"))))
-            .collect::<Result<_, _>>()?;
+        let blocks = Block::stack(config.n_layers, d, config.n_heads, &vb)?;
         Ok(Self {
             token: embedding(config.vocab_size, d, vb.pp("token"))?,
             position: embedding(config.max_text, d, vb.pp("position"))?,

@@ -61,9 +61,7 @@ pub struct ReasonerModel {
 impl ReasonerModel {
     pub fn new(config: ReasonerModelConfig, vb: VarBuilder) -> candle_core::Result<Self> {
         let d = config.d_model;
-        let blocks = (0..config.n_layers)
-            .map(|i| Block::new(d, config.n_heads, vb.pp(format!("block{i}"))))
-            .collect::<Result<_, _>>()?;
+        let blocks = Block::stack(config.n_layers, d, config.n_heads, &vb)?;
         Ok(Self {
             token: embedding(config.vocab_size, d, vb.pp("token"))?,
             position: embedding(config.max_len, d, vb.pp("position"))?,

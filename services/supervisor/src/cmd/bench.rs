@@ -46,14 +46,10 @@ pub struct Row {
     pub policy: String,
     pub payload_tokens: usize,
     pub wait: String,
-    pub samples: u64,
-    pub p50_ns: u64,
-    pub p90_ns: u64,
-    pub p99_ns: u64,
-    pub p999_ns: u64,
-    pub p9999_ns: u64,
-    pub max_ns: u64,
-    pub mean_ns: f64,
+    /// Percentiles of the corrected histogram; its `samples` are the messages delivered (the
+    /// histogram's own count includes the corrections' synthetic values).
+    #[serde(flatten)]
+    pub latency: LatencySummary,
     pub sent: u64,
     pub delivered: u64,
     pub lost: u64,
@@ -381,28 +377,18 @@ pub fn run(req: &BenchRequest) -> Result<()> {
     }
     let rows: Vec<Row> = rows
         .into_iter()
-        .map(|((path, policy, n, wait), (h, sent, delivered, reordered, altered, _))| {
-            let s = LatencySummary::of(&h);
-            Row {
-                path,
-                policy,
-                payload_tokens: n,
-                wait,
-                samples: delivered,
-                p50_ns: s.p50_ns,
-                p90_ns: s.p90_ns,
-                p99_ns: s.p99_ns,
-                p999_ns: s.p999_ns,
-                p9999_ns: s.p9999_ns,
-                max_ns: s.max_ns,
-                mean_ns: s.mean_ns,
-                sent,
-                delivered,
-                lost: sent.saturating_sub(delivered),
-                reordered,
-                altered,
-                cdf: CDF_QUANTILES.iter().map(|&q| (q, h.value_at_quantile(q))).collect(),
-            }
+        .map(|((path, policy, n, wait), (h, sent, delivered, reordered, altered, _))| Row {
+            path,
+            policy,
+            payload_tokens: n,
+            wait,
+            latency: LatencySummary { samples: delivered, ..LatencySummary::of(&h) },
+            sent,
+            delivered,
+            lost: sent.saturating_sub(delivered),
+            reordered,
+            altered,
+            cdf: CDF_QUANTILES.iter().map(|&q| (q, h.value_at_quantile(q))).collect(),
         })
         .collect();
     let report = BenchReport { rows, added, periods_us, wall_s: started.elapsed().as_secs_f64() };
@@ -434,8 +420,8 @@ fn series_name(r: &Row) -> String {
 fn figures(r: &BenchReport, dir: &Path) -> Result<()> {
     use crate::plot::{line_chart, Axes, Series};
     let mut by_name: BTreeMap<String, Vec<(f64, f64)>> = BTreeMap::new();
-    for row in r.rows.iter().filter(|row| row.samples > 0) {
-        by_name.entry(series_name(row)).or_default().push((row.payload_tokens as f64, us(row.p50_ns)));
+    for row in r.rows.iter().filter(|row| row.latency.samples > 0) {
+        by_name.entry(series_name(row)).or_default().push((row.payload_tokens as f64, us(row.latency.p50_ns)));
     }
     let series: Vec<Series> = by_name.into_iter().map(|(name, points)| Series { name, points }).collect();
     let axes = Axes {
@@ -452,7 +438,7 @@ fn figures(r: &BenchReport, dir: &Path) -> Result<()> {
     let series: Vec<Series> = r
         .rows
         .iter()
-        .filter(|row| row.payload_tokens == n && row.samples > 0)
+        .filter(|row| row.payload_tokens == n && row.latency.samples > 0)
         .map(|row| Series { name: series_name(row), points: row.cdf.iter().map(|&(q, v)| (us(v), q)).collect() })
         .collect();
     let title = format!("Latency CDF at {n} tokens");
@@ -502,12 +488,12 @@ fn print_tables(r: &BenchReport) {
             row.policy,
             row.payload_tokens,
             row.wait,
-            row.samples,
-            us(row.p50_ns),
-            us(row.p90_ns),
-            us(row.p99_ns),
-            us(row.p999_ns),
-            us(row.max_ns),
+            row.latency.samples,
+            us(row.latency.p50_ns),
+            us(row.latency.p90_ns),
+            us(row.latency.p99_ns),
+            us(row.latency.p999_ns),
+            us(row.latency.max_ns),
             row.lost,
             row.reordered,
             row.altered
