@@ -167,6 +167,9 @@ pub fn quiet_iceoryx2_logs() {
 pub struct Bus {
     id: ConstellationId,
     node: Node<Svc>,
+    /// How many unread samples a subscriber of a slice topic holds before the publisher
+    /// overwrites the oldest (iceoryx2's safe overflow). Every opener of a topic must agree.
+    slice_buffer: usize,
 }
 
 // Quality of service shared by every creator and opener (they must agree to open one service).
@@ -191,7 +194,15 @@ impl Bus {
             .map_err(|e| BusError::Node { node: node_name.to_string(), message: format!("{e:?}") })?;
         // A crashed predecessor (kill -9) leaves its node marked dead; reclaim its resources now.
         let _ = node.try_cleanup_dead_nodes();
-        Ok(Self { id: id.clone(), node })
+        Ok(Self { id: id.clone(), node, slice_buffer: SUBSCRIBER_BUFFER })
+    }
+
+    /// Deeper subscriber queues on this node's slice topics: for a process (the latency bench)
+    /// whose receiver may fall more than the default 16 samples behind and must not lose one.
+    /// Every process on those topics must ask for the same depth.
+    pub fn with_slice_buffer(mut self, depth: usize) -> Self {
+        self.slice_buffer = depth.max(1);
+        self
     }
 
     /// The constellation this bus belongs to.
@@ -290,7 +301,7 @@ impl Bus {
             .user_header::<H>()
             .max_publishers(MAX_PUBLISHERS)
             .max_subscribers(MAX_SUBSCRIBERS)
-            .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
+            .subscriber_max_buffer_size(self.slice_buffer)
             .max_nodes(MAX_NODES)
             .open_or_create()
             .map_err(|e| err_service(&full, e))?;
@@ -318,7 +329,7 @@ impl Bus {
     pub fn slice_inbox<T: SliceElement, H: SliceHeader>(&self, topic: &str) -> Result<SliceInbox<T, H>, BusError> {
         let (full, service) = self.slice_service::<T, H>(topic)?;
         let subscriber =
-            service.subscriber_builder().buffer_size(SUBSCRIBER_BUFFER).create().map_err(|e| err_port(&full, e))?;
+            service.subscriber_builder().buffer_size(self.slice_buffer).create().map_err(|e| err_port(&full, e))?;
         Ok(SliceInbox { subscriber, listener: self.listener(topic)?, service: full })
     }
 

@@ -148,13 +148,20 @@ enum Command {
     Train {
         /// reasoner (writes the CoT), actor (the reasoning actor; alias reasoning) or control.
         model: String,
-        /// Folder holding demos.jsonl.
-        #[arg(long, default_value = "data")]
-        data: PathBuf,
+        /// Folders holding demos.jsonl (comma-separated: their samples are pooled).
+        #[arg(long, value_delimiter = ',', default_value = "data")]
+        data: Vec<PathBuf>,
         #[arg(long, default_value_t = 3000)]
         steps: usize,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Peak learning rate (after warm-up; cosine decay to the end).
+        #[arg(long, default_value_t = 1e-3)]
+        lr: f64,
+        /// Fine-tune: start from the weights of this model in this models folder (for example
+        /// assets/models) instead of seeded random ones.
+        #[arg(long)]
+        init: Option<PathBuf>,
         #[arg(long, default_value_os_t = cotbus_actor::decoder::models_dir())]
         out: PathBuf,
     },
@@ -175,6 +182,10 @@ enum Command {
         /// Base interval between two sends, microseconds.
         #[arg(long, default_value_t = 200)]
         period_us: u64,
+        /// Leave the spin-mode endpoints unpinned (by default each spinning receiver is pinned
+        /// to a CPU of its own where there are CPUs enough; see the README).
+        #[arg(long)]
+        no_pin: bool,
         #[arg(long, default_value = "runs/bench")]
         out: PathBuf,
         #[arg(long)]
@@ -318,6 +329,17 @@ enum DataAction {
         /// every second initial state (DART); labels stay the expert's. 0: clean rollouts only.
         #[arg(long, default_value_t = 0.0)]
         noise: f32,
+        /// DAgger: a learned actor (reasoning or control, from the models folder) executes the
+        /// chunks instead of the expert; every chunk is still labelled with the expert's.
+        #[arg(long)]
+        driver: Option<String>,
+        /// With --driver: the share of chunks (drawn per chunk) the expert executes instead.
+        #[arg(long, default_value_t = 0.0)]
+        expert_share: f64,
+        /// The first training initial state to use (offset past those of an earlier collection,
+        /// so two collections do not repeat states).
+        #[arg(long, default_value_t = 0)]
+        first: u32,
         /// Worker threads (one task at a time each).
         #[arg(long, default_value_t = 2)]
         jobs: usize,
@@ -357,13 +379,14 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
             cmd::run::run(&target.load()?, &req)
         }
         Command::Demo { episodes } => cmd::demo::run(episodes),
-        Command::Bench { payload_tokens, samples, wait, policies, period_us, out, json } => {
+        Command::Bench { payload_tokens, samples, wait, policies, period_us, no_pin, out, json } => {
             cmd::bench::run(&cmd::bench::BenchRequest {
                 payloads: payload_tokens,
                 samples,
                 waits: wait,
                 policies,
                 period_us,
+                pin: !no_pin,
                 out,
                 json,
             })
@@ -388,9 +411,12 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Render { suite, task, seed, episode, camera, steps, out } => {
             cmd::render::run(&suite, task, seed, episode, &camera, steps, &out)
         }
-        Command::Train { model, data, steps, seed, out } => cmd::train::run(&model, &data, steps, seed, &out),
-        Command::Data { action: DataAction::Collect { suite, inits, noise, jobs, out } } => {
-            cmd::data::collect(&suite, inits, noise, jobs, &out)
+        Command::Train { model, data, steps, seed, lr, init, out } => {
+            cmd::train::run(&cmd::train::TrainRequest { model, data, steps, seed, lr, init, out })
+        }
+        Command::Data { action: DataAction::Collect { suite, inits, noise, driver, expert_share, first, jobs, out } } => {
+            let req = cmd::data::CollectRequest { suite, inits, noise, driver, expert_share, first, jobs, out };
+            cmd::data::collect(&req)
         }
         Command::Tokenizer { action: TokenizerAction::Train { out, inits } } => cmd::tokenizer::train(&out, inits),
     }

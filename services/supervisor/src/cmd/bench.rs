@@ -34,8 +34,92 @@ pub struct BenchRequest {
     pub policies: Vec<String>,
     /// Base interval between two sends, microseconds (raised where a policy is slower).
     pub period_us: u64,
+    /// Pin the endpoints to CPUs (see `Placement`).
+    pub pin: bool,
     pub out: PathBuf,
     pub json: bool,
+}
+
+/// Where the three endpoints run in spin mode. Spinning receivers get a core of their own
+/// where there are cores enough, so they are never descheduled: with three or more CPUs each
+/// endpoint has one; with two, the sink (the end of every path) has one and the source shares
+/// the relay's (the source sleeps between sends, so the relay has the core whenever a message
+/// is in flight, after one context switch); with one, or unpinned, all share and spinning
+/// receivers yield. Event mode is left to the scheduler, as the constellation's services are:
+/// pinning a sleeping receiver makes every wake-up a cross-CPU one (about 50 us here).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct Placement {
+    pub source: Option<usize>,
+    pub relay: Option<usize>,
+    pub sink: Option<usize>,
+    /// The relay shares its CPU with the source (so it yields while it spins).
+    pub relay_shares: bool,
+    /// The sink shares its CPU.
+    pub sink_shares: bool,
+    /// Where the sink's socket readers run: off the CPU its iceoryx2 loop spins on.
+    pub sockets: Option<usize>,
+}
+
+impl Placement {
+    /// The placement on `cpus`, the CPUs this process may run on.
+    pub fn on(cpus: &[usize]) -> Placement {
+        match cpus {
+            [a, b, c, rest @ ..] => Placement {
+                source: Some(*a),
+                relay: Some(*b),
+                sink: Some(*c),
+                relay_shares: false,
+                sink_shares: false,
+                sockets: Some(rest.first().copied().unwrap_or(*a)),
+            },
+            [a, b] => Placement {
+                source: Some(*a),
+                relay: Some(*a),
+                sink: Some(*b),
+                relay_shares: true,
+                sink_shares: false,
+                sockets: Some(*a),
+            },
+            _ => Placement::unpinned(),
+        }
+    }
+
+    pub fn unpinned() -> Placement {
+        Placement { source: None, relay: None, sink: None, relay_shares: true, sink_shares: true, sockets: None }
+    }
+
+    /// The placement for this process: its allowed CPUs, or unpinned when `pin` is off.
+    pub fn for_this_process(pin: bool) -> Result<Placement> {
+        if !pin {
+            return Ok(Placement::unpinned());
+        }
+        let set = nix::sched::sched_getaffinity(nix::unistd::Pid::from_raw(0)).context("reading the CPU affinity")?;
+        let cpus: Vec<usize> = (0..nix::sched::CpuSet::count()).filter(|&c| set.is_set(c).unwrap_or(false)).collect();
+        Ok(Placement::on(&cpus))
+    }
+
+    /// The bench-node arguments of `role`.
+    fn args(&self, role: &str, wait: WaitMode) -> Vec<String> {
+        if wait == WaitMode::Event {
+            return Vec::new();
+        }
+        let (cpu, shares) = match role {
+            "source" => (self.source, true),
+            "relay" => (self.relay, self.relay_shares),
+            _ => (self.sink, self.sink_shares),
+        };
+        let mut a = Vec::new();
+        if let Some(c) = cpu {
+            a.extend(["--cpu".to_string(), c.to_string()]);
+        }
+        if shares {
+            a.push("--share-core".into());
+        }
+        if let (Some(c), "sink") = (self.sockets, role) {
+            a.extend(["--socket-cpu".to_string(), c.to_string()]);
+        }
+        a
+    }
 }
 
 /// One (path, policy, payload, wait) distribution.
@@ -83,22 +167,31 @@ pub struct BenchReport {
     pub rows: Vec<Row>,
     pub added: Vec<Added>,
     pub periods_us: BTreeMap<String, Vec<u64>>,
+    pub placement: Placement,
     pub wall_s: f64,
 }
 
-/// The interval for `payload` tokens under `policy`: the base, or four times the policy's own
-/// cost (measured here on the same payload) when that is longer, so the relay keeps up.
-fn period_for(policy: &str, payload: &[u32], base_us: u64, vocab: &Vocab) -> Result<u64> {
+/// The interval for `n`-token payloads under `policy`: the base, or four times the longest of
+/// the policy's own cost and the source's cost of preparing a message (both measured here),
+/// so that the relay keeps up and the source, which shares the relay's core on two CPUs, is idle
+/// most of the time.
+fn period_for(policy: &str, base: &[u32], n: usize, base_us: u64, vocab: &Vocab) -> Result<u64> {
     let p = build_policy(&PolicySpec::parse(policy)?)?;
-    let started = Instant::now();
     let reps = 3;
+    let started = Instant::now();
+    let payload = super::bench_node::payload(base, n, 1, vocab.size());
+    for _ in 0..reps {
+        std::hint::black_box(super::bench_node::fnv1a(std::hint::black_box(&payload)));
+    }
+    let prepare_us = started.elapsed().as_micros() as u64 / reps;
+    let started = Instant::now();
     for k in 0..reps {
-        p.apply(payload, PolicyContext { episode_id: k, step: 0 }, vocab)?;
+        p.apply(&payload, PolicyContext { episode_id: k, step: 0 }, vocab)?;
     }
     let cost_us = started.elapsed().as_micros() as u64 / reps;
     // Sockets move ~1 GB/s on loopback; leave them room for the largest frames too.
-    let socket_us = (payload.len() as u64 * 4) / 1000 * 2;
-    Ok(base_us.max(4 * cost_us).max(socket_us))
+    let socket_us = (n as u64 * 4) / 1000 * 2;
+    Ok(base_us.max(4 * cost_us.max(prepare_us)).max(socket_us))
 }
 
 struct Node {
@@ -164,6 +257,7 @@ fn await_exit(node: &mut Node, limit: Duration) -> Result<()> {
 /// One phase: a sink, a relay under `policy`, a source; returns the arrivals and the sent counts.
 fn run_phase(
     req: &BenchRequest,
+    placement: &Placement,
     wait: WaitMode,
     policy: &str,
     samples: &[usize],
@@ -207,6 +301,7 @@ fn run_phase(
         if let Some(o) = out {
             a.extend(["--out".into(), o.display().to_string()]);
         }
+        a.extend(placement.args(role, wait));
         a
     };
     let sink_out = dir.join("sink.json");
@@ -316,14 +411,17 @@ pub fn run(req: &BenchRequest) -> Result<()> {
         BTreeMap::new();
     let mut added = Vec::new();
     let mut periods_us = BTreeMap::new();
+    let placement = Placement::for_this_process(req.pin)?;
+    if !req.json {
+        eprintln!("bench: placement {placement:?}");
+    }
     for &wait in &req.waits {
         let wait_name = format!("{wait:?}").to_lowercase();
         for policy in &req.policies {
             let mut periods = Vec::new();
             let mut samples = Vec::new();
             for &n in &req.payloads {
-                let payload = super::bench_node::payload(&base, n, 1, vocab.size());
-                let period = period_for(policy, &payload, req.period_us, &vocab)?;
+                let period = period_for(policy, &base, n, req.period_us, &vocab)?;
                 // A slow policy at a large payload gets fewer samples: each phase stays under a
                 // minute per payload.
                 let cap = (60_000_000 / (period * PATHS.len() as u64)).max(50) as usize;
@@ -334,7 +432,7 @@ pub fn run(req: &BenchRequest) -> Result<()> {
                 eprintln!("bench: wait {wait_name}, policy {policy}, samples {samples:?}, intervals {periods:?} us");
             }
             periods_us.insert(format!("{wait_name}/{policy}"), periods.clone());
-            let (arrivals, sent) = run_phase(req, wait, policy, &samples, &periods, &req.out)?;
+            let (arrivals, sent) = run_phase(req, &placement, wait, policy, &samples, &periods, &req.out)?;
             let by_cell = cells(&arrivals);
             for (k, &n) in req.payloads.iter().enumerate() {
                 let interval = periods[k] * 1000 * PATHS.len() as u64;
@@ -391,7 +489,7 @@ pub fn run(req: &BenchRequest) -> Result<()> {
             cdf: CDF_QUANTILES.iter().map(|&q| (q, h.value_at_quantile(q))).collect(),
         })
         .collect();
-    let report = BenchReport { rows, added, periods_us, wall_s: started.elapsed().as_secs_f64() };
+    let report = BenchReport { rows, added, periods_us, placement, wall_s: started.elapsed().as_secs_f64() };
     std::fs::write(req.out.join("summary.json"), serde_json::to_string_pretty(&report)?)?;
     figures(&report, &req.out)?;
     if req.json {
@@ -519,5 +617,30 @@ fn print_tables(r: &BenchReport) {
             auc,
             acc
         );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn receivers_get_a_core_of_their_own_where_there_are_cores_enough() {
+        let three = Placement::on(&[2, 5, 7, 9]);
+        assert_eq!((three.source, three.relay, three.sink), (Some(2), Some(5), Some(7)));
+        assert!(!three.relay_shares && !three.sink_shares);
+        assert_eq!(three.args("relay", WaitMode::Spin), vec!["--cpu", "5"]);
+        // Two CPUs: the sink alone, the relay beside the sleeping source (and so yielding).
+        let two = Placement::on(&[0, 1]);
+        assert_eq!((two.source, two.relay, two.sink), (Some(0), Some(0), Some(1)));
+        assert_eq!(two.args("relay", WaitMode::Spin), vec!["--cpu", "0", "--share-core"]);
+        assert_eq!(two.args("sink", WaitMode::Spin), vec!["--cpu", "1", "--socket-cpu", "0"]);
+        // Waiting on events, placement is the scheduler's.
+        assert!(two.args("sink", WaitMode::Event).is_empty());
+        assert_eq!(three.sockets, Some(9));
+        assert_eq!(Placement::on(&[0, 1, 2]).sockets, Some(0));
+        // One CPU: nothing to gain from pinning; everyone yields.
+        assert_eq!(Placement::on(&[3]), Placement::unpinned());
+        assert_eq!(Placement::unpinned().args("sink", WaitMode::Spin), vec!["--share-core"]);
     }
 }

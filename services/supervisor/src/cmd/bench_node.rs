@@ -28,6 +28,10 @@ use std::time::{Duration, Instant};
 pub const TOPIC_DIRECT: &str = "bench/direct";
 pub const TOPIC_RAW: &str = "bench/raw";
 pub const TOPIC_DELIVERED: &str = "bench/delivered";
+/// Subscriber queue depth of the bench's topics: four times iceoryx2's default of 16, so a
+/// receiver descheduled for tens of milliseconds on a busy machine is late, not lossy (the
+/// publisher overwrites the oldest sample of a full queue).
+pub const BENCH_QUEUE_DEPTH: usize = 64;
 /// Sequence number of the end-of-run marker each path carries last.
 pub const END: u64 = u64::MAX;
 
@@ -40,7 +44,8 @@ pub const PATHS: [&str; 4] = ["direct", "intercepted", "uds", "tcp"];
 pub enum WaitMode {
     /// Sleep on the iceoryx2 event (a WaitSet), as the constellation's services do.
     Event,
-    /// Poll the subscriber in a loop, yielding the core between polls.
+    /// Poll the subscriber in a busy loop: with a core of its own a node never gives it up; one
+    /// that shares its core (see `--share-core`) yields it between polls.
     Spin,
 }
 
@@ -73,6 +78,18 @@ pub struct NodeArgs {
     pub uds: std::path::PathBuf,
     #[arg(long)]
     pub tcp_port: u16,
+    /// Pin this process to this CPU (sched_setaffinity), so the scheduler cannot move it.
+    #[arg(long)]
+    pub cpu: Option<usize>,
+    /// Sink: pin its socket reader threads to this CPU (not the one its iceoryx2 loop spins on).
+    #[arg(long)]
+    pub socket_cpu: Option<usize>,
+    /// Another bench process runs on this CPU: in spin mode, yield between polls.
+    #[arg(long)]
+    pub share_core: bool,
+    /// Depth of the iceoryx2 subscriber queues (all three nodes must agree).
+    #[arg(long, default_value_t = BENCH_QUEUE_DEPTH)]
+    pub queue_depth: usize,
     /// Where the source or the sink writes its record.
     #[arg(long)]
     pub out: Option<std::path::PathBuf>,
@@ -99,14 +116,13 @@ pub struct Sent {
     pub counts: Vec<(u8, u32, u64)>,
 }
 
-/// FNV-1a over the token ids.
+/// FNV-1a over the token ids, a word at a time (a quarter of the byte-wise cost: the source
+/// hashes every message before sending it, the receivers after).
 pub fn fnv1a(ids: &[u32]) -> u64 {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for id in ids {
-        for b in id.to_le_bytes() {
-            h ^= b as u64;
-            h = h.wrapping_mul(0x0000_0100_0000_01b3);
-        }
+    for &id in ids {
+        h ^= id as u64;
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
     }
     h
 }
@@ -115,10 +131,15 @@ pub fn fnv1a(ids: &[u32]) -> u64 {
 /// mixed into the first id so that consecutive messages differ.
 pub fn payload(base: &[u32], n: usize, sequence: u64, vocab_size: u32) -> Vec<u32> {
     let mut v: Vec<u32> = base.iter().copied().cycle().take(n).collect();
-    if let Some(first) = v.first_mut() {
-        *first = ((*first as u64 + sequence) % vocab_size as u64) as u32;
-    }
+    mark_sequence(&mut v, base, sequence, vocab_size);
     v
+}
+
+/// Mixes `sequence` into the first id of a payload built from `base`.
+fn mark_sequence(ids: &mut [u32], base: &[u32], sequence: u64, vocab_size: u32) {
+    if let (Some(first), Some(&b)) = (ids.first_mut(), base.first()) {
+        *first = ((b as u64 + sequence) % vocab_size as u64) as u32;
+    }
 }
 
 /// The token ids the synthetic CoTs are made of.
@@ -132,10 +153,10 @@ pub fn base_cot(vocab: &Vocab) -> Result<Vec<u32>> {
 // Socket frames: sequence, hash, send time (u64 each), then the payload length (u32) and the ids.
 const FRAME_HEADER: usize = 8 * 3 + 4;
 
-fn write_frame(w: &mut impl Write, buf: &mut Vec<u8>, sequence: u64, ids: &[u32]) -> std::io::Result<()> {
+fn write_frame(w: &mut impl Write, buf: &mut Vec<u8>, sequence: u64, hash: u64, ids: &[u32]) -> std::io::Result<()> {
     buf.clear();
     buf.extend_from_slice(&sequence.to_le_bytes());
-    buf.extend_from_slice(&fnv1a(ids).to_le_bytes());
+    buf.extend_from_slice(&hash.to_le_bytes());
     buf.extend_from_slice(&0u64.to_le_bytes());
     buf.extend_from_slice(&(ids.len() as u32).to_le_bytes());
     for id in ids {
@@ -180,6 +201,9 @@ fn path_index(name: &str) -> u8 {
 /// Runs one endpoint until its part of the run is done.
 pub fn run(args: &NodeArgs) -> Result<()> {
     let id = ConstellationId::new(&args.id)?;
+    if let Some(cpu) = args.cpu {
+        pin_to(cpu)?;
+    }
     match args.role.as_str() {
         "sink" => sink(args, &id),
         "relay" => relay(args, &id),
@@ -188,10 +212,38 @@ pub fn run(args: &NodeArgs) -> Result<()> {
     }
 }
 
+fn sleep_until(t: Instant) {
+    let now = Instant::now();
+    if t > now {
+        std::thread::sleep(t - now);
+    }
+}
+
+/// Pins the calling thread (and the threads it starts later) to one CPU.
+fn pin_to(cpu: usize) -> Result<()> {
+    let mut set = nix::sched::CpuSet::new();
+    set.set(cpu).with_context(|| format!("CPU {cpu} is out of range"))?;
+    nix::sched::sched_setaffinity(nix::unistd::Pid::from_raw(0), &set)
+        .with_context(|| format!("pinning to CPU {cpu}"))?;
+    Ok(())
+}
+
+/// One idle turn of a receive loop: sleep on the event, or spin (yielding when the core is shared).
+fn idle_turn(args: &NodeArgs, waitset: &iceoryx2::waitset::WaitSet<bus::Svc>) -> Result<()> {
+    match args.wait {
+        WaitMode::Event => {
+            bus::wait(waitset, Duration::from_millis(100))?;
+        }
+        WaitMode::Spin if args.share_core => std::thread::yield_now(),
+        WaitMode::Spin => std::hint::spin_loop(),
+    }
+    Ok(())
+}
+
 /// Waits for the next message on `inboxes` (event or spin), then drains them all into `take`.
 /// Returns false after `idle` with nothing.
 fn wait_any(
-    mode: WaitMode,
+    args: &NodeArgs,
     waitset: &iceoryx2::waitset::WaitSet<bus::Svc>,
     inboxes: &[&TokenInbox],
     idle: Duration,
@@ -214,17 +266,12 @@ fn wait_any(
         if Instant::now() > deadline {
             return Ok(false);
         }
-        match mode {
-            WaitMode::Event => {
-                bus::wait(waitset, Duration::from_millis(100))?;
-            }
-            WaitMode::Spin => std::thread::yield_now(),
-        }
+        idle_turn(args, waitset)?;
     }
 }
 
 fn sink(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
-    let bus = Bus::open(id, "bench-sink")?;
+    let bus = Bus::open(id, "bench-sink")?.with_slice_buffer(args.queue_depth);
     let direct = bus.token_inbox(TOPIC_DIRECT)?;
     let delivered = bus.token_inbox(TOPIC_DELIVERED)?;
     let waitset = bus::new_waitset()?;
@@ -237,9 +284,15 @@ fn sink(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
     let arrivals: Arc<Mutex<Vec<Arrival>>> = Arc::new(Mutex::new(Vec::new()));
     // The sockets block in read(2) on their own threads in both modes: spinning on a socket is
     // not what its users do, and on two cores it would take the core the iceoryx2 sink polls on.
+    // For the same reason they run on `--socket-cpu` when given: a reader woken on the core the
+    // sink spins on would wait for the sink's time slice to end.
     let socket_thread = |mut stream: Box<dyn Read + Send>, path: u8| {
         let arrivals = arrivals.clone();
+        let cpu = args.socket_cpu;
         std::thread::spawn(move || -> Result<()> {
+            if let Some(c) = cpu {
+                pin_to(c)?;
+            }
             let mut buf = Vec::new();
             loop {
                 let a = read_frame(&mut stream, &mut buf, path)?;
@@ -260,7 +313,7 @@ fn sink(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
     let mut local = Vec::new();
     while !(ended[0] && ended[1]) {
         let alive =
-            wait_any(args.wait, &waitset, &[&direct, &delivered], Duration::from_secs(20), |k, h, ids, now| {
+            wait_any(args, &waitset, &[&direct, &delivered], Duration::from_secs(20), |k, h, ids, now| {
                 let intercepted = k == 1;
                 let hops = &h.stamp.hops;
                 let (sent, relay_recv, relay_sent) = if intercepted {
@@ -305,7 +358,7 @@ fn relay(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
     let vocab = Vocab::load_default()?;
     let spec = PolicySpec::parse(&args.policy)?;
     let mut policy = HopPolicy::new(&spec)?;
-    let bus = Bus::open(id, "bench-relay")?;
+    let bus = Bus::open(id, "bench-relay")?.with_slice_buffer(args.queue_depth);
     let raw = bus.token_inbox(TOPIC_RAW)?;
     // A text-level policy may lengthen a message (entity names differ in length): leave room, or
     // the hop refuses the longer message and the sink counts it lost.
@@ -329,12 +382,7 @@ fn relay(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
         if last.elapsed() > deadline {
             bail!("relay: nothing arrived for 20 s");
         }
-        match args.wait {
-            WaitMode::Event => {
-                bus::wait(&waitset, Duration::from_millis(100))?;
-            }
-            WaitMode::Spin => std::thread::yield_now(),
-        }
+        idle_turn(args, &waitset)?;
     }
 }
 
@@ -344,7 +392,7 @@ fn source(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
     }
     let vocab = Vocab::load_default()?;
     let base = base_cot(&vocab)?;
-    let bus = Bus::open(id, "bench-source")?;
+    let bus = Bus::open(id, "bench-source")?.with_slice_buffer(args.queue_depth);
     let direct: TokenOutbox = bus.token_outbox(TOPIC_DIRECT, args.max_tokens)?;
     let raw: TokenOutbox = bus.token_outbox(TOPIC_RAW, args.max_tokens)?;
     let mut uds = UnixStream::connect(&args.uds).with_context(|| format!("connecting {}", args.uds.display()))?;
@@ -356,9 +404,8 @@ fn source(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
     std::io::stdin().lock().read_line(&mut line)?;
     let mut sent = Sent::default();
     let mut frame = Vec::new();
-    let send_iox = |out: &TokenOutbox, hop: Hop, seq: u64, ids: &[u32]| -> Result<()> {
-        let header =
-            TokenHeader { sequence: seq, episode_id: fnv1a(ids), step: ids.len() as u32, ..TokenHeader::default() };
+    let send_iox = |out: &TokenOutbox, hop: Hop, seq: u64, hash: u64, ids: &[u32]| -> Result<()> {
+        let header = TokenHeader { sequence: seq, episode_id: hash, step: ids.len() as u32, ..TokenHeader::default() };
         out.send_marked(header, ids, |h| h.stamp.mark_send(hop))?;
         Ok(())
     };
@@ -366,22 +413,31 @@ fn source(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
     for (k, &n) in args.payloads.iter().enumerate() {
         let period = Duration::from_micros(args.period_us[k]);
         // Fixed-rate sending: the schedule is kept whatever the receivers do, so a stalled hop
-        // shows as latency (and the parent corrects the histograms for the interval).
-        let mut next = Instant::now();
+        // shows as latency (and the parent corrects the histograms for the interval). The next
+        // message is prepared (built and hashed: 0.1-0.5 ms at 65,536 tokens) just before its
+        // send time, not right after a send: on a core shared with the relay, preparing right
+        // after a send would hold the core the relay needs to take that message.
+        // The lead is kept under half the period, so one preparation slowed by preemption
+        // cannot leave the source preparing straight after every later send.
+        let max_lead = period / 2;
+        let mut lead = Duration::from_micros(50).min(max_lead);
+        let mut next = Instant::now() + period;
+        let mut ids = payload(&base, n, 0, vocab.size());
         for _ in 0..args.samples[k] {
             for (p, name) in PATHS.iter().enumerate() {
                 seq += 1;
-                let ids = payload(&base, n, seq, vocab.size());
-                let now = Instant::now();
-                if next > now {
-                    std::thread::sleep(next - now);
-                }
+                sleep_until(next.checked_sub(lead).unwrap_or(next));
+                let prepared = Instant::now();
+                mark_sequence(&mut ids, &base, seq, vocab.size());
+                let hash = fnv1a(&ids);
+                lead = lead.max(prepared.elapsed() * 2 + Duration::from_micros(50)).min(max_lead);
+                sleep_until(next);
                 next += period;
                 match *name {
-                    "direct" => send_iox(&direct, Hop::CotDelivered, seq, &ids)?,
-                    "intercepted" => send_iox(&raw, Hop::CotRaw, seq, &ids)?,
-                    "uds" => write_frame(&mut uds, &mut frame, seq, &ids)?,
-                    _ => write_frame(&mut tcp, &mut frame, seq, &ids)?,
+                    "direct" => send_iox(&direct, Hop::CotDelivered, seq, hash, &ids)?,
+                    "intercepted" => send_iox(&raw, Hop::CotRaw, seq, hash, &ids)?,
+                    "uds" => write_frame(&mut uds, &mut frame, seq, hash, &ids)?,
+                    _ => write_frame(&mut tcp, &mut frame, seq, hash, &ids)?,
                 }
                 match sent.counts.iter_mut().find(|c| c.0 == p as u8 && c.1 == n as u32) {
                     Some(c) => c.2 += 1,
@@ -391,10 +447,10 @@ fn source(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
         }
     }
     let end = [0u32];
-    send_iox(&direct, Hop::CotDelivered, END, &end)?;
-    send_iox(&raw, Hop::CotRaw, END, &end)?;
-    write_frame(&mut uds, &mut frame, END, &end)?;
-    write_frame(&mut tcp, &mut frame, END, &end)?;
+    send_iox(&direct, Hop::CotDelivered, END, fnv1a(&end), &end)?;
+    send_iox(&raw, Hop::CotRaw, END, fnv1a(&end), &end)?;
+    write_frame(&mut uds, &mut frame, END, fnv1a(&end), &end)?;
+    write_frame(&mut tcp, &mut frame, END, fnv1a(&end), &end)?;
     let out = args.out.as_ref().context("source needs --out")?;
     std::fs::write(out, serde_json::to_vec(&sent)?).with_context(|| format!("writing {}", out.display()))?;
     Ok(())
@@ -409,7 +465,7 @@ mod tests {
         let ids: Vec<u32> = (0..300).map(|i| i * 7 % 545).collect();
         let mut buf = Vec::new();
         let mut wire = Vec::new();
-        write_frame(&mut wire, &mut buf, 42, &ids).unwrap();
+        write_frame(&mut wire, &mut buf, 42, fnv1a(&ids), &ids).unwrap();
         let a = read_frame(&mut wire.as_slice(), &mut Vec::new(), 2).unwrap();
         assert_eq!((a.sequence, a.payload_tokens, a.intact, a.path), (42, 300, true, 2));
         assert!(a.recv_ns >= a.sent_ns);
