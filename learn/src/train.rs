@@ -19,6 +19,10 @@ pub struct TrainConfig {
     pub batch: usize,
     pub lr: f64,
     pub seed: u64,
+    /// Fine-tuning: the safetensors file the weights start from, instead of seeded random
+    /// ones (the minibatches are still drawn from `seed`).
+    #[serde(default)]
+    pub init: Option<String>,
 }
 
 /// What a run wrote: the manifest beside the weights, `C` being the model's configuration.
@@ -56,7 +60,20 @@ pub fn learning_rate(cfg: &TrainConfig, step: usize) -> f64 {
     cfg.lr * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos()))
 }
 
-/// Trains the weights in `varmap` (re-drawn from `cfg.seed` first) on `n` samples: each step
+/// Sets every variable of `varmap` from the safetensors file `file` (a missing or misshapen
+/// tensor is an error naming it).
+pub fn load_into(varmap: &VarMap, file: &Path) -> Result<(), TrainError> {
+    let tensors = candle_core::safetensors::load(file, &Device::Cpu)
+        .map_err(|e| TrainError::Io(format!("{}: {e}", file.display())))?;
+    let vars = varmap.data().lock().expect("varmap lock");
+    for (name, var) in vars.iter() {
+        let t = tensors.get(name).ok_or_else(|| TrainError::Io(format!("{}: no tensor {name}", file.display())))?;
+        var.set(t).map_err(|e| TrainError::Io(format!("{}: tensor {name}: {e}", file.display())))?;
+    }
+    Ok(())
+}
+
+/// Trains the weights in `varmap` (re-drawn from `cfg.seed` first, or read from `cfg.init`) on `n` samples: each step
 /// `loss_of` gets a seeded minibatch of sample indices and returns its loss. `progress(step,
 /// loss)` is called at step 1, every 50 steps and at the end; the same points make the curve.
 pub fn fit(
@@ -70,7 +87,10 @@ pub fn fit(
         return Err(TrainError::NoData);
     }
     crate::keep_tensors_on_the_heap();
-    seed_weights(varmap, cfg.seed)?;
+    match &cfg.init {
+        Some(file) => load_into(varmap, Path::new(file))?,
+        None => seed_weights(varmap, cfg.seed)?,
+    }
     let mut opt = AdamW::new(varmap.all_vars(), ParamsAdamW { lr: cfg.lr, weight_decay: 1e-4, ..Default::default() })?;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let mut curve = Vec::new();

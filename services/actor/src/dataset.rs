@@ -10,7 +10,8 @@
 //! Initial states are drawn from indices 50 and up, so the 50 evaluation states of every task stay
 //! out of the training data. With `noise` > 0 some executed chunks are perturbed (DART): the
 //! rollouts visit the states a slightly wrong policy reaches, labelled with what the expert would
-//! do there.
+//! do there. With a driver (DAgger) a learned decoder executes most chunks instead of the expert,
+//! so the data covers the states that decoder itself reaches, again labelled by the expert.
 
 pub use cotbus_learn::features::{entity_ids, state_vector, PROPRIO_DIM, SLOTS, SLOT_DIM, STATE_DIM};
 use cotbus_reasoner::oracle;
@@ -54,23 +55,40 @@ pub enum DatasetError {
     Env(#[from] cotbus_simulator::env::EnvError),
 }
 
-/// Rolls the expert out from training initial states `INIT_STATES_PER_TASK + first + k`, k in
-/// `0..inits`, of `task`, and returns one sample per chunk of the successful episodes (of every
-/// episode when perturbed). With
-/// `noise` > 0 some executed chunks' motion is offset by a Gaussian draw of that standard
-/// deviation (action units, seeded by task and initial state); the labels stay the expert's.
+/// What one task's rollouts gave: the samples kept, and how many rollouts succeeded (for a
+/// driven collection: how well the driving decoder does on training states).
+#[derive(Debug, Default)]
+pub struct Collected {
+    pub samples: Vec<Sample>,
+    pub episodes: u32,
+    pub successes: u32,
+}
+
+/// Who executes the chunks of a DAgger rollout: `decoder` (fed the oracle's CoT, the one it was
+/// trained on), except for a share `expert_share` of chunks (drawn per chunk) the expert runs.
+pub struct Driver<'a> {
+    pub decoder: &'a mut dyn crate::decoder::Decoder,
+    pub expert_share: f64,
+}
+
+/// Rolls out from training initial states `INIT_STATES_PER_TASK + first + k`, k in `0..inits`, of
+/// `task`, and returns one sample per chunk of the successful episodes (of every episode when
+/// perturbed or driven). The expert executes, unless a `driver` is given. With `noise` > 0 some
+/// executed chunks' motion is offset by a Gaussian draw of that standard deviation (action
+/// units, seeded by task and initial state). The labels are always the expert's.
 pub fn collect_task(
     task: &Task,
     inits: u32,
     noise: f32,
     first: u32,
     vocab: &Vocab,
-) -> Result<Vec<Sample>, DatasetError> {
+    mut driver: Option<Driver<'_>>,
+) -> Result<Collected, DatasetError> {
     let mut env = Env::new(task)?;
     let normal = Normal::new(0.0f32, noise.max(0.0))
         .map_err(|e| DatasetError::Io { path: "noise".into(), message: e.to_string() })?;
     let instruction = vocab.encode(&task.instruction)?;
-    let mut out = Vec::new();
+    let mut out = Collected::default();
     for k in 0..inits {
         let init = INIT_STATES_PER_TASK + first + k;
         env.reset(init);
@@ -80,21 +98,37 @@ pub fn collect_task(
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let outcome = episode::run_episode(&mut env, init as u64, task.suite.max_steps(), |_, obs| {
             let actions = expert::expert_chunk(obs);
-            match vocab.encode_cot(&oracle::annotate(obs, &task.instruction)) {
-                Ok(cot) => episode_samples.push(Sample {
-                    suite: task.suite.name().into(),
-                    task: task.index,
-                    init,
-                    step: obs.step,
-                    instruction: instruction.clone(),
-                    cot,
-                    state: state_vector(obs),
-                    entities: entity_ids(obs),
-                    actions: actions.to_vec(),
-                }),
-                Err(e) => failure = Some(e),
-            }
+            let cot_text = oracle::annotate(obs, &task.instruction);
+            let cot = match vocab.encode_cot(&cot_text) {
+                Ok(cot) => cot,
+                Err(e) => {
+                    failure = Some(e);
+                    return None;
+                }
+            };
             let mut executed = actions;
+            if let Some(d) = driver.as_mut() {
+                if !rng.random_bool(d.expert_share.clamp(0.0, 1.0)) {
+                    executed = d.decoder.decode(&crate::decoder::DecoderInput {
+                        observation: obs,
+                        instruction: &task.instruction,
+                        cot: &cot_text,
+                        instruction_ids: &instruction,
+                        cot_ids: &cot,
+                    });
+                }
+            }
+            episode_samples.push(Sample {
+                suite: task.suite.name().into(),
+                task: task.index,
+                init,
+                step: obs.step,
+                instruction: instruction.clone(),
+                cot,
+                state: state_vector(obs),
+                entities: entity_ids(obs),
+                actions: actions.to_vec(),
+            });
             // A perturbed chunk now and then: every chunk perturbed would keep the hand from
             // ever reaching grasp precision, and the rollouts would stall in the first phase.
             if noise > 0.0 && rng.random_bool(PERTURBED_CHUNKS) {
@@ -110,10 +144,13 @@ pub fn collect_task(
         if let Some(e) = failure {
             return Err(e.into());
         }
-        // Clean rollouts teach the task only when they succeed; perturbed ones are kept whole,
-        // since every label is what the expert does in the state reached, failed or not.
-        if noise > 0.0 || outcome.is_some_and(|o| o.success) {
-            out.extend(episode_samples);
+        // Clean rollouts teach the task only when they succeed; perturbed and driven ones are kept
+        // whole, since every label is what the expert does in the state reached, failed or not.
+        let success = outcome.is_some_and(|o| o.success);
+        out.episodes += 1;
+        out.successes += u32::from(success);
+        if noise > 0.0 || driver.is_some() || success {
+            out.samples.extend(episode_samples);
         }
     }
     Ok(out)
@@ -162,10 +199,42 @@ pub fn read_jsonl(path: &Path) -> Result<Vec<Sample>, DatasetError> {
 mod tests {
     use super::*;
     use cotbus_simulator::{suite, Suite};
+    /// A decoder that never moves, counting its calls.
+    struct Frozen(usize);
+    impl crate::decoder::Decoder for Frozen {
+        fn name(&self) -> &'static str {
+            "frozen"
+        }
+        fn decode(&mut self, _: &crate::decoder::DecoderInput<'_>) -> [[f32; ACTION_DIM]; CHUNK_LEN] {
+            self.0 += 1;
+            [cotbus_simulator::env::NOOP; CHUNK_LEN]
+        }
+    }
+
+    #[test]
+    fn a_driven_rollout_is_kept_whole_with_the_experts_labels() {
+        let vocab = Vocab::load_default().unwrap();
+        let task = suite::task(Suite::Object, 2).unwrap();
+        let mut frozen = Frozen(0);
+        let got =
+            collect_task(task, 1, 0.0, 0, &vocab, Some(Driver { decoder: &mut frozen, expert_share: 0.0 })).unwrap();
+        // The frozen driver executed every chunk, so the episode ran to its end and failed; it is
+        // kept anyway, every chunk labelled with the expert's (moving) actions.
+        assert_eq!((got.episodes, got.successes), (1, 0));
+        let max_chunks = task.suite.max_steps().div_ceil(CHUNK_LEN as u32) as usize;
+        assert_eq!(got.samples.len(), max_chunks);
+        assert_eq!(frozen.0, max_chunks);
+        assert!(got.samples.iter().all(|s| s.actions.iter().any(|r| r[..3].iter().any(|&v| v != 0.0))));
+        // With the expert executing every chunk the same state succeeds.
+        let expert = collect_task(task, 1, 0.0, 0, &vocab, Some(Driver { decoder: &mut frozen, expert_share: 1.0 }));
+        assert_eq!(expert.unwrap().successes, 1);
+        assert_eq!(frozen.0, max_chunks, "the expert drove; the decoder was not asked");
+    }
+
     #[test]
     fn collected_chunks_round_trip_and_use_training_states_only() {
         let vocab = Vocab::load_default().unwrap();
-        let samples = collect_task(suite::task(Suite::Goal, 7).unwrap(), 2, 0.0, 0, &vocab).unwrap();
+        let samples = collect_task(suite::task(Suite::Goal, 7).unwrap(), 2, 0.0, 0, &vocab, None).unwrap().samples;
         assert!(!samples.is_empty());
         assert!(samples.iter().all(|s| s.init >= INIT_STATES_PER_TASK && s.state.len() == STATE_DIM));
         assert_eq!(samples[0].cot[0], vocab.special().think);

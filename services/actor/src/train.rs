@@ -94,7 +94,7 @@ mod tests {
     fn a_run_is_a_function_of_its_seed() {
         let cfg =
             ActorModelConfig { vocab_size: 20, d_model: 16, n_heads: 2, n_layers: 1, max_text: 16, use_cot: true };
-        let t = TrainConfig { steps: 5, batch: 4, lr: 1e-3, seed: 3 };
+        let t = TrainConfig { steps: 5, batch: 4, lr: 1e-3, seed: 3, init: None };
         let (_, _, a) = train(cfg.clone(), &samples(), &t, |_, _| {}).unwrap();
         let (_, _, b) = train(cfg.clone(), &samples(), &t, |_, _| {}).unwrap();
         let (_, _, c) = train(cfg, &samples(), &TrainConfig { seed: 4, ..t }, |_, _| {}).unwrap();
@@ -104,10 +104,36 @@ mod tests {
             train(
                 ActorModelConfig::small(20, false),
                 &[],
-                &TrainConfig { steps: 1, batch: 1, lr: 1e-3, seed: 0 },
+                &TrainConfig { steps: 1, batch: 1, lr: 1e-3, seed: 0, init: None },
                 |_, _| {}
             ),
             Err(TrainError::NoData)
         ));
+    }
+
+    #[test]
+    fn fine_tuning_starts_from_the_given_weights() {
+        let cfg =
+            ActorModelConfig { vocab_size: 20, d_model: 16, n_heads: 2, n_layers: 1, max_text: 16, use_cot: true };
+        let t = TrainConfig { steps: 40, batch: 4, lr: 1e-2, seed: 3, init: None };
+        let (varmap, trained, curve) = train(cfg.clone(), &samples(), &t, |_, _| {}).unwrap();
+        let dir = std::env::temp_dir().join(format!("cotbus-finetune-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("a.safetensors");
+        varmap.save(&file).unwrap();
+        // A fine-tune's first loss is where the first run ended, not where a fresh start begins.
+        let tune = TrainConfig { steps: 2, lr: 1e-6, init: Some(file.display().to_string()), ..t.clone() };
+        let (_, tuned, tuned_curve) = train(cfg.clone(), &samples(), &tune, |_, _| {}).unwrap();
+        let fresh_first = curve[0].1;
+        let trained_last = curve.last().unwrap().1;
+        assert!(trained_last < fresh_first * 0.7, "the first run learned: {fresh_first} -> {trained_last}");
+        assert!(tuned_curve[0].1 < fresh_first * 0.7, "started from the trained weights: {:?}", tuned_curve[0]);
+        let mse_trained = evaluate(&trained, &samples()).unwrap();
+        let mse_tuned = evaluate(&tuned, &samples()).unwrap();
+        assert!((mse_trained - mse_tuned).abs() < 1e-3, "{mse_trained} vs {mse_tuned}");
+        // A missing file is an error, not a silent fresh start.
+        let missing = TrainConfig { init: Some(dir.join("none.safetensors").display().to_string()), ..t };
+        assert!(train(cfg, &samples(), &missing, |_, _| {}).is_err());
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -1,35 +1,89 @@
-//! `cotbus data collect`: expert demonstrations for training the learned models.
+//! `cotbus data collect`: expert demonstrations for training the learned models, and DAgger
+//! rollouts of a learned actor labelled by the expert.
 
-use anyhow::{Context, Result};
-use cotbus_actor::dataset::{collect_task, write_jsonl, Sample};
+use anyhow::{bail, Context, Result};
+use cotbus_actor::dataset::{collect_task, write_jsonl, Collected, Driver, Sample};
+use cotbus_actor::decoder::decoder_by_name;
 use cotbus_simulator::{suite, Task};
 use ipc_schema::vocab::Vocab;
-use std::path::Path;
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 
-/// Rolls the expert out on `inits` training initial states of every task of `suite_name` (or
-/// `all`), `jobs` tasks at a time, and writes `out/demos.jsonl` in task order (the same for any
-/// `jobs`). Every second initial state runs with perturbed execution of standard deviation
-/// `noise`.
-pub fn collect(suite_name: &str, inits: u32, noise: f32, jobs: usize, out: &Path) -> Result<()> {
-    let suites = super::suites_named(suite_name)?;
+/// What to collect.
+pub struct CollectRequest {
+    pub suite: String,
+    /// Training initial states per task.
+    pub inits: u32,
+    /// DART noise of the perturbed half (expert collections).
+    pub noise: f32,
+    /// DAgger: the learned actor that executes the chunks.
+    pub driver: Option<String>,
+    /// With a driver: the share of chunks the expert executes.
+    pub expert_share: f64,
+    /// Offset of the first training initial state.
+    pub first: u32,
+    pub jobs: usize,
+    pub out: PathBuf,
+}
+
+/// Rolls out on `inits` training initial states of every task of the suite (or `all`), `jobs`
+/// tasks at a time, and writes `out/demos.jsonl` in task order (the same for any `jobs`).
+/// Without a driver the expert executes, and every second initial state runs with perturbed
+/// execution of standard deviation `noise`; with one, the driver executes every state.
+pub fn collect(req: &CollectRequest) -> Result<()> {
+    let suites = super::suites_named(&req.suite)?;
     let vocab = Vocab::load_default()?;
+    if let Some(name) = &req.driver {
+        if name == "expert" || name == "skill" {
+            bail!("--driver {name}: DAgger needs a learned actor (reasoning or control)");
+        }
+        decoder_by_name(name).map_err(anyhow::Error::msg)?;
+    }
     let tasks: Vec<&Task> = suite::all_tasks().iter().filter(|t| suites.contains(&t.suite)).collect();
     let next = AtomicUsize::new(0);
     let results: Mutex<Vec<Option<Vec<Sample>>>> = Mutex::new(vec![None; tasks.len()]);
+    let driven = Mutex::new((0u32, 0u32));
     std::thread::scope(|scope| -> Result<()> {
-        let workers: Vec<_> = (0..jobs.max(1))
+        let workers: Vec<_> = (0..req.jobs.max(1))
             .map(|_| {
                 scope.spawn(|| -> Result<()> {
+                    // One decoder per worker: a learned model keeps per-call buffers.
+                    let mut decoder = match &req.driver {
+                        Some(name) => Some(decoder_by_name(name).map_err(anyhow::Error::msg)?),
+                        None => None,
+                    };
                     loop {
                         let i = next.fetch_add(1, Ordering::Relaxed);
                         let Some(t) = tasks.get(i) else { return Ok(()) };
-                        // Clean and perturbed rollouts from disjoint training states.
-                        let clean = collect_task(t, inits.div_ceil(2), 0.0, 0, &vocab)?;
-                        let noisy = collect_task(t, inits / 2, noise, inits.div_ceil(2), &vocab)?;
-                        eprintln!("{} task {}: {} + {} chunks", t.suite, t.index, clean.len(), noisy.len());
-                        results.lock().expect("results lock")[i] = Some([clean, noisy].concat());
+                        let samples = match decoder.as_mut() {
+                            Some(d) => {
+                                let driver = Driver { decoder: d.as_mut(), expert_share: req.expert_share };
+                                let got: Collected = collect_task(t, req.inits, 0.0, req.first, &vocab, Some(driver))?;
+                                eprintln!(
+                                    "{} task {}: {} chunks, driver succeeded {}/{}",
+                                    t.suite,
+                                    t.index,
+                                    got.samples.len(),
+                                    got.successes,
+                                    got.episodes
+                                );
+                                let mut d = driven.lock().expect("driven lock");
+                                d.0 += got.successes;
+                                d.1 += got.episodes;
+                                got.samples
+                            }
+                            None => {
+                                // Clean and perturbed rollouts from disjoint training states.
+                                let half = req.inits.div_ceil(2);
+                                let clean = collect_task(t, half, 0.0, req.first, &vocab, None)?.samples;
+                                let noisy =
+                                    collect_task(t, req.inits / 2, req.noise, req.first + half, &vocab, None)?.samples;
+                                eprintln!("{} task {}: {} + {} chunks", t.suite, t.index, clean.len(), noisy.len());
+                                [clean, noisy].concat()
+                            }
+                        };
+                        results.lock().expect("results lock")[i] = Some(samples);
                     }
                 })
             })
@@ -40,9 +94,13 @@ pub fn collect(suite_name: &str, inits: u32, noise: f32, jobs: usize, out: &Path
         Ok(())
     })?;
     let samples: Vec<Sample> = results.into_inner().expect("results lock").into_iter().flatten().flatten().collect();
-    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
-    let path = out.join("demos.jsonl");
+    std::fs::create_dir_all(&req.out).with_context(|| format!("cannot create {}", req.out.display()))?;
+    let path = req.out.join("demos.jsonl");
     write_jsonl(&path, &samples)?;
+    if let Some(name) = &req.driver {
+        let (ok, n) = driven.into_inner().expect("driven lock");
+        println!("driver {name} succeeded on {ok}/{n} training states ({:.1} %)", 100.0 * ok as f64 / n.max(1) as f64);
+    }
     println!("{} chunks written to {}", samples.len(), path.display());
     Ok(())
 }

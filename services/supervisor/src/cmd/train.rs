@@ -10,7 +10,7 @@ use cotbus_reasoner::model::{self as reasoner, CotExample, ReasonerModelConfig};
 use indicatif::{ProgressBar, ProgressStyle};
 use ipc_schema::vocab::Vocab;
 use std::io::Write;
-use std::path::Path;
+use std::path::PathBuf;
 use std::time::Instant;
 
 /// The models `cotbus train` knows, with the file each is saved as.
@@ -34,18 +34,51 @@ fn progress_bar(steps: usize) -> ProgressBar {
     bar
 }
 
-/// Trains `which` on `data/demos.jsonl`; the samples of every tenth training initial state are
-/// held out for validation.
-pub fn run(which: &str, data: &Path, steps: usize, seed: u64, out: &Path) -> Result<()> {
+/// What to train.
+pub struct TrainRequest {
+    /// reasoner, actor (alias reasoning) or control.
+    pub model: String,
+    /// Folders holding demos.jsonl; their samples are pooled.
+    pub data: Vec<PathBuf>,
+    pub steps: usize,
+    pub seed: u64,
+    pub lr: f64,
+    /// Fine-tune from this models folder's weights of the same model.
+    pub init: Option<PathBuf>,
+    pub out: PathBuf,
+}
+
+/// Trains `req.model` on the pooled `demos.jsonl` of its data folders; the samples of every
+/// tenth training initial state are held out for validation.
+pub fn run(req: &TrainRequest) -> Result<()> {
+    let which = req.model.as_str();
+    let (steps, seed, out) = (req.steps, req.seed, req.out.as_path());
     let Some(&(_, file)) = MODELS.iter().find(|(name, _)| *name == which) else {
         bail!("unknown model {which:?}: train reasoner, actor (alias reasoning) or control")
     };
-    let path = data.join("demos.jsonl");
-    let samples = read_jsonl(&path)
-        .with_context(|| format!("reading {} (collect it with `cotbus data collect`)", path.display()))?;
+    let mut samples = Vec::new();
+    let mut names = Vec::new();
+    for dir in &req.data {
+        let path = dir.join("demos.jsonl");
+        samples.extend(
+            read_jsonl(&path)
+                .with_context(|| format!("reading {} (collect it with `cotbus data collect`)", path.display()))?,
+        );
+        names.push(path.display().to_string());
+    }
     let (val, tr): (Vec<_>, Vec<_>) = samples.into_iter().partition(|s| s.init % 10 == 0);
     let vocab = Vocab::load_default()?;
-    let cfg = TrainConfig { steps, batch: 32, lr: 1e-3, seed };
+    let init = match &req.init {
+        Some(dir) => {
+            let weights = dir.join(format!("{file}.safetensors"));
+            if !weights.is_file() {
+                bail!("--init {}: no {} there to fine-tune from", dir.display(), weights.display());
+            }
+            Some(weights.display().to_string())
+        }
+        None => None,
+    };
+    let cfg = TrainConfig { steps, batch: 32, lr: req.lr, seed, init };
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     eprintln!("training the {which} on {} chunks ({} held out), {steps} steps", tr.len(), val.len());
     let started = Instant::now();
@@ -59,7 +92,7 @@ pub fn run(which: &str, data: &Path, steps: usize, seed: u64, out: &Path) -> Res
             eprintln!("  step {step:>6}  loss {loss:.5}  ({:.0} s)", started.elapsed().as_secs_f64());
         }
     };
-    let data_name = path.display().to_string();
+    let data_name = names.join(",");
     let (curve, summary) = if which == "reasoner" {
         let special = vocab.special();
         let model_cfg = ReasonerModelConfig::small(vocab.size() as usize, special.think, special.think_end);
