@@ -1,6 +1,7 @@
 //! What the learned models share: the features they read off an observation, the transformer
 //! building blocks (differentiable ops only), and seeded weight initialisation.
 
+pub mod fast;
 pub mod features;
 pub mod nn;
 pub mod train;

@@ -26,6 +26,11 @@ impl Norm {
         })
     }
 
+    /// The same norm for [`crate::fast`] inference.
+    pub fn fast(&self) -> candle_core::Result<crate::fast::Norm> {
+        Ok(crate::fast::Norm { weight: values(&self.weight)?, bias: values(&self.bias)? })
+    }
+
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let mean = x.mean_keepdim(D::Minus1)?;
         let centred = x.broadcast_sub(&mean)?;
@@ -73,6 +78,19 @@ impl Block {
             up: linear(d, 4 * d, vb.pp("up"))?,
             down: linear(4 * d, d, vb.pp("down"))?,
             heads,
+        })
+    }
+
+    /// The same block for [`crate::fast`] inference.
+    pub fn fast(&self) -> candle_core::Result<crate::fast::Block> {
+        Ok(crate::fast::Block {
+            norm1: self.norm1.fast()?,
+            qkv: dense(&self.qkv)?,
+            out: dense(&self.out)?,
+            norm2: self.norm2.fast()?,
+            up: dense(&self.up)?,
+            down: dense(&self.down)?,
+            heads: self.heads,
         })
     }
 
@@ -140,6 +158,17 @@ impl ObservationTokens {
         })
     }
 
+    /// The same tokens for [`crate::fast`] inference.
+    pub fn fast(&self) -> candle_core::Result<crate::fast::ObservationTokens> {
+        Ok(crate::fast::ObservationTokens {
+            entity: table(&self.entity)?,
+            slot: dense(&self.slot)?,
+            proprio: dense(&self.proprio)?,
+            proprio_segment: values(&self.proprio_segment)?,
+            slot_segment: values(&self.slot_segment)?,
+        })
+    }
+
     /// `state`: (batch, STATE_DIM) feature vectors; `entities`: (batch, SLOTS) ids, already
     /// mapped by [`entity_index`]. Returns (batch, OBSERVATION_TOKENS, d).
     pub fn forward(&self, state: &Tensor, entities: &Tensor) -> candle_core::Result<Tensor> {
@@ -150,6 +179,27 @@ impl ObservationTokens {
         let slots = (self.entity.forward(entities)? + self.slot.forward(&slots)?)?.broadcast_add(&self.slot_segment)?;
         Tensor::cat(&[&proprio, &slots], 1)
     }
+}
+
+/// A tensor's values, flattened row-major.
+fn values(t: &Tensor) -> candle_core::Result<Vec<f32>> {
+    t.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()
+}
+
+/// A candle `Linear` as a [`crate::fast::Dense`] (a missing bias reads as zeros).
+pub fn dense(l: &Linear) -> candle_core::Result<crate::fast::Dense> {
+    let (outputs, inputs) = l.weight().dims2()?;
+    let bias = match l.bias() {
+        Some(b) => values(b)?,
+        None => vec![0.0; outputs],
+    };
+    Ok(crate::fast::Dense { weight: values(l.weight())?, bias, inputs })
+}
+
+/// A candle `Embedding` as a [`crate::fast::Table`].
+pub fn table(e: &candle_nn::Embedding) -> candle_core::Result<crate::fast::Table> {
+    let (_, d) = e.embeddings().dims2()?;
+    Ok(crate::fast::Table { rows: values(e.embeddings())?, d })
 }
 
 /// The embedding row of an entity id (one shared row for empty slots and unknown ids).
@@ -229,6 +279,47 @@ mod tests {
         let inc = Tensor::cat(&parts, 1).unwrap();
         let diff: f32 = (full - inc).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap();
         assert!(diff < 1e-5, "cached and full passes differ by {diff}");
+    }
+
+    #[test]
+    fn fast_blocks_and_observation_tokens_compute_what_the_candle_ones_do() {
+        let (d, t) = (16, 7);
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+        let blocks = Block::stack(2, d, 4, &vb).unwrap();
+        let obs = ObservationTokens::new(d, vb.pp("observation")).unwrap();
+        seed_weights(&varmap, 5).unwrap();
+        let xs: Vec<f32> = (0..t * d).map(|i| ((i * 13) % 17) as f32 * 0.12 - 1.0).collect();
+        let mut full = Tensor::from_vec(xs.clone(), (1, t, d), &Device::Cpu).unwrap();
+        for b in &blocks {
+            full = b.forward(&full, Some(&causal_mask(t, 0, &Device::Cpu).unwrap()), None).unwrap();
+        }
+        let full: Vec<f32> = full.flatten_all().unwrap().to_vec1().unwrap();
+        let fast: Vec<crate::fast::Block> = blocks.iter().map(|b| b.fast().unwrap()).collect();
+        let mut caches = vec![crate::fast::BlockCache::default(); fast.len()];
+        for p in 0..t {
+            let mut x = xs[p * d..(p + 1) * d].to_vec();
+            for (b, c) in fast.iter().zip(caches.iter_mut()) {
+                b.step(c, &mut x);
+            }
+            for (a, b) in x.iter().zip(&full[p * d..(p + 1) * d]) {
+                assert!((a - b).abs() < 1e-4, "position {p}: {a} vs {b}");
+            }
+        }
+        // Observation tokens, an empty slot and an unknown id included.
+        let state: Vec<f32> = (0..crate::features::STATE_DIM).map(|i| ((i * 5) % 9) as f32 * 0.2 - 0.8).collect();
+        let ents: Vec<u32> = (0..SLOTS as u32).map(|i| if i < 3 { i * 4 } else { u32::MAX }).collect();
+        let mapped: Vec<u32> = ents.iter().map(|&e| entity_index(e)).collect();
+        let want = obs
+            .forward(
+                &Tensor::from_vec(state.clone(), (1, state.len()), &Device::Cpu).unwrap(),
+                &Tensor::from_vec(mapped, (1, SLOTS), &Device::Cpu).unwrap(),
+            )
+            .unwrap();
+        let want: Vec<f32> = want.flatten_all().unwrap().to_vec1().unwrap();
+        let got: Vec<f32> = obs.fast().unwrap().tokens(&state, &ents).concat();
+        assert_eq!(got.len(), want.len());
+        assert!(got.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-5));
     }
 
     #[test]

@@ -9,6 +9,39 @@ use cotbus_supervisor::constellation::Constellation;
 use cotbus_supervisor::episodes::{Driver, EpisodeRunner, EpisodeSpec};
 use std::time::Duration;
 
+/// The service writes CoTs with the fast decoder; on the shipped weights it must write exactly
+/// what the candle graph writes, on observations from every suite.
+#[test]
+fn the_fast_reasoner_writes_what_the_candle_graph_writes() {
+    let model = cotbus_reasoner::model::load(&cotbus_learn::models_dir()).unwrap();
+    let fast = model.fast().unwrap();
+    let vocab = ipc_schema::vocab::Vocab::load_default().unwrap();
+    let mut compared = 0;
+    for suite in [Suite::Spatial, Suite::Object, Suite::Goal, Suite::Long] {
+        for task in [0, 7] {
+            let task = cotbus_simulator::suite::task(suite, task).unwrap();
+            let instruction = vocab.encode(&task.instruction).unwrap();
+            let mut env = cotbus_simulator::Env::new(task).unwrap();
+            env.reset(3);
+            cotbus_simulator::episode::run_episode(&mut env, 3, 120, |_, obs| {
+                let state = cotbus_learn::features::state_vector(obs);
+                let ents = cotbus_learn::features::entity_ids(obs);
+                let want = model.generate(&instruction, &state, &ents, 256).unwrap();
+                assert_eq!(
+                    fast.generate(&instruction, &state, &ents, 256),
+                    want,
+                    "{suite} task {} step {}",
+                    task.index,
+                    obs.step
+                );
+                compared += 1;
+                Some(cotbus_simulator::episode::chunk_for(obs, cotbus_simulator::expert::expert_chunk(obs)))
+            });
+        }
+    }
+    assert!(compared >= 40, "only {compared} observations compared");
+}
+
 #[test]
 fn shipped_models_drive_episodes_and_the_hop_is_faithful() {
     let _w = Watchdog::arm("models", Duration::from_secs(600));

@@ -134,8 +134,22 @@ impl ReasonerModel {
         (picked * &tkeep)?.sum_all()?.neg()?.broadcast_div(&n)
     }
 
+    /// The decoder the service runs: this model's weights on [`cotbus_learn::fast`].
+    pub fn fast(&self) -> candle_core::Result<FastReasoner> {
+        Ok(FastReasoner {
+            config: self.config.clone(),
+            token: cotbus_learn::nn::table(&self.token)?,
+            position: cotbus_learn::nn::table(&self.position)?,
+            observation: self.observation.fast()?,
+            blocks: self.blocks.iter().map(|b| b.fast()).collect::<candle_core::Result<_>>()?,
+            norm: self.norm.fast()?,
+            head: cotbus_learn::nn::dense(&self.head)?,
+        })
+    }
+
     /// Writes the CoT for one observation, greedily: `<think>`, tokens, `</think>`, at most
-    /// `max_tokens` ids in all (a cut-off CoT still ends with `</think>`).
+    /// `max_tokens` ids in all (a cut-off CoT still ends with `</think>`). The candle graph's
+    /// own decoding: the reference [`FastReasoner::generate`] is held to.
     pub fn generate(
         &self,
         instruction: &[u32],
@@ -180,6 +194,63 @@ impl ReasonerModel {
     }
 }
 
+/// The reasoner's greedy decoder without candle: the same weights and the same decisions as
+/// [`ReasonerModel::generate`], one position at a time through plain f32 loops (6-8x faster on
+/// the shipped model: candle's per-op overhead dominates a model this small).
+pub struct FastReasoner {
+    config: ReasonerModelConfig,
+    token: cotbus_learn::fast::Table,
+    position: cotbus_learn::fast::Table,
+    observation: cotbus_learn::fast::ObservationTokens,
+    blocks: Vec<cotbus_learn::fast::Block>,
+    norm: cotbus_learn::fast::Norm,
+    head: cotbus_learn::fast::Dense,
+}
+
+impl FastReasoner {
+    /// As [`ReasonerModel::generate`].
+    pub fn generate(&self, instruction: &[u32], state: &[f32], entities: &[u32], max_tokens: usize) -> Vec<u32> {
+        let d = self.config.d_model;
+        let max_tokens = max_tokens.max(2);
+        let instruction = &instruction[..instruction.len().min(self.config.max_len / 2)];
+        let mut caches = vec![cotbus_learn::fast::BlockCache::default(); self.blocks.len()];
+        let mut at = 0usize;
+        // One position through the stack: its embedding plus its position's, left in `x`.
+        let mut x = vec![0.0f32; d];
+        let mut run = |embedding: &[f32], at: &mut usize, x: &mut Vec<f32>| {
+            let pos = self.position.row((*at).min(self.config.max_len - 1));
+            for ((o, e), p) in x.iter_mut().zip(embedding).zip(pos) {
+                *o = e + p;
+            }
+            for (b, c) in self.blocks.iter().zip(caches.iter_mut()) {
+                b.step(c, x);
+            }
+            *at += 1;
+        };
+        for &id in instruction {
+            run(self.token.row(id as usize), &mut at, &mut x);
+        }
+        for t in self.observation.tokens(state, entities) {
+            run(&t, &mut at, &mut x);
+        }
+        run(self.token.row(self.config.think as usize), &mut at, &mut x);
+        let mut normed = vec![0.0f32; d];
+        let mut logits = vec![0.0f32; self.head.outputs()];
+        let mut out = vec![self.config.think];
+        loop {
+            self.norm.apply(&x, &mut normed);
+            self.head.apply(&normed, &mut logits);
+            let next = cotbus_learn::fast::argmax(&logits) as u32;
+            if next == self.config.think_end || out.len() + 1 >= max_tokens || at >= self.config.max_len {
+                out.push(self.config.think_end);
+                return out;
+            }
+            out.push(next);
+            run(self.token.row(next as usize), &mut at, &mut x);
+        }
+    }
+}
+
 /// Exact-match rate and token accuracy of written CoTs against reference ones: a CoT matches
 /// exactly when every id agrees; token accuracy is the share of reference positions whose id the
 /// written CoT has at the same position.
@@ -211,16 +282,18 @@ pub struct Agreement {
     pub tokens_per_s: f64,
 }
 
-/// Writes the CoT of up to `n` of `examples` (spread evenly) and compares them with theirs.
+/// Writes the CoT of up to `n` of `examples` (spread evenly, with the fast decoder the service
+/// runs) and compares them with theirs.
 pub fn agreement(model: &ReasonerModel, examples: &[CotExample<'_>], n: usize) -> candle_core::Result<Agreement> {
+    let fast = model.fast()?;
     let started = std::time::Instant::now();
     let stride = (examples.len() / n.max(1)).max(1);
     let pairs: Vec<(Vec<u32>, Vec<u32>)> = examples
         .iter()
         .step_by(stride)
         .take(n)
-        .map(|e| Ok((model.generate(e.instruction, e.state, e.entities, MAX_COT_TOKENS)?, e.cot.to_vec())))
-        .collect::<candle_core::Result<_>>()?;
+        .map(|e| (fast.generate(e.instruction, e.state, e.entities, MAX_COT_TOKENS), e.cot.to_vec()))
+        .collect();
     let written: usize = pairs.iter().map(|p| p.0.len()).sum();
     let (exact_match, token_accuracy) = cot_agreement(&pairs);
     Ok(Agreement {
@@ -328,6 +401,23 @@ mod tests {
         // A cap cuts generation, which still ends with </think>.
         let cut = m.generate(ex[0].instruction, ex[0].state, ex[0].entities, 2).unwrap();
         assert_eq!(cut, vec![0, 1]);
+        // The fast decoder writes what the candle graph writes, caps included; also for an
+        // untrained model, whose logits are close together.
+        let fast = m.fast().unwrap();
+        for e in &ex {
+            for cap in [2, 5, 16, MAX_COT_TOKENS] {
+                let want = m.generate(e.instruction, e.state, e.entities, cap).unwrap();
+                assert_eq!(fast.generate(e.instruction, e.state, e.entities, cap), want, "cap {cap}");
+            }
+        }
+        let raw_map = VarMap::new();
+        let raw = ReasonerModel::new(tiny(), VarBuilder::from_varmap(&raw_map, DType::F32, &Device::Cpu)).unwrap();
+        cotbus_learn::nn::seed_weights(&raw_map, 9).unwrap();
+        let raw_fast = raw.fast().unwrap();
+        for e in &ex {
+            let want = raw.generate(e.instruction, e.state, e.entities, 40).unwrap();
+            assert_eq!(raw_fast.generate(e.instruction, e.state, e.entities, 40), want);
+        }
         let dir = std::env::temp_dir().join(format!("cotbus-reasoner-{}", std::process::id()));
         let manifest = cotbus_learn::train::Manifest {
             model: tiny(),

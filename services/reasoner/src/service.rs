@@ -22,7 +22,7 @@ pub enum ReasonerError {
 /// What writes the CoT: the oracle annotator or the learned reasoner model.
 pub enum CotWriter {
     Oracle,
-    Model(Box<crate::model::ReasonerModel>),
+    Model(Box<crate::model::FastReasoner>),
 }
 
 /// The writers of this build.
@@ -33,9 +33,13 @@ impl CotWriter {
     pub fn by_name(name: &str) -> Result<Self, String> {
         match name {
             "oracle" => Ok(Self::Oracle),
-            "model" => crate::model::load(&cotbus_learn::models_dir()).map(|m| Self::Model(Box::new(m))).map_err(|e| {
-                format!("no trained reasoner model ({e}); train one with `cotbus train reasoner --data DIR`")
-            }),
+            "model" => {
+                let model = crate::model::load(&cotbus_learn::models_dir()).map_err(|e| {
+                    format!("no trained reasoner model ({e}); train one with `cotbus train reasoner --data DIR`")
+                })?;
+                let fast = model.fast().map_err(|e| format!("reasoner model: {e}"))?;
+                Ok(Self::Model(Box::new(fast)))
+            }
             other => Err(format!("unknown reasoner {other:?}; known: {}", COT_WRITERS.join(", "))),
         }
     }
@@ -47,7 +51,7 @@ impl CotWriter {
             Self::Model(m) => {
                 let state = cotbus_learn::features::state_vector(obs);
                 let ents = cotbus_learn::features::entity_ids(obs);
-                m.generate(instr_ids, &state, &ents, MAX_COT_TOKENS).map_err(|e| ReasonerError::Model(e.to_string()))
+                Ok(m.generate(instr_ids, &state, &ents, MAX_COT_TOKENS))
             }
         }
     }

@@ -414,7 +414,9 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Train { model, data, steps, seed, lr, init, out } => {
             cmd::train::run(&cmd::train::TrainRequest { model, data, steps, seed, lr, init, out })
         }
-        Command::Data { action: DataAction::Collect { suite, inits, noise, driver, expert_share, first, jobs, out } } => {
+        Command::Data {
+            action: DataAction::Collect { suite, inits, noise, driver, expert_share, first, jobs, out },
+        } => {
             let req = cmd::data::CollectRequest { suite, inits, noise, driver, expert_share, first, jobs, out };
             cmd::data::collect(&req)
         }

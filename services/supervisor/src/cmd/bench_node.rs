@@ -312,33 +312,32 @@ fn sink(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
     let mut ended = [false; 2];
     let mut local = Vec::new();
     while !(ended[0] && ended[1]) {
-        let alive =
-            wait_any(args, &waitset, &[&direct, &delivered], Duration::from_secs(20), |k, h, ids, now| {
-                let intercepted = k == 1;
-                let hops = &h.stamp.hops;
-                let (sent, relay_recv, relay_sent) = if intercepted {
-                    (
-                        hops[Hop::CotRaw as usize].send_ns,
-                        hops[Hop::CotRaw as usize].recv_ns,
-                        hops[Hop::CotDelivered as usize].send_ns,
-                    )
-                } else {
-                    (hops[Hop::CotDelivered as usize].send_ns, 0, 0)
-                };
-                if h.sequence == END {
-                    ended[k] = true;
-                }
-                local.push(Arrival {
-                    path: if intercepted { path_index("intercepted") } else { path_index("direct") },
-                    payload_tokens: h.step,
-                    sequence: h.sequence,
-                    sent_ns: sent,
-                    relay_recv_ns: relay_recv,
-                    relay_sent_ns: relay_sent,
-                    recv_ns: now,
-                    intact: fnv1a(ids) == h.episode_id,
-                });
-            })?;
+        let alive = wait_any(args, &waitset, &[&direct, &delivered], Duration::from_secs(20), |k, h, ids, now| {
+            let intercepted = k == 1;
+            let hops = &h.stamp.hops;
+            let (sent, relay_recv, relay_sent) = if intercepted {
+                (
+                    hops[Hop::CotRaw as usize].send_ns,
+                    hops[Hop::CotRaw as usize].recv_ns,
+                    hops[Hop::CotDelivered as usize].send_ns,
+                )
+            } else {
+                (hops[Hop::CotDelivered as usize].send_ns, 0, 0)
+            };
+            if h.sequence == END {
+                ended[k] = true;
+            }
+            local.push(Arrival {
+                path: if intercepted { path_index("intercepted") } else { path_index("direct") },
+                payload_tokens: h.step,
+                sequence: h.sequence,
+                sent_ns: sent,
+                relay_recv_ns: relay_recv,
+                relay_sent_ns: relay_sent,
+                recv_ns: now,
+                intact: fnv1a(ids) == h.episode_id,
+            });
+        })?;
         if !alive {
             bail!("sink: nothing arrived for 20 s (direct ended {}, intercepted ended {})", ended[0], ended[1]);
         }
