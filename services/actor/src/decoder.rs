@@ -33,14 +33,20 @@ pub const DECODERS: &[&str] = &["expert", "skill", "reasoning", "control"];
 
 pub use cotbus_learn::models_dir;
 
-/// Builds a decoder by name; the learned ones load their weights (an error says what is missing).
+/// Builds a decoder by name; the learned ones load their weights from the models folder (an
+/// error says what is missing).
 pub fn decoder_by_name(name: &str) -> Result<Box<dyn Decoder>, String> {
+    decoder_from(name, &models_dir())
+}
+
+/// As [`decoder_by_name`], the learned decoders' weights read from `models`.
+pub fn decoder_from(name: &str, models: &std::path::Path) -> Result<Box<dyn Decoder>, String> {
     match name {
         "expert" => Ok(Box::new(Expert)),
         "skill" => Ok(Box::new(Skill)),
         "reasoning" | "control" => {
             let file = format!("actor_{name}");
-            let model = crate::train::load(&models_dir(), &file).map_err(|e| {
+            let model = crate::train::load(models, &file).map_err(|e| {
                 format!("no trained {name} actor ({e}); train one with `cotbus train {name} --data DIR`")
             })?;
             Ok(Box::new(Learned { model, name: if name == "reasoning" { "reasoning" } else { "control" } }))
@@ -73,11 +79,27 @@ impl Decoder for Learned {
             Ok(v) => {
                 for (k, row) in rows.iter_mut().enumerate() {
                     row.copy_from_slice(&v[k * ACTION_DIM..(k + 1) * ACTION_DIM]);
+                    row[GRIPPER] = binarize_gripper(row[GRIPPER]);
                 }
             }
             Err(e) => tracing::error!(error = %e, "learned decoder failed; holding still"),
         }
         rows
+    }
+}
+
+/// The gripper's column in an action row.
+const GRIPPER: usize = ACTION_DIM - 1;
+
+/// The gripper command as executed: closed (+1) or open (-1). The demonstrations' gripper is
+/// binary, so the regression head's value is a decision, not a setting: a half-way value
+/// (near a phase change, where the net averages the two) would leave the fingers half-closed
+/// and the grasp too weak to lift. LIBERO policies binarize their gripper output the same way.
+pub fn binarize_gripper(value: f32) -> f32 {
+    if value >= 0.0 {
+        1.0
+    } else {
+        -1.0
     }
 }
 
@@ -184,6 +206,14 @@ mod tests {
             cot_ids: &[],
         });
         assert!(idle.iter().all(|r| r[..6].iter().all(|&v| v == 0.0)));
+    }
+
+    #[test]
+    fn the_gripper_is_either_closed_or_open() {
+        assert_eq!(binarize_gripper(0.2), 1.0);
+        assert_eq!(binarize_gripper(0.0), 1.0);
+        assert_eq!(binarize_gripper(-0.01), -1.0);
+        assert_eq!(binarize_gripper(-1.0), -1.0);
     }
 
     #[test]

@@ -336,6 +336,9 @@ enum DataAction {
         /// With --driver: the share of chunks (drawn per chunk) the expert executes instead.
         #[arg(long, default_value_t = 0.0)]
         expert_share: f64,
+        /// With --driver: the models folder holding its weights.
+        #[arg(long, default_value_os_t = cotbus_actor::decoder::models_dir())]
+        models: PathBuf,
         /// The first training initial state to use (offset past those of an earlier collection,
         /// so two collections do not repeat states).
         #[arg(long, default_value_t = 0)]
@@ -415,9 +418,9 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
             cmd::train::run(&cmd::train::TrainRequest { model, data, steps, seed, lr, init, out })
         }
         Command::Data {
-            action: DataAction::Collect { suite, inits, noise, driver, expert_share, first, jobs, out },
+            action: DataAction::Collect { suite, inits, noise, driver, expert_share, models, first, jobs, out },
         } => {
-            let req = cmd::data::CollectRequest { suite, inits, noise, driver, expert_share, first, jobs, out };
+            let req = cmd::data::CollectRequest { suite, inits, noise, driver, expert_share, models, first, jobs, out };
             cmd::data::collect(&req)
         }
         Command::Tokenizer { action: TokenizerAction::Train { out, inits } } => cmd::tokenizer::train(&out, inits),

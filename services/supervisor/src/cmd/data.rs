@@ -3,7 +3,7 @@
 
 use anyhow::{bail, Context, Result};
 use cotbus_actor::dataset::{collect_task, write_jsonl, Collected, Driver, Sample};
-use cotbus_actor::decoder::decoder_by_name;
+use cotbus_actor::decoder::decoder_from;
 use cotbus_simulator::{suite, Task};
 use ipc_schema::vocab::Vocab;
 use std::path::PathBuf;
@@ -21,6 +21,8 @@ pub struct CollectRequest {
     pub driver: Option<String>,
     /// With a driver: the share of chunks the expert executes.
     pub expert_share: f64,
+    /// With a driver: the models folder its weights come from.
+    pub models: PathBuf,
     /// Offset of the first training initial state.
     pub first: u32,
     pub jobs: usize,
@@ -38,7 +40,7 @@ pub fn collect(req: &CollectRequest) -> Result<()> {
         if name == "expert" || name == "skill" {
             bail!("--driver {name}: DAgger needs a learned actor (reasoning or control)");
         }
-        decoder_by_name(name).map_err(anyhow::Error::msg)?;
+        decoder_from(name, &req.models).map_err(anyhow::Error::msg)?;
     }
     let tasks: Vec<&Task> = suite::all_tasks().iter().filter(|t| suites.contains(&t.suite)).collect();
     let next = AtomicUsize::new(0);
@@ -50,7 +52,7 @@ pub fn collect(req: &CollectRequest) -> Result<()> {
                 scope.spawn(|| -> Result<()> {
                     // One decoder per worker: a learned model keeps per-call buffers.
                     let mut decoder = match &req.driver {
-                        Some(name) => Some(decoder_by_name(name).map_err(anyhow::Error::msg)?),
+                        Some(name) => Some(decoder_from(name, &req.models).map_err(anyhow::Error::msg)?),
                         None => None,
                     };
                     loop {
