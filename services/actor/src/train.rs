@@ -90,10 +90,13 @@ mod tests {
             .collect()
     }
 
+    fn tiny() -> ActorModelConfig {
+        ActorModelConfig { vocab_size: 20, d_model: 16, n_heads: 2, n_layers: 1, max_text: 16, use_cot: true }
+    }
+
     #[test]
     fn a_run_is_a_function_of_its_seed() {
-        let cfg =
-            ActorModelConfig { vocab_size: 20, d_model: 16, n_heads: 2, n_layers: 1, max_text: 16, use_cot: true };
+        let cfg = tiny();
         let t = TrainConfig { steps: 5, batch: 4, lr: 1e-3, seed: 3, init: None };
         let (_, _, a) = train(cfg.clone(), &samples(), &t, |_, _| {}).unwrap();
         let (_, _, b) = train(cfg.clone(), &samples(), &t, |_, _| {}).unwrap();
@@ -113,8 +116,7 @@ mod tests {
 
     #[test]
     fn fine_tuning_starts_from_the_given_weights() {
-        let cfg =
-            ActorModelConfig { vocab_size: 20, d_model: 16, n_heads: 2, n_layers: 1, max_text: 16, use_cot: true };
+        let cfg = tiny();
         let t = TrainConfig { steps: 40, batch: 4, lr: 1e-2, seed: 3, init: None };
         let (varmap, trained, curve) = train(cfg.clone(), &samples(), &t, |_, _| {}).unwrap();
         let dir = std::env::temp_dir().join(format!("cotbus-finetune-{}", std::process::id()));
