@@ -15,8 +15,6 @@ pub enum ReasonerError {
     Bus(#[from] BusError),
     #[error(transparent)]
     Vocab(#[from] VocabError),
-    #[error("reasoner model: {0}")]
-    Model(String),
 }
 
 /// What writes the CoT: the oracle annotator or the learned reasoner model.

@@ -104,7 +104,8 @@ impl Placement {
             return Vec::new();
         }
         let (cpu, shares) = match role {
-            "source" => (self.source, true),
+            // The source sleeps between sends; it never spins, so sharing is no concern of its.
+            "source" => (self.source, false),
             "relay" => (self.relay, self.relay_shares),
             _ => (self.sink, self.sink_shares),
         };
