@@ -22,11 +22,39 @@ fn batch_tensors(
     Ok((model.batch(&refs, dev)?, Tensor::from_vec(target, (samples.len(), CHUNK_LEN, ACTION_DIM), dev)?))
 }
 
+/// Least variance a column's weight is computed from: the rotation columns the experts never move
+/// (roll, pitch) would otherwise get an unbounded weight.
+const VARIANCE_FLOOR: f64 = 0.05;
+
+/// The loss weight of each action column: the inverse of its variance over `samples` (at least
+/// [`VARIANCE_FLOOR`]), so the loss is each column's share of unexplained variance. Under a plain
+/// mean squared error the gripper (variance 1) outweighs the yaw turn (variance 0.03: the hand
+/// turns in 4 % of the rows, mostly in an episode's first chunk) thirtyfold, and a network
+/// trained that way learned not to turn at all: it then descends across the item, misses the
+/// grasp and climbs back, over and over.
+pub fn column_weights(samples: &[Sample]) -> [f32; ACTION_DIM] {
+    let mut sum = [0.0f64; ACTION_DIM];
+    let mut sq = [0.0f64; ACTION_DIM];
+    let mut n = 0usize;
+    for row in samples.iter().flat_map(|s| s.actions.iter()) {
+        for k in 0..ACTION_DIM {
+            sum[k] += row[k] as f64;
+            sq[k] += (row[k] as f64).powi(2);
+        }
+        n += 1;
+    }
+    std::array::from_fn(|k| {
+        let mean = sum[k] / n.max(1) as f64;
+        let var = sq[k] / n.max(1) as f64 - mean * mean;
+        (1.0 / var.max(VARIANCE_FLOOR)) as f32
+    })
+}
+
 /// The manifest of a trained actor.
 pub type ActorManifest = Manifest<ActorModelConfig>;
 
-/// Trains a network of `model_config` on `samples`; `progress(step, loss)` is called every 50
-/// steps. Returns the weights, the model and the loss curve.
+/// Trains a network of `model_config` on `samples`, the squared errors weighted per action
+/// column by [`column_weights`]; `progress(step, loss)` is called every 50 steps. Returns the weights, the model and the loss curve.
 pub fn train(
     model_config: ActorModelConfig,
     samples: &[Sample],
@@ -36,6 +64,7 @@ pub fn train(
     let dev = Device::Cpu;
     let varmap = VarMap::new();
     let model = ActorModel::new(model_config, VarBuilder::from_varmap(&varmap, DType::F32, &dev))?;
+    let weights = Tensor::new(&column_weights(samples), &dev)?.reshape((1, 1, ACTION_DIM))?;
     let curve = fit(
         &varmap,
         samples.len(),
@@ -43,7 +72,7 @@ pub fn train(
         |picks| {
             let picked: Vec<&Sample> = picks.iter().map(|&i| &samples[i]).collect();
             let (batch, target) = batch_tensors(&model, &picked, &dev)?;
-            (model.forward(&batch)? - target)?.sqr()?.mean_all()
+            (model.forward(&batch)? - target)?.sqr()?.broadcast_mul(&weights)?.mean_all()
         },
         progress,
     )?;
@@ -92,6 +121,24 @@ mod tests {
 
     fn tiny() -> ActorModelConfig {
         ActorModelConfig { vocab_size: 20, d_model: 16, n_heads: 2, n_layers: 1, max_text: 16, use_cot: true }
+    }
+
+    #[test]
+    fn a_rarely_moving_column_weighs_as_much_as_a_busy_one() {
+        let mut samples = samples();
+        // Column 0 swings by 1 in every row; column 5 is 1 in one row of 120 (variance below
+        // the floor); column 6 takes two values +-0.5 over the samples.
+        for (i, s) in samples.iter_mut().enumerate() {
+            for (r, row) in s.actions.iter_mut().enumerate() {
+                row[0] = if r % 2 == 0 { 1.0 } else { -1.0 };
+                row[5] = if i == 0 && r == 0 { 1.0 } else { 0.0 };
+            }
+        }
+        let w = column_weights(&samples);
+        assert!((w[0] - 1.0).abs() < 1e-5, "{w:?}");
+        assert!((w[5] - 1.0 / VARIANCE_FLOOR as f32).abs() < 1e-3, "{w:?}");
+        // Column 6 is +-0.5 or 0 across the samples (variance 2/3 of 0.25).
+        assert!((w[6] - 6.0).abs() < 1e-3, "{w:?}");
     }
 
     #[test]

@@ -1,0 +1,115 @@
+//! Where a learned actor fails: runs it in-process (fed the oracle's CoT) on the first INITS
+//! evaluation states of the given tasks and prints, per episode, the subgoal and phase it ended
+//! in, and per phase how far its chunks are from the expert's (mean squared error of the six
+//! motion columns, share of rows whose gripper command differs). VERBOSE=1 prints every chunk's
+//! first row beside the expert's.
+//!
+//!     cargo run --release -p cotbus-actor --example diagnose -- assets/models reasoning object 0,4 3
+use cotbus_actor::decoder::{decoder_from, DecoderInput};
+use cotbus_reasoner::oracle;
+use cotbus_simulator::{episode, expert, suite, Env, Suite};
+use ipc_schema::messages::Observation;
+use ipc_schema::vocab::Vocab;
+use std::collections::BTreeMap;
+
+fn phase(obs: &Observation) -> String {
+    let Some(view) = expert::ObsScene::new(obs) else { return "?".into() };
+    let plan = expert::plan(&view);
+    let Some((k, (sg, _))) = plan.iter().enumerate().find(|(_, (_, d))| !d) else { return "done".into() };
+    let name = match sg {
+        expert::Subgoal::PickPlace { item, .. } => {
+            let Some(it) = expert::item_state(obs, *item) else { return "?".into() };
+            let h = obs.eef_pos.map(|v| v as f64);
+            let dxy = ((it.pos[0] - h[0]).powi(2) + (it.pos[1] - h[1]).powi(2)).sqrt();
+            // Open fingers read 0.11 together.
+            let closed = (obs.gripper[0] + obs.gripper[1]) < 0.1;
+            if expert::holds_slot(obs, *item) {
+                "carry".to_string()
+            } else if closed {
+                "closed-empty".to_string()
+            } else if dxy > 0.02 {
+                "approach".to_string()
+            } else {
+                "descend".to_string()
+            }
+        }
+        expert::Subgoal::OpenDrawer { .. } => "open-drawer".into(),
+        expert::Subgoal::CloseDrawer { .. } => "close-drawer".into(),
+        expert::Subgoal::TurnKnob { .. } => "knob".into(),
+        expert::Subgoal::CloseDoor { .. } => "door".into(),
+        expert::Subgoal::Push { .. } => "push".into(),
+    };
+    format!("{k}:{name}")
+}
+
+fn main() -> anyhow::Result<()> {
+    use anyhow::Context;
+    let args: Vec<String> = std::env::args().collect();
+    anyhow::ensure!(args.len() == 6, "usage: diagnose MODELS_DIR ACTOR SUITE TASKS(0,1,..) INITS");
+    let models = std::path::PathBuf::from(&args[1]);
+    let mut dec = decoder_from(&args[2], &models).map_err(anyhow::Error::msg)?;
+    let suite = Suite::parse(&args[3]).with_context(|| format!("unknown suite {:?}", args[3]))?;
+    let tasks = args[4].split(',').map(str::parse).collect::<Result<Vec<u32>, _>>().context("TASKS")?;
+    let inits: u32 = args[5].parse().context("INITS")?;
+    let vocab = Vocab::load_default()?;
+    let mut err_by_phase: BTreeMap<String, (f64, f64, usize)> = BTreeMap::new();
+    let mut ends: BTreeMap<String, usize> = BTreeMap::new();
+    let (mut n, mut ok) = (0, 0);
+    for &t in &tasks {
+        let task = suite::task(suite, t)?;
+        let mut env = Env::new(task)?;
+        let instr = vocab.encode(&task.instruction)?;
+        for init in 0..inits {
+            env.reset(init);
+            let mut last = String::new();
+            let out = episode::run_episode(&mut env, init as u64, suite.max_steps(), |_, obs| {
+                let cot_text = oracle::annotate(obs, &task.instruction);
+                let cot = vocab.encode_cot(&cot_text).ok()?;
+                let a = dec.decode(&DecoderInput {
+                    observation: obs,
+                    instruction: &task.instruction,
+                    cot: &cot_text,
+                    instruction_ids: &instr,
+                    cot_ids: &cot,
+                });
+                let e = expert::expert_chunk(obs);
+                let p = phase(obs);
+                let mut motion = 0.0;
+                let mut grip = 0.0;
+                for r in 0..10 {
+                    for c in 0..6 {
+                        motion += ((a[r][c] - e[r][c]) as f64).powi(2);
+                    }
+                    grip += f64::from(u8::from((a[r][6] > 0.0) != (e[r][6] > 0.0)));
+                }
+                let s = err_by_phase.entry(p.clone()).or_default();
+                s.0 += motion / 60.0;
+                s.1 += grip / 10.0;
+                s.2 += 1;
+                if std::env::var("VERBOSE").is_ok() {
+                    let h = obs.eef_pos;
+                    println!(
+                        "  step {:3} {p:>16} hand [{:.3} {:.3} {:.3}] grip {:.3} | actor r0 {:?} | expert r0 {:?}",
+                        obs.step, h[0], h[1], h[2], obs.gripper[0] + obs.gripper[1],
+                        a[0].map(|v| (v * 100.0).round() / 100.0), e[0].map(|v| (v * 100.0).round() / 100.0)
+                    );
+                }
+                last = p;
+                Some(episode::chunk_for(obs, a))
+            })
+            .context("the episode was abandoned")?;
+            n += 1;
+            ok += usize::from(out.success);
+            if !out.success {
+                *ends.entry(last.clone()).or_default() += 1;
+            }
+            println!("task {t} init {init}: {} steps {} last {last}", out.success, out.steps);
+        }
+    }
+    println!("success {ok}/{n}");
+    println!("failures end in: {ends:?}");
+    for (p, (m, g, c)) in &err_by_phase {
+        println!("{p:>18}: chunks {c:5} motion mse {:.4} gripper wrong {:.3}", m / *c as f64, g / *c as f64);
+    }
+    Ok(())
+}
