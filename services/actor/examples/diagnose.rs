@@ -90,8 +90,13 @@ fn main() -> anyhow::Result<()> {
                     let h = obs.eef_pos;
                     println!(
                         "  step {:3} {p:>16} hand [{:.3} {:.3} {:.3}] grip {:.3} | actor r0 {:?} | expert r0 {:?}",
-                        obs.step, h[0], h[1], h[2], obs.gripper[0] + obs.gripper[1],
-                        a[0].map(|v| (v * 100.0).round() / 100.0), e[0].map(|v| (v * 100.0).round() / 100.0)
+                        obs.step,
+                        h[0],
+                        h[1],
+                        h[2],
+                        obs.gripper[0] + obs.gripper[1],
+                        a[0].map(|v| (v * 100.0).round() / 100.0),
+                        e[0].map(|v| (v * 100.0).round() / 100.0)
                     );
                 }
                 last = p;
