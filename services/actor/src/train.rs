@@ -54,7 +54,8 @@ pub fn column_weights(samples: &[Sample]) -> [f32; ACTION_DIM] {
 pub type ActorManifest = Manifest<ActorModelConfig>;
 
 /// Trains a network of `model_config` on `samples`, the squared errors weighted per action
-/// column by [`column_weights`]; `progress(step, loss)` is called every 50 steps. Returns the weights, the model and the loss curve.
+/// column by [`column_weights`]; `progress(step, loss)` is called every 50 steps. Returns the
+/// weights, the model and the loss curve.
 pub fn train(
     model_config: ActorModelConfig,
     samples: &[Sample],
@@ -127,7 +128,7 @@ mod tests {
     fn a_rarely_moving_column_weighs_as_much_as_a_busy_one() {
         let mut samples = samples();
         // Column 0 swings by 1 in every row; column 5 is 1 in one row of 120 (variance below
-        // the floor); column 6 takes two values +-0.5 over the samples.
+        // the floor); column 6 is -0.5, 0 or 0.5, a third of the samples each.
         for (i, s) in samples.iter_mut().enumerate() {
             for (r, row) in s.actions.iter_mut().enumerate() {
                 row[0] = if r % 2 == 0 { 1.0 } else { -1.0 };
@@ -137,7 +138,7 @@ mod tests {
         let w = column_weights(&samples);
         assert!((w[0] - 1.0).abs() < 1e-5, "{w:?}");
         assert!((w[5] - 1.0 / VARIANCE_FLOOR as f32).abs() < 1e-3, "{w:?}");
-        // Column 6 is +-0.5 or 0 across the samples (variance 2/3 of 0.25).
+        // Column 6's variance is 2/3 of 0.25.
         assert!((w[6] - 6.0).abs() < 1e-3, "{w:?}");
     }
 
