@@ -8,7 +8,7 @@
 use cotbus_actor::decoder::{decoder_from, DecoderInput};
 use cotbus_reasoner::oracle;
 use cotbus_simulator::{episode, expert, suite, Env, Suite};
-use ipc_schema::messages::Observation;
+use ipc_schema::messages::{Observation, ACTION_DIM, CHUNK_LEN};
 use ipc_schema::vocab::Vocab;
 use std::collections::BTreeMap;
 
@@ -21,11 +21,9 @@ fn phase(obs: &Observation) -> String {
             let Some(it) = expert::item_state(obs, *item) else { return "?".into() };
             let h = obs.eef_pos.map(|v| v as f64);
             let dxy = ((it.pos[0] - h[0]).powi(2) + (it.pos[1] - h[1]).powi(2)).sqrt();
-            // Open fingers read 0.11 together.
-            let closed = (obs.gripper[0] + obs.gripper[1]) < 0.1;
             if expert::holds_slot(obs, *item) {
                 "carry".to_string()
-            } else if closed {
+            } else if expert::gripper_closed(obs) {
                 "closed-empty".to_string()
             } else if dxy > 0.02 {
                 "approach".to_string()
@@ -52,6 +50,8 @@ fn main() -> anyhow::Result<()> {
     let tasks = args[4].split(',').map(str::parse).collect::<Result<Vec<u32>, _>>().context("TASKS")?;
     let inits: u32 = args[5].parse().context("INITS")?;
     let vocab = Vocab::load_default()?;
+    let verbose = std::env::var_os("VERBOSE").is_some();
+    const GRIPPER: usize = ACTION_DIM - 1;
     let mut err_by_phase: BTreeMap<String, (f64, f64, usize)> = BTreeMap::new();
     let mut ends: BTreeMap<String, usize> = BTreeMap::new();
     let (mut n, mut ok) = (0, 0);
@@ -76,17 +76,17 @@ fn main() -> anyhow::Result<()> {
                 let p = phase(obs);
                 let mut motion = 0.0;
                 let mut grip = 0.0;
-                for r in 0..10 {
-                    for c in 0..6 {
-                        motion += ((a[r][c] - e[r][c]) as f64).powi(2);
+                for (ra, re) in a.iter().zip(&e) {
+                    for c in 0..GRIPPER {
+                        motion += ((ra[c] - re[c]) as f64).powi(2);
                     }
-                    grip += f64::from(u8::from((a[r][6] > 0.0) != (e[r][6] > 0.0)));
+                    grip += f64::from(u8::from((ra[GRIPPER] > 0.0) != (re[GRIPPER] > 0.0)));
                 }
                 let s = err_by_phase.entry(p.clone()).or_default();
-                s.0 += motion / 60.0;
-                s.1 += grip / 10.0;
+                s.0 += motion / (CHUNK_LEN * GRIPPER) as f64;
+                s.1 += grip / CHUNK_LEN as f64;
                 s.2 += 1;
-                if std::env::var("VERBOSE").is_ok() {
+                if verbose {
                     let h = obs.eef_pos;
                     println!(
                         "  step {:3} {p:>16} hand [{:.3} {:.3} {:.3}] grip {:.3} | actor r0 {:?} | expert r0 {:?}",

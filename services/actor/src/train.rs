@@ -125,7 +125,7 @@ mod tests {
     }
 
     #[test]
-    fn a_rarely_moving_column_weighs_as_much_as_a_busy_one() {
+    fn column_weights_are_inverse_variances_with_a_floor() {
         let mut samples = samples();
         // Column 0 swings by 1 in every row; column 5 is 1 in one row of 120 (variance below
         // the floor); column 6 is -0.5, 0 or 0.5, a third of the samples each.

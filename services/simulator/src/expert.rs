@@ -396,7 +396,8 @@ fn grasp_hand_z(item: &ItemState) -> f64 {
     (item.pos[2] - 0.03).max(top - 0.062).max(bottom + 0.011) + FINGERTIP_DROP
 }
 
-fn gripper_closed(obs: &Observation) -> bool {
+/// Whether the fingers are closed (on something or on nothing).
+pub fn gripper_closed(obs: &Observation) -> bool {
     ((obs.gripper[0] + obs.gripper[1]) as f64) < 2.0 * FINGER_OPEN - 0.01
 }
 
