@@ -27,6 +27,15 @@ use std::path::Path;
 
 /// Share of chunks perturbed in a perturbed rollout.
 const PERTURBED_CHUNKS: f64 = 0.3;
+/// The action column that turns the hand about the vertical.
+const YAW: usize = 5;
+/// The yaw offset's standard deviation relative to the position offsets': an action unit turns
+/// the hand 0.5 rad a step but moves it 5 cm, so the same draw would spin the hand by tens of
+/// degrees a chunk; at 0.3 a one-sigma draw at noise 0.15 turns it about 13 degrees per chunk,
+/// which the expert corrects in its next chunk. Without any yaw offset the data never shows a
+/// hand turned wrong mid-approach, and a learned actor that turns too little never learns to
+/// correct it.
+const YAW_NOISE_SCALE: f32 = 0.3;
 
 /// One training example.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -75,7 +84,8 @@ pub struct Driver<'a> {
 /// `task`, and returns one sample per chunk of the successful episodes (of every episode when
 /// perturbed or driven). The expert executes, unless a `driver` is given. With `noise` > 0 some
 /// executed chunks' motion is offset by a Gaussian draw of that standard deviation (action
-/// units, seeded by task and initial state). The labels are always the expert's.
+/// units, seeded by task and initial state), and its turn by a draw [`YAW_NOISE_SCALE`] as wide.
+/// The labels are always the expert's.
 pub fn collect_task(
     task: &Task,
     inits: u32,
@@ -133,10 +143,12 @@ pub fn collect_task(
             // ever reaching grasp precision, and the rollouts would stall in the first phase.
             if noise > 0.0 && rng.random_bool(PERTURBED_CHUNKS) {
                 let offset: [f32; 3] = std::array::from_fn(|_| normal.sample(&mut rng));
+                let yaw_offset = YAW_NOISE_SCALE * normal.sample(&mut rng);
                 for row in executed.iter_mut() {
                     for k in 0..3 {
                         row[k] = (row[k] + offset[k]).clamp(-1.0, 1.0);
                     }
+                    row[YAW] = (row[YAW] + yaw_offset).clamp(-1.0, 1.0);
                 }
             }
             Some(episode::chunk_for(obs, executed))
@@ -229,6 +241,23 @@ mod tests {
         let expert = collect_task(task, 1, 0.0, 0, &vocab, Some(Driver { decoder: &mut frozen, expert_share: 1.0 }));
         assert_eq!(expert.unwrap().successes, 1);
         assert_eq!(frozen.0, max_chunks, "the expert drove; the decoder was not asked");
+    }
+
+    #[test]
+    fn perturbed_rollouts_turn_the_hand_as_well_as_move_it() {
+        // LIBERO-Spatial's bowls are round, so the clean expert never turns the hand there: any
+        // hand yaw beyond contact wobble (a few thousandths) in the states reached comes from the
+        // perturbation (feature 6 is sin 2y).
+        let vocab = Vocab::load_default().unwrap();
+        let task = suite::task(Suite::Spatial, 0).unwrap();
+        let max_turn = |noise| {
+            let samples = collect_task(task, 2, noise, 0, &vocab, None).unwrap().samples;
+            samples.iter().map(|s| s.state[6].abs()).fold(0.0f32, f32::max)
+        };
+        let clean = max_turn(0.0);
+        assert!(clean < 0.01, "the clean expert turned the hand: {clean}");
+        let perturbed = max_turn(0.15);
+        assert!(perturbed > 0.05, "perturbed rollouts never turned the hand: {perturbed}");
     }
 
     #[test]
