@@ -1,21 +1,52 @@
 #!/usr/bin/env bash
-# Trains the three shipped models from scratch into assets/models (or $OUT): collects expert
-# demonstrations on training initial states (the 50 evaluation states of every task held out),
-# then trains the reasoner, the reasoning actor and the control actor, each seeded.
-# Steps and data size are the shipped ones; override with the variables below.
+# Trains the three shipped models from scratch into assets/models (or $OUT). Every step is seeded.
+#  1. Expert demonstrations on training initial states (the 50 evaluation states of every task
+#     held out), half of them DART-perturbed.
+#  2. The reasoner, on the demonstrations.
+#  3. A first reasoning actor, on the demonstrations alone.
+#  4. DAgger rounds: the latest actor drives rollouts from fresh training states (it executes four
+#     chunks in five, the expert the fifth, the expert labels every chunk); the next actor trains
+#     on the demonstrations and every DAgger round so far: from scratch after the first round,
+#     fine-tuned from the previous actor after the later ones. The last round's actor ships.
+#  5. The control actor (no CoT), from scratch on the shipped reasoning actor's data.
+# Steps and data sizes are the shipped ones; override with the variables below. The shipped
+# weights differ in two respects: the reasoner is session 2's (trained on 80 demonstration
+# states per task, before DART turned the hand), and their first DAgger round was driven by
+# session 4's actor (the same 80 states) where this script drives it by step 3's.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
 OUT=${OUT:-assets/models}
-DATA=${DATA:-data/demos}
-INITS=${INITS:-80}
+WORK=${WORK:-data/train}
+INITS=${INITS:-160}
+DAGGER_INITS=${DAGGER_INITS:-60}
+ROUNDS=${ROUNDS:-2}
 NOISE=${NOISE:-0.15}
 REASONER_STEPS=${REASONER_STEPS:-4000}
-ACTOR_STEPS=${ACTOR_STEPS:-6000}
+FIRST_STEPS=${FIRST_STEPS:-6000}
+SCRATCH_STEPS=${SCRATCH_STEPS:-8000}
+FINETUNE_STEPS=${FINETUNE_STEPS:-4000}
 CONTROL_STEPS=${CONTROL_STEPS:-3000}
 started=$(date +%s)
-./target/release/cotbus data collect --suite all --inits "$INITS" --noise "$NOISE" --out "$DATA"
-./target/release/cotbus train reasoner --data "$DATA" --steps "$REASONER_STEPS" --seed 0 --out "$OUT"
-./target/release/cotbus train actor --data "$DATA" --steps "$ACTOR_STEPS" --seed 0 --out "$OUT"
-./target/release/cotbus train control --data "$DATA" --steps "$CONTROL_STEPS" --seed 0 --out "$OUT"
+cotbus=./target/release/cotbus
+mkdir -p "$OUT" "$WORK"
+"$cotbus" data collect --suite all --inits "$INITS" --noise "$NOISE" --out "$WORK/demos"
+"$cotbus" train reasoner --data "$WORK/demos" --steps "$REASONER_STEPS" --seed 0 --out "$OUT"
+"$cotbus" train actor --data "$WORK/demos" --steps "$FIRST_STEPS" --seed 0 --out "$WORK/actor0"
+data="$WORK/demos"
+for round in $(seq 1 "$ROUNDS"); do
+  prev="$WORK/actor$((round - 1))"
+  # Each round's states follow the last one's (--first), so no training state is used twice.
+  "$cotbus" data collect --suite all --driver reasoning --models "$prev" --expert-share 0.2 \
+    --first $((INITS + (round - 1) * DAGGER_INITS)) --inits "$DAGGER_INITS" --out "$WORK/dagger$round"
+  data="$data,$WORK/dagger$round"
+  if [ "$round" -eq 1 ]; then
+    "$cotbus" train actor --data "$data" --steps "$SCRATCH_STEPS" --seed 0 --out "$WORK/actor$round"
+  else
+    "$cotbus" train actor --data "$data" --init "$prev" --lr 5e-4 --steps "$FINETUNE_STEPS" \
+      --seed $((round - 1)) --out "$WORK/actor$round"
+  fi
+done
+"$cotbus" train control --data "$data" --steps "$CONTROL_STEPS" --seed 0 --out "$OUT"
+cp "$WORK/actor$ROUNDS"/actor_reasoning.{json,safetensors} "$OUT/"
 echo "trained all three in $(( $(date +%s) - started )) s; weights in $OUT"
