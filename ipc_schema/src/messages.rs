@@ -12,6 +12,10 @@ pub const MAX_FIXTURE_JOINTS: usize = 8;
 pub const CHUNK_LEN: usize = 10;
 /// Degrees of freedom of one action row: dx, dy, dz, droll, dpitch, dyaw, gripper.
 pub const ACTION_DIM: usize = 7;
+/// The column of an action row that turns the hand about the vertical (dyaw).
+pub const ACTION_YAW: usize = 5;
+/// The column of an action row that commands the gripper (below 0 opens, above 0 closes).
+pub const ACTION_GRIPPER: usize = ACTION_DIM - 1;
 /// Chunks an episode can take (520 steps of LIBERO-Long / 10, rounded up, with room to spare).
 pub const MAX_CHUNKS: usize = 64;
 /// Longest CoT (in tokens) the `cot/*` services accept; longer ones are refused at the sender.

@@ -8,7 +8,7 @@
 use cotbus_actor::decoder::{decoder_from, DecoderInput};
 use cotbus_reasoner::oracle;
 use cotbus_simulator::{episode, expert, suite, Env, Suite};
-use ipc_schema::messages::{Observation, ACTION_DIM, CHUNK_LEN};
+use ipc_schema::messages::{Observation, ACTION_GRIPPER, CHUNK_LEN};
 use ipc_schema::vocab::Vocab;
 use std::collections::BTreeMap;
 
@@ -51,7 +51,6 @@ fn main() -> anyhow::Result<()> {
     let inits: u32 = args[5].parse().context("INITS")?;
     let vocab = Vocab::load_default()?;
     let verbose = std::env::var_os("VERBOSE").is_some();
-    const GRIPPER: usize = ACTION_DIM - 1;
     let mut err_by_phase: BTreeMap<String, (f64, f64, usize)> = BTreeMap::new();
     let mut ends: BTreeMap<String, usize> = BTreeMap::new();
     let (mut n, mut ok) = (0, 0);
@@ -77,13 +76,13 @@ fn main() -> anyhow::Result<()> {
                 let mut motion = 0.0;
                 let mut grip = 0.0;
                 for (ra, re) in a.iter().zip(&e) {
-                    for c in 0..GRIPPER {
+                    for c in 0..ACTION_GRIPPER {
                         motion += ((ra[c] - re[c]) as f64).powi(2);
                     }
-                    grip += f64::from(u8::from((ra[GRIPPER] > 0.0) != (re[GRIPPER] > 0.0)));
+                    grip += f64::from(u8::from((ra[ACTION_GRIPPER] > 0.0) != (re[ACTION_GRIPPER] > 0.0)));
                 }
                 let s = err_by_phase.entry(p.clone()).or_default();
-                s.0 += motion / (CHUNK_LEN * GRIPPER) as f64;
+                s.0 += motion / (CHUNK_LEN * ACTION_GRIPPER) as f64;
                 s.1 += grip / CHUNK_LEN as f64;
                 s.2 += 1;
                 if verbose {

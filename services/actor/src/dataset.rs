@@ -17,7 +17,7 @@ pub use cotbus_learn::features::{entity_ids, state_vector, PROPRIO_DIM, SLOTS, S
 use cotbus_reasoner::oracle;
 use cotbus_simulator::layout::INIT_STATES_PER_TASK;
 use cotbus_simulator::{episode, expert, Env, Task};
-use ipc_schema::messages::{ACTION_DIM, CHUNK_LEN};
+use ipc_schema::messages::{ACTION_DIM, ACTION_YAW, CHUNK_LEN};
 use ipc_schema::vocab::{Vocab, VocabError};
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
@@ -27,14 +27,12 @@ use std::path::Path;
 
 /// Share of chunks perturbed in a perturbed rollout.
 const PERTURBED_CHUNKS: f64 = 0.3;
-/// The action column that turns the hand about the vertical.
-const YAW: usize = 5;
 /// The yaw offset's standard deviation relative to the position offsets': an action unit turns
 /// the hand 0.5 rad a step but moves it 5 cm, so the same draw would spin the hand by tens of
 /// degrees a chunk; at 0.3 a one-sigma draw at noise 0.15 turns it about 13 degrees per chunk,
-/// which the expert corrects in its next chunk. Without any yaw offset the data never shows a
-/// hand turned wrong mid-approach, and a learned actor that turns too little never learns to
-/// correct it.
+/// which the expert's next chunk turns back where the item's shape needs it. Without any yaw
+/// offset the data never shows a hand turned wrong mid-approach, and a learned actor that turns
+/// too little never learns to correct it.
 const YAW_NOISE_SCALE: f32 = 0.3;
 
 /// One training example.
@@ -148,7 +146,7 @@ pub fn collect_task(
                     for k in 0..3 {
                         row[k] = (row[k] + offset[k]).clamp(-1.0, 1.0);
                     }
-                    row[YAW] = (row[YAW] + yaw_offset).clamp(-1.0, 1.0);
+                    row[ACTION_YAW] = (row[ACTION_YAW] + yaw_offset).clamp(-1.0, 1.0);
                 }
             }
             Some(episode::chunk_for(obs, executed))

@@ -6,7 +6,7 @@ use cotbus_reasoner::oracle;
 use cotbus_simulator::expert;
 use cotbus_simulator::scene::object_spec;
 use ipc_schema::entity::{self, EntityId};
-use ipc_schema::messages::{Observation, ACTION_DIM, CHUNK_LEN};
+use ipc_schema::messages::{Observation, ACTION_DIM, ACTION_GRIPPER, CHUNK_LEN};
 
 /// What a decoder sees of one control cycle.
 pub struct DecoderInput<'a> {
@@ -79,7 +79,7 @@ impl Decoder for Learned {
             Ok(v) => {
                 for (k, row) in rows.iter_mut().enumerate() {
                     row.copy_from_slice(&v[k * ACTION_DIM..(k + 1) * ACTION_DIM]);
-                    row[GRIPPER] = binarize_gripper(row[GRIPPER]);
+                    row[ACTION_GRIPPER] = binarize_gripper(row[ACTION_GRIPPER]);
                 }
             }
             Err(e) => tracing::error!(error = %e, "learned decoder failed; holding still"),
@@ -89,7 +89,6 @@ impl Decoder for Learned {
 }
 
 /// The gripper's column in an action row.
-const GRIPPER: usize = ACTION_DIM - 1;
 
 /// The gripper command as executed: closed (+1) or open (-1). The demonstrations' gripper is
 /// binary, so the regression head's value is a decision, not a setting: a half-way value

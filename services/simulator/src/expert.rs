@@ -18,7 +18,7 @@ use crate::scene::{
     MICROWAVE_HALF, RACK_TOP, STOVE_TOP,
 };
 use crate::suite::{self, GoalPredicate, Suite, Task};
-use ipc_schema::messages::{Observation, ACTION_DIM, CHUNK_LEN};
+use ipc_schema::messages::{Observation, ACTION_DIM, ACTION_GRIPPER, CHUNK_LEN};
 
 /// Fastest commanded motion (fraction of the 0.05 m/step full scale).
 const FAST: f64 = 0.9;
@@ -346,7 +346,7 @@ impl Hand {
     }
 
     fn finish(mut self) -> [[f32; ACTION_DIM]; CHUNK_LEN] {
-        self.hold(self.rows.last().map_or(-1.0, |r| r[6] as f64));
+        self.hold(self.rows.last().map_or(-1.0, |r| r[ACTION_GRIPPER] as f64));
         let mut out = [NOOP; CHUNK_LEN];
         out.copy_from_slice(&self.rows[..CHUNK_LEN]);
         out
