@@ -178,27 +178,33 @@ pub struct ObservationTokens {
     pub(crate) proprio: Dense,
     pub(crate) proprio_segment: Vec<f32>,
     pub(crate) slot_segment: Vec<f32>,
+    pub(crate) part_segment: Option<Vec<f32>>,
 }
 
 impl ObservationTokens {
     /// The observation's tokens, one row of `d` per token (proprioception first, then the
-    /// slots); `entities` are raw ids (mapped by [`crate::nn::entity_index`] here).
+    /// slots read); `entities` are raw ids (mapped by [`crate::nn::entity_index`] here).
     pub fn tokens(&self, state: &[f32], entities: &[u32]) -> Vec<Vec<f32>> {
-        use crate::features::{PROPRIO_DIM, SLOTS, SLOT_DIM};
+        use crate::features::{BASE_SLOTS, PROPRIO_DIM, SLOT_DIM};
         let d = self.proprio.outputs();
-        let mut out = Vec::with_capacity(1 + SLOTS);
+        let slots = crate::nn::slots_read(self.part_segment.is_some());
+        let mut out = Vec::with_capacity(1 + slots);
         let mut p = vec![0.0; d];
         self.proprio.apply(&state[..PROPRIO_DIM], &mut p);
         for (v, s) in p.iter_mut().zip(&self.proprio_segment) {
             *v += s;
         }
         out.push(p);
-        for k in 0..SLOTS {
+        for k in 0..slots {
             let features = &state[PROPRIO_DIM + k * SLOT_DIM..PROPRIO_DIM + (k + 1) * SLOT_DIM];
             let mut t = vec![0.0; d];
             self.slot.apply(features, &mut t);
             let e = self.entity.row(crate::nn::entity_index(entities[k]) as usize);
-            for ((v, e), s) in t.iter_mut().zip(e).zip(&self.slot_segment) {
+            let segment = match &self.part_segment {
+                Some(part) if k >= BASE_SLOTS => part,
+                _ => &self.slot_segment,
+            };
+            for ((v, e), s) in t.iter_mut().zip(e).zip(segment) {
                 *v += e + s;
             }
             out.push(t);

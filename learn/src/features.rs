@@ -1,15 +1,28 @@
 //! The observation as the learned models read it: proprioception and one feature row per object
-//! and fixture slot, plus the slots' entity ids.
+//! and fixture slot, then per part slot (the drawer handles of the scene's cabinet), plus the
+//! slots' entity ids. Networks trained before the part slots existed read the leading
+//! [`BASE_SLOTS`] only, so the vector grew at its end.
 
+use cotbus_simulator::expert::ObsScene;
+use cotbus_simulator::predicate::{drawer_joint, SceneView};
 use cotbus_simulator::rotation::{quat_from_axis_angle, yaw_of};
-use cotbus_simulator::scene::scene_fixtures;
+use cotbus_simulator::scene::{drawer_handle, scene_fixtures, Fixture, FixtureKind, CABINET_DRAWERS};
 use cotbus_simulator::{suite, Suite};
 use ipc_schema::messages::{Observation, MAX_ENTITIES, MAX_FIXTURE_JOINTS};
 
 /// Fixture slots after the object slots (no scene has more than three fixtures).
 pub const MAX_FIXTURES: usize = 4;
-/// Slots the learned models see: the observation's objects, then the scene's fixtures.
-pub const SLOTS: usize = MAX_ENTITIES + MAX_FIXTURES;
+/// Object and fixture slots: the observation's objects, then the scene's fixtures.
+pub const BASE_SLOTS: usize = MAX_ENTITIES + MAX_FIXTURES;
+/// Part slots after them: the handles of the scene's cabinet drawers (bottom, middle, top), where
+/// they are now. A fixture slot gives the cabinet's floor position only; to find a handle from it
+/// a network must add the drawer's slide (a proprioception input) and the drawer's height, to
+/// the 6 mm the grasp needs, and the shipped 2-layer actor did not learn to (5 % success at
+/// opening a drawer). The handle slots make a drawer what an object already is: a position
+/// relative to the hand.
+pub const MAX_PARTS: usize = CABINET_DRAWERS;
+/// Slots of the state vector.
+pub const SLOTS: usize = BASE_SLOTS + MAX_PARTS;
 /// Proprioception: end effector (3 + 3), hand yaw as sin 2y, cos 2y (the gripper is symmetric
 /// under a half turn), fingers (2), fixture joints (8).
 pub const PROPRIO_DIM: usize = 3 + 3 + 2 + 2 + MAX_FIXTURE_JOINTS;
@@ -49,23 +62,103 @@ pub fn state_vector(obs: &Observation) -> Vec<f32> {
     let fixtures = fixtures_of(obs);
     for k in 0..MAX_FIXTURES {
         match fixtures.get(k) {
-            Some(&(_, xy)) => slot([xy[0], xy[1], 0.0], 0.0),
+            Some(f) => slot([f.pos[0] as f32, f.pos[1] as f32, 0.0], 0.0),
+            None => slot(obs.eef_pos, hand_yaw),
+        }
+    }
+    let parts = parts_of(obs);
+    for k in 0..MAX_PARTS {
+        match parts.get(k) {
+            Some(&(_, pos)) => slot(pos, 0.0),
             None => slot(obs.eef_pos, hand_yaw),
         }
     }
     v
 }
 
-/// The scene's fixtures (entity, floor position) for the observation's task.
-fn fixtures_of(obs: &Observation) -> Vec<(u32, [f32; 2])> {
+/// The scene's fixtures for the observation's task.
+fn fixtures_of(obs: &Observation) -> Vec<Fixture> {
     let Some(task) = Suite::from_wire(obs.suite).and_then(|s| suite::task(s, obs.task).ok()) else { return vec![] };
-    scene_fixtures(task).iter().map(|f| (f.entity, f.pos.map(|p| p as f32))).collect()
+    scene_fixtures(task)
 }
 
-/// Entity ids of the [`SLOTS`]: the observation's objects, then the fixtures, `u32::MAX` for none.
+/// The part slots' (entity, position): the drawer handles of the first cabinet, each where its
+/// drawer's slide puts it; the entity is the cabinet's (the handle's height tells the drawers
+/// apart).
+fn parts_of(obs: &Observation) -> Vec<(u32, [f32; 3])> {
+    let Some(view) = ObsScene::new(obs) else { return vec![] };
+    let Some(cabinet) = view.fixtures().iter().find(|f| f.kind == FixtureKind::Cabinet) else { return vec![] };
+    (0..CABINET_DRAWERS)
+        .map(|d| {
+            let slide = view.joint(&drawer_joint(cabinet, d)).unwrap_or(0.0);
+            (cabinet.entity, drawer_handle(cabinet, d, slide).map(|p| p as f32))
+        })
+        .collect()
+}
+
+/// Entity ids of the [`SLOTS`]: the observation's objects, the fixtures, then the parts,
+/// `u32::MAX` for none.
 pub fn entity_ids(obs: &Observation) -> Vec<u32> {
     let mut ids: Vec<u32> = (0..MAX_ENTITIES).map(|k| obs.entities().get(k).map_or(u32::MAX, |e| e.entity)).collect();
     let fixtures = fixtures_of(obs);
-    ids.extend((0..MAX_FIXTURES).map(|k| fixtures.get(k).map_or(u32::MAX, |f| f.0)));
+    ids.extend((0..MAX_FIXTURES).map(|k| fixtures.get(k).map_or(u32::MAX, |f| f.entity)));
+    let parts = parts_of(obs);
+    ids.extend((0..MAX_PARTS).map(|k| parts.get(k).map_or(u32::MAX, |p| p.0)));
     ids
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cotbus_simulator::Env;
+
+    fn observation(suite_: Suite, task: u32) -> Observation {
+        let mut env = Env::new(suite::task(suite_, task).unwrap()).unwrap();
+        env.reset(0);
+        env.observation(1, 100)
+    }
+
+    /// The absolute position in part slot `k`.
+    fn part_pos(state: &[f32], k: usize) -> [f32; 3] {
+        let at = PROPRIO_DIM + (BASE_SLOTS + k) * SLOT_DIM + 3;
+        [state[at], state[at + 1], state[at + 2]]
+    }
+
+    #[test]
+    fn part_slots_are_the_cabinet_handles_and_follow_their_drawers() {
+        // LIBERO-Goal task 0: open the middle drawer of the cabinet.
+        let mut obs = observation(Suite::Goal, 0);
+        let view = ObsScene::new(&obs).unwrap();
+        let cabinet = view.fixtures().iter().find(|f| f.kind == FixtureKind::Cabinet).unwrap().clone();
+        let middle =
+            view.fixtures().iter().flat_map(|f| f.joints()).position(|j| j == drawer_joint(&cabinet, 1)).unwrap();
+        let closed = state_vector(&obs);
+        assert_eq!(closed.len(), STATE_DIM);
+        let ids = entity_ids(&obs);
+        assert_eq!(ids.len(), SLOTS);
+        assert!(ids[BASE_SLOTS..].iter().all(|&id| id == cabinet.entity), "{ids:?}");
+        for d in 0..MAX_PARTS {
+            let want = drawer_handle(&cabinet, d, obs.fixture_qpos[middle - 1 + d] as f64).map(|p| p as f32);
+            assert!(part_pos(&closed, d).iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-6));
+        }
+        // Bottom, middle and top handles are 0.1 m apart in height.
+        assert!((part_pos(&closed, 1)[2] - part_pos(&closed, 0)[2] - 0.1).abs() < 1e-6);
+        // Sliding the middle drawer 0.1 m out moves its handle, and only its handle, with it.
+        obs.fixture_qpos[middle] -= 0.1;
+        let open = state_vector(&obs);
+        assert!((part_pos(&closed, 1)[1] - part_pos(&open, 1)[1] - 0.1).abs() < 1e-5);
+        assert_eq!(part_pos(&closed, 0), part_pos(&open, 0));
+        assert_eq!(part_pos(&closed, 2), part_pos(&open, 2));
+    }
+
+    #[test]
+    fn a_scene_without_a_cabinet_has_empty_part_slots() {
+        // LIBERO-Object scenes have no cabinet: the part slots sit on the hand, as empty slots do.
+        let obs = observation(Suite::Object, 0);
+        let state = state_vector(&obs);
+        assert!(entity_ids(&obs)[BASE_SLOTS..].iter().all(|&id| id == u32::MAX));
+        for k in 0..MAX_PARTS {
+            assert_eq!(part_pos(&state, k), obs.eef_pos);
+        }
+    }
 }

@@ -2,7 +2,7 @@
 //! and layer norm record no backward pass, so gradients would silently stop there. Attention is
 //! `ops::softmax` over the last dimension, and the layer norm is written out.
 
-use crate::features::{PROPRIO_DIM, SLOTS, SLOT_DIM};
+use crate::features::{BASE_SLOTS, MAX_PARTS, PROPRIO_DIM, SLOTS, SLOT_DIM};
 use candle_core::{DType, Device, Module, Tensor, D};
 use candle_nn::{linear, ops, Linear, VarBuilder, VarMap};
 use ipc_schema::entity::ENTITIES;
@@ -135,27 +135,47 @@ impl Block {
 
 /// The observation as tokens, as a VLA's image patches are: one for proprioception and one per
 /// object or fixture slot (its entity's embedding plus its features), each marked with a
-/// segment embedding. The reasoner and the actors read an observation the same way.
+/// segment embedding; with `parts`, one more per part slot (a drawer handle: its cabinet's
+/// embedding, its features and a part segment). The reasoner and the actors read an observation
+/// the same way.
 pub struct ObservationTokens {
     entity: candle_nn::Embedding,
     slot: Linear,
     proprio: Linear,
     proprio_segment: Tensor,
     slot_segment: Tensor,
+    /// Present when the network reads the part slots.
+    part_segment: Option<Tensor>,
 }
 
-/// Tokens [`ObservationTokens`] makes of one observation.
-pub const OBSERVATION_TOKENS: usize = 1 + SLOTS;
+/// Slots a network reads: the object and fixture slots, and the part slots with `parts`.
+pub fn slots_read(parts: bool) -> usize {
+    if parts {
+        SLOTS
+    } else {
+        BASE_SLOTS
+    }
+}
 
 impl ObservationTokens {
-    pub fn new(d: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+    pub fn new(d: usize, parts: bool, vb: VarBuilder) -> candle_core::Result<Self> {
         Ok(Self {
             entity: candle_nn::embedding(ENTITIES.len() + 1, d, vb.pp("entity"))?,
             slot: linear(SLOT_DIM, d, vb.pp("slot"))?,
             proprio: linear(PROPRIO_DIM, d, vb.pp("proprio"))?,
             proprio_segment: vb.get_with_hints((1, 1, d), "proprio_segment", candle_nn::Init::Const(0.0))?,
             slot_segment: vb.get_with_hints((1, 1, d), "slot_segment", candle_nn::Init::Const(0.0))?,
+            part_segment: if parts {
+                Some(vb.get_with_hints((1, 1, d), "part_segment", candle_nn::Init::Const(0.0))?)
+            } else {
+                None
+            },
         })
+    }
+
+    /// Tokens it makes of one observation: proprioception, then one per slot read.
+    pub fn count(&self) -> usize {
+        1 + slots_read(self.part_segment.is_some())
     }
 
     /// The same tokens for [`crate::fast`] inference.
@@ -166,18 +186,26 @@ impl ObservationTokens {
             proprio: dense(&self.proprio)?,
             proprio_segment: values(&self.proprio_segment)?,
             slot_segment: values(&self.slot_segment)?,
+            part_segment: self.part_segment.as_ref().map(values).transpose()?,
         })
     }
 
     /// `state`: (batch, STATE_DIM) feature vectors; `entities`: (batch, SLOTS) ids, already
-    /// mapped by [`entity_index`]. Returns (batch, OBSERVATION_TOKENS, d).
+    /// mapped by [`entity_index`]. Returns (batch, [`Self::count`], d).
     pub fn forward(&self, state: &Tensor, entities: &Tensor) -> candle_core::Result<Tensor> {
         let b = state.dim(0)?;
         let proprio = self.proprio.forward(&state.narrow(1, 0, PROPRIO_DIM)?)?.unsqueeze(1)?;
         let proprio = proprio.broadcast_add(&self.proprio_segment)?;
-        let slots = state.narrow(1, PROPRIO_DIM, SLOTS * SLOT_DIM)?.reshape((b, SLOTS, SLOT_DIM))?;
-        let slots = (self.entity.forward(entities)? + self.slot.forward(&slots)?)?.broadcast_add(&self.slot_segment)?;
-        Tensor::cat(&[&proprio, &slots], 1)
+        let slots = |first: usize, n: usize, segment: &Tensor| -> candle_core::Result<Tensor> {
+            let features = state.narrow(1, PROPRIO_DIM + first * SLOT_DIM, n * SLOT_DIM)?.reshape((b, n, SLOT_DIM))?;
+            (self.entity.forward(&entities.narrow(1, first, n)?)? + self.slot.forward(&features)?)?
+                .broadcast_add(segment)
+        };
+        let base = slots(0, BASE_SLOTS, &self.slot_segment)?;
+        match &self.part_segment {
+            Some(part) => Tensor::cat(&[&proprio, &base, &slots(BASE_SLOTS, MAX_PARTS, part)?], 1),
+            None => Tensor::cat(&[&proprio, &base], 1),
+        }
     }
 }
 
@@ -287,7 +315,8 @@ mod tests {
         let varmap = VarMap::new();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
         let blocks = Block::stack(2, d, 4, &vb).unwrap();
-        let obs = ObservationTokens::new(d, vb.pp("observation")).unwrap();
+        let observations =
+            [false, true].map(|parts| ObservationTokens::new(d, parts, vb.pp(format!("obs{parts}"))).unwrap());
         seed_weights(&varmap, 5).unwrap();
         let xs: Vec<f32> = (0..t * d).map(|i| ((i * 13) % 17) as f32 * 0.12 - 1.0).collect();
         let mut full = Tensor::from_vec(xs.clone(), (1, t, d), &Device::Cpu).unwrap();
@@ -306,20 +335,26 @@ mod tests {
                 assert!((a - b).abs() < 1e-4, "position {p}: {a} vs {b}");
             }
         }
-        // Observation tokens, an empty slot and an unknown id included.
+        // Observation tokens, an empty slot and an unknown id included, with and without the
+        // part slots.
         let state: Vec<f32> = (0..crate::features::STATE_DIM).map(|i| ((i * 5) % 9) as f32 * 0.2 - 0.8).collect();
-        let ents: Vec<u32> = (0..SLOTS as u32).map(|i| if i < 3 { i * 4 } else { u32::MAX }).collect();
+        let ents: Vec<u32> =
+            (0..SLOTS as u32).map(|i| if i < 3 || i >= BASE_SLOTS as u32 { i * 4 } else { u32::MAX }).collect();
         let mapped: Vec<u32> = ents.iter().map(|&e| entity_index(e)).collect();
-        let want = obs
-            .forward(
-                &Tensor::from_vec(state.clone(), (1, state.len()), &Device::Cpu).unwrap(),
-                &Tensor::from_vec(mapped, (1, SLOTS), &Device::Cpu).unwrap(),
-            )
-            .unwrap();
-        let want: Vec<f32> = want.flatten_all().unwrap().to_vec1().unwrap();
-        let got: Vec<f32> = obs.fast().unwrap().tokens(&state, &ents).concat();
-        assert_eq!(got.len(), want.len());
-        assert!(got.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-5));
+        for obs in &observations {
+            let want = obs
+                .forward(
+                    &Tensor::from_vec(state.clone(), (1, state.len()), &Device::Cpu).unwrap(),
+                    &Tensor::from_vec(mapped.clone(), (1, SLOTS), &Device::Cpu).unwrap(),
+                )
+                .unwrap();
+            assert_eq!(want.dims(), &[1, obs.count(), d]);
+            let want: Vec<f32> = want.flatten_all().unwrap().to_vec1().unwrap();
+            let got: Vec<f32> = obs.fast().unwrap().tokens(&state, &ents).concat();
+            assert_eq!(got.len(), want.len());
+            assert!(got.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-5));
+        }
+        assert_eq!(observations[1].count(), observations[0].count() + MAX_PARTS);
     }
 
     #[test]

@@ -36,6 +36,10 @@ pub struct Manifest<C> {
     pub validation_loss: f32,
     pub wall_s: f64,
     pub commit: String,
+    /// Tensors a fine-tune's starting weights lacked, trained from seeded values (none for a
+    /// run from scratch).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub grown: Vec<String>,
 }
 
 /// Errors of training, saving and loading.
@@ -60,20 +64,46 @@ pub fn learning_rate(cfg: &TrainConfig, step: usize) -> f64 {
     cfg.lr * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos()))
 }
 
-/// Sets every variable of `varmap` from the safetensors file `file` (a missing or misshapen
-/// tensor is an error naming it).
-pub fn load_into(varmap: &VarMap, file: &Path) -> Result<(), TrainError> {
-    let tensors = candle_core::safetensors::load(file, &Device::Cpu)
-        .map_err(|e| TrainError::Io(format!("{}: {e}", file.display())))?;
+/// Sets the variables of `varmap` from the safetensors file `file`, and returns the names of
+/// those the file lacks: they keep the values they have (a network grown by new inputs, such as
+/// the part slots, fine-tunes from weights trained without them). A file sharing no tensor with
+/// the network, or a misshapen tensor, is an error naming it.
+pub fn load_into(varmap: &VarMap, file: &Path) -> Result<Vec<String>, TrainError> {
+    let tensors = read_tensors(file)?;
     let vars = varmap.data().lock().expect("varmap lock");
     for (name, var) in vars.iter() {
-        let t = tensors.get(name).ok_or_else(|| TrainError::Io(format!("{}: no tensor {name}", file.display())))?;
-        var.set(t).map_err(|e| TrainError::Io(format!("{}: tensor {name}: {e}", file.display())))?;
+        if let Some(t) = tensors.get(name) {
+            var.set(t).map_err(|e| TrainError::Io(format!("{}: tensor {name}: {e}", file.display())))?;
+        }
     }
-    Ok(())
+    let missing = names_missing(&vars, &tensors);
+    if missing.len() == vars.len() {
+        return Err(TrainError::Io(format!("{}: none of the network's tensors is there", file.display())));
+    }
+    Ok(missing)
 }
 
-/// Trains the weights in `varmap` (re-drawn from `cfg.seed` first, or read from `cfg.init`) on `n` samples: each step
+/// The variables of `varmap` that the safetensors file `file` lacks, sorted: what a fine-tune
+/// from it grew (see [`load_into`]).
+pub fn missing_tensors(varmap: &VarMap, file: &Path) -> Result<Vec<String>, TrainError> {
+    Ok(names_missing(&varmap.data().lock().expect("varmap lock"), &read_tensors(file)?))
+}
+
+fn read_tensors(file: &Path) -> Result<std::collections::HashMap<String, Tensor>, TrainError> {
+    candle_core::safetensors::load(file, &Device::Cpu).map_err(|e| TrainError::Io(format!("{}: {e}", file.display())))
+}
+
+fn names_missing(
+    vars: &std::collections::HashMap<String, candle_core::Var>,
+    tensors: &std::collections::HashMap<String, Tensor>,
+) -> Vec<String> {
+    let mut missing: Vec<String> = vars.keys().filter(|name| !tensors.contains_key(*name)).cloned().collect();
+    missing.sort();
+    missing
+}
+
+/// Trains the weights in `varmap` (drawn from `cfg.seed`, then read from `cfg.init` where that
+/// file has them; see [`load_into`]) on `n` samples: each step
 /// `loss_of` gets a seeded minibatch of sample indices and returns its loss. `progress(step,
 /// loss)` is called at step 1, every 50 steps and at the end; the same points make the curve.
 pub fn fit(
@@ -87,9 +117,9 @@ pub fn fit(
         return Err(TrainError::NoData);
     }
     crate::keep_tensors_on_the_heap();
-    match &cfg.init {
-        Some(file) => load_into(varmap, Path::new(file))?,
-        None => seed_weights(varmap, cfg.seed)?,
+    seed_weights(varmap, cfg.seed)?;
+    if let Some(file) = &cfg.init {
+        load_into(varmap, Path::new(file))?;
     }
     let mut opt = AdamW::new(varmap.all_vars(), ParamsAdamW { lr: cfg.lr, weight_decay: 1e-4, ..Default::default() })?;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);

@@ -9,7 +9,7 @@
 use crate::dataset::{SLOTS, STATE_DIM};
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{embedding, linear, Embedding, Linear, VarBuilder};
-use cotbus_learn::nn::{entity_index, padding_mask, Block, Norm, ObservationTokens, OBSERVATION_TOKENS};
+use cotbus_learn::nn::{entity_index, padding_mask, Block, Norm, ObservationTokens};
 use ipc_schema::messages::{ACTION_DIM, CHUNK_LEN};
 
 /// Size and inputs of an actor network.
@@ -23,12 +23,16 @@ pub struct ActorModelConfig {
     pub max_text: usize,
     /// Whether the network reads the CoT (the reasoning actor) or not (the control actor).
     pub use_cot: bool,
+    /// Whether it reads the part slots (drawer handles) after the object and fixture slots;
+    /// networks trained before they existed do not.
+    #[serde(default)]
+    pub parts: bool,
 }
 
 impl ActorModelConfig {
     /// The shipped size: small enough to train on two CPU cores.
     pub fn small(vocab_size: usize, use_cot: bool) -> Self {
-        Self { vocab_size, d_model: 96, n_heads: 4, n_layers: 2, max_text: 192, use_cot }
+        Self { vocab_size, d_model: 96, n_heads: 4, n_layers: 2, max_text: 192, use_cot, parts: true }
     }
 }
 
@@ -65,7 +69,7 @@ impl ActorModel {
         Ok(Self {
             token: embedding(config.vocab_size, d, vb.pp("token"))?,
             position: embedding(config.max_text, d, vb.pp("position"))?,
-            observation: ObservationTokens::new(d, vb.pp("observation"))?,
+            observation: ObservationTokens::new(d, config.parts, vb.pp("observation"))?,
             queries: embedding(CHUNK_LEN, d, vb.pp("queries"))?,
             // Segments: text, action queries (the observation tokens carry their own).
             segment: embedding(2, d, vb.pp("segment"))?,
@@ -92,13 +96,14 @@ impl ActorModel {
         let queries = (queries + seg(1, CHUNK_LEN)?)?;
         let mut x = Tensor::cat(&[&text, &observation, &queries], 1)?;
         // Padding in the text is masked out of every position's attention.
-        let ones = Tensor::ones((b, OBSERVATION_TOKENS + CHUNK_LEN), DType::F32, dev)?;
+        let observed = self.observation.count();
+        let ones = Tensor::ones((b, observed + CHUNK_LEN), DType::F32, dev)?;
         let keep = Tensor::cat(&[&batch.text_mask.to_dtype(DType::F32)?, &ones], 1)?;
         let mask = padding_mask(&keep)?;
         for block in &self.blocks {
             x = block.forward(&x, Some(&mask), None)?;
         }
-        let out = self.norm.forward(&x.narrow(1, t + OBSERVATION_TOKENS, CHUNK_LEN)?)?;
+        let out = self.norm.forward(&x.narrow(1, t + observed, CHUNK_LEN)?)?;
         self.head.forward(&out)?.tanh()
     }
 
@@ -145,7 +150,15 @@ mod tests {
     fn tiny(use_cot: bool) -> (VarMap, ActorModel) {
         let varmap = VarMap::new();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
-        let cfg = ActorModelConfig { vocab_size: 40, d_model: 16, n_heads: 2, n_layers: 2, max_text: 32, use_cot };
+        let cfg = ActorModelConfig {
+            vocab_size: 40,
+            d_model: 16,
+            n_heads: 2,
+            n_layers: 2,
+            max_text: 32,
+            use_cot,
+            parts: true,
+        };
         let m = ActorModel::new(cfg, vb).unwrap();
         (varmap, m)
     }

@@ -103,6 +103,7 @@ pub fn load(dir: &Path, name: &str) -> Result<ActorModel, TrainError> {
 mod tests {
     use super::*;
     use crate::dataset::{SLOTS, STATE_DIM};
+    use cotbus_learn::train::missing_tensors;
 
     fn samples() -> Vec<Sample> {
         (0..12u32)
@@ -121,7 +122,15 @@ mod tests {
     }
 
     fn tiny() -> ActorModelConfig {
-        ActorModelConfig { vocab_size: 20, d_model: 16, n_heads: 2, n_layers: 1, max_text: 16, use_cot: true }
+        ActorModelConfig {
+            vocab_size: 20,
+            d_model: 16,
+            n_heads: 2,
+            n_layers: 1,
+            max_text: 16,
+            use_cot: true,
+            parts: true,
+        }
     }
 
     #[test]
@@ -181,9 +190,35 @@ mod tests {
         let mse_trained = evaluate(&trained, &samples()).unwrap();
         let mse_tuned = evaluate(&tuned, &samples()).unwrap();
         assert!((mse_trained - mse_tuned).abs() < 1e-3, "{mse_trained} vs {mse_tuned}");
-        // A missing file is an error, not a silent fresh start.
-        let missing = TrainConfig { init: Some(dir.join("none.safetensors").display().to_string()), ..t };
-        assert!(train(cfg, &samples(), &missing, |_, _| {}).is_err());
+        // A network grown by the part slots fine-tunes from weights trained without them: the
+        // tensors it shares start where they were, the new one from its seeded value.
+        let (old_varmap, _, _) =
+            train(ActorModelConfig { parts: false, ..cfg.clone() }, &samples(), &t, |_, _| {}).unwrap();
+        let old_file = dir.join("old.safetensors");
+        old_varmap.save(&old_file).unwrap();
+        let grow = TrainConfig { steps: 1, lr: 1e-9, init: Some(old_file.display().to_string()), ..t.clone() };
+        let (grown, _, _) = train(cfg.clone(), &samples(), &grow, |_, _| {}).unwrap();
+        assert_eq!(missing_tensors(&grown, &old_file).unwrap(), vec!["observation.part_segment".to_string()]);
+        let slot = |v: &VarMap| {
+            v.data().lock().unwrap()["observation.slot.weight"].flatten_all().unwrap().to_vec1::<f32>().unwrap()
+        };
+        let moved = slot(&old_varmap).iter().zip(slot(&grown)).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        assert!(moved < 1e-6, "shared tensors start from the file: moved {moved}");
+        // A missing file, or one sharing no tensor with the network, is an error, not a silent
+        // fresh start.
+        let missing = TrainConfig { init: Some(dir.join("none.safetensors").display().to_string()), ..t.clone() };
+        assert!(train(cfg.clone(), &samples(), &missing, |_, _| {}).is_err());
+        let stranger = dir.join("stranger.safetensors");
+        candle_core::safetensors::save(
+            &std::collections::HashMap::from([(
+                "other".to_string(),
+                Tensor::zeros(3, DType::F32, &Device::Cpu).unwrap(),
+            )]),
+            &stranger,
+        )
+        .unwrap();
+        let unrelated = TrainConfig { init: Some(stranger.display().to_string()), ..t };
+        assert!(train(cfg, &samples(), &unrelated, |_, _| {}).is_err());
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

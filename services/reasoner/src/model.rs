@@ -10,9 +10,7 @@
 use candle_core::{DType, Device, Module, Tensor, D};
 use candle_nn::{embedding, linear, Embedding, Linear, VarBuilder};
 use cotbus_learn::features::{SLOTS, STATE_DIM};
-use cotbus_learn::nn::{
-    causal_mask, entity_index, padding_mask, Block, KvCache, Norm, ObservationTokens, OBSERVATION_TOKENS,
-};
+use cotbus_learn::nn::{causal_mask, entity_index, padding_mask, Block, KvCache, Norm, ObservationTokens};
 use ipc_schema::messages::MAX_COT_TOKENS;
 
 /// Size and limits of a reasoner model.
@@ -65,7 +63,8 @@ impl ReasonerModel {
         Ok(Self {
             token: embedding(config.vocab_size, d, vb.pp("token"))?,
             position: embedding(config.max_len, d, vb.pp("position"))?,
-            observation: ObservationTokens::new(d, vb.pp("observation"))?,
+            // The reasoner names what to do, not where a handle is: it reads no part slots.
+            observation: ObservationTokens::new(d, false, vb.pp("observation"))?,
             blocks,
             norm: Norm::new(d, vb.pp("norm"))?,
             head: linear(d, config.vocab_size, vb.pp("head"))?,
@@ -86,7 +85,7 @@ impl ReasonerModel {
     pub fn loss(&self, examples: &[CotExample<'_>], dev: &Device) -> candle_core::Result<Tensor> {
         let b = examples.len();
         let ti = examples.iter().map(|e| e.instruction.len()).max().unwrap_or(0);
-        let budget = self.config.max_len.saturating_sub(ti + OBSERVATION_TOKENS).max(2);
+        let budget = self.config.max_len.saturating_sub(ti + self.observation.count()).max(2);
         let cots: Vec<&[u32]> = examples.iter().map(|e| &e.cot[..e.cot.len().min(budget)]).collect();
         let tc = cots.iter().map(|c| c.len()).max().unwrap_or(2).max(2) - 1;
         let (mut text_ids, mut cot_ids, mut targets, mut keep, mut tkeep, mut pos) =
@@ -96,11 +95,11 @@ impl ReasonerModel {
             // Left padding; positions count real tokens, as in generation.
             text_ids.extend(std::iter::repeat_n(0, pad).chain(self.ids(e.instruction)));
             keep.extend((0..ti).map(|k| f32::from(u8::from(k >= pad))));
-            let n_real = e.instruction.len() + OBSERVATION_TOKENS;
+            let n_real = e.instruction.len() + self.observation.count();
             let last = self.config.max_len as u32 - 1;
             pos.extend((0..ti).map(|k| k.saturating_sub(pad) as u32));
             pos.extend((e.instruction.len()..n_real).map(|p| p as u32));
-            keep.extend(std::iter::repeat_n(1.0, OBSERVATION_TOKENS));
+            keep.extend(std::iter::repeat_n(1.0, self.observation.count()));
             let cot = self.ids(cot);
             for k in 0..tc {
                 let real = k + 1 < cot.len();
@@ -118,14 +117,14 @@ impl ReasonerModel {
             .observation
             .forward(&Tensor::from_vec(states, (b, STATE_DIM), dev)?, &Tensor::from_vec(ents, (b, SLOTS), dev)?)?;
         let cot = self.token.forward(&Tensor::from_vec(cot_ids, (b, tc), dev)?)?;
-        let t = ti + OBSERVATION_TOKENS + tc;
+        let t = ti + self.observation.count() + tc;
         let pos = self.position.forward(&Tensor::from_vec(pos, (b, t), dev)?)?;
         let mut x = (Tensor::cat(&[&instr, &obs, &cot], 1)? + pos)?;
         let mask = causal_mask(t, 0, dev)?.broadcast_add(&padding_mask(&Tensor::from_vec(keep, (b, t), dev)?)?)?;
         for block in &self.blocks {
             x = block.forward(&x, Some(&mask), None)?;
         }
-        let logits = self.head.forward(&self.norm.forward(&x.narrow(1, ti + OBSERVATION_TOKENS, tc)?)?)?;
+        let logits = self.head.forward(&self.norm.forward(&x.narrow(1, ti + self.observation.count(), tc)?)?)?;
         let logp = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
         let targets = Tensor::from_vec(targets, (b, tc, 1), dev)?;
         let picked = logp.gather(&targets, D::Minus1)?.squeeze(D::Minus1)?;
@@ -168,7 +167,7 @@ impl ReasonerModel {
             &Tensor::from_vec(ents, (1, SLOTS), &dev)?,
         )?;
         let think = self.token.forward(&Tensor::new(&[[self.config.think]], &dev)?)?;
-        let t = ti + OBSERVATION_TOKENS + 1;
+        let t = ti + self.observation.count() + 1;
         let pos = self.position.forward(&self.positions(0, t, &dev)?)?.unsqueeze(0)?;
         let mut x = (Tensor::cat(&[&instr, &obs, &think], 1)? + pos)?;
         let mut caches: Vec<KvCache> = self.blocks.iter().map(|_| KvCache::default()).collect();
@@ -428,6 +427,7 @@ mod tests {
             validation_loss: 0.0,
             wall_s: 0.0,
             commit: "test".into(),
+            grown: vec![],
         };
         cotbus_learn::train::save(&dir, REASONER_FILE, &varmap, &manifest).unwrap();
         let loaded = load(&dir).unwrap();

@@ -13,7 +13,7 @@ use crate::predicate::{
 };
 use crate::rotation::{quat_from_axis_angle, wrap_angle, yaw_of};
 use crate::scene::{
-    object_spec, scene_fixtures, Fixture, Shape, BASKET_HEIGHT, CABINET_HALF, DRAWER_OPEN, DRAWER_PITCH,
+    drawer_handle, object_spec, scene_fixtures, Fixture, Shape, BASKET_HEIGHT, CABINET_HALF, DRAWER_OPEN, DRAWER_PITCH,
     FINGERTIP_DROP, FINGER_OPEN, HANDLE_DEPTH, HANDLE_OFFSET, KNOB_LEVER, KNOB_POS, MICROWAVE_CEILING, MICROWAVE_DOOR,
     MICROWAVE_HALF, RACK_TOP, STOVE_TOP,
 };
@@ -546,9 +546,7 @@ fn retreat(hand: &mut Hand, dir: [f64; 3]) {
 fn drawer_skill(view: &ObsScene<'_>, hand: &mut Hand, f: &Fixture, drawer: usize, open: bool) {
     let obs = view.obs;
     let slide = view.joint(&drawer_joint(f, drawer)).unwrap_or(0.0);
-    let body_z = drawer as f64 * DRAWER_PITCH + 0.055;
-    let face_y = f.pos[1] - CABINET_HALF[1] + slide;
-    let handle = [f.pos[0], face_y - HANDLE_OFFSET, body_z + 0.01];
+    let handle = drawer_handle(f, drawer, slide);
     // Fingertips 1 cm below the handle's centre: the fingers cover it, the palm stays between the
     // handles of this drawer and the one above.
     let grip_z = handle[2] - 0.01 + FINGERTIP_DROP;

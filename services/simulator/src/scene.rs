@@ -141,6 +141,16 @@ pub const DRAWER_CLOSED_STOP: f64 = 0.01;
 pub const HANDLE_DEPTH: f64 = 0.03;
 /// Offset of a handle's centre in front of its drawer face's centre plane.
 pub const HANDLE_OFFSET: f64 = 0.006 + HANDLE_DEPTH / 2.0;
+/// Drawers a cabinet has (bottom, middle, top).
+pub const CABINET_DRAWERS: usize = 3;
+
+/// Where the centre of a cabinet drawer's handle is, its drawer slid by `slide` (the drawer
+/// joint's position): the expert grips it there, and the learned models see it there.
+pub fn drawer_handle(f: &Fixture, drawer: usize, slide: f64) -> [f64; 3] {
+    let face_y = f.pos[1] - CABINET_HALF[1] + slide;
+    [f.pos[0], face_y - HANDLE_OFFSET, drawer as f64 * DRAWER_PITCH + 0.055 + 0.01]
+}
+
 /// Height of the cabinet's top surface.
 pub const CABINET_TOP: f64 = 3.0 * DRAWER_PITCH + 0.02;
 /// Stove base half-extents and top height; knob position (stove frame) and lever length.

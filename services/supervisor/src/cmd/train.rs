@@ -3,14 +3,15 @@
 //! CoT); `control` the same network without the CoT.
 
 use anyhow::{bail, Context, Result};
+use candle_nn::VarMap;
 use cotbus_actor::dataset::{read_jsonl, Sample};
 use cotbus_actor::model::ActorModelConfig;
-use cotbus_learn::train::{commit, save, Manifest, TrainConfig};
+use cotbus_learn::train::{commit, missing_tensors, save, Manifest, TrainConfig};
 use cotbus_reasoner::model::{self as reasoner, CotExample, ReasonerModelConfig};
 use indicatif::{ProgressBar, ProgressStyle};
 use ipc_schema::vocab::Vocab;
 use std::io::Write;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// The models `cotbus train` knows, with the file each is saved as.
@@ -101,7 +102,7 @@ pub fn run(req: &TrainRequest) -> Result<()> {
         let val_ex = examples(&val);
         let val_loss = if val_ex.is_empty() { f32::NAN } else { reasoner::mean_loss(&model, &val_ex)? };
         let agreed = reasoner::agreement(&model, &val_ex, REASONER_EVAL)?;
-        let manifest = manifest(model_cfg, &cfg, &data_name, tr.len(), &curve, val_loss, started);
+        let manifest = manifest(model_cfg, &cfg, &varmap, &data_name, tr.len(), &curve, val_loss, started)?;
         save(out, file, &varmap, &manifest)?;
         let summary = format!(
             "reasoner: final training loss {:.4}, validation loss {val_loss:.4}; on {} held-out CoTs exact match \
@@ -120,10 +121,15 @@ pub fn run(req: &TrainRequest) -> Result<()> {
         let (varmap, model, curve) = cotbus_actor::train::train(model_cfg.clone(), &tr, &cfg, progress)?;
         bar.finish_and_clear();
         let val_loss = if val.is_empty() { f32::NAN } else { cotbus_actor::train::evaluate(&model, &val)? };
-        let manifest = manifest(model_cfg, &cfg, &data_name, tr.len(), &curve, val_loss, started);
+        let manifest = manifest(model_cfg, &cfg, &varmap, &data_name, tr.len(), &curve, val_loss, started)?;
         save(out, file, &varmap, &manifest)?;
+        let grown = if manifest.grown.is_empty() {
+            String::new()
+        } else {
+            format!(" (grown from the starting weights: {})", manifest.grown.join(", "))
+        };
         let summary = format!(
-            "{which}: final training loss {:.5}, validation loss {val_loss:.5}, {:.0} s",
+            "{which}: final training loss {:.5}, validation loss {val_loss:.5}, {:.0} s{grown}",
             manifest.final_loss, manifest.wall_s
         );
         (curve, summary)
@@ -146,16 +152,22 @@ fn examples(samples: &[Sample]) -> Vec<CotExample<'_>> {
         .collect()
 }
 
+#[allow(clippy::too_many_arguments)]
 fn manifest<C>(
     model: C,
     cfg: &TrainConfig,
+    varmap: &VarMap,
     data: &str,
     samples: usize,
     curve: &[(usize, f32)],
     validation_loss: f32,
     started: Instant,
-) -> Manifest<C> {
-    Manifest {
+) -> Result<Manifest<C>> {
+    let grown = match &cfg.init {
+        Some(file) => missing_tensors(varmap, Path::new(file))?,
+        None => Vec::new(),
+    };
+    Ok(Manifest {
         model,
         train: cfg.clone(),
         data: data.to_string(),
@@ -164,5 +176,6 @@ fn manifest<C>(
         validation_loss,
         wall_s: started.elapsed().as_secs_f64(),
         commit: commit(),
-    }
+        grown,
+    })
 }
