@@ -290,6 +290,8 @@ struct Hand {
     yaw: f64,
     /// Height the hand travels at between places, clear of every fixture.
     travel_z: f64,
+    /// The gripper command in force: the last row's, or what the fingers show before any row.
+    gripper: f64,
     rows: Vec<[f32; ACTION_DIM]>,
 }
 
@@ -297,7 +299,14 @@ impl Hand {
     fn new(obs: &Observation, view: &ObsScene<'_>) -> Self {
         let aa = obs.eef_axis_angle.map(|v| v as f64);
         let travel_z = if view.fixtures.is_empty() { 0.26 } else { 0.46 };
-        Self { pos: obs.eef_pos.map(|v| v as f64), yaw: yaw_of(quat_from_axis_angle(aa)), travel_z, rows: Vec::new() }
+        let gripper = if gripper_closed(obs) { 1.0 } else { -1.0 };
+        Self {
+            pos: obs.eef_pos.map(|v| v as f64),
+            yaw: yaw_of(quat_from_axis_angle(aa)),
+            travel_z,
+            gripper,
+            rows: Vec::new(),
+        }
     }
 
     fn full(&self) -> bool {
@@ -310,6 +319,7 @@ impl Hand {
             self.pos[k] += motion[k] * POS_SCALE;
         }
         self.yaw += dyaw * ROT_SCALE;
+        self.gripper = gripper;
         self.rows.push([motion[0] as f32, motion[1] as f32, motion[2] as f32, 0.0, 0.0, dyaw as f32, gripper as f32]);
     }
 
@@ -324,6 +334,11 @@ impl Hand {
         let dxy = ((target[0] - self.pos[0]).powi(2) + (target[1] - self.pos[1]).powi(2)).sqrt();
         if dxy > 0.02 {
             if self.pos[2] < self.travel_z - 0.03 && dxy > 0.05 {
+                // An open gripper closes (for a push, a knob, a door) only once the hand has
+                // climbed clear: closed on the way up, the fingers still around the item just
+                // set down grip it again and carry it off (both moka pots: 0 % for the learned
+                // actor, whose hand leaves the pot lower than the expert's).
+                let gripper = if self.gripper < 0.0 { -1.0 } else { gripper };
                 self.step_to([self.pos[0], self.pos[1], self.travel_z], FAST, dyaw, gripper);
             } else {
                 let vmax = if dxy > 0.05 { FAST } else { SLOW };
