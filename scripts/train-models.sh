@@ -9,10 +9,13 @@
 #     on the demonstrations and every DAgger round so far: from scratch after the first round,
 #     fine-tuned from the previous actor after the later ones. The last round's actor ships.
 #  5. The control actor (no CoT), from scratch on the shipped reasoning actor's data.
-# Steps and data sizes are the shipped ones; override with the variables below. The shipped
-# weights differ in two respects: the reasoner is session 2's (trained on 80 demonstration
-# states per task, before DART turned the hand), and their first DAgger round was driven by
-# session 4's actor (the same 80 states) where this script drives it by step 3's.
+# Steps and data sizes are the shipped ones; override with the variables below. The actors read
+# the part slots (drawer handles) from their first step here. The shipped weights came another
+# way: the reasoner is session 2's (trained on 80 demonstration states per task, before DART
+# turned the hand); the shipped actors are session 5's networks (trained without part slots, on
+# the expert before it learned to climb clear before closing the gripper, their first DAgger
+# round driven by session 4's actor), grown by the part slots and fine-tuned in session 6 on
+# fresh demonstrations and one DAgger round from the new expert (docs/progress.md, issue 5).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh

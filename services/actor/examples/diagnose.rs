@@ -88,11 +88,14 @@ fn main() -> anyhow::Result<()> {
                 if verbose {
                     let h = obs.eef_pos;
                     println!(
-                        "  step {:3} {p:>16} hand [{:.3} {:.3} {:.3}] grip {:.3} | actor r0 {:?} | expert r0 {:?}",
+                        "  step {:3} {p:>16} hand [{:.3} {:.3} {:.3}] yaw {:5.2} grip {:.3} | actor r0 {:?} | expert r0 {:?}",
                         obs.step,
                         h[0],
                         h[1],
                         h[2],
+                        cotbus_simulator::rotation::yaw_of(cotbus_simulator::rotation::quat_from_axis_angle(
+                            obs.eef_axis_angle.map(f64::from)
+                        )),
                         obs.gripper[0] + obs.gripper[1],
                         a[0].map(|v| (v * 100.0).round() / 100.0),
                         e[0].map(|v| (v * 100.0).round() / 100.0)
