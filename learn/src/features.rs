@@ -6,8 +6,7 @@
 use cotbus_simulator::expert::ObsScene;
 use cotbus_simulator::predicate::{drawer_joint, SceneView};
 use cotbus_simulator::rotation::{quat_from_axis_angle, yaw_of};
-use cotbus_simulator::scene::{drawer_handle, scene_fixtures, Fixture, FixtureKind, CABINET_DRAWERS};
-use cotbus_simulator::{suite, Suite};
+use cotbus_simulator::scene::{drawer_handle, FixtureKind, CABINET_DRAWERS};
 use ipc_schema::messages::{Observation, MAX_ENTITIES, MAX_FIXTURE_JOINTS};
 
 /// Fixture slots after the object slots (no scene has more than three fixtures).
@@ -59,14 +58,15 @@ pub fn state_vector(obs: &Observation) -> Vec<f32> {
             None => slot(obs.eef_pos, hand_yaw),
         }
     }
-    let fixtures = fixtures_of(obs);
+    let view = ObsScene::new(obs);
+    let fixtures = view.as_ref().map_or(&[][..], |v| v.fixtures());
     for k in 0..MAX_FIXTURES {
         match fixtures.get(k) {
             Some(f) => slot([f.pos[0] as f32, f.pos[1] as f32, 0.0], 0.0),
             None => slot(obs.eef_pos, hand_yaw),
         }
     }
-    let parts = parts_of(obs);
+    let parts = view.as_ref().map_or_else(Vec::new, parts_of);
     for k in 0..MAX_PARTS {
         match parts.get(k) {
             Some(&(_, pos)) => slot(pos, 0.0),
@@ -76,17 +76,10 @@ pub fn state_vector(obs: &Observation) -> Vec<f32> {
     v
 }
 
-/// The scene's fixtures for the observation's task.
-fn fixtures_of(obs: &Observation) -> Vec<Fixture> {
-    let Some(task) = Suite::from_wire(obs.suite).and_then(|s| suite::task(s, obs.task).ok()) else { return vec![] };
-    scene_fixtures(task)
-}
-
 /// The part slots' (entity, position): the drawer handles of the first cabinet, each where its
 /// drawer's slide puts it; the entity is the cabinet's (the handle's height tells the drawers
 /// apart).
-fn parts_of(obs: &Observation) -> Vec<(u32, [f32; 3])> {
-    let Some(view) = ObsScene::new(obs) else { return vec![] };
+fn parts_of(view: &ObsScene<'_>) -> Vec<(u32, [f32; 3])> {
     let Some(cabinet) = view.fixtures().iter().find(|f| f.kind == FixtureKind::Cabinet) else { return vec![] };
     (0..CABINET_DRAWERS)
         .map(|d| {
@@ -100,9 +93,10 @@ fn parts_of(obs: &Observation) -> Vec<(u32, [f32; 3])> {
 /// `u32::MAX` for none.
 pub fn entity_ids(obs: &Observation) -> Vec<u32> {
     let mut ids: Vec<u32> = (0..MAX_ENTITIES).map(|k| obs.entities().get(k).map_or(u32::MAX, |e| e.entity)).collect();
-    let fixtures = fixtures_of(obs);
+    let view = ObsScene::new(obs);
+    let fixtures = view.as_ref().map_or(&[][..], |v| v.fixtures());
     ids.extend((0..MAX_FIXTURES).map(|k| fixtures.get(k).map_or(u32::MAX, |f| f.entity)));
-    let parts = parts_of(obs);
+    let parts = view.as_ref().map_or_else(Vec::new, parts_of);
     ids.extend((0..MAX_PARTS).map(|k| parts.get(k).map_or(u32::MAX, |p| p.0)));
     ids
 }
@@ -110,7 +104,7 @@ pub fn entity_ids(obs: &Observation) -> Vec<u32> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use cotbus_simulator::Env;
+    use cotbus_simulator::{suite, Env, Suite};
 
     fn observation(suite_: Suite, task: u32) -> Observation {
         let mut env = Env::new(suite::task(suite_, task).unwrap()).unwrap();

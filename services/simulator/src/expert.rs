@@ -336,8 +336,8 @@ impl Hand {
             if self.pos[2] < self.travel_z - 0.03 && dxy > 0.05 {
                 // An open gripper closes (for a push, a knob, a door) only once the hand has
                 // climbed clear: closed on the way up, the fingers still around the item just
-                // set down grip it again and carry it off (both moka pots: 0 % for the learned
-                // actor, whose hand leaves the pot lower than the expert's).
+                // set down grip it again and carry it off (seen with the learned actor on both
+                // moka pots, whose hand leaves the pot lower than the expert's).
                 let gripper = if self.gripper < 0.0 { -1.0 } else { gripper };
                 self.step_to([self.pos[0], self.pos[1], self.travel_z], FAST, dyaw, gripper);
             } else {

@@ -148,8 +148,16 @@ pub const CABINET_DRAWERS: usize = 3;
 /// joint's position): the expert grips it there, and the learned models see it there.
 pub fn drawer_handle(f: &Fixture, drawer: usize, slide: f64) -> [f64; 3] {
     let face_y = f.pos[1] - CABINET_HALF[1] + slide;
-    [f.pos[0], face_y - HANDLE_OFFSET, drawer as f64 * DRAWER_PITCH + 0.055 + 0.01]
+    [f.pos[0], face_y - HANDLE_OFFSET, drawer_body_z(drawer) + HANDLE_RISE]
 }
+
+/// Height of a drawer body's origin (0 bottom, 2 top) above the cabinet's floor.
+fn drawer_body_z(drawer: usize) -> f64 {
+    drawer as f64 * DRAWER_PITCH + 0.055
+}
+
+/// Height of a handle's centre above its drawer body's origin.
+const HANDLE_RISE: f64 = 0.01;
 
 /// Height of the cabinet's top surface.
 pub const CABINET_TOP: f64 = 3.0 * DRAWER_PITCH + 0.02;
@@ -361,7 +369,7 @@ fn fixture_mjcf(f: &Fixture) -> String {
                 tz = CABINET_TOP - 0.01
             );
             for (i, d) in ["bottom", "middle", "top"].iter().enumerate() {
-                let z = i as f64 * DRAWER_PITCH + 0.055;
+                let z = drawer_body_z(i);
                 let shelf = i as f64 * DRAWER_PITCH + 0.005;
                 s.push_str(&format!(
                     r#"      <geom type="box" size="{ix} {hy} 0.005" pos="0 0 {shelf}" rgba="{wood}" class="fixture"/>
@@ -372,7 +380,7 @@ fn fixture_mjcf(f: &Fixture) -> String {
         <geom type="box" size="0.005 0.085 0.035" pos="{wx} 0 0" mass="0.05" rgba="{wood}" class="drawer"/>
         <geom type="box" size="{ix} 0.005 0.035" pos="0 0.08 0" mass="0.05" rgba="{wood}" class="drawer"/>
         <geom name="{n}_{d}_face" type="box" size="{fx} 0.006 0.043" pos="0 -{fy} 0.003" mass="0.1" rgba="{wood}" class="drawer"/>
-        <geom name="{n}_{d}_handle" type="box" size="0.012 {hh} 0.012" pos="0 -{hdy} 0.01" mass="0.02" rgba="0.75 0.75 0.75 1" class="drawer"/>
+        <geom name="{n}_{d}_handle" type="box" size="0.012 {hh} 0.012" pos="0 -{hdy} {HANDLE_RISE}" mass="0.02" rgba="0.75 0.75 0.75 1" class="drawer"/>
       </body>
 "#,
                     ix = hx - 0.025,
