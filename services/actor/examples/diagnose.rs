@@ -2,7 +2,7 @@
 //! evaluation states of the given tasks and prints, per episode, the subgoal and phase it ended
 //! in, and per phase how far its chunks are from the expert's (mean squared error of the six
 //! motion columns, share of rows whose gripper command differs). VERBOSE=1 prints every chunk's
-//! first row beside the expert's.
+//! first row beside the expert's; VERBOSE=2 adds both chunks' turn column.
 //!
 //!     cargo run --release -p cotbus-actor --example diagnose -- assets/models reasoning object 0,4 3
 use cotbus_actor::decoder::{decoder_from, DecoderInput};
@@ -100,6 +100,10 @@ fn main() -> anyhow::Result<()> {
                         a[0].map(|v| (v * 100.0).round() / 100.0),
                         e[0].map(|v| (v * 100.0).round() / 100.0)
                     );
+                    if std::env::var("VERBOSE").as_deref() == Ok("2") {
+                        let col = |c: &[[f32; 7]; CHUNK_LEN], k: usize| c.iter().map(|r| (r[k] * 100.0).round() / 100.0).collect::<Vec<_>>();
+                        println!("      actor dyaw {:?}\n     expert dyaw {:?}", col(&a, 5), col(&e, 5));
+                    }
                 }
                 last = p;
                 Some(episode::chunk_for(obs, a))

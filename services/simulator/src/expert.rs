@@ -350,6 +350,15 @@ impl Hand {
         }
     }
 
+    /// The turn command (one row's) that brings the fingers back square to the table's axes,
+    /// which the fixture skills work in. It is computed from the predicted yaw before every row:
+    /// a command computed once per chunk and repeated for ten rows turns the hand five times
+    /// too far from a quarter turn, and the next chunk turns it back (seen as the learned actor
+    /// spinning in front of a drawer, its labels saying the same).
+    fn level_yaw(&self) -> f64 {
+        (half_turn(-self.yaw) / ROT_SCALE).clamp(-1.0, 1.0)
+    }
+
     fn near(&self, target: [f64; 3], tol: f64) -> bool {
         (0..3).all(|k| (self.pos[k] - target[k]).abs() < tol)
     }
@@ -421,7 +430,7 @@ pub fn chunk_for_subgoal(view: &ObsScene<'_>, subgoal: &Subgoal) -> [[f32; ACTIO
     let obs = view.obs;
     let mut hand = Hand::new(obs, view);
     match *subgoal {
-        Subgoal::PickPlace { item, dest, .. } => pick_place(view, &mut hand, item, dest),
+        Subgoal::PickPlace { item, dest, ref place } => pick_place(view, &mut hand, item, dest, place),
         Subgoal::OpenDrawer { fixture, drawer } => drawer_skill(view, &mut hand, &view.fixtures[fixture], drawer, true),
         Subgoal::CloseDrawer { fixture, drawer } => {
             drawer_skill(view, &mut hand, &view.fixtures[fixture], drawer, false)
@@ -433,12 +442,13 @@ pub fn chunk_for_subgoal(view: &ObsScene<'_>, subgoal: &Subgoal) -> [[f32; ACTIO
     hand.finish()
 }
 
-fn pick_place(view: &ObsScene<'_>, hand: &mut Hand, slot: usize, dest: Dest) {
+fn pick_place(view: &ObsScene<'_>, hand: &mut Hand, slot: usize, dest: Dest, place: &Place) {
     let obs = view.obs;
     let Some(item) = item_state(obs, slot) else { return };
     let held = holding(obs, hand.pos, &item);
     if held {
-        return carry(view, hand, &item, dest);
+        let at_place = placed(view, slot, place);
+        return carry(view, hand, &item, dest, at_place);
     }
     if gripper_closed(obs) {
         // Missed or dropped, or still holding a handle: open and back up.
@@ -470,8 +480,17 @@ fn pick_place(view: &ObsScene<'_>, hand: &mut Hand, slot: usize, dest: Dest) {
     }
 }
 
-fn carry(view: &ObsScene<'_>, hand: &mut Hand, item: &ItemState, dest: Dest) {
+/// `at_place`: the item already counts as placed (while still held).
+fn carry(view: &ObsScene<'_>, hand: &mut Hand, item: &ItemState, dest: Dest, at_place: bool) {
     let h = item.shape.half_height();
+    if at_place && item.pos[2] - h <= dest.release_bottom + 0.015 {
+        // Down at its place and still in the fingers: let go where it is. Lifting it to
+        // re-place it a centimetre closer to the planned spot is what a learned actor, pressing
+        // the item down instead, never completes (seen holding the second moka pot on the stove
+        // until the episode ran out).
+        hand.push([0.0; 3], 0.0, -1.0);
+        return retreat(hand, if dest.front_entry { [0.0, -1.0, 0.0] } else { [0.0, 0.0, 1.0] });
+    }
     // An item in or on a fixture (a drawer, the cabinet top) first goes up clear of it.
     let clear_of_fixture = view
         .fixtures
@@ -565,7 +584,6 @@ fn drawer_skill(view: &ObsScene<'_>, hand: &mut Hand, f: &Fixture, drawer: usize
     // Fingertips 1 cm below the handle's centre: the fingers cover it, the palm stays between the
     // handles of this drawer and the one above.
     let grip_z = handle[2] - 0.01 + FINGERTIP_DROP;
-    let dyaw = (half_turn(-hand.yaw) / ROT_SCALE).clamp(-1.0, 1.0);
     if open {
         let at_handle = hand.near([handle[0], handle[1], grip_z], 0.015);
         let stage = [handle[0], handle[1] - 0.1, grip_z];
@@ -583,6 +601,7 @@ fn drawer_skill(view: &ObsScene<'_>, hand: &mut Hand, f: &Fixture, drawer: usize
             }
         } else {
             while !hand.full() {
+                let dyaw = hand.level_yaw();
                 // On the line in front of the handle, anywhere between the staging point and it.
                 let in_front = hand.pos[1] > stage[1] - 0.01
                     && hand.pos[1] < handle[1] + 0.01
@@ -605,6 +624,7 @@ fn drawer_skill(view: &ObsScene<'_>, hand: &mut Hand, f: &Fixture, drawer: usize
         let contact_y = handle[1] - HANDLE_DEPTH / 2.0 - 0.014;
         let stage = [handle[0], contact_y - 0.06, push_z];
         while !hand.full() {
+            let dyaw = hand.level_yaw();
             let lined_up = (hand.pos[0] - handle[0]).abs() < 0.01 && (hand.pos[2] - push_z).abs() < 0.01;
             if lined_up && hand.pos[1] > stage[1] - 0.01 {
                 let closed_contact_y = f.pos[1] - CABINET_HALF[1] + crate::scene::DRAWER_CLOSED_STOP
@@ -626,9 +646,9 @@ fn knob_skill(view: &ObsScene<'_>, hand: &mut Hand, f: &Fixture) {
     let line_y = knob[1] - KNOB_LEVER * 0.7;
     let start = [knob[0] - 0.035, line_y, push_z];
     let end = [knob[0] + 0.07, line_y, push_z];
-    let dyaw = (half_turn(-hand.yaw) / ROT_SCALE).clamp(-1.0, 1.0);
     let _ = view;
     while !hand.full() {
+        let dyaw = hand.level_yaw();
         let on_line = (hand.pos[1] - line_y).abs() < 0.01 && (hand.pos[2] - push_z).abs() < 0.01;
         if on_line && hand.pos[0] > start[0] - 0.01 {
             hand.step_to(end, SLOW, 0.0, 1.0);
@@ -649,10 +669,10 @@ fn door_skill(view: &ObsScene<'_>, hand: &mut Hand, f: &Fixture) {
         let (d, n) = ([a.cos(), a.sin()], [a.sin(), -a.cos()]);
         [hinge[0] + r * d[0] + standoff * n[0], hinge[1] + r * d[1] + standoff * n[1], z]
     };
-    let dyaw = (half_turn(-hand.yaw) / ROT_SCALE).clamp(-1.0, 1.0);
     let contact = at(angle, 0.022);
     let stage = at(angle, 0.08);
     while !hand.full() {
+        let dyaw = hand.level_yaw();
         let d_contact = ((hand.pos[0] - contact[0]).powi(2) + (hand.pos[1] - contact[1]).powi(2)).sqrt();
         let low = (hand.pos[2] - z).abs() < 0.015;
         if low && d_contact < 0.05 {
@@ -677,8 +697,8 @@ fn push_skill(obs: &Observation, hand: &mut Hand, slot: usize, target: [f64; 2])
     let u = [d[0] / dist, d[1] / dist];
     let z = 0.004 + FINGERTIP_DROP;
     let behind = [p[0] - u[0] * (r + 0.02), p[1] - u[1] * (r + 0.02), z];
-    let dyaw = (half_turn(-hand.yaw) / ROT_SCALE).clamp(-1.0, 1.0);
     while !hand.full() {
+        let dyaw = hand.level_yaw();
         let low = (hand.pos[2] - z).abs() < 0.01;
         // On the line behind the object, within a few cm of it.
         let rel = [hand.pos[0] - p[0], hand.pos[1] - p[1]];
@@ -723,5 +743,48 @@ mod tests {
         // "push the plate to the front of the stove" is a push: the plate is too wide to grasp.
         assert!(matches!(plan_of(Suite::Goal, 5)[0], Subgoal::Push { .. }));
         assert!(matches!(plan_of(Suite::Goal, 7)[0], Subgoal::TurnKnob { .. }));
+    }
+
+    #[test]
+    fn fixture_skills_turn_a_twisted_hand_square_without_overshoot() {
+        // Goal 0 opens a drawer, goal 7 turns the stove's knob: both start with the hand
+        // turned by about 0.8 rad, and the chunk's turns must add up to bringing it back.
+        for t in [0, 7] {
+            let mut env = Env::new(suite::task(Suite::Goal, t).unwrap()).unwrap();
+            env.reset(0);
+            for _ in 0..2 {
+                env.apply(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.8, -1.0]);
+            }
+            let obs = env.observation(1, 300);
+            let yaw = yaw_of(quat_from_axis_angle(obs.eef_axis_angle.map(f64::from)));
+            assert!(yaw > 0.4, "goal {t}: the hand turned only {yaw} rad");
+            let turned: f64 = expert_chunk(&obs).iter().map(|r| r[5] as f64 * ROT_SCALE).sum();
+            assert!((yaw + turned).abs() < 0.01, "goal {t}: hand at {yaw} rad, the chunk turns {turned}");
+        }
+    }
+
+    #[test]
+    fn a_held_item_already_at_its_place_is_let_go_where_it_is() {
+        let mut env = Env::new(suite::task(Suite::Goal, 1).unwrap()).unwrap();
+        env.reset(0);
+        let obs = env.observation(1, 300);
+        let view = ObsScene::new(&obs).unwrap();
+        let item = item_state(&obs, 0).unwrap();
+        let bottom = item.pos[2] - item.shape.half_height();
+        // The planned spot is 3 cm off; the item rests at the release height.
+        let dest =
+            Dest { xy: [item.pos[0] + 0.03, item.pos[1]], release_bottom: bottom, front_entry: false, yaw: None };
+        let rows_of = |at_place: bool| {
+            let mut hand = Hand::new(&obs, &view);
+            carry(&view, &mut hand, &item, dest, at_place);
+            hand.finish()
+        };
+        let let_go = rows_of(true);
+        assert!(let_go[0][ACTION_GRIPPER] < 0.0, "{:?}", let_go[0]);
+        assert!(let_go.iter().all(|r| r[2] >= 0.0), "letting go never presses down: {let_go:?}");
+        // Not yet at its place, the same item is carried on (held, lifted toward the spot).
+        let carried = rows_of(false);
+        assert!(carried.iter().all(|r| r[ACTION_GRIPPER] > 0.0), "{carried:?}");
+        assert!(carried[0][2] > 0.0, "{:?}", carried[0]);
     }
 }
