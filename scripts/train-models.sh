@@ -15,7 +15,9 @@
 # turned the hand); the shipped actors are session 5's networks (trained without part slots, on
 # the expert before it learned to climb clear before closing the gripper, their first DAgger
 # round driven by session 4's actor), grown by the part slots and fine-tuned in session 6 on
-# fresh demonstrations and one DAgger round from the new expert (docs/progress.md, issue 5).
+# fresh demonstrations and one DAgger round from the new expert; the reasoning actor was
+# fine-tuned again in session 7 the same way, on data from the expert whose fixture skills
+# re-aim the hand's turn before every row (docs/progress.md, issue 5).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
