@@ -1,12 +1,15 @@
-//! Where a learned actor fails: runs it in-process (fed the oracle's CoT) on the first INITS
+//! Where a learned actor fails: runs it in-process (fed the oracle's CoT, or with REASONER=model
+//! the learned reasoner's from `$COTBUS_ASSETS/models`) on the first INITS
 //! evaluation states of the given tasks and prints, per episode, the subgoal and phase it ended
 //! in, and per phase how far its chunks are from the expert's (mean squared error of the six
 //! motion columns, share of rows whose gripper command differs). VERBOSE=1 prints every chunk's
-//! first row beside the expert's; VERBOSE=2 adds both chunks' turn column.
+//! first row beside the expert's; VERBOSE=2 adds both chunks' turn column. With REASONER=model and VERBOSE, every CoT that differs
+//! from the oracle's is printed beside it.
 //!
 //!     cargo run --release -p cotbus-actor --example diagnose -- assets/models reasoning object 0,4 3
 use cotbus_actor::decoder::{decoder_from, DecoderInput};
 use cotbus_reasoner::oracle;
+use cotbus_reasoner::service::CotWriter;
 use cotbus_simulator::{episode, expert, suite, Env, Suite};
 use ipc_schema::messages::{Observation, ACTION_GRIPPER, CHUNK_LEN};
 use ipc_schema::vocab::Vocab;
@@ -51,6 +54,9 @@ fn main() -> anyhow::Result<()> {
     let inits: u32 = args[5].parse().context("INITS")?;
     let vocab = Vocab::load_default()?;
     let verbose = std::env::var_os("VERBOSE").is_some();
+    let reasoner = std::env::var("REASONER").unwrap_or_else(|_| "oracle".into());
+    let writer = CotWriter::by_name(&reasoner).map_err(anyhow::Error::msg)?;
+    let mut cot_differs = (0usize, 0usize);
     let mut err_by_phase: BTreeMap<String, (f64, f64, usize)> = BTreeMap::new();
     let mut ends: BTreeMap<String, usize> = BTreeMap::new();
     let (mut n, mut ok) = (0, 0);
@@ -62,8 +68,16 @@ fn main() -> anyhow::Result<()> {
             env.reset(init);
             let mut last = String::new();
             let out = episode::run_episode(&mut env, init as u64, suite.max_steps(), |_, obs| {
-                let cot_text = oracle::annotate(obs, &task.instruction);
-                let cot = vocab.encode_cot(&cot_text).ok()?;
+                let cot = writer.write(&vocab, obs, &instr).ok()?;
+                let cot_text = vocab.decode_cot(&cot).ok()?;
+                let oracle_text = oracle::annotate(obs, &task.instruction);
+                cot_differs.1 += 1;
+                if cot_text != oracle_text {
+                    cot_differs.0 += 1;
+                    if verbose {
+                        println!("  step {:3} CoT   {cot_text}\n           oracle {oracle_text}", obs.step);
+                    }
+                }
                 let a = dec.decode(&DecoderInput {
                     observation: obs,
                     instruction: &task.instruction,
@@ -118,6 +132,7 @@ fn main() -> anyhow::Result<()> {
         }
     }
     println!("success {ok}/{n}");
+    println!("CoTs ({reasoner}) differing from the oracle's: {} of {}", cot_differs.0, cot_differs.1);
     println!("failures end in: {ends:?}");
     for (p, (m, g, c)) in &err_by_phase {
         println!("{p:>18}: chunks {c:5} motion mse {:.4} gripper wrong {:.3}", m / *c as f64, g / *c as f64);
