@@ -3,15 +3,15 @@
 //! evaluation states of the given tasks and prints, per episode, the subgoal and phase it ended
 //! in, and per phase how far its chunks are from the expert's (mean squared error of the six
 //! motion columns, share of rows whose gripper command differs). VERBOSE=1 prints every chunk's
-//! first row beside the expert's; VERBOSE=2 adds both chunks' turn column. With REASONER=model and VERBOSE, every CoT that differs
-//! from the oracle's is printed beside it.
+//! first row beside the expert's; VERBOSE=2 adds both chunks' turn column. With REASONER=model
+//! and VERBOSE, every CoT that differs from the oracle's is printed beside it.
 //!
 //!     cargo run --release -p cotbus-actor --example diagnose -- assets/models reasoning object 0,4 3
 use cotbus_actor::decoder::{decoder_from, DecoderInput};
 use cotbus_reasoner::oracle;
 use cotbus_reasoner::service::CotWriter;
 use cotbus_simulator::{episode, expert, suite, Env, Suite};
-use ipc_schema::messages::{Observation, ACTION_GRIPPER, CHUNK_LEN};
+use ipc_schema::messages::{Observation, ACTION_DIM, ACTION_GRIPPER, CHUNK_LEN};
 use ipc_schema::vocab::Vocab;
 use std::collections::BTreeMap;
 
@@ -54,6 +54,7 @@ fn main() -> anyhow::Result<()> {
     let inits: u32 = args[5].parse().context("INITS")?;
     let vocab = Vocab::load_default()?;
     let verbose = std::env::var_os("VERBOSE").is_some();
+    let turns = std::env::var("VERBOSE").as_deref() == Ok("2");
     let reasoner = std::env::var("REASONER").unwrap_or_else(|_| "oracle".into());
     let writer = CotWriter::by_name(&reasoner).map_err(anyhow::Error::msg)?;
     let mut cot_differs = (0usize, 0usize);
@@ -114,8 +115,8 @@ fn main() -> anyhow::Result<()> {
                         a[0].map(|v| (v * 100.0).round() / 100.0),
                         e[0].map(|v| (v * 100.0).round() / 100.0)
                     );
-                    if std::env::var("VERBOSE").as_deref() == Ok("2") {
-                        let col = |c: &[[f32; 7]; CHUNK_LEN], k: usize| c.iter().map(|r| (r[k] * 100.0).round() / 100.0).collect::<Vec<_>>();
+                    if turns {
+                        let col = |c: &[[f32; ACTION_DIM]; CHUNK_LEN], k: usize| c.iter().map(|r| (r[k] * 100.0).round() / 100.0).collect::<Vec<_>>();
                         println!("      actor dyaw {:?}\n     expert dyaw {:?}", col(&a, 5), col(&e, 5));
                     }
                 }
