@@ -12,8 +12,9 @@
 # Steps and data sizes are the shipped ones; override with the variables below. The actors read
 # the part slots (drawer handles) from their first step here. The shipped weights came another
 # way: the reasoner is session 2's (trained on 80 demonstration states per task, before DART
-# turned the hand); the shipped actors are session 5's networks (trained without part slots, on
-# the expert before it learned to climb clear before closing the gripper, their first DAgger
+# turned the hand), fine-tuned in session 7 on the reasoning actor's session-7 data; the
+# shipped actors are session 5's networks (trained without part slots, on the expert before it
+# learned to climb clear before closing the gripper, their first DAgger
 # round driven by session 4's actor), grown by the part slots and fine-tuned in session 6 on
 # fresh demonstrations and one DAgger round from the new expert; the reasoning actor was
 # fine-tuned again in session 7 the same way, on data from the expert whose fixture skills
