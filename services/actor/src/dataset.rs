@@ -12,9 +12,13 @@
 //! rollouts visit the states a slightly wrong policy reaches, labelled with what the expert would
 //! do there. With a driver (DAgger) a learned decoder executes most chunks instead of the expert,
 //! so the data covers the states that decoder itself reaches, again labelled by the expert.
+//! With a [`CotMix`] a share of the chunks carry the learned reasoner's CoT instead of the
+//! oracle's (and the driver reads that one): at test time the actor reads the reasoner's CoT,
+//! which differs from the oracle's in about a quarter of the chunks.
 
 pub use cotbus_learn::features::{entity_ids, state_vector, PROPRIO_DIM, SLOTS, SLOT_DIM, STATE_DIM};
 use cotbus_reasoner::oracle;
+use cotbus_reasoner::service::{CotWriter, ReasonerError};
 use cotbus_simulator::layout::INIT_STATES_PER_TASK;
 use cotbus_simulator::{episode, expert, Env, Task};
 use ipc_schema::messages::{ACTION_DIM, ACTION_YAW, CHUNK_LEN};
@@ -60,6 +64,8 @@ pub enum DatasetError {
     Vocab(#[from] VocabError),
     #[error(transparent)]
     Env(#[from] cotbus_simulator::env::EnvError),
+    #[error("the reasoner writing the CoT: {0}")]
+    Reasoner(#[from] ReasonerError),
 }
 
 /// What one task's rollouts gave: the samples kept, and how many rollouts succeeded (for a
@@ -71,11 +77,18 @@ pub struct Collected {
     pub successes: u32,
 }
 
-/// Who executes the chunks of a DAgger rollout: `decoder` (fed the oracle's CoT, the one it was
-/// trained on), except for a share `expert_share` of chunks (drawn per chunk) the expert runs.
+/// Who executes the chunks of a DAgger rollout: `decoder` (fed the stored CoT: the oracle's, or
+/// the reasoner's under a [`CotMix`]), except for a share `expert_share` of chunks (drawn per chunk) the expert runs.
 pub struct Driver<'a> {
     pub decoder: &'a mut dyn crate::decoder::Decoder,
     pub expert_share: f64,
+}
+
+/// Who writes the stored CoT: the learned reasoner `writer` for a share `share` of chunks (drawn
+/// per chunk), the oracle for the others.
+pub struct CotMix<'a> {
+    pub writer: &'a CotWriter,
+    pub share: f64,
 }
 
 /// Rolls out from training initial states `INIT_STATES_PER_TASK + first + k`, k in `0..inits`, of
@@ -83,7 +96,7 @@ pub struct Driver<'a> {
 /// perturbed or driven). The expert executes, unless a `driver` is given. With `noise` > 0 some
 /// executed chunks' motion is offset by a Gaussian draw of that standard deviation (action
 /// units, seeded by task and initial state), and its turn by a draw [`YAW_NOISE_SCALE`] as wide.
-/// The labels are always the expert's.
+/// The labels are always the expert's; the CoT is the oracle's unless a `cot_mix` writes it.
 pub fn collect_task(
     task: &Task,
     inits: u32,
@@ -91,6 +104,7 @@ pub fn collect_task(
     first: u32,
     vocab: &Vocab,
     mut driver: Option<Driver<'_>>,
+    cot_mix: Option<&CotMix<'_>>,
 ) -> Result<Collected, DatasetError> {
     let mut env = Env::new(task)?;
     let normal = Normal::new(0.0f32, noise.max(0.0))
@@ -101,14 +115,24 @@ pub fn collect_task(
         let init = INIT_STATES_PER_TASK + first + k;
         env.reset(init);
         let mut episode_samples = Vec::new();
-        let mut failure: Option<VocabError> = None;
+        let mut failure: Option<DatasetError> = None;
         let seed = (task.suite as u64) << 40 | (task.index as u64) << 32 | init as u64;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let outcome = episode::run_episode(&mut env, init as u64, task.suite.max_steps(), |_, obs| {
             let actions = expert::expert_chunk(obs);
-            let cot_text = oracle::annotate(obs, &task.instruction);
-            let cot = match vocab.encode_cot(&cot_text) {
-                Ok(cot) => cot,
+            let written = match cot_mix {
+                Some(mix) if rng.random_bool(mix.share.clamp(0.0, 1.0)) => mix
+                    .writer
+                    .write(vocab, obs, &instruction)
+                    .map_err(DatasetError::from)
+                    .and_then(|ids| Ok((vocab.decode_cot(&ids)?, ids))),
+                _ => {
+                    let text = oracle::annotate(obs, &task.instruction);
+                    vocab.encode_cot(&text).map(|ids| (text, ids)).map_err(DatasetError::from)
+                }
+            };
+            let (cot_text, cot) = match written {
+                Ok(written) => written,
                 Err(e) => {
                     failure = Some(e);
                     return None;
@@ -152,7 +176,7 @@ pub fn collect_task(
             Some(episode::chunk_for(obs, executed))
         });
         if let Some(e) = failure {
-            return Err(e.into());
+            return Err(e);
         }
         // Clean rollouts teach the task only when they succeed; perturbed and driven ones are kept
         // whole, since every label is what the expert does in the state reached, failed or not.
@@ -221,13 +245,67 @@ mod tests {
         }
     }
 
+    /// A decoder that never moves, keeping the CoTs it was given (as ids, and their text
+    /// encoded again).
+    #[derive(Default)]
+    struct Reader(Vec<(Vec<u32>, String)>);
+    impl crate::decoder::Decoder for Reader {
+        fn name(&self) -> &'static str {
+            "reader"
+        }
+        fn decode(&mut self, input: &crate::decoder::DecoderInput<'_>) -> [[f32; ACTION_DIM]; CHUNK_LEN] {
+            self.0.push((input.cot_ids.to_vec(), input.cot.to_string()));
+            [cotbus_simulator::env::NOOP; CHUNK_LEN]
+        }
+    }
+
+    #[test]
+    fn a_cot_mix_stores_and_feeds_the_reasoners_cot_for_its_share_of_chunks() {
+        use candle_nn::{VarBuilder, VarMap};
+        use cotbus_reasoner::model::{ReasonerModel, ReasonerModelConfig};
+        let vocab = Vocab::load_default().unwrap();
+        let sp = vocab.special();
+        let config = ReasonerModelConfig {
+            n_layers: 1,
+            d_model: 16,
+            n_heads: 2,
+            ..ReasonerModelConfig::small(vocab.size() as usize, sp.think, sp.think_end)
+        };
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, candle_core::DType::F32, &candle_core::Device::Cpu);
+        // Untrained, it writes something other than the oracle's CoT.
+        let writer = CotWriter::Model(Box::new(ReasonerModel::new(config, vb).unwrap().fast().unwrap()));
+        let task = suite::task(Suite::Spatial, 0).unwrap();
+        let oracle_share = |share: f64| {
+            let mut reader = Reader::default();
+            let driver = Driver { decoder: &mut reader, expert_share: 0.0 };
+            let mix = CotMix { writer: &writer, share };
+            let samples = collect_task(task, 1, 0.0, 0, &vocab, Some(driver), Some(&mix)).unwrap().samples;
+            // The driver read the CoT stored with each chunk, as ids and as their text.
+            assert_eq!(reader.0.len(), samples.len());
+            for ((ids, text), s) in reader.0.iter().zip(&samples) {
+                assert_eq!(ids, &s.cot);
+                assert_eq!(text, &vocab.decode_cot(&s.cot).unwrap());
+            }
+            // The hand never moved, so the oracle wrote one CoT over and over: the first step's.
+            let mut env = Env::new(task).unwrap();
+            env.reset(INIT_STATES_PER_TASK);
+            let oracle = vocab.encode_cot(&oracle::annotate(&env.observation(1, 220), &task.instruction)).unwrap();
+            samples.iter().filter(|s| s.cot == oracle).count() as f64 / samples.len() as f64
+        };
+        assert_eq!(oracle_share(0.0), 1.0);
+        assert_eq!(oracle_share(1.0), 0.0);
+        let half = oracle_share(0.5);
+        assert!(half > 0.2 && half < 0.8, "share 0.5 gave {half} oracle CoTs");
+    }
+
     #[test]
     fn a_driven_rollout_is_kept_whole_with_the_experts_labels() {
         let vocab = Vocab::load_default().unwrap();
         let task = suite::task(Suite::Object, 2).unwrap();
         let mut frozen = Frozen(0);
-        let got =
-            collect_task(task, 1, 0.0, 0, &vocab, Some(Driver { decoder: &mut frozen, expert_share: 0.0 })).unwrap();
+        let got = collect_task(task, 1, 0.0, 0, &vocab, Some(Driver { decoder: &mut frozen, expert_share: 0.0 }), None)
+            .unwrap();
         // The frozen driver executed every chunk, so the episode ran to its end and failed; it is
         // kept anyway, every chunk labelled with the expert's (moving) actions.
         assert_eq!((got.episodes, got.successes), (1, 0));
@@ -236,7 +314,8 @@ mod tests {
         assert_eq!(frozen.0, max_chunks);
         assert!(got.samples.iter().all(|s| s.actions.iter().any(|r| r[..3].iter().any(|&v| v != 0.0))));
         // With the expert executing every chunk the same state succeeds.
-        let expert = collect_task(task, 1, 0.0, 0, &vocab, Some(Driver { decoder: &mut frozen, expert_share: 1.0 }));
+        let expert =
+            collect_task(task, 1, 0.0, 0, &vocab, Some(Driver { decoder: &mut frozen, expert_share: 1.0 }), None);
         assert_eq!(expert.unwrap().successes, 1);
         assert_eq!(frozen.0, max_chunks, "the expert drove; the decoder was not asked");
     }
@@ -249,7 +328,7 @@ mod tests {
         let vocab = Vocab::load_default().unwrap();
         let task = suite::task(Suite::Spatial, 0).unwrap();
         let max_turn = |noise| {
-            let samples = collect_task(task, 2, noise, 0, &vocab, None).unwrap().samples;
+            let samples = collect_task(task, 2, noise, 0, &vocab, None, None).unwrap().samples;
             samples.iter().map(|s| s.state[6].abs()).fold(0.0f32, f32::max)
         };
         let clean = max_turn(0.0);
@@ -261,7 +340,8 @@ mod tests {
     #[test]
     fn collected_chunks_round_trip_and_use_training_states_only() {
         let vocab = Vocab::load_default().unwrap();
-        let samples = collect_task(suite::task(Suite::Goal, 7).unwrap(), 2, 0.0, 0, &vocab, None).unwrap().samples;
+        let samples =
+            collect_task(suite::task(Suite::Goal, 7).unwrap(), 2, 0.0, 0, &vocab, None, None).unwrap().samples;
         assert!(!samples.is_empty());
         assert!(samples.iter().all(|s| s.init >= INIT_STATES_PER_TASK && s.state.len() == STATE_DIM));
         assert_eq!(samples[0].cot[0], vocab.special().think);

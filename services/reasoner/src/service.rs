@@ -31,15 +31,21 @@ impl CotWriter {
     pub fn by_name(name: &str) -> Result<Self, String> {
         match name {
             "oracle" => Ok(Self::Oracle),
-            "model" => {
-                let model = crate::model::load(&cotbus_learn::models_dir()).map_err(|e| {
-                    format!("no trained reasoner model ({e}); train one with `cotbus train reasoner --data DIR`")
-                })?;
-                let fast = model.fast().map_err(|e| format!("reasoner model: {e}"))?;
-                Ok(Self::Model(Box::new(fast)))
-            }
+            "model" => Self::model_in(&cotbus_learn::models_dir()),
             other => Err(format!("unknown reasoner {other:?}; known: {}", COT_WRITERS.join(", "))),
         }
+    }
+
+    /// The learned reasoner with the weights of the models folder `dir`.
+    pub fn model_in(dir: &std::path::Path) -> Result<Self, String> {
+        let model = crate::model::load(dir).map_err(|e| {
+            format!(
+                "no trained reasoner model in {} ({e}); train one with `cotbus train reasoner --data DIR`",
+                dir.display()
+            )
+        })?;
+        let fast = model.fast().map_err(|e| format!("reasoner model: {e}"))?;
+        Ok(Self::Model(Box::new(fast)))
     }
 
     /// The CoT ids (`<think>` ... `</think>`) for one observation under the delivered instruction.

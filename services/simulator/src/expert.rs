@@ -699,12 +699,16 @@ fn push_skill(obs: &Observation, hand: &mut Hand, slot: usize, target: [f64; 2])
     let behind = [p[0] - u[0] * (r + 0.02), p[1] - u[1] * (r + 0.02), z];
     while !hand.full() {
         let dyaw = hand.level_yaw();
-        let low = (hand.pos[2] - z).abs() < 0.01;
-        // On the line behind the object, within a few cm of it.
+        // At the push height or below it: a hand pressed lower than the expert's (seen with the
+        // learned actor, 4 cm down against the plate's rim) pushes on, rising as it goes, where
+        // a two-sided test labelled it "climb to the travel height and come round again" one
+        // centimetre from "push", and the actor, between the two, crept.
+        let low = hand.pos[2] < z + 0.01;
+        // On the line behind the object, within a few cm of it (or already touching its rim).
         let rel = [hand.pos[0] - p[0], hand.pos[1] - p[1]];
         let along = rel[0] * u[0] + rel[1] * u[1];
         let across = (rel[0] * -u[1] + rel[1] * u[0]).abs();
-        if low && across < 0.02 && along < -r + 0.01 && along > -r - 0.05 {
+        if low && across < 0.02 && along < -r + 0.025 && along > -r - 0.05 {
             let goal = [target[0] - u[0] * (r + 0.012), target[1] - u[1] * (r + 0.012), z];
             hand.step_to(goal, 0.35, 0.0, 1.0);
         } else {
@@ -761,6 +765,37 @@ mod tests {
             let turned: f64 = expert_chunk(&obs).iter().map(|r| r[5] as f64 * ROT_SCALE).sum();
             assert!((yaw + turned).abs() < 0.01, "goal {t}: hand at {yaw} rad, the chunk turns {turned}");
         }
+    }
+
+    #[test]
+    fn a_push_pressed_lower_than_planned_goes_on_pushing() {
+        // Goal 5 pushes the plate. The expert descends behind it to the push height; a hand
+        // then pressed 3 cm lower (where the learned actor ends up) is still told to push, not
+        // to climb to the travel height and come round again, and the push still succeeds.
+        let task = suite::task(Suite::Goal, 5).unwrap();
+        let mut env = Env::new(task).unwrap();
+        env.reset(0);
+        let push_z = 0.004 + FINGERTIP_DROP;
+        while (env.observation(1, 300).eef_pos[2] as f64 - push_z).abs() > 0.01 {
+            assert!(env.step_count() < 100, "the expert never came down behind the plate");
+            for row in expert_chunk(&env.observation(1, 300)).iter().take(2) {
+                env.apply(row);
+            }
+        }
+        for _ in 0..6 {
+            env.apply(&[0.0, 0.0, -0.2, 0.0, 0.0, 0.0, 1.0]);
+        }
+        let obs = env.observation(1, 300);
+        assert!((obs.eef_pos[2] as f64) < push_z - 0.02, "the hand was not pressed down: {:?}", obs.eef_pos);
+        let Subgoal::Push { item, target, .. } = plan_of(Suite::Goal, 5)[0] else { unreachable!() };
+        let plate = item_state(&obs, item).unwrap().pos;
+        let u = [target[0] - plate[0], target[1] - plate[1]];
+        let row = expert_chunk(&obs)[0];
+        let toward = (row[0] as f64 * u[0] + row[1] as f64 * u[1]) / (u[0] * u[0] + u[1] * u[1]).sqrt();
+        assert!(toward > 0.2 && row[2] < 0.2, "not a push: {row:?}");
+        let out =
+            crate::episode::run_episode(&mut env, 1, 300, |_, o| Some(crate::episode::chunk_for(o, expert_chunk(o))));
+        assert!(out.unwrap().success);
     }
 
     #[test]

@@ -336,7 +336,12 @@ enum DataAction {
         /// With --driver: the share of chunks (drawn per chunk) the expert executes instead.
         #[arg(long, default_value_t = 0.0)]
         expert_share: f64,
-        /// With --driver: the models folder holding its weights.
+        /// The share of chunks (drawn per chunk) whose stored CoT the learned reasoner writes,
+        /// instead of the oracle annotator; a driver reads the stored one. The actor reads the
+        /// reasoner's CoT at test time.
+        #[arg(long, default_value_t = 0.0)]
+        reasoner_share: f64,
+        /// The models folder holding the driver's and the reasoner's weights.
         #[arg(long, default_value_os_t = cotbus_actor::decoder::models_dir())]
         models: PathBuf,
         /// The first training initial state to use (offset past those of an earlier collection,
@@ -418,9 +423,21 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
             cmd::train::run(&cmd::train::TrainRequest { model, data, steps, seed, lr, init, out })
         }
         Command::Data {
-            action: DataAction::Collect { suite, inits, noise, driver, expert_share, models, first, jobs, out },
+            action:
+                DataAction::Collect { suite, inits, noise, driver, expert_share, reasoner_share, models, first, jobs, out },
         } => {
-            let req = cmd::data::CollectRequest { suite, inits, noise, driver, expert_share, models, first, jobs, out };
+            let req = cmd::data::CollectRequest {
+                suite,
+                inits,
+                noise,
+                driver,
+                expert_share,
+                reasoner_share,
+                models,
+                first,
+                jobs,
+                out,
+            };
             cmd::data::collect(&req)
         }
         Command::Tokenizer { action: TokenizerAction::Train { out, inits } } => cmd::tokenizer::train(&out, inits),

@@ -2,8 +2,9 @@
 //! rollouts of a learned actor labelled by the expert.
 
 use anyhow::{bail, Context, Result};
-use cotbus_actor::dataset::{collect_task, write_jsonl, Collected, Driver, Sample};
+use cotbus_actor::dataset::{collect_task, write_jsonl, Collected, CotMix, Driver, Sample};
 use cotbus_actor::decoder::decoder_from;
+use cotbus_reasoner::service::CotWriter;
 use cotbus_simulator::{suite, Task};
 use ipc_schema::vocab::Vocab;
 use std::path::PathBuf;
@@ -21,7 +22,9 @@ pub struct CollectRequest {
     pub driver: Option<String>,
     /// With a driver: the share of chunks the expert executes.
     pub expert_share: f64,
-    /// With a driver: the models folder its weights come from.
+    /// The share of chunks whose CoT the learned reasoner writes (the oracle the others').
+    pub reasoner_share: f64,
+    /// The models folder the driver's and the reasoner's weights come from.
     pub models: PathBuf,
     /// Offset of the first training initial state.
     pub first: u32,
@@ -42,6 +45,16 @@ pub fn collect(req: &CollectRequest) -> Result<()> {
         }
         decoder_from(name, &req.models).map_err(anyhow::Error::msg)?;
     }
+    if !(0.0..=1.0).contains(&req.reasoner_share) {
+        bail!("--reasoner-share {}: a share of chunks, between 0 and 1", req.reasoner_share);
+    }
+    let reasoner = || -> Result<Option<CotWriter>> {
+        if req.reasoner_share == 0.0 {
+            return Ok(None);
+        }
+        Ok(Some(CotWriter::model_in(&req.models).map_err(anyhow::Error::msg)?))
+    };
+    reasoner()?;
     let tasks: Vec<&Task> = suite::all_tasks().iter().filter(|t| suites.contains(&t.suite)).collect();
     let next = AtomicUsize::new(0);
     let results: Mutex<Vec<Option<Vec<Sample>>>> = Mutex::new(vec![None; tasks.len()]);
@@ -55,13 +68,16 @@ pub fn collect(req: &CollectRequest) -> Result<()> {
                         Some(name) => Some(decoder_from(name, &req.models).map_err(anyhow::Error::msg)?),
                         None => None,
                     };
+                    let writer = reasoner()?;
+                    let mix = writer.as_ref().map(|writer| CotMix { writer, share: req.reasoner_share });
                     loop {
                         let i = next.fetch_add(1, Ordering::Relaxed);
                         let Some(t) = tasks.get(i) else { return Ok(()) };
                         let samples = match decoder.as_mut() {
                             Some(d) => {
                                 let driver = Driver { decoder: d.as_mut(), expert_share: req.expert_share };
-                                let got: Collected = collect_task(t, req.inits, 0.0, req.first, &vocab, Some(driver))?;
+                                let got: Collected =
+                                    collect_task(t, req.inits, 0.0, req.first, &vocab, Some(driver), mix.as_ref())?;
                                 eprintln!(
                                     "{} task {}: {} chunks, driver succeeded {}/{}",
                                     t.suite,
@@ -78,9 +94,17 @@ pub fn collect(req: &CollectRequest) -> Result<()> {
                             None => {
                                 // Clean and perturbed rollouts from disjoint training states.
                                 let half = req.inits.div_ceil(2);
-                                let clean = collect_task(t, half, 0.0, req.first, &vocab, None)?.samples;
-                                let noisy =
-                                    collect_task(t, req.inits / 2, req.noise, req.first + half, &vocab, None)?.samples;
+                                let clean = collect_task(t, half, 0.0, req.first, &vocab, None, mix.as_ref())?.samples;
+                                let noisy = collect_task(
+                                    t,
+                                    req.inits / 2,
+                                    req.noise,
+                                    req.first + half,
+                                    &vocab,
+                                    None,
+                                    mix.as_ref(),
+                                )?
+                                .samples;
                                 eprintln!("{} task {}: {} + {} chunks", t.suite, t.index, clean.len(), noisy.len());
                                 [clean, noisy].concat()
                             }
