@@ -6,7 +6,9 @@
 //! `instruction` and `cot` (token ids of the shipped tokenizer; the CoT with `<think>` ...
 //! `</think>`), `state` ([`STATE_DIM`] floats, see [`state_vector`]), `entities` (the [`SLOTS`]
 //! entity ids of the observation's object slots then the scene's fixtures, `u32::MAX` for empty
-//! ones) and `actions` (10 rows of 7 floats, the clean expert's chunk).
+//! ones) and `actions` (10 rows of 7 floats, the clean expert's chunk). Where the learned
+//! reasoner wrote `cot` (a [`CotMix`]), `oracle_cot` holds the oracle's, the reasoner's target;
+//! elsewhere it is absent and `cot` is the oracle's.
 //! Initial states are drawn from indices 50 and up, so the 50 evaluation states of every task stay
 //! out of the training data. With `noise` > 0 some executed chunks are perturbed (DART): the
 //! rollouts visit the states a slightly wrong policy reaches, labelled with what the expert would
@@ -48,6 +50,8 @@ pub struct Sample {
     pub step: u32,
     pub instruction: Vec<u32>,
     pub cot: Vec<u32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub oracle_cot: Option<Vec<u32>>,
     pub state: Vec<f32>,
     pub entities: Vec<u32>,
     pub actions: Vec<[f32; ACTION_DIM]>,
@@ -120,18 +124,16 @@ pub fn collect_task(
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let outcome = episode::run_episode(&mut env, init as u64, task.suite.max_steps(), |_, obs| {
             let actions = expert::expert_chunk(obs);
-            let written = match cot_mix {
-                Some(mix) if rng.random_bool(mix.share.clamp(0.0, 1.0)) => mix
-                    .writer
-                    .write(vocab, obs, &instruction)
-                    .map_err(DatasetError::from)
-                    .and_then(|ids| Ok((vocab.decode_cot(&ids)?, ids))),
-                _ => {
-                    let text = oracle::annotate(obs, &task.instruction);
-                    vocab.encode_cot(&text).map(|ids| (text, ids)).map_err(DatasetError::from)
-                }
-            };
-            let (cot_text, cot) = match written {
+            let oracle_text = oracle::annotate(obs, &task.instruction);
+            let written =
+                vocab.encode_cot(&oracle_text).map_err(DatasetError::from).and_then(|oracle_ids| match cot_mix {
+                    Some(mix) if rng.random_bool(mix.share.clamp(0.0, 1.0)) => {
+                        let ids = mix.writer.write(vocab, obs, &instruction)?;
+                        Ok((vocab.decode_cot(&ids)?, ids, Some(oracle_ids)))
+                    }
+                    _ => Ok((oracle_text, oracle_ids, None)),
+                });
+            let (cot_text, cot, oracle_cot) = match written {
                 Ok(written) => written,
                 Err(e) => {
                     failure = Some(e);
@@ -157,6 +159,7 @@ pub fn collect_task(
                 step: obs.step,
                 instruction: instruction.clone(),
                 cot,
+                oracle_cot,
                 state: state_vector(obs),
                 entities: entity_ids(obs),
                 actions: actions.to_vec(),
@@ -291,6 +294,9 @@ mod tests {
             let mut env = Env::new(task).unwrap();
             env.reset(INIT_STATES_PER_TASK);
             let oracle = vocab.encode_cot(&oracle::annotate(&env.observation(1, 220), &task.instruction)).unwrap();
+            // Where the reasoner wrote the CoT, the oracle's is kept beside it.
+            assert!(samples.iter().all(|s| s.oracle_cot.as_ref().is_none_or(|o| o == &oracle)));
+            assert!(samples.iter().all(|s| s.oracle_cot.is_some() || s.cot == oracle));
             samples.iter().filter(|s| s.cot == oracle).count() as f64 / samples.len() as f64
         };
         assert_eq!(oracle_share(0.0), 1.0);

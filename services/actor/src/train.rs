@@ -114,6 +114,7 @@ mod tests {
                 step: 0,
                 instruction: vec![3, 4 + k % 5],
                 cot: vec![0, 6 + k % 7, 9, 1],
+                oracle_cot: None,
                 state: (0..STATE_DIM).map(|i| ((i as u32 * 7 + k) % 11) as f32 * 0.05).collect(),
                 entities: (0..SLOTS as u32).map(|i| if i < 4 { i } else { u32::MAX }).collect(),
                 actions: vec![[((k % 3) as f32 - 1.0) * 0.5; ACTION_DIM]; CHUNK_LEN],

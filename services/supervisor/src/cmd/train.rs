@@ -145,10 +145,17 @@ pub fn run(req: &TrainRequest) -> Result<()> {
     Ok(())
 }
 
+/// The reasoner imitates the oracle: where the stored CoT is the learned reasoner's own, its
+/// target is the oracle's kept beside it.
 fn examples(samples: &[Sample]) -> Vec<CotExample<'_>> {
     samples
         .iter()
-        .map(|s| CotExample { instruction: &s.instruction, state: &s.state, entities: &s.entities, cot: &s.cot })
+        .map(|s| CotExample {
+            instruction: &s.instruction,
+            state: &s.state,
+            entities: &s.entities,
+            cot: s.oracle_cot.as_deref().unwrap_or(&s.cot),
+        })
         .collect()
 }
 
@@ -178,4 +185,28 @@ fn manifest<C>(
         commit: commit(),
         grown,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_reasoner_learns_the_oracles_cot_where_the_stored_one_is_its_own() {
+        let sample = |cot: Vec<u32>, oracle_cot: Option<Vec<u32>>| Sample {
+            suite: "goal".into(),
+            task: 0,
+            init: 50,
+            step: 0,
+            instruction: vec![3],
+            cot,
+            oracle_cot,
+            state: vec![0.0; cotbus_actor::dataset::STATE_DIM],
+            entities: vec![u32::MAX; cotbus_actor::dataset::SLOTS],
+            actions: Vec::new(),
+        };
+        let samples = [sample(vec![0, 7, 1], None), sample(vec![0, 8, 1], Some(vec![0, 9, 1]))];
+        let cots: Vec<&[u32]> = examples(&samples).iter().map(|e| e.cot).collect();
+        assert_eq!(cots, [&[0, 7, 1][..], &[0, 9, 1][..]]);
+    }
 }
