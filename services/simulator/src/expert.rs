@@ -232,8 +232,69 @@ pub fn plan(view: &ObsScene<'_>) -> Vec<(Subgoal, bool)> {
             }
         }
     }
+    settle_identical_items(view, &mut first);
     first.extend(last);
     first
+}
+
+/// Identical items bound for one place (LIBERO-10 8's two moka pots) are told apart only by the
+/// goal's order, which a learned actor cannot see: it reads the object slots as a set, and two
+/// slots of one entity look the same to it. So their order and their spots are chosen from what
+/// it sees: the nearest to the hand goes first (the one held, once grasped), and each goes to the
+/// spot farthest from the others (the free one, once the first is down). With goal-order spots,
+/// the actor brought the second pot to the first one's spot and pressed it onto the first pot.
+fn settle_identical_items(view: &ObsScene<'_>, first: &mut [(Subgoal, bool)]) {
+    let entity = |item: usize| view.obs.entities().get(item).map(|e| e.entity);
+    let hand = view.obs.eef_pos.map(f64::from);
+    let dist = |a: [f64; 3], b: [f64; 2]| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
+    let mut grouped = vec![false; first.len()];
+    for i in 0..first.len() {
+        let Subgoal::PickPlace { item, ref place, .. } = first[i].0 else { continue };
+        if grouped[i] {
+            continue;
+        }
+        let (kind, place) = (entity(item), place.clone());
+        let group: Vec<usize> = (i..first.len())
+            .filter(|&j| matches!(&first[j].0, Subgoal::PickPlace { item: o, place: q, .. } if entity(*o) == kind && *q == place))
+            .collect();
+        if group.len() < 2 {
+            continue;
+        }
+        let members: Vec<usize> = group
+            .iter()
+            .map(|&j| if let Subgoal::PickPlace { item, .. } = first[j].0 { item } else { unreachable!() })
+            .collect();
+        let spots: Vec<Dest> = (0..group.len()).filter_map(|k| dest_for(view, &place, k, true)).collect();
+        let mut settled: Vec<(Subgoal, bool)> = members
+            .iter()
+            .zip(&group)
+            .map(|(&item, &j)| {
+                let others: Vec<[f64; 3]> = members.iter().filter(|&&o| o != item).map(|&o| view.item_pos(o)).collect();
+                let room = |d: &Dest| others.iter().map(|&o| dist(o, d.xy)).fold(f64::INFINITY, f64::min);
+                let dest = spots.iter().copied().max_by(|a, b| room(a).total_cmp(&room(b)));
+                let dest = dest.unwrap_or(match first[j].0 {
+                    Subgoal::PickPlace { dest, .. } => dest,
+                    _ => unreachable!(),
+                });
+                (Subgoal::PickPlace { item, dest, place: place.clone() }, first[j].1)
+            })
+            .collect();
+        // Not yet done first, nearest to the hand first among them.
+        settled.sort_by(|a, b| {
+            let reach = |s: &(Subgoal, bool)| match s.0 {
+                Subgoal::PickPlace { item, .. } => {
+                    let p = view.item_pos(item);
+                    (0..3).map(|k| (hand[k] - p[k]).powi(2)).sum::<f64>()
+                }
+                _ => 0.0,
+            };
+            a.1.cmp(&b.1).then(reach(a).total_cmp(&reach(b)))
+        });
+        for (&j, s) in group.iter().zip(settled) {
+            grouped[j] = true;
+            first[j] = s;
+        }
+    }
 }
 
 /// Whether item `item` sits at `place`, judged from positions (contacts are not observed).
@@ -796,6 +857,54 @@ mod tests {
         let out =
             crate::episode::run_episode(&mut env, 1, 300, |_, o| Some(crate::episode::chunk_for(o, expert_chunk(o))));
         assert!(out.unwrap().success);
+    }
+
+    #[test]
+    fn identical_items_go_nearest_first_each_to_the_spot_with_room() {
+        // LIBERO-10 8 puts both moka pots on the stove: which goes first, and where, follows
+        // from the scene (nearest to the hand; the spot farthest from the other pot), not from
+        // the goal's order, which a learned actor cannot see.
+        let mut env = Env::new(suite::task(Suite::Long, 8).unwrap()).unwrap();
+        env.reset(3);
+        let check = |env: &Env| -> (usize, bool) {
+            let obs = env.observation(1, 520);
+            let view = ObsScene::new(&obs).unwrap();
+            let picks: Vec<(usize, Dest, Place, bool)> = plan(&view)
+                .into_iter()
+                .filter_map(|(s, done)| match s {
+                    Subgoal::PickPlace { item, dest, place } => Some((item, dest, place, done)),
+                    _ => None,
+                })
+                .collect();
+            assert_eq!(picks.len(), 2);
+            let (first, other) = (&picks[0], &picks[1]);
+            let xy = |item: usize| {
+                let p = view.item_pos(item);
+                [p[0], p[1]]
+            };
+            let gap = |a: [f64; 2], b: [f64; 2]| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
+            let reach = |item: usize| {
+                let p = view.item_pos(item);
+                (0..3).map(|k| (obs.eef_pos[k] as f64 - p[k]).powi(2)).sum::<f64>()
+            };
+            if !first.3 && !other.3 {
+                assert!(reach(first.0) <= reach(other.0), "the farther pot goes first");
+            }
+            let spots = [0, 1].map(|k| dest_for(&view, &first.2, k, true).unwrap().xy);
+            assert!(gap(spots[0], spots[1]) > 0.05);
+            let room = |spot: [f64; 2]| gap(spot, xy(other.0));
+            assert!(room(first.1.xy) >= room(spots[0]).max(room(spots[1])) - 1e-9, "not the spot with room");
+            (first.0, first.3)
+        };
+        let (pot, _) = check(&env);
+        // Once that pot is down, the other one goes to the spot it left free.
+        let out = crate::episode::run_episode(&mut env, 1, 520, |e, o| {
+            let (next, done) = check(e);
+            (next == pot && !done).then(|| crate::episode::chunk_for(o, expert_chunk(o)))
+        });
+        assert!(out.is_none(), "the first pot was never put down");
+        let (next, done) = check(&env);
+        assert!(next != pot && !done);
     }
 
     #[test]
