@@ -5,7 +5,9 @@
 #  2. The reasoner, on the demonstrations.
 #  3. A first reasoning actor, on the demonstrations alone.
 #  4. DAgger rounds: the latest actor drives rollouts from fresh training states (it executes four
-#     chunks in five, the expert the fifth, the expert labels every chunk); the next actor trains
+#     chunks in five, the expert the fifth, the expert labels every chunk; the learned reasoner
+#     writes the CoT of 60 % of the chunks, the oracle the rest, since at test time the actor
+#     reads the reasoner's CoT and must act right where it differs); the next actor trains
 #     on the demonstrations and every DAgger round so far: from scratch after the first round,
 #     fine-tuned from the previous actor after the later ones. The last round's actor ships.
 #  5. The control actor (no CoT), from scratch on the shipped reasoning actor's data.
@@ -43,8 +45,10 @@ data="$WORK/demos"
 for round in $(seq 1 "$ROUNDS"); do
   prev="$WORK/actor$((round - 1))"
   # Each round's states follow the last one's (--first), so no training state is used twice.
+  # The rollouts read the driver and the reasoner from one models folder.
+  cp "$OUT"/reasoner.{json,safetensors} "$prev/"
   "$cotbus" data collect --suite all --driver reasoning --models "$prev" --expert-share 0.2 \
-    --first $((INITS + (round - 1) * DAGGER_INITS)) --inits "$DAGGER_INITS" --out "$WORK/dagger$round"
+    --reasoner-share 0.6 --first $((INITS + (round - 1) * DAGGER_INITS)) --inits "$DAGGER_INITS" --out "$WORK/dagger$round"
   data="$data,$WORK/dagger$round"
   if [ "$round" -eq 1 ]; then
     "$cotbus" train actor --data "$data" --steps "$SCRATCH_STEPS" --seed 0 --out "$WORK/actor$round"

@@ -127,6 +127,15 @@ pub fn collect(req: &CollectRequest) -> Result<()> {
         let (ok, n) = driven.into_inner().expect("driven lock");
         println!("driver {name} succeeded on {ok}/{n} training states ({:.1} %)", 100.0 * ok as f64 / n.max(1) as f64);
     }
+    if req.reasoner_share > 0.0 {
+        let written: Vec<&Sample> = samples.iter().filter(|s| s.oracle_cot.is_some()).collect();
+        let differ = written.iter().filter(|s| s.oracle_cot.as_ref() != Some(&s.cot)).count();
+        println!(
+            "the reasoner wrote the CoT of {} chunks, {differ} of them ({:.1} %) other than the oracle's",
+            written.len(),
+            100.0 * differ as f64 / written.len().max(1) as f64
+        );
+    }
     println!("{} chunks written to {}", samples.len(), path.display());
     Ok(())
 }
