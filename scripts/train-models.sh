@@ -20,7 +20,8 @@
 # round driven by session 4's actor), grown by the part slots and fine-tuned in session 6 on
 # fresh demonstrations and one DAgger round from the new expert; the reasoning actor was
 # fine-tuned again in session 7 the same way, on data from the expert whose fixture skills
-# re-aim the hand's turn before every row (docs/progress.md, issue 5).
+# re-aim the hand's turn before every row, and in session 8 on a DAgger round in which the
+# reasoner wrote 60 % of the CoTs (docs/progress.md, issue 5).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
