@@ -36,28 +36,43 @@ FIRST_STEPS=${FIRST_STEPS:-6000}
 SCRATCH_STEPS=${SCRATCH_STEPS:-8000}
 FINETUNE_STEPS=${FINETUNE_STEPS:-4000}
 CONTROL_STEPS=${CONTROL_STEPS:-3000}
-started=$(date +%s)
 cotbus=./target/release/cotbus
 mkdir -p "$OUT" "$WORK"
-"$cotbus" data collect --suite all --inits "$INITS" --noise "$NOISE" --out "$WORK/demos"
-"$cotbus" train reasoner --data "$WORK/demos" --steps "$REASONER_STEPS" --seed 0 --out "$OUT"
-"$cotbus" train actor --data "$WORK/demos" --steps "$FIRST_STEPS" --seed 0 --out "$WORK/actor0"
+# Resumable: each stage leaves a marker in $WORK and appends its wall time to $WORK/stages.log,
+# so a run cut off (by a session's end) goes on from the first unfinished stage when started
+# again with the same WORK, and the total is the sum of the stages' times.
+stage() {
+  local name=$1
+  shift
+  if [ -e "$WORK/.done-$name" ]; then
+    echo "stage $name: done earlier"
+    return
+  fi
+  local t0
+  t0=$(date +%s)
+  "$@"
+  echo "$name $(( $(date +%s) - t0 ))" >>"$WORK/stages.log"
+  touch "$WORK/.done-$name"
+}
+stage demos "$cotbus" data collect --suite all --inits "$INITS" --noise "$NOISE" --out "$WORK/demos"
+stage reasoner "$cotbus" train reasoner --data "$WORK/demos" --steps "$REASONER_STEPS" --seed 0 --out "$OUT"
+stage actor0 "$cotbus" train actor --data "$WORK/demos" --steps "$FIRST_STEPS" --seed 0 --out "$WORK/actor0"
 data="$WORK/demos"
 for round in $(seq 1 "$ROUNDS"); do
   prev="$WORK/actor$((round - 1))"
   # Each round's states follow the last one's (--first), so no training state is used twice.
   # The rollouts read the driver and the reasoner from one models folder.
   cp "$OUT"/reasoner.{json,safetensors} "$prev/"
-  "$cotbus" data collect --suite all --driver reasoning --models "$prev" --expert-share 0.2 \
+  stage "dagger$round" "$cotbus" data collect --suite all --driver reasoning --models "$prev" --expert-share 0.2 \
     --reasoner-share 0.6 --first $((INITS + (round - 1) * DAGGER_INITS)) --inits "$DAGGER_INITS" --out "$WORK/dagger$round"
   data="$data,$WORK/dagger$round"
   if [ "$round" -eq 1 ]; then
-    "$cotbus" train actor --data "$data" --steps "$SCRATCH_STEPS" --seed 0 --out "$WORK/actor$round"
+    stage "actor$round" "$cotbus" train actor --data "$data" --steps "$SCRATCH_STEPS" --seed 0 --out "$WORK/actor$round"
   else
-    "$cotbus" train actor --data "$data" --init "$prev" --lr 5e-4 --steps "$FINETUNE_STEPS" \
+    stage "actor$round" "$cotbus" train actor --data "$data" --init "$prev" --lr 5e-4 --steps "$FINETUNE_STEPS" \
       --seed $((round - 1)) --out "$WORK/actor$round"
   fi
 done
-"$cotbus" train control --data "$data" --steps "$CONTROL_STEPS" --seed 0 --out "$OUT"
+stage control "$cotbus" train control --data "$data" --steps "$CONTROL_STEPS" --seed 0 --out "$OUT"
 cp "$WORK/actor$ROUNDS"/actor_reasoning.{json,safetensors} "$OUT/"
-echo "trained all three in $(( $(date +%s) - started )) s; weights in $OUT"
+echo "trained all three in $(awk '{s += $2} END {print s}' "$WORK/stages.log") s of stages ($WORK/stages.log); weights in $OUT"
