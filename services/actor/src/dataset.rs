@@ -16,7 +16,7 @@
 //! so the data covers the states that decoder itself reaches, again labelled by the expert.
 //! With a [`CotMix`] a share of the chunks carry the learned reasoner's CoT instead of the
 //! oracle's (and the driver reads that one): at test time the actor reads the reasoner's CoT,
-//! which differs from the oracle's in about a quarter of the chunks.
+//! which differed from the oracle's in 20-25 % of the chunks of session 8's collections.
 
 pub use cotbus_learn::features::{entity_ids, state_vector, PROPRIO_DIM, SLOTS, SLOT_DIM, STATE_DIM};
 use cotbus_reasoner::oracle;
@@ -82,7 +82,8 @@ pub struct Collected {
 }
 
 /// Who executes the chunks of a DAgger rollout: `decoder` (fed the stored CoT: the oracle's, or
-/// the reasoner's under a [`CotMix`]), except for a share `expert_share` of chunks (drawn per chunk) the expert runs.
+/// the reasoner's under a [`CotMix`]), except for a share `expert_share` of chunks (drawn per
+/// chunk) the expert runs.
 pub struct Driver<'a> {
     pub decoder: &'a mut dyn crate::decoder::Decoder,
     pub expert_share: f64,
@@ -248,8 +249,7 @@ mod tests {
         }
     }
 
-    /// A decoder that never moves, keeping the CoTs it was given (as ids, and their text
-    /// encoded again).
+    /// A decoder that never moves, keeping the CoTs it was given (as ids and as text).
     #[derive(Default)]
     struct Reader(Vec<(Vec<u32>, String)>);
     impl crate::decoder::Decoder for Reader {

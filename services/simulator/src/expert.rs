@@ -245,54 +245,47 @@ pub fn plan(view: &ObsScene<'_>) -> Vec<(Subgoal, bool)> {
 /// the actor brought the second pot to the first one's spot and pressed it onto the first pot.
 fn settle_identical_items(view: &ObsScene<'_>, first: &mut [(Subgoal, bool)]) {
     let entity = |item: usize| view.obs.entities().get(item).map(|e| e.entity);
-    let hand = view.obs.eef_pos.map(f64::from);
-    let dist = |a: [f64; 3], b: [f64; 2]| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
-    let mut grouped = vec![false; first.len()];
+    let reach = |item: usize| {
+        let p = view.item_pos(item);
+        (0..3).map(|k| (view.obs.eef_pos[k] as f64 - p[k]).powi(2)).sum::<f64>()
+    };
+    let gap = |a: [f64; 3], b: [f64; 2]| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
+    let mut seen = vec![false; first.len()];
     for i in 0..first.len() {
         let Subgoal::PickPlace { item, ref place, .. } = first[i].0 else { continue };
-        if grouped[i] {
+        if seen[i] {
             continue;
         }
         let (kind, place) = (entity(item), place.clone());
-        let group: Vec<usize> = (i..first.len())
-            .filter(|&j| matches!(&first[j].0, Subgoal::PickPlace { item: o, place: q, .. } if entity(*o) == kind && *q == place))
+        // (position in the plan, item, done) of every subgoal bringing an item of this kind here.
+        let group: Vec<(usize, usize, bool)> = (i..first.len())
+            .filter_map(|j| match &first[j] {
+                (Subgoal::PickPlace { item, place: q, .. }, done) if entity(*item) == kind && *q == place => {
+                    Some((j, *item, *done))
+                }
+                _ => None,
+            })
             .collect();
+        group.iter().for_each(|&(j, ..)| seen[j] = true);
         if group.len() < 2 {
             continue;
         }
-        let members: Vec<usize> = group
-            .iter()
-            .map(|&j| if let Subgoal::PickPlace { item, .. } = first[j].0 { item } else { unreachable!() })
-            .collect();
+        // Never empty: these subgoals exist because `dest_for` gave their place a spot.
         let spots: Vec<Dest> = (0..group.len()).filter_map(|k| dest_for(view, &place, k, true)).collect();
-        let mut settled: Vec<(Subgoal, bool)> = members
-            .iter()
-            .zip(&group)
-            .map(|(&item, &j)| {
-                let others: Vec<[f64; 3]> = members.iter().filter(|&&o| o != item).map(|&o| view.item_pos(o)).collect();
-                let room = |d: &Dest| others.iter().map(|&o| dist(o, d.xy)).fold(f64::INFINITY, f64::min);
-                let dest = spots.iter().copied().max_by(|a, b| room(a).total_cmp(&room(b)));
-                let dest = dest.unwrap_or(match first[j].0 {
-                    Subgoal::PickPlace { dest, .. } => dest,
-                    _ => unreachable!(),
-                });
-                (Subgoal::PickPlace { item, dest, place: place.clone() }, first[j].1)
-            })
-            .collect();
         // Not yet done first, nearest to the hand first among them.
-        settled.sort_by(|a, b| {
-            let reach = |s: &(Subgoal, bool)| match s.0 {
-                Subgoal::PickPlace { item, .. } => {
-                    let p = view.item_pos(item);
-                    (0..3).map(|k| (hand[k] - p[k]).powi(2)).sum::<f64>()
-                }
-                _ => 0.0,
+        let mut order: Vec<(usize, bool)> = group.iter().map(|&(_, item, done)| (item, done)).collect();
+        order.sort_by(|a, b| a.1.cmp(&b.1).then(reach(a.0).total_cmp(&reach(b.0))));
+        for (&(j, ..), (item, done)) in group.iter().zip(order) {
+            let room = |d: &Dest| {
+                group
+                    .iter()
+                    .filter(|g| g.1 != item)
+                    .map(|g| gap(view.item_pos(g.1), d.xy))
+                    .fold(f64::INFINITY, f64::min)
             };
-            a.1.cmp(&b.1).then(reach(a).total_cmp(&reach(b)))
-        });
-        for (&j, s) in group.iter().zip(settled) {
-            grouped[j] = true;
-            first[j] = s;
+            if let Some(dest) = spots.iter().copied().max_by(|a, b| room(a).total_cmp(&room(b))) {
+                first[j] = (Subgoal::PickPlace { item, dest, place: place.clone() }, done);
+            }
         }
     }
 }
