@@ -48,13 +48,13 @@ pub fn collect(req: &CollectRequest) -> Result<()> {
     if !(0.0..=1.0).contains(&req.reasoner_share) {
         bail!("--reasoner-share {}: a share of chunks, between 0 and 1", req.reasoner_share);
     }
-    let reasoner = || -> Result<Option<CotWriter>> {
-        if req.reasoner_share == 0.0 {
-            return Ok(None);
-        }
-        Ok(Some(CotWriter::model_in(&req.models).map_err(anyhow::Error::msg)?))
+    // One reasoner serves every worker: it writes from weights it never changes.
+    let writer = if req.reasoner_share > 0.0 {
+        Some(CotWriter::model_in(&req.models).map_err(anyhow::Error::msg)?)
+    } else {
+        None
     };
-    reasoner()?;
+    let mix = writer.as_ref().map(|writer| CotMix { writer, share: req.reasoner_share });
     let tasks: Vec<&Task> = suite::all_tasks().iter().filter(|t| suites.contains(&t.suite)).collect();
     let next = AtomicUsize::new(0);
     let results: Mutex<Vec<Option<Vec<Sample>>>> = Mutex::new(vec![None; tasks.len()]);
@@ -68,8 +68,6 @@ pub fn collect(req: &CollectRequest) -> Result<()> {
                         Some(name) => Some(decoder_from(name, &req.models).map_err(anyhow::Error::msg)?),
                         None => None,
                     };
-                    let writer = reasoner()?;
-                    let mix = writer.as_ref().map(|writer| CotMix { writer, share: req.reasoner_share });
                     loop {
                         let i = next.fetch_add(1, Ordering::Relaxed);
                         let Some(t) = tasks.get(i) else { return Ok(()) };
