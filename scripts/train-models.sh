@@ -36,43 +36,56 @@ FIRST_STEPS=${FIRST_STEPS:-6000}
 SCRATCH_STEPS=${SCRATCH_STEPS:-8000}
 FINETUNE_STEPS=${FINETUNE_STEPS:-4000}
 CONTROL_STEPS=${CONTROL_STEPS:-3000}
+CHECKPOINT_EVERY=${CHECKPOINT_EVERY:-250}
 cotbus=./target/release/cotbus
+train=("$cotbus" train --checkpoint-every "$CHECKPOINT_EVERY")
 mkdir -p "$OUT" "$WORK"
 # Resumable: each stage leaves a marker in $WORK and appends its wall time to $WORK/stages.log,
 # so a run cut off (by a session's end) goes on from the first unfinished stage when started
-# again with the same WORK, and the total is the sum of the stages' times.
+# again with the same WORK, and the total is the sum of the stages' times. A training stage cut
+# off goes on from its last checkpoint (every $CHECKPOINT_EVERY steps, in its --out folder);
+# its time is the one its manifest gives, which counts the training before the cut.
 stage() {
-  local name=$1
-  shift
+  local name=$1 manifest=$2
+  shift 2
   if [ -e "$WORK/.done-$name" ]; then
     echo "stage $name: done earlier"
     return
   fi
-  local t0
+  local t0 took
   t0=$(date +%s)
   "$@"
-  echo "$name $(( $(date +%s) - t0 ))" >>"$WORK/stages.log"
+  took=$(($(date +%s) - t0))
+  if [ -n "$manifest" ]; then
+    took=$(sed -n 's/.*"wall_s": *\([0-9.]*\).*/\1/p' "$manifest")
+  fi
+  echo "$name $took" >>"$WORK/stages.log"
   touch "$WORK/.done-$name"
 }
-stage demos "$cotbus" data collect --suite all --inits "$INITS" --noise "$NOISE" --out "$WORK/demos"
-stage reasoner "$cotbus" train reasoner --data "$WORK/demos" --steps "$REASONER_STEPS" --seed 0 --out "$OUT"
-stage actor0 "$cotbus" train actor --data "$WORK/demos" --steps "$FIRST_STEPS" --seed 0 --out "$WORK/actor0"
+stage demos "" "$cotbus" data collect --suite all --inits "$INITS" --noise "$NOISE" --out "$WORK/demos"
+stage reasoner "$OUT/reasoner.json" \
+  "${train[@]}" reasoner --data "$WORK/demos" --steps "$REASONER_STEPS" --seed 0 --out "$OUT"
+stage actor0 "$WORK/actor0/actor_reasoning.json" \
+  "${train[@]}" actor --data "$WORK/demos" --steps "$FIRST_STEPS" --seed 0 --out "$WORK/actor0"
 data="$WORK/demos"
 for round in $(seq 1 "$ROUNDS"); do
   prev="$WORK/actor$((round - 1))"
   # Each round's states follow the last one's (--first), so no training state is used twice.
   # The rollouts read the driver and the reasoner from one models folder.
   cp "$OUT"/reasoner.{json,safetensors} "$prev/"
-  stage "dagger$round" "$cotbus" data collect --suite all --driver reasoning --models "$prev" --expert-share 0.2 \
+  stage "dagger$round" "" "$cotbus" data collect --suite all --driver reasoning --models "$prev" --expert-share 0.2 \
     --reasoner-share 0.6 --first $((INITS + (round - 1) * DAGGER_INITS)) --inits "$DAGGER_INITS" --out "$WORK/dagger$round"
   data="$data,$WORK/dagger$round"
   if [ "$round" -eq 1 ]; then
-    stage "actor$round" "$cotbus" train actor --data "$data" --steps "$SCRATCH_STEPS" --seed 0 --out "$WORK/actor$round"
+    stage "actor$round" "$WORK/actor$round/actor_reasoning.json" \
+      "${train[@]}" actor --data "$data" --steps "$SCRATCH_STEPS" --seed 0 --out "$WORK/actor$round"
   else
-    stage "actor$round" "$cotbus" train actor --data "$data" --init "$prev" --lr 5e-4 --steps "$FINETUNE_STEPS" \
+    stage "actor$round" "$WORK/actor$round/actor_reasoning.json" \
+      "${train[@]}" actor --data "$data" --init "$prev" --lr 5e-4 --steps "$FINETUNE_STEPS" \
       --seed $((round - 1)) --out "$WORK/actor$round"
   fi
 done
-stage control "$cotbus" train control --data "$data" --steps "$CONTROL_STEPS" --seed 0 --out "$OUT"
+stage control "$OUT/actor_control.json" \
+  "${train[@]}" control --data "$data" --steps "$CONTROL_STEPS" --seed 0 --out "$OUT"
 cp "$WORK/actor$ROUNDS"/actor_reasoning.{json,safetensors} "$OUT/"
-echo "trained all three in $(awk '{s += $2} END {print s}' "$WORK/stages.log") s of stages ($WORK/stages.log); weights in $OUT"
+echo "trained all three in $(awk '{s += $2} END {printf "%.0f", s}' "$WORK/stages.log") s of stages ($WORK/stages.log); weights in $OUT"

@@ -1,16 +1,18 @@
 //! The training loop the learned models share: seeded weights and minibatches (a run is a
-//! function of its seed), AdamW with a warm-up and cosine decay, a loss curve, and safetensors
-//! weights with a JSON manifest beside them.
+//! function of its seed), AdamW with a warm-up and cosine decay, a loss curve, checkpoints a run
+//! cut off goes on from exactly, and safetensors weights with a JSON manifest beside them.
 
 use crate::nn::seed_weights;
-use candle_core::{DType, Device, Tensor};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{ParamsAdamW, VarBuilder, VarMap};
 use rand::seq::index::sample;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
-use std::path::Path;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
 
 /// How a training run goes.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -23,6 +25,38 @@ pub struct TrainConfig {
     /// ones (the minibatches are still drawn from `seed`).
     #[serde(default)]
     pub init: Option<String>,
+    /// Where the run saves checkpoints, and goes on from one it finds. It does not change what
+    /// the run computes, so the manifest leaves it out.
+    #[serde(skip)]
+    pub checkpoint: Option<Checkpointing>,
+}
+
+/// A run's checkpoints: every `every` steps the weights, the optimizer's moments, the step and
+/// the loss curve so far are saved, and a run started with a checkpoint of the same run goes on
+/// from it to exactly the weights an uninterrupted run ends with.
+#[derive(Debug, Clone)]
+pub struct Checkpointing {
+    /// The checkpoint's JSON record; the tensors lie beside it, in the file it names.
+    pub file: PathBuf,
+    pub every: usize,
+    /// What else identifies the run (the model and its data): a checkpoint of another run is
+    /// refused, not resumed.
+    pub run: String,
+}
+
+/// The JSON record of a checkpoint.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CheckpointRecord {
+    pub run: String,
+    pub train: TrainConfig,
+    pub samples: usize,
+    /// Steps done.
+    pub step: usize,
+    pub curve: Vec<(usize, f32)>,
+    /// Seconds of training (in this run and the ones it went on from) up to `step`.
+    pub wall_s: f64,
+    /// The tensors' file, beside the record.
+    pub tensors: String,
 }
 
 /// What a run wrote: the manifest beside the weights, `C` being the model's configuration.
@@ -51,6 +85,8 @@ pub enum TrainError {
     Candle(#[from] candle_core::Error),
     #[error("{0}")]
     Io(String),
+    #[error("checkpoint {file}: {why}; delete it (and the tensors beside it) to start the run over")]
+    Checkpoint { file: String, why: String },
 }
 
 /// The rate at `step`: a linear warm-up over the first 5 % of the steps, then a cosine decay to a
@@ -106,6 +142,9 @@ fn names_missing(
 /// file has them; see [`load_into`]) on `n` samples: each step
 /// `loss_of` gets a seeded minibatch of sample indices and returns its loss. `progress(step,
 /// loss)` is called at step 1, every 50 steps and at the end; the same points make the curve.
+/// With `cfg.checkpoint`, a checkpoint of this run found there is gone on from (its weights,
+/// moments and curve restored, the minibatch draws of its steps replayed), and one is saved every
+/// `every` steps; the caller removes it once the weights are saved ([`remove_checkpoint`]).
 pub fn fit(
     varmap: &VarMap,
     n: usize,
@@ -121,21 +160,207 @@ pub fn fit(
     if let Some(file) = &cfg.init {
         load_into(varmap, Path::new(file))?;
     }
-    let mut opt = AdamW::new(varmap.all_vars(), ParamsAdamW { lr: cfg.lr, weight_decay: 1e-4, ..Default::default() })?;
+    let mut opt = AdamW::new(varmap, ParamsAdamW { lr: cfg.lr, weight_decay: 1e-4, ..Default::default() })?;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let mut curve = Vec::new();
-    for step in 1..=cfg.steps {
+    let mut done = 0;
+    let mut earlier_s = 0.0;
+    if let (Some(ck), Some(record)) = (&cfg.checkpoint, checkpoint_to_resume(cfg, n)?) {
+        opt.restore(&ck.file, &ck.file.with_file_name(&record.tensors), record.step)?;
+        for _ in 0..record.step {
+            sample(&mut rng, n, cfg.batch.min(n));
+        }
+        (done, curve, earlier_s) = (record.step, record.curve, record.wall_s);
+    }
+    let started = Instant::now();
+    for step in done + 1..=cfg.steps {
         opt.set_learning_rate(learning_rate(cfg, step));
         let picks = sample(&mut rng, n, cfg.batch.min(n)).into_vec();
         let loss = loss_of(&picks)?;
-        opt.backward_step(&loss)?;
+        opt.step(&loss.backward()?)?;
         if step % 50 == 0 || step == cfg.steps || step == 1 {
             let l: f32 = loss.to_scalar()?;
             curve.push((step, l));
             progress(step, l);
         }
+        if let Some(ck) = &cfg.checkpoint {
+            if ck.every > 0 && step % ck.every == 0 && step < cfg.steps {
+                let record = CheckpointRecord {
+                    run: ck.run.clone(),
+                    train: cfg.clone(),
+                    samples: n,
+                    step,
+                    curve: curve.clone(),
+                    wall_s: earlier_s + started.elapsed().as_secs_f64(),
+                    tensors: String::new(),
+                };
+                write_checkpoint(ck, &opt, record)?;
+            }
+        }
     }
     Ok(curve)
+}
+
+/// The checkpoint a run of `cfg` on `n` samples goes on from: none without checkpointing or
+/// where there is none yet, an error where the one there is of another run.
+pub fn checkpoint_to_resume(cfg: &TrainConfig, n: usize) -> Result<Option<CheckpointRecord>, TrainError> {
+    let Some(ck) = &cfg.checkpoint else { return Ok(None) };
+    let record = read_checkpoint(ck)?;
+    if let Some(record) = &record {
+        check_same_run(ck, record, cfg, n)?;
+    }
+    Ok(record)
+}
+
+/// The checkpoint `ck` names, if there is one.
+pub fn read_checkpoint(ck: &Checkpointing) -> Result<Option<CheckpointRecord>, TrainError> {
+    let bad = |why: String| TrainError::Checkpoint { file: ck.file.display().to_string(), why };
+    match std::fs::read_to_string(&ck.file) {
+        Ok(text) => Ok(Some(serde_json::from_str(&text).map_err(|e| bad(format!("unreadable: {e}")))?)),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(bad(e.to_string())),
+    }
+}
+
+/// Deletes the checkpoint `ck` names and its tensors (nothing to do where there is none).
+pub fn remove_checkpoint(ck: &Checkpointing) -> Result<(), TrainError> {
+    if let Some(record) = read_checkpoint(ck)? {
+        remove_if_there(&ck.file.with_file_name(&record.tensors))?;
+    }
+    remove_if_there(&ck.file)
+}
+
+fn remove_if_there(file: &Path) -> Result<(), TrainError> {
+    match std::fs::remove_file(file) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+            Err(TrainError::Io(format!("cannot remove {}: {e}", file.display())))
+        }
+        _ => Ok(()),
+    }
+}
+
+fn check_same_run(
+    ck: &Checkpointing,
+    record: &CheckpointRecord,
+    cfg: &TrainConfig,
+    n: usize,
+) -> Result<(), TrainError> {
+    let bad = |why: String| TrainError::Checkpoint { file: ck.file.display().to_string(), why };
+    let to_json = |c: &TrainConfig| serde_json::to_string(c).expect("a config serializes");
+    if record.run != ck.run {
+        return Err(bad(format!("it is of another run ({:?}, this one is {:?})", record.run, ck.run)));
+    }
+    if to_json(&record.train) != to_json(cfg) || record.samples != n {
+        return Err(bad(format!(
+            "it is of a run with other settings ({} on {} samples; this one is {} on {n})",
+            to_json(&record.train),
+            record.samples,
+            to_json(cfg)
+        )));
+    }
+    if record.step >= cfg.steps {
+        return Err(bad(format!("it is at step {} of a {}-step run", record.step, cfg.steps)));
+    }
+    Ok(())
+}
+
+/// Saves the tensors under a name of their own step, then the record that names them (each
+/// written aside and renamed into place), then removes the previous step's tensors: a run cut off
+/// at any point leaves a record whose tensors are there.
+fn write_checkpoint(ck: &Checkpointing, opt: &AdamW, mut record: CheckpointRecord) -> Result<(), TrainError> {
+    let io = |what: &Path, e: &dyn std::fmt::Display| TrainError::Io(format!("{}: {e}", what.display()));
+    let previous = read_checkpoint(ck).ok().flatten().map(|r| r.tensors);
+    let stem = ck.file.file_stem().map_or_else(|| "checkpoint".into(), |s| s.to_string_lossy().into_owned());
+    record.tensors = format!("{stem}.step{}.safetensors", record.step);
+    let tensors = ck.file.with_file_name(&record.tensors);
+    let aside = tensors.with_extension("safetensors.partial");
+    candle_core::safetensors::save(&opt.tensors(), &aside)?;
+    std::fs::rename(&aside, &tensors).map_err(|e| io(&tensors, &e))?;
+    let text = serde_json::to_string_pretty(&record).map_err(|e| TrainError::Io(e.to_string()))?;
+    let aside = ck.file.with_extension("json.partial");
+    std::fs::write(&aside, text).map_err(|e| io(&aside, &e))?;
+    std::fs::rename(&aside, &ck.file).map_err(|e| io(&ck.file, &e))?;
+    match previous {
+        Some(old) if old != record.tensors => remove_if_there(&ck.file.with_file_name(old)),
+        _ => Ok(()),
+    }
+}
+
+/// AdamW as candle_nn's: the same operations in the same order, so a run computes bit for bit
+/// what it did with candle's, with the moments within reach, which candle keeps private and a
+/// checkpoint must save for a resumed run to go on as an uninterrupted one.
+struct AdamW {
+    /// Name, weights, first and second moment, by name.
+    vars: Vec<(String, Var, Var, Var)>,
+    step_t: usize,
+    params: ParamsAdamW,
+}
+
+impl AdamW {
+    fn new(varmap: &VarMap, params: ParamsAdamW) -> candle_core::Result<Self> {
+        let data = varmap.data().lock().expect("varmap lock");
+        let mut vars = data
+            .iter()
+            .filter(|(_, var)| var.dtype().is_float())
+            .map(|(name, var)| {
+                let zeros = || Var::zeros(var.shape(), var.dtype(), var.device());
+                Ok((name.clone(), var.clone(), zeros()?, zeros()?))
+            })
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        Ok(Self { vars, step_t: 0, params })
+    }
+
+    fn set_learning_rate(&mut self, lr: f64) {
+        self.params.lr = lr;
+    }
+
+    fn step(&mut self, grads: &candle_core::backprop::GradStore) -> candle_core::Result<()> {
+        self.step_t += 1;
+        let ParamsAdamW { lr, beta1, beta2, eps, weight_decay } = self.params;
+        let scale_m = 1f64 / (1f64 - beta1.powi(self.step_t as i32));
+        let scale_v = 1f64 / (1f64 - beta2.powi(self.step_t as i32));
+        for (_, theta, m, v) in &self.vars {
+            let Some(g) = grads.get(theta) else { continue };
+            let next_m = ((m.as_tensor() * beta1)? + (g * (1.0 - beta1))?)?;
+            let next_v = ((v.as_tensor() * beta2)? + (g.sqr()? * (1.0 - beta2))?)?;
+            let m_hat = (&next_m * scale_m)?;
+            let v_hat = (&next_v * scale_v)?;
+            let next_theta = (theta.as_tensor() * (1f64 - lr * weight_decay))?;
+            let adjusted_grad = (m_hat / (v_hat.sqrt()? + eps)?)?;
+            let next_theta = (next_theta - (adjusted_grad * lr)?)?;
+            m.set(&next_m)?;
+            v.set(&next_v)?;
+            theta.set(&next_theta)?;
+        }
+        Ok(())
+    }
+
+    /// The weights under their names, the moments under `adamw.m/` and `adamw.v/` and theirs.
+    fn tensors(&self) -> HashMap<String, Tensor> {
+        let mut all = HashMap::new();
+        for (name, theta, m, v) in &self.vars {
+            all.insert(name.clone(), theta.as_tensor().clone());
+            all.insert(format!("adamw.m/{name}"), m.as_tensor().clone());
+            all.insert(format!("adamw.v/{name}"), v.as_tensor().clone());
+        }
+        all
+    }
+
+    /// Sets weights and moments from the tensors a checkpoint (`record`) saved at step `step`.
+    fn restore(&mut self, record: &Path, file: &Path, step: usize) -> Result<(), TrainError> {
+        let bad = |why: String| TrainError::Checkpoint { file: record.display().to_string(), why };
+        let saved = candle_core::safetensors::load(file, &Device::Cpu)
+            .map_err(|e| bad(format!("its tensors {}: {e}", file.display())))?;
+        for (name, theta, m, v) in &self.vars {
+            for (key, var) in [(name.clone(), theta), (format!("adamw.m/{name}"), m), (format!("adamw.v/{name}"), v)] {
+                let t = saved.get(&key).ok_or_else(|| bad(format!("{} lacks tensor {key}", file.display())))?;
+                var.set(t).map_err(|e| bad(format!("{}: tensor {key}: {e}", file.display())))?;
+            }
+        }
+        self.step_t = step;
+        Ok(())
+    }
 }
 
 /// Writes weights and manifest as `dir/name.safetensors` and `dir/name.json`.
@@ -171,4 +396,134 @@ pub fn commit() -> String {
         .ok()
         .filter(|o| o.status.success())
         .map_or_else(|| "unknown".into(), |o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_nn::{Module, Optimizer};
+
+    /// A two-layer regression of 8 inputs to 2 outputs, with its data.
+    fn problem() -> (VarMap, candle_nn::Sequential, Tensor, Tensor) {
+        let dev = Device::Cpu;
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+        let net = candle_nn::seq()
+            .add(candle_nn::linear(8, 16, vb.pp("a")).unwrap())
+            .add(candle_nn::Activation::Relu)
+            .add(candle_nn::linear(16, 2, vb.pp("b")).unwrap());
+        let x: Vec<f32> = (0..40 * 8).map(|i| ((i * 37 % 23) as f32 / 23.0) - 0.5).collect();
+        let x = Tensor::from_vec(x, (40, 8), &dev).unwrap();
+        let y = (x.narrow(1, 0, 2).unwrap() * 3.0).unwrap().tanh().unwrap();
+        (varmap, net, x, y)
+    }
+
+    fn loss_of(net: &candle_nn::Sequential, x: &Tensor, y: &Tensor, picks: &[usize]) -> candle_core::Result<Tensor> {
+        let idx = Tensor::new(picks.iter().map(|&i| i as u32).collect::<Vec<_>>(), &Device::Cpu)?;
+        (net.forward(&x.index_select(&idx, 0)?)? - y.index_select(&idx, 0)?)?.sqr()?.mean_all()
+    }
+
+    fn weights(varmap: &VarMap) -> Vec<(String, Vec<f32>)> {
+        let data = varmap.data().lock().unwrap();
+        let mut all: Vec<_> =
+            data.iter().map(|(k, v)| (k.clone(), v.as_tensor().flatten_all().unwrap().to_vec1().unwrap())).collect();
+        all.sort_by(|a, b| a.0.cmp(&b.0));
+        all
+    }
+
+    #[test]
+    fn the_optimizer_steps_bit_for_bit_as_candles_adamw() {
+        let params = ParamsAdamW { lr: 1e-2, weight_decay: 1e-4, ..Default::default() };
+        let (ours, net_a, x, y) = problem();
+        let (theirs, net_b, _, _) = problem();
+        seed_weights(&ours, 7).unwrap();
+        seed_weights(&theirs, 7).unwrap();
+        let mut a = AdamW::new(&ours, params.clone()).unwrap();
+        let mut b = candle_nn::AdamW::new(theirs.all_vars(), params).unwrap();
+        for step in 0..6 {
+            let picks: Vec<usize> = (0..8).map(|i| (i * 5 + step) % 40).collect();
+            a.set_learning_rate(1e-2 / (step + 1) as f64);
+            b.set_learning_rate(1e-2 / (step + 1) as f64);
+            a.step(&loss_of(&net_a, &x, &y, &picks).unwrap().backward().unwrap()).unwrap();
+            b.backward_step(&loss_of(&net_b, &x, &y, &picks).unwrap()).unwrap();
+        }
+        let (wa, wb) = (weights(&ours), weights(&theirs));
+        assert_eq!(wa, wb);
+        assert_ne!(wa, {
+            seed_weights(&theirs, 7).unwrap();
+            weights(&theirs)
+        });
+    }
+
+    #[test]
+    fn a_run_cut_off_goes_on_from_its_checkpoint_to_the_weights_of_an_uninterrupted_one() {
+        let dir = std::env::temp_dir().join(format!("cotbus-checkpoint-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let ck = Checkpointing { file: dir.join("net.checkpoint.json"), every: 10, run: "net on x".into() };
+        let plain = TrainConfig { steps: 35, batch: 8, lr: 1e-2, seed: 3, init: None, checkpoint: None };
+        let (straight, net, x, y) = problem();
+        let straight_curve = fit(&straight, 40, &plain, |p| loss_of(&net, &x, &y, p), |_, _| {}).unwrap();
+
+        // The run is cut off in its 26th step, after the checkpoint of step 20.
+        let with_ck = TrainConfig { checkpoint: Some(ck.clone()), ..plain.clone() };
+        let (cut, net, x, y) = problem();
+        let mut calls = 0;
+        let cut_off = fit(
+            &cut,
+            40,
+            &with_ck,
+            |p| {
+                calls += 1;
+                if calls == 26 {
+                    return Err(candle_core::Error::Msg("cut off".into()));
+                }
+                loss_of(&net, &x, &y, p)
+            },
+            |_, _| {},
+        );
+        assert!(cut_off.is_err());
+        let record = read_checkpoint(&ck).unwrap().expect("a checkpoint was left");
+        assert_eq!(record.step, 20);
+        assert!(dir.join("net.checkpoint.step20.safetensors").is_file());
+        assert!(!dir.join("net.checkpoint.step10.safetensors").exists(), "the older tensors are removed");
+
+        // A checkpoint of another run is refused, saying which file.
+        let other = TrainConfig { seed: 4, ..with_ck.clone() };
+        let (fresh, net, x, y) = problem();
+        let err = fit(&fresh, 40, &other, |p| loss_of(&net, &x, &y, p), |_, _| {}).unwrap_err().to_string();
+        assert!(err.contains("net.checkpoint.json") && err.contains("other settings"), "{err}");
+        let renamed = Checkpointing { run: "net on z".into(), ..ck.clone() };
+        let err = fit(
+            &fresh,
+            40,
+            &TrainConfig { checkpoint: Some(renamed), ..plain.clone() },
+            |p| loss_of(&net, &x, &y, p),
+            |_, _| {},
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("another run"), "{err}");
+
+        // The same run goes on from step 21 and ends where the uninterrupted one did.
+        let (resumed, net, x, y) = problem();
+        let mut first_step = None;
+        let resumed_curve = fit(
+            &resumed,
+            40,
+            &with_ck,
+            |p| loss_of(&net, &x, &y, p),
+            |step, _| {
+                first_step.get_or_insert(step);
+            },
+        )
+        .unwrap();
+        assert_eq!(first_step, Some(35), "steps 1..=20 are not run again (their curve is the record's)");
+        assert_eq!(weights(&resumed), weights(&straight));
+        assert_eq!(resumed_curve, straight_curve);
+        assert!(resumed_curve.last().unwrap().1 < straight_curve[0].1, "it learned");
+
+        remove_checkpoint(&ck).unwrap();
+        assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 0, "the record and its tensors are removed");
+        std::fs::remove_dir(&dir).unwrap();
+    }
 }

@@ -164,6 +164,11 @@ enum Command {
         init: Option<PathBuf>,
         #[arg(long, default_value_os_t = cotbus_actor::decoder::models_dir())]
         out: PathBuf,
+        /// Save a checkpoint in --out every this many steps (0: none). Started again with the
+        /// same settings, a run cut off goes on from its last checkpoint, to the weights an
+        /// uninterrupted run ends with.
+        #[arg(long, default_value_t = 250)]
+        checkpoint_every: usize,
     },
     /// Latency sweep: direct, intercepted (per policy), Unix-socket and TCP hops, interleaved.
     Bench {
@@ -419,8 +424,8 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Render { suite, task, seed, episode, camera, steps, out } => {
             cmd::render::run(&suite, task, seed, episode, &camera, steps, &out)
         }
-        Command::Train { model, data, steps, seed, lr, init, out } => {
-            cmd::train::run(&cmd::train::TrainRequest { model, data, steps, seed, lr, init, out })
+        Command::Train { model, data, steps, seed, lr, init, out, checkpoint_every } => {
+            cmd::train::run(&cmd::train::TrainRequest { model, data, steps, seed, lr, init, out, checkpoint_every })
         }
         Command::Data {
             action:

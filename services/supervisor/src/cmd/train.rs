@@ -6,7 +6,9 @@ use anyhow::{bail, Context, Result};
 use candle_nn::VarMap;
 use cotbus_actor::dataset::{read_jsonl, Sample};
 use cotbus_actor::model::ActorModelConfig;
-use cotbus_learn::train::{commit, missing_tensors, save, Manifest, TrainConfig};
+use cotbus_learn::train::{
+    checkpoint_to_resume, commit, missing_tensors, remove_checkpoint, save, Checkpointing, Manifest, TrainConfig,
+};
 use cotbus_reasoner::model::{self as reasoner, CotExample, ReasonerModelConfig};
 use indicatif::{ProgressBar, ProgressStyle};
 use ipc_schema::vocab::Vocab;
@@ -47,6 +49,9 @@ pub struct TrainRequest {
     /// Fine-tune from this models folder's weights of the same model.
     pub init: Option<PathBuf>,
     pub out: PathBuf,
+    /// Save a checkpoint every this many steps (0: none); a run started again with the same
+    /// settings goes on from it.
+    pub checkpoint_every: usize,
 }
 
 /// Trains `req.model` on the pooled `demos.jsonl` of its data folders; the samples of every
@@ -79,11 +84,32 @@ pub fn run(req: &TrainRequest) -> Result<()> {
         }
         None => None,
     };
-    let cfg = TrainConfig { steps, batch: 32, lr: req.lr, seed, init };
+    let data_name = names.join(",");
+    // The model's configuration follows from its name and the vocabulary; the rest of what makes
+    // the run is in `TrainConfig` and the sample count, which the checkpoint records too.
+    let checkpoint = Checkpointing {
+        file: out.join(format!("{file}.checkpoint.json")),
+        every: req.checkpoint_every,
+        run: format!("{which} (vocabulary of {}) on {data_name}", vocab.size()),
+    };
+    let cfg = TrainConfig { steps, batch: 32, lr: req.lr, seed, init, checkpoint: Some(checkpoint.clone()) };
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     eprintln!("training the {which} on {} chunks ({} held out), {steps} steps", tr.len(), val.len());
+    let earlier = checkpoint_to_resume(&cfg, tr.len())?;
+    if let Some(record) = &earlier {
+        eprintln!(
+            "going on from step {} of the checkpoint {} ({:.0} s of training before)",
+            record.step,
+            checkpoint.file.display(),
+            record.wall_s
+        );
+    }
+    let earlier_s = earlier.as_ref().map_or(0.0, |r| r.wall_s);
     let started = Instant::now();
+    // What the run took, with the training that the checkpoint it went on from had done.
+    let wall_s = || earlier_s + started.elapsed().as_secs_f64();
     let bar = progress_bar(steps);
+    bar.set_position(earlier.as_ref().map_or(0, |r| r.step as u64));
     bar.set_message(which.to_string());
     let progress = |step: usize, loss: f32| {
         bar.set_position(step as u64);
@@ -93,7 +119,6 @@ pub fn run(req: &TrainRequest) -> Result<()> {
             eprintln!("  step {step:>6}  loss {loss:.5}  ({:.0} s)", started.elapsed().as_secs_f64());
         }
     };
-    let data_name = names.join(",");
     let (curve, summary) = if which == "reasoner" {
         let special = vocab.special();
         let model_cfg = ReasonerModelConfig::small(vocab.size() as usize, special.think, special.think_end);
@@ -102,7 +127,7 @@ pub fn run(req: &TrainRequest) -> Result<()> {
         let val_ex = examples(&val);
         let val_loss = if val_ex.is_empty() { f32::NAN } else { reasoner::mean_loss(&model, &val_ex)? };
         let agreed = reasoner::agreement(&model, &val_ex, REASONER_EVAL)?;
-        let manifest = manifest(model_cfg, &cfg, &varmap, &data_name, tr.len(), &curve, val_loss, started)?;
+        let manifest = manifest(model_cfg, &cfg, &varmap, &data_name, tr.len(), &curve, val_loss, wall_s())?;
         save(out, file, &varmap, &manifest)?;
         let summary = format!(
             "reasoner: final training loss {:.4}, validation loss {val_loss:.4}; on {} held-out CoTs exact match \
@@ -121,7 +146,7 @@ pub fn run(req: &TrainRequest) -> Result<()> {
         let (varmap, model, curve) = cotbus_actor::train::train(model_cfg.clone(), &tr, &cfg, progress)?;
         bar.finish_and_clear();
         let val_loss = if val.is_empty() { f32::NAN } else { cotbus_actor::train::evaluate(&model, &val)? };
-        let manifest = manifest(model_cfg, &cfg, &varmap, &data_name, tr.len(), &curve, val_loss, started)?;
+        let manifest = manifest(model_cfg, &cfg, &varmap, &data_name, tr.len(), &curve, val_loss, wall_s())?;
         save(out, file, &varmap, &manifest)?;
         let grown = if manifest.grown.is_empty() {
             String::new()
@@ -134,6 +159,7 @@ pub fn run(req: &TrainRequest) -> Result<()> {
         );
         (curve, summary)
     };
+    remove_checkpoint(&checkpoint)?;
     let curve_path = out.join(format!("{file}_loss.csv"));
     let mut curve_file =
         std::fs::File::create(&curve_path).with_context(|| format!("cannot write {}", curve_path.display()))?;
@@ -168,7 +194,7 @@ fn manifest<C>(
     samples: usize,
     curve: &[(usize, f32)],
     validation_loss: f32,
-    started: Instant,
+    wall_s: f64,
 ) -> Result<Manifest<C>> {
     let grown = match &cfg.init {
         Some(file) => missing_tensors(varmap, Path::new(file))?,
@@ -181,7 +207,7 @@ fn manifest<C>(
         samples,
         final_loss: curve.last().map_or(f32::NAN, |c| c.1),
         validation_loss,
-        wall_s: started.elapsed().as_secs_f64(),
+        wall_s,
         commit: commit(),
         grown,
     })
