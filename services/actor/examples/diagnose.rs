@@ -3,7 +3,7 @@
 //! evaluation states of the given tasks and prints, per episode, the subgoal and phase it ended
 //! in, and per phase how far its chunks are from the expert's (mean squared error of the six
 //! motion columns, share of rows whose gripper command differs). VERBOSE=1 prints every chunk's
-//! first row beside the expert's; VERBOSE=2 adds both chunks' turn column. With REASONER=model
+//! first row beside the expert's; VERBOSE=2 adds both chunks' turn and gripper columns. With REASONER=model
 //! and VERBOSE, every CoT that differs from the oracle's is printed beside it.
 //!
 //!     cargo run --release -p cotbus-actor --example diagnose -- assets/models reasoning object 0,4 3
@@ -118,6 +118,11 @@ fn main() -> anyhow::Result<()> {
                     if turns {
                         let col = |c: &[[f32; ACTION_DIM]; CHUNK_LEN], k: usize| c.iter().map(|r| (r[k] * 100.0).round() / 100.0).collect::<Vec<_>>();
                         println!("      actor dyaw {:?}\n     expert dyaw {:?}", col(&a, 5), col(&e, 5));
+                        println!(
+                            "      actor grip {:?}\n     expert grip {:?}",
+                            col(&a, ACTION_GRIPPER),
+                            col(&e, ACTION_GRIPPER)
+                        );
                     }
                 }
                 last = p;

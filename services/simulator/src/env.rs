@@ -394,6 +394,28 @@ mod tests {
     }
 
     #[test]
+    fn fingers_pressed_past_each_other_open_again() {
+        // A closed gripper knocked against a drawer handle was seen with its fingers pressed
+        // 12 mm each past closed, their pads overlapping; while the pads collided, that contact
+        // held them there and no open command could part them.
+        let mut env = Env::new(task(Suite::Goal, 0).unwrap()).unwrap();
+        env.reset(0);
+        let close = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0];
+        let open = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0];
+        env.apply(&close);
+        for &adr in &env.finger_qpos.clone() {
+            env.data.qpos_mut()[adr] = -0.012;
+        }
+        env.data.qvel_mut().fill(0.0);
+        env.data.forward();
+        for _ in 0..10 {
+            env.apply(&open);
+        }
+        let g = env.observation(0, 300).gripper;
+        assert!(f64::from(g[0] + g[1]) > 2.0 * FINGER_OPEN - 0.01, "the fingers stay at {g:?}");
+    }
+
+    #[test]
     fn a_broken_scene_is_refused_with_mujocos_message_and_the_file_name() {
         let t = task(Suite::Object, 0).unwrap();
         let err =

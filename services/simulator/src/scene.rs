@@ -537,6 +537,7 @@ pub fn task_mjcf(task: &Task) -> Result<String, SceneError> {
   <contact>
     <exclude body1="hand" body2="finger_left"/>
     <exclude body1="hand" body2="finger_right"/>
+    <exclude body1="finger_left" body2="finger_right"/>
 {excludes}  </contact>
   <actuator>
     <position name="finger_left" joint="finger_left" kp="1500" ctrlrange="0 {FINGER_OPEN}" forcerange="-40 40"/>
