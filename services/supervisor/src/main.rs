@@ -327,6 +327,10 @@ enum DataAction {
     Collect {
         #[arg(long, default_value = "all")]
         suite: String,
+        /// Task ids within each suite: ranges and lists, e.g. 0-9 or 0,3,5 (a DAgger round
+        /// aimed at the tasks an actor fails).
+        #[arg(long, default_value = "0-9")]
+        tasks: String,
         /// Training initial states per task.
         #[arg(long, default_value_t = 20)]
         inits: u32,
@@ -429,10 +433,23 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Data {
             action:
-                DataAction::Collect { suite, inits, noise, driver, expert_share, reasoner_share, models, first, jobs, out },
+                DataAction::Collect {
+                    suite,
+                    tasks,
+                    inits,
+                    noise,
+                    driver,
+                    expert_share,
+                    reasoner_share,
+                    models,
+                    first,
+                    jobs,
+                    out,
+                },
         } => {
             let req = cmd::data::CollectRequest {
                 suite,
+                tasks,
                 inits,
                 noise,
                 driver,

@@ -14,6 +14,8 @@ use std::sync::Mutex;
 /// What to collect.
 pub struct CollectRequest {
     pub suite: String,
+    /// Task ids within each suite: ranges and lists, e.g. 0-9 or 0,3,5.
+    pub tasks: String,
     /// Training initial states per task.
     pub inits: u32,
     /// DART noise of the perturbed half (expert collections).
@@ -32,12 +34,13 @@ pub struct CollectRequest {
     pub out: PathBuf,
 }
 
-/// Rolls out on `inits` training initial states of every task of the suite (or `all`), `jobs`
+/// Rolls out on `inits` training initial states of the chosen tasks of the suite (or `all`), `jobs`
 /// tasks at a time, and writes `out/demos.jsonl` in task order (the same for any `jobs`).
 /// Without a driver the expert executes, and every second initial state runs with perturbed
 /// execution of standard deviation `noise`; with one, the driver executes every state.
 pub fn collect(req: &CollectRequest) -> Result<()> {
     let suites = super::suites_named(&req.suite)?;
+    let task_ids = crate::episodes::parse_tasks(&req.tasks).with_context(|| format!("--tasks {:?}", req.tasks))?;
     let vocab = Vocab::load_default()?;
     if let Some(name) = &req.driver {
         if name == "expert" || name == "skill" {
@@ -55,7 +58,8 @@ pub fn collect(req: &CollectRequest) -> Result<()> {
         None
     };
     let mix = writer.as_ref().map(|writer| CotMix { writer, share: req.reasoner_share });
-    let tasks: Vec<&Task> = suite::all_tasks().iter().filter(|t| suites.contains(&t.suite)).collect();
+    let tasks: Vec<&Task> =
+        suite::all_tasks().iter().filter(|t| suites.contains(&t.suite) && task_ids.contains(&t.index)).collect();
     let next = AtomicUsize::new(0);
     let results: Mutex<Vec<Option<Vec<Sample>>>> = Mutex::new(vec![None; tasks.len()]);
     let driven = Mutex::new((0u32, 0u32));
