@@ -212,9 +212,14 @@ pub fn checkpoint_to_resume(cfg: &TrainConfig, n: usize) -> Result<Option<Checkp
     Ok(record)
 }
 
+/// What is wrong with the checkpoint whose record is `file`.
+fn checkpoint_error(file: &Path, why: String) -> TrainError {
+    TrainError::Checkpoint { file: file.display().to_string(), why }
+}
+
 /// The checkpoint `ck` names, if there is one.
 pub fn read_checkpoint(ck: &Checkpointing) -> Result<Option<CheckpointRecord>, TrainError> {
-    let bad = |why: String| TrainError::Checkpoint { file: ck.file.display().to_string(), why };
+    let bad = |why| checkpoint_error(&ck.file, why);
     match std::fs::read_to_string(&ck.file) {
         Ok(text) => Ok(Some(serde_json::from_str(&text).map_err(|e| bad(format!("unreadable: {e}")))?)),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
@@ -245,7 +250,7 @@ fn check_same_run(
     cfg: &TrainConfig,
     n: usize,
 ) -> Result<(), TrainError> {
-    let bad = |why: String| TrainError::Checkpoint { file: ck.file.display().to_string(), why };
+    let bad = |why| checkpoint_error(&ck.file, why);
     let to_json = |c: &TrainConfig| serde_json::to_string(c).expect("a config serializes");
     if record.run != ck.run {
         return Err(bad(format!("it is of another run ({:?}, this one is {:?})", record.run, ck.run)));
@@ -349,7 +354,7 @@ impl AdamW {
 
     /// Sets weights and moments from the tensors a checkpoint (`record`) saved at step `step`.
     fn restore(&mut self, record: &Path, file: &Path, step: usize) -> Result<(), TrainError> {
-        let bad = |why: String| TrainError::Checkpoint { file: record.display().to_string(), why };
+        let bad = |why| checkpoint_error(record, why);
         let saved = candle_core::safetensors::load(file, &Device::Cpu)
             .map_err(|e| bad(format!("its tensors {}: {e}", file.display())))?;
         for (name, theta, m, v) in &self.vars {
