@@ -324,45 +324,7 @@ enum SimAction {
 #[derive(Subcommand)]
 enum DataAction {
     /// Roll the expert out on training initial states (the 50 evaluation states held out).
-    Collect {
-        #[arg(long, default_value = "all")]
-        suite: String,
-        /// Task ids within each suite: ranges and lists, e.g. 0-9 or 0,3,5 (a DAgger round
-        /// aimed at the tasks an actor fails).
-        #[arg(long, default_value = "0-9")]
-        tasks: String,
-        /// Training initial states per task.
-        #[arg(long, default_value_t = 20)]
-        inits: u32,
-        /// Standard deviation (action units) of the offset added to every executed chunk of
-        /// every second initial state (DART); labels stay the expert's. 0: clean rollouts only.
-        #[arg(long, default_value_t = 0.0)]
-        noise: f32,
-        /// DAgger: a learned actor (reasoning or control, from the models folder) executes the
-        /// chunks instead of the expert; every chunk is still labelled with the expert's.
-        #[arg(long)]
-        driver: Option<String>,
-        /// With --driver: the share of chunks (drawn per chunk) the expert executes instead.
-        #[arg(long, default_value_t = 0.0)]
-        expert_share: f64,
-        /// The share of chunks (drawn per chunk) whose stored CoT the learned reasoner writes,
-        /// instead of the oracle annotator; a driver reads the stored one. The actor reads the
-        /// reasoner's CoT at test time.
-        #[arg(long, default_value_t = 0.0)]
-        reasoner_share: f64,
-        /// The models folder holding the driver's and the reasoner's weights.
-        #[arg(long, default_value_os_t = cotbus_actor::decoder::models_dir())]
-        models: PathBuf,
-        /// The first training initial state to use (offset past those of an earlier collection,
-        /// so two collections do not repeat states).
-        #[arg(long, default_value_t = 0)]
-        first: u32,
-        /// Worker threads (one task at a time each).
-        #[arg(long, default_value_t = 2)]
-        jobs: usize,
-        #[arg(long, default_value = "data")]
-        out: PathBuf,
-    },
+    Collect(cmd::data::CollectRequest),
 }
 
 #[derive(Subcommand)]
@@ -431,37 +393,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Train { model, data, steps, seed, lr, init, out, checkpoint_every } => {
             cmd::train::run(&cmd::train::TrainRequest { model, data, steps, seed, lr, init, out, checkpoint_every })
         }
-        Command::Data {
-            action:
-                DataAction::Collect {
-                    suite,
-                    tasks,
-                    inits,
-                    noise,
-                    driver,
-                    expert_share,
-                    reasoner_share,
-                    models,
-                    first,
-                    jobs,
-                    out,
-                },
-        } => {
-            let req = cmd::data::CollectRequest {
-                suite,
-                tasks,
-                inits,
-                noise,
-                driver,
-                expert_share,
-                reasoner_share,
-                models,
-                first,
-                jobs,
-                out,
-            };
-            cmd::data::collect(&req)
-        }
+        Command::Data { action: DataAction::Collect(req) } => cmd::data::collect(&req),
         Command::Tokenizer { action: TokenizerAction::Train { out, inits } } => cmd::tokenizer::train(&out, inits),
     }
 }

@@ -11,26 +11,45 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 
-/// What to collect.
+/// What to collect (the arguments of `cotbus data collect`).
+#[derive(clap::Args)]
 pub struct CollectRequest {
+    #[arg(long, default_value = "all")]
     pub suite: String,
-    /// Task ids within each suite: ranges and lists, e.g. 0-9 or 0,3,5.
+    /// Task ids within each suite: ranges and lists, e.g. 0-9 or 0,3,5 (a DAgger round aimed
+    /// at the tasks an actor fails).
+    #[arg(long, default_value = "0-9")]
     pub tasks: String,
     /// Training initial states per task.
+    #[arg(long, default_value_t = 20)]
     pub inits: u32,
-    /// DART noise of the perturbed half (expert collections).
+    /// Standard deviation (action units) of the offset added to every executed chunk of every
+    /// second initial state (DART); labels stay the expert's. 0: clean rollouts only.
+    #[arg(long, default_value_t = 0.0)]
     pub noise: f32,
-    /// DAgger: the learned actor that executes the chunks.
+    /// DAgger: a learned actor (reasoning or control, from the models folder) executes the
+    /// chunks instead of the expert; every chunk is still labelled with the expert's.
+    #[arg(long)]
     pub driver: Option<String>,
-    /// With a driver: the share of chunks the expert executes.
+    /// With --driver: the share of chunks (drawn per chunk) the expert executes instead.
+    #[arg(long, default_value_t = 0.0)]
     pub expert_share: f64,
-    /// The share of chunks whose CoT the learned reasoner writes (the oracle the others').
+    /// The share of chunks (drawn per chunk) whose stored CoT the learned reasoner writes,
+    /// instead of the oracle annotator; a driver reads the stored one. The actor reads the
+    /// reasoner's CoT at test time.
+    #[arg(long, default_value_t = 0.0)]
     pub reasoner_share: f64,
-    /// The models folder the driver's and the reasoner's weights come from.
+    /// The models folder holding the driver's and the reasoner's weights.
+    #[arg(long, default_value_os_t = cotbus_actor::decoder::models_dir())]
     pub models: PathBuf,
-    /// Offset of the first training initial state.
+    /// The first training initial state to use (offset past those of an earlier collection,
+    /// so two collections do not repeat states).
+    #[arg(long, default_value_t = 0)]
     pub first: u32,
+    /// Worker threads (one task at a time each).
+    #[arg(long, default_value_t = 2)]
     pub jobs: usize,
+    #[arg(long, default_value = "data")]
     pub out: PathBuf,
 }
 
