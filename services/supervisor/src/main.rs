@@ -145,31 +145,7 @@ enum Command {
         out: PathBuf,
     },
     /// Train a learned model (reasoner, actor, control) on collected demonstrations.
-    Train {
-        /// reasoner (writes the CoT), actor (the reasoning actor; alias reasoning) or control.
-        model: String,
-        /// Folders holding demos.jsonl (comma-separated: their samples are pooled).
-        #[arg(long, value_delimiter = ',', default_value = "data")]
-        data: Vec<PathBuf>,
-        #[arg(long, default_value_t = 3000)]
-        steps: usize,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Peak learning rate (after warm-up; cosine decay to the end).
-        #[arg(long, default_value_t = 1e-3)]
-        lr: f64,
-        /// Fine-tune: start from the weights of this model in this models folder (for example
-        /// assets/models) instead of seeded random ones.
-        #[arg(long)]
-        init: Option<PathBuf>,
-        #[arg(long, default_value_os_t = cotbus_actor::decoder::models_dir())]
-        out: PathBuf,
-        /// Save a checkpoint in --out every this many steps (0: none). Started again with the
-        /// same settings, a run cut off goes on from its last checkpoint, to the weights an
-        /// uninterrupted run ends with.
-        #[arg(long, default_value_t = 250)]
-        checkpoint_every: usize,
-    },
+    Train(cmd::train::TrainRequest),
     /// Latency sweep: direct, intercepted (per policy), Unix-socket and TCP hops, interleaved.
     Bench {
         /// Payload sizes, tokens.
@@ -390,9 +366,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Render { suite, task, seed, episode, camera, steps, out } => {
             cmd::render::run(&suite, task, seed, episode, &camera, steps, &out)
         }
-        Command::Train { model, data, steps, seed, lr, init, out, checkpoint_every } => {
-            cmd::train::run(&cmd::train::TrainRequest { model, data, steps, seed, lr, init, out, checkpoint_every })
-        }
+        Command::Train(req) => cmd::train::run(&req),
         Command::Data { action: DataAction::Collect(req) } => cmd::data::collect(&req),
         Command::Tokenizer { action: TokenizerAction::Train { out, inits } } => cmd::tokenizer::train(&out, inits),
     }

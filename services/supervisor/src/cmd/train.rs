@@ -37,20 +37,31 @@ fn progress_bar(steps: usize) -> ProgressBar {
     bar
 }
 
-/// What to train.
+/// What to train (the arguments of `cotbus train`).
+#[derive(clap::Args)]
 pub struct TrainRequest {
-    /// reasoner, actor (alias reasoning) or control.
+    /// reasoner (writes the CoT), actor (the reasoning actor; alias reasoning) or control.
     pub model: String,
-    /// Folders holding demos.jsonl; their samples are pooled.
+    /// Folders holding demos.jsonl (comma-separated: their samples are pooled).
+    #[arg(long, value_delimiter = ',', default_value = "data")]
     pub data: Vec<PathBuf>,
+    #[arg(long, default_value_t = 3000)]
     pub steps: usize,
+    #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Peak learning rate (after warm-up; cosine decay to the end).
+    #[arg(long, default_value_t = 1e-3)]
     pub lr: f64,
-    /// Fine-tune from this models folder's weights of the same model.
+    /// Fine-tune: start from the weights of this model in this models folder (for example
+    /// assets/models) instead of seeded random ones.
+    #[arg(long)]
     pub init: Option<PathBuf>,
+    #[arg(long, default_value_os_t = cotbus_actor::decoder::models_dir())]
     pub out: PathBuf,
-    /// Save a checkpoint every this many steps (0: none); a run started again with the same
-    /// settings goes on from it.
+    /// Save a checkpoint in --out every this many steps (0: none). Started again with the
+    /// same settings, a run cut off goes on from its last checkpoint, to the weights an
+    /// uninterrupted run ends with.
+    #[arg(long, default_value_t = 250)]
     pub checkpoint_every: usize,
 }
 
