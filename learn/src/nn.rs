@@ -1,10 +1,16 @@
 //! Transformer building blocks in candle from differentiable ops only: candle's fused softmax
-//! and layer norm record no backward pass, so gradients would silently stop there. Attention is
-//! `ops::softmax` over the last dimension, and the layer norm is written out.
+//! and layer norm record no backward pass, so gradients would silently stop there. The softmax
+//! and the layer norm are written out.
+//!
+//! A vector added to (or multiplying) every row is tiled by [`tile_rows`], not broadcast:
+//! candle's backward of a broadcast sums the gradient over the broadcast dimensions, and over
+//! leading dimensions its CPU reduction takes a division per element on one thread. Profiled on
+//! an actor training step (d_model 96, batch 32), those sums for the biases and norm gains were
+//! 44 % of the main thread's time; a tiled vector's gradient is a matrix product instead.
 
 use crate::features::{BASE_SLOTS, MAX_PARTS, PROPRIO_DIM, SLOTS, SLOT_DIM};
 use candle_core::{DType, Device, Module, Tensor, D};
-use candle_nn::{linear, ops, Linear, VarBuilder, VarMap};
+use candle_nn::{linear, Linear, VarBuilder, VarMap};
 use ipc_schema::entity::ENTITIES;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -36,7 +42,85 @@ impl Norm {
         let centred = x.broadcast_sub(&mean)?;
         let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
         let normed = centred.broadcast_div(&(var + 1e-5)?.sqrt()?)?;
-        normed.broadcast_mul(&self.weight)?.broadcast_add(&self.bias)
+        let (rows, d) = flat_rows(&normed)?;
+        let scaled = (normed.reshape((rows, d))? * tile_rows(&self.weight, rows)?)?;
+        add_to_rows(&scaled, &self.bias)?.reshape(x.shape())
+    }
+}
+
+/// `v` stacked `n` times: (n, *v's dims). Made as the product of a column of ones and `v` as
+/// one row, so `v`'s gradient is a matrix product, not the slow sum of a broadcast's backward
+/// (module docs). The values are `v`'s exactly (1 * x is exact).
+pub fn tile_rows(v: &Tensor, n: usize) -> candle_core::Result<Tensor> {
+    let ones = Tensor::ones((n, 1), v.dtype(), v.device())?;
+    let tiled = ones.matmul(&v.flatten_all()?.unsqueeze(0)?)?;
+    tiled.reshape([&[n], v.dims()].concat())
+}
+
+/// `x` plus `v` in every row of its last dimension (`v` holds as many values as a row), `v`'s
+/// gradient summed by [`tile_rows`].
+pub fn add_to_rows(x: &Tensor, v: &Tensor) -> candle_core::Result<Tensor> {
+    let (rows, _) = flat_rows(x)?;
+    x + tile_rows(v, rows)?.reshape(x.shape())?
+}
+
+/// `x` as rows of its last dimension: (rows, last).
+fn flat_rows(x: &Tensor) -> candle_core::Result<(usize, usize)> {
+    let d = x.dim(D::Minus1)?;
+    Ok((x.elem_count() / d.max(1), d))
+}
+
+/// Softmax over the last dimension. The maximum subtracted for stability is detached: the
+/// softmax does not depend on it, so its gradient is zero, and tracking it cost a comparison
+/// pass and a reduction for every attention layer in each backward pass.
+pub fn softmax_last(x: &Tensor) -> candle_core::Result<Tensor> {
+    let max = x.max_keepdim(D::Minus1)?.detach();
+    let exp = x.broadcast_sub(&max)?.exp()?;
+    exp.broadcast_div(&exp.sum_keepdim(D::Minus1)?)
+}
+
+/// Log-softmax over the last dimension, its maximum detached as in [`softmax_last`].
+pub fn log_softmax_last(x: &Tensor) -> candle_core::Result<Tensor> {
+    let max = x.max_keepdim(D::Minus1)?.detach();
+    let shifted = x.broadcast_sub(&max)?;
+    shifted.broadcast_sub(&shifted.exp()?.sum_keepdim(D::Minus1)?.log()?)
+}
+
+/// A dense layer `y = x W^T + b` over the last dimension: candle's `Linear` weights (same names
+/// and initialisation), its bias added by [`tile_rows`].
+pub struct Dense {
+    linear: Linear,
+}
+
+impl Dense {
+    pub fn new(inputs: usize, outputs: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+        Ok(Self { linear: linear(inputs, outputs, vb)? })
+    }
+
+    /// The same layer for [`crate::fast`] inference (a missing bias reads as zeros).
+    pub fn fast(&self) -> candle_core::Result<crate::fast::Dense> {
+        let l = &self.linear;
+        let (outputs, inputs) = l.weight().dims2()?;
+        let bias = match l.bias() {
+            Some(b) => values(b)?,
+            None => vec![0.0; outputs],
+        };
+        Ok(crate::fast::Dense { weight: values(l.weight())?, bias, inputs })
+    }
+}
+
+impl Module for Dense {
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let (rows, inputs) = flat_rows(x)?;
+        let weight = self.linear.weight();
+        let y = x.reshape((rows, inputs))?.matmul(&weight.t()?)?;
+        let y = match self.linear.bias() {
+            Some(bias) => add_to_rows(&y, bias)?,
+            None => y,
+        };
+        let mut dims = x.dims().to_vec();
+        *dims.last_mut().expect("flat_rows checked the rank") = weight.dim(0)?;
+        y.reshape(dims)
     }
 }
 
@@ -60,11 +144,11 @@ impl KvCache {
 /// One pre-norm transformer block.
 pub struct Block {
     norm1: Norm,
-    qkv: Linear,
-    out: Linear,
+    qkv: Dense,
+    out: Dense,
     norm2: Norm,
-    up: Linear,
-    down: Linear,
+    up: Dense,
+    down: Dense,
     heads: usize,
 }
 
@@ -72,11 +156,11 @@ impl Block {
     pub fn new(d: usize, heads: usize, vb: VarBuilder) -> candle_core::Result<Self> {
         Ok(Self {
             norm1: Norm::new(d, vb.pp("norm1"))?,
-            qkv: linear(d, 3 * d, vb.pp("qkv"))?,
-            out: linear(d, d, vb.pp("out"))?,
+            qkv: Dense::new(d, 3 * d, vb.pp("qkv"))?,
+            out: Dense::new(d, d, vb.pp("out"))?,
             norm2: Norm::new(d, vb.pp("norm2"))?,
-            up: linear(d, 4 * d, vb.pp("up"))?,
-            down: linear(4 * d, d, vb.pp("down"))?,
+            up: Dense::new(d, 4 * d, vb.pp("up"))?,
+            down: Dense::new(4 * d, d, vb.pp("down"))?,
             heads,
         })
     }
@@ -85,11 +169,11 @@ impl Block {
     pub fn fast(&self) -> candle_core::Result<crate::fast::Block> {
         Ok(crate::fast::Block {
             norm1: self.norm1.fast()?,
-            qkv: dense(&self.qkv)?,
-            out: dense(&self.out)?,
+            qkv: self.qkv.fast()?,
+            out: self.out.fast()?,
             norm2: self.norm2.fast()?,
-            up: dense(&self.up)?,
-            down: dense(&self.down)?,
+            up: self.up.fast()?,
+            down: self.down.fast()?,
             heads: self.heads,
         })
     }
@@ -124,7 +208,7 @@ impl Block {
         if let Some(mask) = mask {
             scores = scores.broadcast_add(mask)?;
         }
-        let attn = ops::softmax(&scores, D::Minus1)?;
+        let attn = softmax_last(&scores)?;
         let ctx = attn.matmul(&v)?.permute((0, 2, 1, 3))?.reshape((b, t, d))?;
         let x = (x + self.out.forward(&ctx)?)?;
         let h = self.norm2.forward(&x)?;
@@ -140,8 +224,8 @@ impl Block {
 /// the same way.
 pub struct ObservationTokens {
     entity: candle_nn::Embedding,
-    slot: Linear,
-    proprio: Linear,
+    slot: Dense,
+    proprio: Dense,
     proprio_segment: Tensor,
     slot_segment: Tensor,
     /// Present when the network reads the part slots.
@@ -161,8 +245,8 @@ impl ObservationTokens {
     pub fn new(d: usize, parts: bool, vb: VarBuilder) -> candle_core::Result<Self> {
         Ok(Self {
             entity: candle_nn::embedding(ENTITIES.len() + 1, d, vb.pp("entity"))?,
-            slot: linear(SLOT_DIM, d, vb.pp("slot"))?,
-            proprio: linear(PROPRIO_DIM, d, vb.pp("proprio"))?,
+            slot: Dense::new(SLOT_DIM, d, vb.pp("slot"))?,
+            proprio: Dense::new(PROPRIO_DIM, d, vb.pp("proprio"))?,
             proprio_segment: vb.get_with_hints((1, 1, d), "proprio_segment", candle_nn::Init::Const(0.0))?,
             slot_segment: vb.get_with_hints((1, 1, d), "slot_segment", candle_nn::Init::Const(0.0))?,
             part_segment: if parts {
@@ -182,8 +266,8 @@ impl ObservationTokens {
     pub fn fast(&self) -> candle_core::Result<crate::fast::ObservationTokens> {
         Ok(crate::fast::ObservationTokens {
             entity: table(&self.entity)?,
-            slot: dense(&self.slot)?,
-            proprio: dense(&self.proprio)?,
+            slot: self.slot.fast()?,
+            proprio: self.proprio.fast()?,
             proprio_segment: values(&self.proprio_segment)?,
             slot_segment: values(&self.slot_segment)?,
             part_segment: self.part_segment.as_ref().map(values).transpose()?,
@@ -195,11 +279,13 @@ impl ObservationTokens {
     pub fn forward(&self, state: &Tensor, entities: &Tensor) -> candle_core::Result<Tensor> {
         let b = state.dim(0)?;
         let proprio = self.proprio.forward(&state.narrow(1, 0, PROPRIO_DIM)?)?.unsqueeze(1)?;
-        let proprio = proprio.broadcast_add(&self.proprio_segment)?;
+        let proprio = add_to_rows(&proprio, &self.proprio_segment)?;
         let slots = |first: usize, n: usize, segment: &Tensor| -> candle_core::Result<Tensor> {
             let features = state.narrow(1, PROPRIO_DIM + first * SLOT_DIM, n * SLOT_DIM)?.reshape((b, n, SLOT_DIM))?;
-            (self.entity.forward(&entities.narrow(1, first, n)?)? + self.slot.forward(&features)?)?
-                .broadcast_add(segment)
+            add_to_rows(
+                &(self.entity.forward(&entities.narrow(1, first, n)?)? + self.slot.forward(&features)?)?,
+                segment,
+            )
         };
         let base = slots(0, BASE_SLOTS, &self.slot_segment)?;
         match &self.part_segment {
@@ -212,16 +298,6 @@ impl ObservationTokens {
 /// A tensor's values, flattened row-major.
 fn values(t: &Tensor) -> candle_core::Result<Vec<f32>> {
     t.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()
-}
-
-/// A candle `Linear` as a [`crate::fast::Dense`] (a missing bias reads as zeros).
-pub fn dense(l: &Linear) -> candle_core::Result<crate::fast::Dense> {
-    let (outputs, inputs) = l.weight().dims2()?;
-    let bias = match l.bias() {
-        Some(b) => values(b)?,
-        None => vec![0.0; outputs],
-    };
-    Ok(crate::fast::Dense { weight: values(l.weight())?, bias, inputs })
 }
 
 /// A candle `Embedding` as a [`crate::fast::Table`].
@@ -355,6 +431,65 @@ mod tests {
             assert!(got.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-5));
         }
         assert_eq!(observations[1].count(), observations[0].count() + MAX_PARTS);
+    }
+
+    /// The largest element-wise difference of two tensors of one shape.
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        assert_eq!(a.dims(), b.dims());
+        (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap()
+    }
+
+    #[test]
+    fn tiled_rows_give_what_candles_broadcasts_give_in_values_and_gradients() {
+        let dev = Device::Cpu;
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+        let dense = Dense::new(5, 3, vb.pp("dense")).unwrap();
+        let norm = Norm::new(3, vb.pp("norm")).unwrap();
+        seed_weights(&varmap, 3).unwrap();
+        // Norm gains and biases away from 1 and 0, so their gradients are not trivial.
+        for (name, var) in varmap.data().lock().unwrap().iter() {
+            if name.starts_with("norm") || name.ends_with("bias") {
+                let n = var.elem_count();
+                var.set(&Tensor::from_vec((0..n).map(|i| 0.3 + 0.2 * i as f32).collect(), n, &dev).unwrap()).unwrap();
+            }
+        }
+        let x =
+            candle_core::Var::from_vec((0..40).map(|i| ((i * 7) % 13) as f32 * 0.2 - 1.1).collect(), (2, 4, 5), &dev)
+                .unwrap();
+        let weigh = Tensor::from_vec((0..24).map(|i| ((i * 5) % 7) as f32 - 3.0).collect(), (2, 4, 3), &dev).unwrap();
+        // The reference: candle's Linear and a norm whose gain and bias are broadcast.
+        let linear = Linear::new(dense.linear.weight().clone(), dense.linear.bias().cloned());
+        let reference_norm = |y: &Tensor| {
+            let mean = y.mean_keepdim(D::Minus1).unwrap();
+            let centred = y.broadcast_sub(&mean).unwrap();
+            let var = centred.sqr().unwrap().mean_keepdim(D::Minus1).unwrap();
+            let normed = centred.broadcast_div(&(var + 1e-5).unwrap().sqrt().unwrap()).unwrap();
+            normed.broadcast_mul(&norm.weight).unwrap().broadcast_add(&norm.bias).unwrap()
+        };
+        let ours = norm.forward(&dense.forward(&x).unwrap()).unwrap();
+        let theirs = reference_norm(&linear.forward(&x).unwrap());
+        assert!(max_diff(&ours, &theirs) < 1e-6);
+        let g_ours = (ours * &weigh).unwrap().sum_all().unwrap().backward().unwrap();
+        let g_theirs = (theirs * &weigh).unwrap().sum_all().unwrap().backward().unwrap();
+        let vars = varmap.all_vars();
+        for t in vars.iter().map(|v| v.as_tensor()).chain([x.as_tensor()]) {
+            let (a, b) = (g_ours.get(t).unwrap(), g_theirs.get(t).unwrap());
+            assert!(max_diff(a, b) < 1e-5, "a gradient differs by {}", max_diff(a, b));
+            assert!(a.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
+        }
+        // The softmaxes with the maximum detached: candle's values and gradients.
+        for (ours, theirs) in [
+            (softmax_last(&x).unwrap(), candle_nn::ops::softmax(&x, D::Minus1).unwrap()),
+            (log_softmax_last(&x).unwrap(), candle_nn::ops::log_softmax(&x, D::Minus1).unwrap()),
+        ] {
+            assert!(max_diff(&ours, &theirs) < 1e-6);
+            let weigh =
+                Tensor::from_vec((0..40).map(|i| ((i * 3) % 11) as f32 - 5.0).collect(), (2, 4, 5), &dev).unwrap();
+            let a = (ours * &weigh).unwrap().sum_all().unwrap().backward().unwrap();
+            let b = (theirs * &weigh).unwrap().sum_all().unwrap().backward().unwrap();
+            assert!(max_diff(a.get(&x).unwrap(), b.get(&x).unwrap()) < 1e-5);
+        }
     }
 
     #[test]

@@ -8,8 +8,8 @@
 
 use crate::dataset::{SLOTS, STATE_DIM};
 use candle_core::{DType, Device, Module, Tensor};
-use candle_nn::{embedding, linear, Embedding, Linear, VarBuilder};
-use cotbus_learn::nn::{entity_index, padding_mask, Block, Norm, ObservationTokens};
+use candle_nn::{embedding, Embedding, VarBuilder};
+use cotbus_learn::nn::{add_to_rows, entity_index, padding_mask, tile_rows, Block, Dense, Norm, ObservationTokens};
 use ipc_schema::messages::{ACTION_DIM, CHUNK_LEN};
 
 /// Size and inputs of an actor network.
@@ -46,7 +46,7 @@ pub struct ActorModel {
     segment: Embedding,
     blocks: Vec<Block>,
     norm: Norm,
-    head: Linear,
+    head: Dense,
 }
 
 /// One batch of inputs, already tensors.
@@ -75,7 +75,7 @@ impl ActorModel {
             segment: embedding(2, d, vb.pp("segment"))?,
             blocks,
             norm: Norm::new(d, vb.pp("norm"))?,
-            head: linear(d, ACTION_DIM, vb.pp("head"))?,
+            head: Dense::new(d, ACTION_DIM, vb.pp("head"))?,
             config,
         })
     }
@@ -84,16 +84,15 @@ impl ActorModel {
     pub fn forward(&self, batch: &Batch) -> candle_core::Result<Tensor> {
         let dev = batch.state.device();
         let (b, t) = batch.text.dims2()?;
-        let seg = |i: u32, n: usize| -> candle_core::Result<Tensor> {
-            self.segment.forward(&Tensor::new(&[i], dev)?)?.reshape((1, 1, self.config.d_model))?.repeat((b, n, 1))
-        };
-        let positions = Tensor::arange(0u32, t as u32, dev)?;
-        let text = self.token.forward(&batch.text)?.broadcast_add(&self.position.forward(&positions)?.unsqueeze(0)?)?;
-        let text = (text + seg(0, t)?)?;
+        // Vectors shared by the batch are tiled, not broadcast or repeated, so their gradients
+        // are matrix products (cotbus_learn::nn's docs).
+        let segment = |i: u32| self.segment.forward(&Tensor::new(&[i], dev)?);
+        let positions = self.position.forward(&Tensor::arange(0u32, t as u32, dev)?)?;
+        let text = (self.token.forward(&batch.text)? + tile_rows(&positions, b)?)?;
+        let text = add_to_rows(&text, &segment(0)?)?;
         let observation = self.observation.forward(&batch.state, &batch.entities)?;
-        let queries =
-            self.queries.forward(&Tensor::arange(0u32, CHUNK_LEN as u32, dev)?)?.unsqueeze(0)?.repeat((b, 1, 1))?;
-        let queries = (queries + seg(1, CHUNK_LEN)?)?;
+        let queries = tile_rows(&self.queries.forward(&Tensor::arange(0u32, CHUNK_LEN as u32, dev)?)?, b)?;
+        let queries = add_to_rows(&queries, &segment(1)?)?;
         let mut x = Tensor::cat(&[&text, &observation, &queries], 1)?;
         // Padding in the text is masked out of every position's attention.
         let observed = self.observation.count();

@@ -8,9 +8,11 @@
 //! only, so a padded training example and an unpadded generation see the same positions.
 
 use candle_core::{DType, Device, Module, Tensor, D};
-use candle_nn::{embedding, linear, Embedding, Linear, VarBuilder};
+use candle_nn::{embedding, Embedding, VarBuilder};
 use cotbus_learn::features::{SLOTS, STATE_DIM};
-use cotbus_learn::nn::{causal_mask, entity_index, padding_mask, Block, KvCache, Norm, ObservationTokens};
+use cotbus_learn::nn::{
+    causal_mask, entity_index, log_softmax_last, padding_mask, Block, Dense, KvCache, Norm, ObservationTokens,
+};
 use ipc_schema::messages::MAX_COT_TOKENS;
 
 /// Size and limits of a reasoner model.
@@ -53,7 +55,7 @@ pub struct ReasonerModel {
     observation: ObservationTokens,
     blocks: Vec<Block>,
     norm: Norm,
-    head: Linear,
+    head: Dense,
 }
 
 impl ReasonerModel {
@@ -67,7 +69,7 @@ impl ReasonerModel {
             observation: ObservationTokens::new(d, false, vb.pp("observation"))?,
             blocks,
             norm: Norm::new(d, vb.pp("norm"))?,
-            head: linear(d, config.vocab_size, vb.pp("head"))?,
+            head: Dense::new(d, config.vocab_size, vb.pp("head"))?,
             config,
         })
     }
@@ -125,7 +127,7 @@ impl ReasonerModel {
             x = block.forward(&x, Some(&mask), None)?;
         }
         let logits = self.head.forward(&self.norm.forward(&x.narrow(1, ti + self.observation.count(), tc)?)?)?;
-        let logp = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
+        let logp = log_softmax_last(&logits)?;
         let targets = Tensor::from_vec(targets, (b, tc, 1), dev)?;
         let picked = logp.gather(&targets, D::Minus1)?.squeeze(D::Minus1)?;
         let tkeep = Tensor::from_vec(tkeep, (b, tc), dev)?;
@@ -142,7 +144,7 @@ impl ReasonerModel {
             observation: self.observation.fast()?,
             blocks: self.blocks.iter().map(|b| b.fast()).collect::<candle_core::Result<_>>()?,
             norm: self.norm.fast()?,
-            head: cotbus_learn::nn::dense(&self.head)?,
+            head: self.head.fast()?,
         })
     }
 
