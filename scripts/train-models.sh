@@ -7,11 +7,12 @@
 #  4. DAgger rounds: the latest actor drives rollouts from fresh training states (it executes four
 #     chunks in five, the expert the fifth, the expert labels every chunk; the learned reasoner
 #     writes the CoT of 60 % of the chunks, the oracle the rest, since at test time the actor
-#     reads the reasoner's CoT and must act right where it differs); the next actor trains
-#     on the demonstrations and every DAgger round so far: from scratch after the first round,
-#     fine-tuned from the previous actor after the later ones. The last round's actor ships.
+#     reads the reasoner's CoT and must act right where it differs); the next actor is the
+#     previous one fine-tuned on the demonstrations and every DAgger round so far. The last
+#     round's actor ships. (Until session 12 the first round's actor trained from scratch, for
+#     8000 steps, on 60 states a task: 5.7 h in all and 72.5 % on the check; docs/progress.md.)
 #  5. The control actor (no CoT), from scratch on the shipped reasoning actor's data.
-# Steps and data sizes are the shipped ones; override with the variables below. The actors read
+# Steps and data sizes are the defaults below; override them with the variables. The actors read
 # the part slots (drawer handles) from their first step here. The shipped weights came another
 # way: the reasoner is session 2's (trained on 80 demonstration states per task, before DART
 # turned the hand), fine-tuned in session 7 on the reasoning actor's session-7 data; the
@@ -28,12 +29,11 @@ scripts/setup.sh
 OUT=${OUT:-assets/models}
 WORK=${WORK:-data/train}
 INITS=${INITS:-160}
-DAGGER_INITS=${DAGGER_INITS:-60}
+DAGGER_INITS=${DAGGER_INITS:-120}
 ROUNDS=${ROUNDS:-2}
 NOISE=${NOISE:-0.15}
 REASONER_STEPS=${REASONER_STEPS:-4000}
-FIRST_STEPS=${FIRST_STEPS:-6000}
-SCRATCH_STEPS=${SCRATCH_STEPS:-8000}
+FIRST_STEPS=${FIRST_STEPS:-5000}
 FINETUNE_STEPS=${FINETUNE_STEPS:-4000}
 CONTROL_STEPS=${CONTROL_STEPS:-3000}
 CHECKPOINT_EVERY=${CHECKPOINT_EVERY:-250}
@@ -76,14 +76,9 @@ for round in $(seq 1 "$ROUNDS"); do
   stage "dagger$round" "" "$cotbus" data collect --suite all --driver reasoning --models "$prev" --expert-share 0.2 \
     --reasoner-share 0.6 --first $((INITS + (round - 1) * DAGGER_INITS)) --inits "$DAGGER_INITS" --out "$WORK/dagger$round"
   data="$data,$WORK/dagger$round"
-  if [ "$round" -eq 1 ]; then
-    stage "actor$round" "$WORK/actor$round/actor_reasoning.json" \
-      "${train[@]}" actor --data "$data" --steps "$SCRATCH_STEPS" --seed 0 --out "$WORK/actor$round"
-  else
-    stage "actor$round" "$WORK/actor$round/actor_reasoning.json" \
-      "${train[@]}" actor --data "$data" --init "$prev" --lr 5e-4 --steps "$FINETUNE_STEPS" \
-      --seed $((round - 1)) --out "$WORK/actor$round"
-  fi
+  stage "actor$round" "$WORK/actor$round/actor_reasoning.json" \
+    "${train[@]}" actor --data "$data" --init "$prev" --lr 5e-4 --steps "$FINETUNE_STEPS" \
+    --seed "$round" --out "$WORK/actor$round"
 done
 stage control "$OUT/actor_control.json" \
   "${train[@]}" control --data "$data" --steps "$CONTROL_STEPS" --seed 0 --out "$OUT"
