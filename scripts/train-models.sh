@@ -8,10 +8,11 @@
 #     chunks in five, the expert the fifth, the expert labels every chunk; the learned reasoner
 #     writes the CoT of 60 % of the chunks, the oracle the rest, since at test time the actor
 #     reads the reasoner's CoT and must act right where it differs); the next actor is the
-#     previous one fine-tuned on the demonstrations and every DAgger round so far. The last
-#     round's actor ships. (Until session 12 the first round's actor trained from scratch, for
+#     previous one fine-tuned on the demonstrations and every DAgger round so far.
+#  5. Polish: the last round's actor fine-tuned POLISH more times (default 1) on the same data;
+#     the last one ships. (Until session 12 the first round's actor trained from scratch, for
 #     8000 steps, on 60 states a task: 5.7 h in all and 72.5 % on the check; docs/progress.md.)
-#  5. The control actor (no CoT), from scratch on the shipped reasoning actor's data.
+#  6. The control actor (no CoT), from scratch on the shipped reasoning actor's data.
 # Steps and data sizes are the defaults below; override them with the variables. The actors read
 # the part slots (drawer handles) from their first step here. The shipped weights came another
 # way: the reasoner is session 2's (trained on 80 demonstration states per task, before DART
@@ -31,6 +32,7 @@ WORK=${WORK:-data/train}
 INITS=${INITS:-160}
 DAGGER_INITS=${DAGGER_INITS:-120}
 ROUNDS=${ROUNDS:-2}
+POLISH=${POLISH:-1}
 NOISE=${NOISE:-0.15}
 REASONER_STEPS=${REASONER_STEPS:-4000}
 FIRST_STEPS=${FIRST_STEPS:-5000}
@@ -68,6 +70,13 @@ stage reasoner "$OUT/reasoner.json" \
 stage actor0 "$WORK/actor0/actor_reasoning.json" \
   "${train[@]}" actor --data "$WORK/demos" --steps "$FIRST_STEPS" --seed 0 --out "$WORK/actor0"
 data="$WORK/demos"
+# Stage actorN: the actor PREV fine-tuned on all the data so far ($data), seed N.
+finetune() {
+  local n=$1 prev=$2
+  stage "actor$n" "$WORK/actor$n/actor_reasoning.json" \
+    "${train[@]}" actor --data "$data" --init "$prev" --lr 5e-4 --steps "$FINETUNE_STEPS" \
+    --seed "$n" --out "$WORK/actor$n"
+}
 for round in $(seq 1 "$ROUNDS"); do
   prev="$WORK/actor$((round - 1))"
   # Each round's states follow the last one's (--first), so no training state is used twice.
@@ -76,11 +85,17 @@ for round in $(seq 1 "$ROUNDS"); do
   stage "dagger$round" "" "$cotbus" data collect --suite all --driver reasoning --models "$prev" --expert-share 0.2 \
     --reasoner-share 0.6 --first $((INITS + (round - 1) * DAGGER_INITS)) --inits "$DAGGER_INITS" --out "$WORK/dagger$round"
   data="$data,$WORK/dagger$round"
-  stage "actor$round" "$WORK/actor$round/actor_reasoning.json" \
-    "${train[@]}" actor --data "$data" --init "$prev" --lr 5e-4 --steps "$FINETUNE_STEPS" \
-    --seed "$round" --out "$WORK/actor$round"
+  finetune "$round" "$prev"
+done
+# Polish: more fine-tunes of the last actor on all the data. Session 13 found the actor
+# undertrained after the rounds (4000 more steps on the same data: 69.6 -> 79.2 % on the
+# check), not short of data. Stage names and seeds go on from the rounds'.
+last=$ROUNDS
+for polish in $(seq 1 "$POLISH"); do
+  finetune $((ROUNDS + polish)) "$WORK/actor$last"
+  last=$((ROUNDS + polish))
 done
 stage control "$OUT/actor_control.json" \
   "${train[@]}" control --data "$data" --steps "$CONTROL_STEPS" --seed 0 --out "$OUT"
-cp "$WORK/actor$ROUNDS"/actor_reasoning.{json,safetensors} "$OUT/"
+cp "$WORK/actor$last"/actor_reasoning.{json,safetensors} "$OUT/"
 echo "trained all three in $(awk '{s += $2} END {printf "%.0f", s}' "$WORK/stages.log") s of stages ($WORK/stages.log); weights in $OUT"
