@@ -8,10 +8,11 @@
 #     chunks in five, the expert the fifth, the expert labels every chunk; the learned reasoner
 #     writes the CoT of 60 % of the chunks, the oracle the rest, since at test time the actor
 #     reads the reasoner's CoT and must act right where it differs); the next actor is the
-#     previous one fine-tuned on the demonstrations and every DAgger round so far.
+#     previous one fine-tuned on the demonstrations and every DAgger round so far. (Until
+#     session 12 the first round's actor trained from scratch, for 8000 steps, on 60 states a
+#     task: 5.7 h in all and 72.5 % on the check; docs/progress.md.)
 #  5. Polish: the last round's actor fine-tuned POLISH more times (default 1) on the same data;
-#     the last one ships. (Until session 12 the first round's actor trained from scratch, for
-#     8000 steps, on 60 states a task: 5.7 h in all and 72.5 % on the check; docs/progress.md.)
+#     the last one ships.
 #  6. The control actor (no CoT), from scratch on the shipped reasoning actor's data.
 # Steps and data sizes are the defaults below; override them with the variables. The actors read
 # the part slots (drawer handles) from their first step here. The shipped weights came another
