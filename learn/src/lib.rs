@@ -3,6 +3,7 @@
 
 pub mod fast;
 pub mod features;
+pub mod fused;
 pub mod nn;
 pub mod train;
 

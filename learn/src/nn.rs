@@ -1,6 +1,6 @@
-//! Transformer building blocks in candle from differentiable ops only: candle's fused softmax
-//! and layer norm record no backward pass, so gradients would silently stop there. The softmax
-//! and the layer norm are written out.
+//! Transformer building blocks in candle, every op with a backward pass: candle's fused softmax
+//! and layer norm record none, so gradients would silently stop there. The attention softmax and
+//! the layer norm are [`crate::fused`]'s ops, which carry their own.
 //!
 //! A vector added to (or multiplying) every row is tiled by [`tile_rows`], not broadcast:
 //! candle's backward of a broadcast sums the gradient over the broadcast dimensions, and over
@@ -38,13 +38,7 @@ impl Norm {
     }
 
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let mean = x.mean_keepdim(D::Minus1)?;
-        let centred = x.broadcast_sub(&mean)?;
-        let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
-        let normed = centred.broadcast_div(&(var + 1e-5)?.sqrt()?)?;
-        let (rows, d) = flat_rows(&normed)?;
-        let scaled = (normed.reshape((rows, d))? * tile_rows(&self.weight, rows)?)?;
-        add_to_rows(&scaled, &self.bias)?.reshape(x.shape())
+        crate::fused::layer_norm(x, &self.weight, &self.bias, 1e-5)
     }
 }
 
@@ -70,16 +64,9 @@ fn flat_rows(x: &Tensor) -> candle_core::Result<(usize, usize)> {
     Ok((x.elem_count() / d.max(1), d))
 }
 
-/// Softmax over the last dimension. The maximum subtracted for stability is detached: the
-/// softmax does not depend on it, so its gradient is zero, and tracking it cost a comparison
-/// pass and a reduction for every attention layer in each backward pass.
-pub fn softmax_last(x: &Tensor) -> candle_core::Result<Tensor> {
-    let max = x.max_keepdim(D::Minus1)?.detach();
-    let exp = x.broadcast_sub(&max)?.exp()?;
-    exp.broadcast_div(&exp.sum_keepdim(D::Minus1)?)
-}
-
-/// Log-softmax over the last dimension, its maximum detached as in [`softmax_last`].
+/// Log-softmax over the last dimension. The maximum subtracted for stability is detached: the
+/// result does not depend on it, so its gradient is zero, and tracking it would cost a
+/// comparison pass and a reduction in each backward pass.
 pub fn log_softmax_last(x: &Tensor) -> candle_core::Result<Tensor> {
     let max = x.max_keepdim(D::Minus1)?.detach();
     let shifted = x.broadcast_sub(&max)?;
@@ -204,11 +191,16 @@ impl Block {
             }
             cache.kv = Some((k.clone(), v.clone()));
         }
-        let mut scores = (q.matmul(&k.t()?)? / (hd as f64).sqrt())?;
-        if let Some(mask) = mask {
-            scores = scores.broadcast_add(mask)?;
-        }
-        let attn = softmax_last(&scores)?;
+        let scores = q.matmul(&k.t()?)?;
+        let attend_all;
+        let mask = match mask {
+            Some(mask) => mask,
+            None => {
+                attend_all = Tensor::zeros((1, 1, 1, scores.dim(3)?), DType::F32, x.device())?;
+                &attend_all
+            }
+        };
+        let attn = crate::fused::masked_softmax(&scores, mask, 1.0 / (hd as f64).sqrt())?;
         let ctx = attn.matmul(&v)?.permute((0, 2, 1, 3))?.reshape((b, t, d))?;
         let x = (x + self.out.forward(&ctx)?)?;
         let h = self.norm2.forward(&x)?;
@@ -478,9 +470,15 @@ mod tests {
             assert!(max_diff(a, b) < 1e-5, "a gradient differs by {}", max_diff(a, b));
             assert!(a.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
         }
-        // The softmaxes with the maximum detached: candle's values and gradients.
+        // The softmaxes: candle's values and gradients (the attention's fused one with no mask
+        // and a scale of 1; crate::fused tests it against the written-out one).
+        let no_mask = Tensor::zeros((1, 1, 1, 5), DType::F32, &dev).unwrap();
+        let x4 = x.as_tensor().unsqueeze(0).unwrap();
         for (ours, theirs) in [
-            (softmax_last(&x).unwrap(), candle_nn::ops::softmax(&x, D::Minus1).unwrap()),
+            (
+                crate::fused::masked_softmax(&x4, &no_mask, 1.0).unwrap().squeeze(0).unwrap(),
+                candle_nn::ops::softmax(&x, D::Minus1).unwrap(),
+            ),
             (log_softmax_last(&x).unwrap(), candle_nn::ops::log_softmax(&x, D::Minus1).unwrap()),
         ] {
             assert!(max_diff(&ours, &theirs) < 1e-6);
