@@ -11,8 +11,10 @@
 #     previous one fine-tuned on the demonstrations and every DAgger round so far. (Until
 #     session 12 the first round's actor trained from scratch, for 8000 steps, on 60 states a
 #     task: 5.7 h in all and 72.5 % on the check; docs/progress.md.)
-#  5. Polish: the last round's actor fine-tuned POLISH more times (default 1) on the same data;
-#     the last one ships.
+#  5. Polish: the last round's actor fine-tuned once more on the same data; the last actor ships.
+#     SCHEDULE orders steps 4 and 5 (default "dagger dagger polish": a word a stage, each
+#     fine-tuning the latest actor, "dagger" on a new round it drives, "polish" on the data so
+#     far).
 #  6. The control actor (no CoT), from scratch on the shipped reasoning actor's data.
 # Steps and data sizes are the defaults below; override them with the variables. The actors read
 # the part slots (drawer handles) from their first step here. The shipped weights came another
@@ -32,14 +34,23 @@ OUT=${OUT:-assets/models}
 WORK=${WORK:-data/train}
 INITS=${INITS:-160}
 DAGGER_INITS=${DAGGER_INITS:-120}
-ROUNDS=${ROUNDS:-2}
-POLISH=${POLISH:-1}
+SCHEDULE=${SCHEDULE:-dagger dagger polish}
 NOISE=${NOISE:-0.15}
 REASONER_STEPS=${REASONER_STEPS:-4000}
 FIRST_STEPS=${FIRST_STEPS:-5000}
 FINETUNE_STEPS=${FINETUNE_STEPS:-4000}
 CONTROL_STEPS=${CONTROL_STEPS:-3000}
 CHECKPOINT_EVERY=${CHECKPOINT_EVERY:-250}
+# A misspelt step fails here, not hours in.
+for step in $SCHEDULE; do
+  case $step in
+    dagger | polish) ;;
+    *)
+      echo "SCHEDULE: unknown step '$step' in '$SCHEDULE' (the steps are dagger and polish)" >&2
+      exit 2
+      ;;
+  esac
+done
 cotbus=./target/release/cotbus
 train=("$cotbus" train --checkpoint-every "$CHECKPOINT_EVERY")
 mkdir -p "$OUT" "$WORK"
@@ -78,23 +89,26 @@ finetune() {
     "${train[@]}" actor --data "$data" --init "$prev" --lr 5e-4 --steps "$FINETUNE_STEPS" \
     --seed "$n" --out "$WORK/actor$n"
 }
-for round in $(seq 1 "$ROUNDS"); do
-  prev="$WORK/actor$((round - 1))"
-  # Each round's states follow the last one's (--first), so no training state is used twice.
-  # The rollouts read the driver and the reasoner from one models folder.
-  cp "$OUT"/reasoner.{json,safetensors} "$prev/"
-  stage "dagger$round" "" "$cotbus" data collect --suite all --driver reasoning --models "$prev" --expert-share 0.2 \
-    --reasoner-share 0.6 --first $((INITS + (round - 1) * DAGGER_INITS)) --inits "$DAGGER_INITS" --out "$WORK/dagger$round"
-  data="$data,$WORK/dagger$round"
-  finetune "$round" "$prev"
-done
-# Polish: more fine-tunes of the last actor on all the data. Session 13 found the actor
-# undertrained after the rounds (4000 more steps on the same data: 69.6 -> 79.2 % on the
-# check), not short of data. Stage names and seeds go on from the rounds'.
-last=$ROUNDS
-for polish in $(seq 1 "$POLISH"); do
-  finetune $((ROUNDS + polish)) "$WORK/actor$last"
-  last=$((ROUNDS + polish))
+# Session 13 found the actor undertrained after two rounds, not short of data: a polish (4000
+# more steps on the same data) took the check from 69.6 to 79.2 %, a second one did not move it.
+last=0 round=0
+for step in $SCHEDULE; do
+  prev="$WORK/actor$last"
+  case $step in
+    dagger)
+      round=$((round + 1))
+      # Each round's states follow the last one's (--first), so no training state is used
+      # twice. The rollouts read the driver and the reasoner from one models folder.
+      cp "$OUT"/reasoner.{json,safetensors} "$prev/"
+      stage "dagger$round" "" "$cotbus" data collect --suite all --driver reasoning --models "$prev" \
+        --expert-share 0.2 --reasoner-share 0.6 --first $((INITS + (round - 1) * DAGGER_INITS)) \
+        --inits "$DAGGER_INITS" --out "$WORK/dagger$round"
+      data="$data,$WORK/dagger$round"
+      ;;
+    polish) ;;
+  esac
+  last=$((last + 1))
+  finetune "$last" "$prev"
 done
 stage control "$OUT/actor_control.json" \
   "${train[@]}" control --data "$data" --steps "$CONTROL_STEPS" --seed 0 --out "$OUT"
