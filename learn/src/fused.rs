@@ -8,7 +8,7 @@
 //! one pass forward and one backward, over rows in parallel; a row's arithmetic does not depend
 //! on the split, so a run stays a function of its seed.
 
-use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
+use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, D};
 use rayon::prelude::*;
 
 /// Rows one parallel task takes: enough to outweigh the handing out, few enough to share the
@@ -17,9 +17,14 @@ const ROWS_PER_TASK: usize = 64;
 
 /// `softmax(scale * x + mask)` over the last dimension. `x` is (batch, heads, queries, keys);
 /// `mask` is additive (0 to attend, [`crate::nn::MASKED`] not to) and broadcasts to it:
-/// (batch or 1, heads or 1, queries or 1, keys). The mask gets no gradient.
-pub fn masked_softmax(x: &Tensor, mask: &Tensor, scale: f64) -> Result<Tensor> {
-    x.contiguous()?.apply_op2(&mask.contiguous()?, MaskedSoftmax { scale: scale as f32 })
+/// (batch or 1, heads or 1, queries or 1, keys); `None` attends to every key. The mask gets no
+/// gradient.
+pub fn masked_softmax(x: &Tensor, mask: Option<&Tensor>, scale: f64) -> Result<Tensor> {
+    let mask = match mask {
+        Some(mask) => mask.contiguous()?,
+        None => Tensor::zeros((1, 1, 1, x.dim(D::Minus1)?), x.dtype(), x.device())?,
+    };
+    x.contiguous()?.apply_op2(&mask, MaskedSoftmax { scale: scale as f32 })
 }
 
 /// Layer norm over the last dimension, `(x - mean) / sqrt(var + eps) * weight + bias`, the
@@ -42,7 +47,7 @@ struct MaskedSoftmax {
 
 /// Where row `r` of a (b, h, q, k) tensor finds its mask row in a (mb, mh, mq, k) mask that
 /// broadcasts to it.
-fn mask_row(r: usize, (_, h, q): (usize, usize, usize), (mb, mh, mq): (usize, usize, usize)) -> usize {
+fn mask_row(r: usize, (h, q): (usize, usize), (mb, mh, mq): (usize, usize, usize)) -> usize {
     let (bi, hi, qi) = (r / (h * q), (r / q) % h, r % q);
     let pick = |i: usize, n: usize| if n == 1 { 0 } else { i };
     (pick(bi, mb) * mh + pick(hi, mh)) * mq + pick(qi, mq)
@@ -66,7 +71,7 @@ impl CustomOp2 for MaskedSoftmax {
         y.par_chunks_mut(k * ROWS_PER_TASK).enumerate().for_each(|(task, rows)| {
             for (i, out) in rows.chunks_exact_mut(k).enumerate() {
                 let r = task * ROWS_PER_TASK + i;
-                let m = &mask[mask_row(r, (b, h, q), (mb, mh, mq)) * k..][..k];
+                let m = &mask[mask_row(r, (h, q), (mb, mh, mq)) * k..][..k];
                 let mut top = f32::NEG_INFINITY;
                 for ((o, &xv), &mv) in out.iter_mut().zip(&x[r * k..(r + 1) * k]).zip(m) {
                     *o = self.scale * xv + mv;
@@ -256,7 +261,7 @@ impl CustomOp3 for NormBackward {
 mod tests {
     use super::*;
     use crate::nn::MASKED;
-    use candle_core::{Device, Var, D};
+    use candle_core::{Device, Var};
 
     fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
         assert_eq!(a.dims(), b.dims());
@@ -292,7 +297,7 @@ mod tests {
             Tensor::from_vec(masked(b * q * k, 3), (b, 1, q, k), &dev).unwrap(),
         ];
         for mask in &masks {
-            let ours = masked_softmax(&x, mask, 0.2).unwrap();
+            let ours = masked_softmax(&x, Some(mask), 0.2).unwrap();
             let theirs = composed_softmax(&x, mask, 0.2);
             assert!(max_diff(&ours, &theirs) < 1e-6, "values, mask {:?}", mask.dims());
             let is_masked = (mask / MASKED).unwrap();
@@ -305,7 +310,7 @@ mod tests {
             assert!(a.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
         }
         let wrong = Tensor::zeros((2, 1, 1, k), candle_core::DType::F32, &dev).unwrap();
-        let err = masked_softmax(&x, &wrong, 1.0).unwrap_err().to_string();
+        let err = masked_softmax(&x, Some(&wrong), 1.0).unwrap_err().to_string();
         assert!(err.contains("does not broadcast"), "{err}");
     }
 
@@ -317,7 +322,7 @@ mod tests {
             .transpose(2, 3)
             .unwrap();
         let mask = Tensor::zeros((1, 1, 1, 5), candle_core::DType::F32, &dev).unwrap();
-        let ours = masked_softmax(&x, &mask, 1.0).unwrap();
+        let ours = masked_softmax(&x, None, 1.0).unwrap();
         assert!(max_diff(&ours, &composed_softmax(&x.contiguous().unwrap(), &mask, 1.0)) < 1e-6);
     }
 

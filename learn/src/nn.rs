@@ -191,16 +191,7 @@ impl Block {
             }
             cache.kv = Some((k.clone(), v.clone()));
         }
-        let scores = q.matmul(&k.t()?)?;
-        let attend_all;
-        let mask = match mask {
-            Some(mask) => mask,
-            None => {
-                attend_all = Tensor::zeros((1, 1, 1, scores.dim(3)?), DType::F32, x.device())?;
-                &attend_all
-            }
-        };
-        let attn = crate::fused::masked_softmax(&scores, mask, 1.0 / (hd as f64).sqrt())?;
+        let attn = crate::fused::masked_softmax(&q.matmul(&k.t()?)?, mask, 1.0 / (hd as f64).sqrt())?;
         let ctx = attn.matmul(&v)?.permute((0, 2, 1, 3))?.reshape((b, t, d))?;
         let x = (x + self.out.forward(&ctx)?)?;
         let h = self.norm2.forward(&x)?;
@@ -472,11 +463,10 @@ mod tests {
         }
         // The softmaxes: candle's values and gradients (the attention's fused one with no mask
         // and a scale of 1; crate::fused tests it against the written-out one).
-        let no_mask = Tensor::zeros((1, 1, 1, 5), DType::F32, &dev).unwrap();
         let x4 = x.as_tensor().unsqueeze(0).unwrap();
         for (ours, theirs) in [
             (
-                crate::fused::masked_softmax(&x4, &no_mask, 1.0).unwrap().squeeze(0).unwrap(),
+                crate::fused::masked_softmax(&x4, None, 1.0).unwrap().squeeze(0).unwrap(),
                 candle_nn::ops::softmax(&x, D::Minus1).unwrap(),
             ),
             (log_softmax_last(&x).unwrap(), candle_nn::ops::log_softmax(&x, D::Minus1).unwrap()),
