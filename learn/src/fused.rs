@@ -257,6 +257,283 @@ impl CustomOp3 for NormBackward {
     }
 }
 
+/// Multi-head attention from the packed projections: `qkv` is (batch, T, 3 d), each position's
+/// queries, keys and values side by side, head-major within each (as `Block` projects them);
+/// `mask` is additive and broadcasts to (batch, heads, T, T) as [`masked_softmax`]'s does.
+/// Returns the context, (batch, T, d), heads side by side. One op forward and one backward in
+/// place of the permutes, the two products, the softmax and their backward passes: the
+/// (batch, heads, T, T) scores never become a tensor, and the backward pass recomputes them
+/// rather than keeping them. The mask gets no gradient.
+pub fn attention(qkv: &Tensor, mask: Option<&Tensor>, heads: usize, scale: f64) -> Result<Tensor> {
+    let t = qkv.dim(1)?;
+    let mask = match mask {
+        Some(mask) => mask.contiguous()?,
+        None => Tensor::zeros((1, 1, 1, t), qkv.dtype(), qkv.device())?,
+    };
+    qkv.contiguous()?.apply_op2(&mask, Attention { heads, scale: scale as f32 })
+}
+
+struct Attention {
+    heads: usize,
+    scale: f32,
+}
+
+/// The sizes of one attention call, checked against its inputs.
+#[derive(Clone, Copy)]
+struct AttentionDims {
+    b: usize,
+    t: usize,
+    d: usize,
+    heads: usize,
+    /// The mask's leading dimensions, each 1 or the full size: (batch, heads, queries).
+    mask: (usize, usize, usize),
+}
+
+impl AttentionDims {
+    fn of(op: &str, heads: usize, qkv: &Layout, mask: &Layout) -> Result<Self> {
+        let (b, t, three_d) = qkv.shape().dims3()?;
+        if heads == 0 || three_d % (3 * heads) != 0 {
+            bail!("{op}: {three_d} packed projections do not split into 3 x {heads} heads");
+        }
+        let (mb, mh, mq, mk) = mask.shape().dims4()?;
+        let fits = |m: usize, n: usize| m == 1 || m == n;
+        if mk != t || !fits(mb, b) || !fits(mh, heads) || !fits(mq, t) {
+            bail!("{op}: a mask of shape {:?} does not broadcast to {:?}", mask.dims(), (b, heads, t, t));
+        }
+        Ok(Self { b, t, d: three_d / 3, heads, mask: (mb, mh, mq) })
+    }
+
+    fn head_dim(&self) -> usize {
+        self.d / self.heads
+    }
+}
+
+/// A strided view of an f32 matrix inside a slice: element (r, c) is at
+/// `offset + r * row_stride + c * col_stride`.
+#[derive(Clone, Copy)]
+struct Strided {
+    offset: usize,
+    row_stride: usize,
+    col_stride: usize,
+}
+
+impl Strided {
+    const fn new(offset: usize, row_stride: usize, col_stride: usize) -> Self {
+        Self { offset, row_stride, col_stride }
+    }
+
+    /// Whether a (rows, cols) matrix so laid out lies inside a slice of `len` values.
+    fn fits(&self, rows: usize, cols: usize, len: usize) -> bool {
+        rows == 0 || cols == 0 || self.offset + (rows - 1) * self.row_stride + (cols - 1) * self.col_stride < len
+    }
+}
+
+/// `dst = lhs · rhs` for (m, k) and (k, n) strided views, by the gemm kernels candle's own
+/// products use, on this thread (the callers run one task per sequence).
+#[allow(clippy::too_many_arguments)]
+fn product(
+    (m, k, n): (usize, usize, usize),
+    dst: &mut [f32],
+    dst_at: Strided,
+    lhs: &[f32],
+    lhs_at: Strided,
+    rhs: &[f32],
+    rhs_at: Strided,
+) {
+    assert!(
+        dst_at.fits(m, n, dst.len()) && lhs_at.fits(m, k, lhs.len()) && rhs_at.fits(k, n, rhs.len()),
+        "attention product out of bounds"
+    );
+    // SAFETY: the three views lie inside their slices (checked above); `dst` is borrowed
+    // mutably, so it aliases neither input.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr().add(dst_at.offset),
+            dst_at.col_stride as isize,
+            dst_at.row_stride as isize,
+            false,
+            lhs.as_ptr().add(lhs_at.offset),
+            lhs_at.col_stride as isize,
+            lhs_at.row_stride as isize,
+            rhs.as_ptr().add(rhs_at.offset),
+            rhs_at.col_stride as isize,
+            rhs_at.row_stride as isize,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        )
+    }
+}
+
+/// Where one head's queries, keys and values, and its slice of the context, lie in one
+/// sequence's packed projections (T x 3 d) and context (T x d).
+struct HeadViews {
+    q: Strided,
+    k: Strided,
+    /// The keys transposed: (hd, T).
+    k_t: Strided,
+    v: Strided,
+    v_t: Strided,
+    /// This head's columns of the context (or of its gradient).
+    ctx: Strided,
+}
+
+impl HeadViews {
+    fn of(dims: AttentionDims, head: usize) -> Self {
+        let (d, hd) = (dims.d, dims.head_dim());
+        let at = |part: usize| part * d + head * hd;
+        Self {
+            q: Strided::new(at(0), 3 * d, 1),
+            k: Strided::new(at(1), 3 * d, 1),
+            k_t: Strided::new(at(1), 1, 3 * d),
+            v: Strided::new(at(2), 3 * d, 1),
+            v_t: Strided::new(at(2), 1, 3 * d),
+            ctx: Strided::new(head * hd, d, 1),
+        }
+    }
+}
+
+/// One head's attention weights, (T, T), into `p`: the scaled scores plus the mask, soft-maxed
+/// row by row.
+fn attention_weights(
+    qkv: &[f32],
+    mask: &[f32],
+    dims: AttentionDims,
+    scale: f32,
+    seq: usize,
+    head: usize,
+    p: &mut [f32],
+) {
+    let (t, hd) = (dims.t, dims.head_dim());
+    let views = HeadViews::of(dims, head);
+    product((t, hd, t), p, Strided::new(0, t, 1), qkv, views.q, qkv, views.k_t);
+    for (i, row) in p.chunks_exact_mut(t).enumerate() {
+        let m = &mask[mask_row((seq * dims.heads + head) * t + i, (dims.heads, t), dims.mask) * t..][..t];
+        let mut top = f32::NEG_INFINITY;
+        for (v, &mv) in row.iter_mut().zip(m) {
+            *v = scale * *v + mv;
+            top = top.max(*v);
+        }
+        let mut sum = 0.0f32;
+        for v in row.iter_mut() {
+            *v = (*v - top).exp();
+            sum += *v;
+        }
+        let inv = 1.0 / sum;
+        row.iter_mut().for_each(|v| *v *= inv);
+    }
+}
+
+/// The context of sequence `seq` (its packed projections `qkv`, T x 3 d) into `out` (T x d).
+fn attention_forward(qkv: &[f32], mask: &[f32], dims: AttentionDims, scale: f32, seq: usize, out: &mut [f32]) {
+    let t = dims.t;
+    let mut p = vec![0.0f32; t * t];
+    for head in 0..dims.heads {
+        attention_weights(qkv, mask, dims, scale, seq, head, &mut p);
+        let views = HeadViews::of(dims, head);
+        product((t, t, dims.head_dim()), out, views.ctx, &p, Strided::new(0, t, 1), qkv, views.v);
+    }
+}
+
+/// The gradient of sequence `seq`'s packed projections into `out` (T x 3 d), from the context's
+/// gradient `grad` (T x d). The weights are recomputed, not kept from the forward pass.
+fn attention_backward(
+    qkv: &[f32],
+    mask: &[f32],
+    grad: &[f32],
+    (dims, scale): (AttentionDims, f32),
+    seq: usize,
+    out: &mut [f32],
+) {
+    let (t, hd) = (dims.t, dims.head_dim());
+    let (mut p, mut ds) = (vec![0.0f32; t * t], vec![0.0f32; t * t]);
+    let (rows, cols) = (Strided::new(0, t, 1), Strided::new(0, 1, t));
+    for head in 0..dims.heads {
+        attention_weights(qkv, mask, dims, scale, seq, head, &mut p);
+        let views = HeadViews::of(dims, head);
+        // dP = dO V^T, then the softmax's backward: dS = scale P (dP - sum(P dP)) row by row.
+        product((t, hd, t), &mut ds, rows, grad, views.ctx, qkv, views.v_t);
+        for (dsr, pr) in ds.chunks_exact_mut(t).zip(p.chunks_exact(t)) {
+            let weighted: f32 = pr.iter().zip(dsr.iter()).map(|(a, b)| a * b).sum();
+            for (g, &pv) in dsr.iter_mut().zip(pr) {
+                *g = scale * pv * (*g - weighted);
+            }
+        }
+        // dQ = dS K, dK = dS^T Q, dV = P^T dO.
+        product((t, t, hd), out, views.q, &ds, rows, qkv, views.k);
+        product((t, t, hd), out, views.k, &ds, cols, qkv, views.q);
+        product((t, t, hd), out, views.v, &p, cols, grad, views.ctx);
+    }
+}
+
+impl CustomOp2 for Attention {
+    fn name(&self) -> &'static str {
+        "cotbus-attention"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (qkv, mask) = (values(self.name(), s1, l1)?, values(self.name(), s2, l2)?);
+        let dims = AttentionDims::of(self.name(), self.heads, l1, l2)?;
+        let (t, d) = (dims.t, dims.d);
+        let mut ctx = vec![0.0f32; dims.b * t * d];
+        // A sequence a task: each writes its own rows, so the split does not change the values.
+        ctx.par_chunks_mut(t * d).enumerate().for_each(|(seq, out)| {
+            attention_forward(&qkv[seq * t * 3 * d..][..t * 3 * d], mask, dims, self.scale, seq, out)
+        });
+        Ok((CpuStorage::F32(ctx), Shape::from((dims.b, t, d))))
+    }
+
+    fn bwd(
+        &self,
+        qkv: &Tensor,
+        mask: &Tensor,
+        _ctx: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let op = AttentionBackward { heads: self.heads, scale: self.scale };
+        Ok((Some(qkv.apply_op3_no_bwd(mask, &grad.contiguous()?, &op)?), None))
+    }
+}
+
+/// The packed projections' gradient from (qkv, mask, the context's gradient).
+struct AttentionBackward {
+    heads: usize,
+    scale: f32,
+}
+
+impl CustomOp3 for AttentionBackward {
+    fn name(&self) -> &'static str {
+        "cotbus-attention-backward"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (qkv, mask, grad) =
+            (values(self.name(), s1, l1)?, values(self.name(), s2, l2)?, values(self.name(), s3, l3)?);
+        let dims = AttentionDims::of(self.name(), self.heads, l1, l2)?;
+        let (t, d) = (dims.t, dims.d);
+        let mut out = vec![0.0f32; qkv.len()];
+        out.par_chunks_mut(t * 3 * d).enumerate().for_each(|(seq, out)| {
+            let (q, g) = (&qkv[seq * t * 3 * d..][..t * 3 * d], &grad[seq * t * d..][..t * d]);
+            attention_backward(q, mask, g, (dims, self.scale), seq, out)
+        });
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -312,6 +589,59 @@ mod tests {
         let wrong = Tensor::zeros((2, 1, 1, k), candle_core::DType::F32, &dev).unwrap();
         let err = masked_softmax(&x, Some(&wrong), 1.0).unwrap_err().to_string();
         assert!(err.contains("does not broadcast"), "{err}");
+    }
+
+    /// Attention written out from candle's ops and the fused softmax: the reference.
+    fn composed_attention(qkv: &Tensor, mask: &Tensor, heads: usize, scale: f64) -> Tensor {
+        let (b, t, three_d) = qkv.dims3().unwrap();
+        let (d, hd) = (three_d / 3, three_d / 3 / heads);
+        let qkv = qkv.reshape((b, t, 3, heads, hd)).unwrap().permute((2, 0, 3, 1, 4)).unwrap();
+        let part = |i: usize| qkv.get(i).unwrap().contiguous().unwrap();
+        let (q, k, v) = (part(0), part(1), part(2));
+        let attn = masked_softmax(&q.matmul(&k.t().unwrap()).unwrap(), Some(mask), scale).unwrap();
+        attn.matmul(&v).unwrap().permute((0, 2, 1, 3)).unwrap().reshape((b, t, d)).unwrap()
+    }
+
+    #[test]
+    fn fused_attention_gives_the_composed_values_and_gradients_under_every_mask_shape() {
+        let dev = Device::Cpu;
+        // 3 sequences (three parallel tasks), 2 heads of 5 features, 11 positions.
+        let (b, heads, hd, t) = (3, 2, 5, 11);
+        let d = heads * hd;
+        let qkv = Var::from_vec(ramp(b * t * 3 * d, 7, 23, 0.11, 1.2), (b, t, 3 * d), &dev).unwrap();
+        let weigh = Tensor::from_vec(ramp(b * t * d, 5, 11, 1.0, 5.0), (b, t, d), &dev).unwrap();
+        let masked = |n: usize, every: usize| -> Vec<f32> {
+            (0..n).map(|i| if i % every == every - 1 { MASKED as f32 } else { 0.0 }).collect()
+        };
+        let causal = crate::nn::causal_mask(t, 0, &dev).unwrap();
+        let masks = [
+            Tensor::zeros((1, 1, 1, t), candle_core::DType::F32, &dev).unwrap(),
+            Tensor::from_vec(masked(b * t, 4), (b, 1, 1, t), &dev).unwrap(),
+            causal.clone(),
+            causal.broadcast_add(&Tensor::from_vec(masked(b * t, 3), (b, 1, 1, t), &dev).unwrap()).unwrap(),
+            Tensor::from_vec(masked(b * heads * t * t, 5), (b, heads, t, t), &dev).unwrap(),
+        ];
+        for mask in &masks {
+            let ours = attention(&qkv, Some(mask), heads, 0.3).unwrap();
+            let theirs = composed_attention(&qkv, mask, heads, 0.3);
+            assert!(max_diff(&ours, &theirs) < 1e-5, "values, mask {:?}: {}", mask.dims(), max_diff(&ours, &theirs));
+            let ga = (ours * &weigh).unwrap().sum_all().unwrap().backward().unwrap();
+            let gb = (theirs * &weigh).unwrap().sum_all().unwrap().backward().unwrap();
+            let (a, b) = (ga.get(&qkv).unwrap(), gb.get(&qkv).unwrap());
+            assert!(max_diff(a, b) < 1e-4, "gradients, mask {:?}: {}", mask.dims(), max_diff(a, b));
+            // Every third of the packed projections (queries, keys, values) gets a gradient.
+            for part in 0..3 {
+                let g = a.narrow(2, part * d, d).unwrap().abs().unwrap().sum_all().unwrap();
+                assert!(g.to_scalar::<f32>().unwrap() > 0.0, "part {part} has no gradient");
+            }
+        }
+        let none = attention(&qkv, None, heads, 0.3).unwrap();
+        assert!(max_diff(&none, &composed_attention(&qkv, &masks[0], heads, 0.3)) < 1e-5);
+        let wrong = Tensor::zeros((2, 1, 1, t), candle_core::DType::F32, &dev).unwrap();
+        let err = attention(&qkv, Some(&wrong), heads, 1.0).unwrap_err().to_string();
+        assert!(err.contains("does not broadcast"), "{err}");
+        let err = attention(&qkv, None, 4, 1.0).unwrap_err().to_string();
+        assert!(err.contains("do not split"), "{err}");
     }
 
     #[test]

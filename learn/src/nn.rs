@@ -181,18 +181,26 @@ impl Block {
     ) -> candle_core::Result<Tensor> {
         let (b, t, d) = x.dims3()?;
         let hd = d / self.heads;
+        let scale = 1.0 / (hd as f64).sqrt();
         let h = self.norm1.forward(x)?;
-        let qkv = self.qkv.forward(&h)?.reshape((b, t, 3, self.heads, hd))?.permute((2, 0, 3, 1, 4))?;
-        let (q, mut k, mut v) = (qkv.get(0)?.contiguous()?, qkv.get(1)?.contiguous()?, qkv.get(2)?.contiguous()?);
-        if let Some(cache) = cache {
-            if let Some((pk, pv)) = &cache.kv {
-                k = Tensor::cat(&[pk, &k], 2)?;
-                v = Tensor::cat(&[pv, &v], 2)?;
+        let packed = self.qkv.forward(&h)?;
+        let ctx = match cache {
+            // Training and whole-sequence passes: one fused op (crate::fused::attention).
+            None => crate::fused::attention(&packed, mask, self.heads, scale)?,
+            // Incremental decoding: the new positions' keys and values join the cached ones.
+            Some(cache) => {
+                let qkv = packed.reshape((b, t, 3, self.heads, hd))?.permute((2, 0, 3, 1, 4))?;
+                let (q, mut k, mut v) =
+                    (qkv.get(0)?.contiguous()?, qkv.get(1)?.contiguous()?, qkv.get(2)?.contiguous()?);
+                if let Some((pk, pv)) = &cache.kv {
+                    k = Tensor::cat(&[pk, &k], 2)?;
+                    v = Tensor::cat(&[pv, &v], 2)?;
+                }
+                cache.kv = Some((k.clone(), v.clone()));
+                let attn = crate::fused::masked_softmax(&q.matmul(&k.t()?)?, mask, scale)?;
+                attn.matmul(&v)?.permute((0, 2, 1, 3))?.reshape((b, t, d))?
             }
-            cache.kv = Some((k.clone(), v.clone()));
-        }
-        let attn = crate::fused::masked_softmax(&q.matmul(&k.t()?)?, mask, 1.0 / (hd as f64).sqrt())?;
-        let ctx = attn.matmul(&v)?.permute((0, 2, 1, 3))?.reshape((b, t, d))?;
+        };
         let x = (x + self.out.forward(&ctx)?)?;
         let h = self.norm2.forward(&x)?;
         let mlp = self.down.forward(&self.up.forward(&h)?.relu()?)?;
