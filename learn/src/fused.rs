@@ -50,6 +50,22 @@ struct MaskedSoftmax {
     scale: f32,
 }
 
+/// `row = softmax(scale * row + mask)`, in place: the one softmax both attention ops run.
+fn softmax_row(row: &mut [f32], scale: f32, mask: &[f32]) {
+    let mut top = f32::NEG_INFINITY;
+    for (v, &m) in row.iter_mut().zip(mask) {
+        *v = scale * *v + m;
+        top = top.max(*v);
+    }
+    let mut sum = 0.0f32;
+    for v in row.iter_mut() {
+        *v = (*v - top).exp();
+        sum += *v;
+    }
+    let inv = 1.0 / sum;
+    row.iter_mut().for_each(|v| *v *= inv);
+}
+
 /// Where row `r` of a (b, h, q, k) tensor finds its mask row in a (mb, mh, mq, k) mask that
 /// broadcasts to it.
 fn mask_row(r: usize, (h, q): (usize, usize), (mb, mh, mq): (usize, usize, usize)) -> usize {
@@ -76,19 +92,8 @@ impl CustomOp2 for MaskedSoftmax {
         y.par_chunks_mut(k * ROWS_PER_TASK).enumerate().for_each(|(task, rows)| {
             for (i, out) in rows.chunks_exact_mut(k).enumerate() {
                 let r = task * ROWS_PER_TASK + i;
-                let m = &mask[mask_row(r, (h, q), (mb, mh, mq)) * k..][..k];
-                let mut top = f32::NEG_INFINITY;
-                for ((o, &xv), &mv) in out.iter_mut().zip(&x[r * k..(r + 1) * k]).zip(m) {
-                    *o = self.scale * xv + mv;
-                    top = top.max(*o);
-                }
-                let mut sum = 0.0f32;
-                for o in out.iter_mut() {
-                    *o = (*o - top).exp();
-                    sum += *o;
-                }
-                let inv = 1.0 / sum;
-                out.iter_mut().for_each(|o| *o *= inv);
+                out.copy_from_slice(&x[r * k..(r + 1) * k]);
+                softmax_row(out, self.scale, &mask[mask_row(r, (h, q), (mb, mh, mq)) * k..][..k]);
             }
         });
         Ok((CpuStorage::F32(y), l1.shape().clone()))
@@ -420,18 +425,7 @@ fn attention_weights(
     product((t, hd, t), p, Strided::new(0, t, 1), qkv, views.q, qkv, views.k_t);
     for (i, row) in p.chunks_exact_mut(t).enumerate() {
         let m = &mask[mask_row((seq * dims.heads + head) * t + i, (dims.heads, t), dims.mask) * t..][..t];
-        let mut top = f32::NEG_INFINITY;
-        for (v, &mv) in row.iter_mut().zip(m) {
-            *v = scale * *v + mv;
-            top = top.max(*v);
-        }
-        let mut sum = 0.0f32;
-        for v in row.iter_mut() {
-            *v = (*v - top).exp();
-            sum += *v;
-        }
-        let inv = 1.0 / sum;
-        row.iter_mut().for_each(|v| *v *= inv);
+        softmax_row(row, scale, m);
     }
 }
 
