@@ -25,10 +25,7 @@ const ROWS_PER_TASK: usize = 64;
 /// (batch or 1, heads or 1, queries or 1, keys); `None` attends to every key. The mask gets no
 /// gradient.
 pub fn masked_softmax(x: &Tensor, mask: Option<&Tensor>, scale: f64) -> Result<Tensor> {
-    let mask = match mask {
-        Some(mask) => mask.contiguous()?,
-        None => Tensor::zeros((1, 1, 1, x.dim(D::Minus1)?), x.dtype(), x.device())?,
-    };
+    let mask = mask_or_all_keys(mask, x.dim(D::Minus1)?, x)?;
     x.contiguous()?.apply_op2(&mask, MaskedSoftmax { scale: scale as f32 })
 }
 
@@ -66,6 +63,27 @@ fn softmax_row(row: &mut [f32], scale: f32, mask: &[f32]) {
     row.iter_mut().for_each(|v| *v *= inv);
 }
 
+/// The additive mask an attention op reads: `mask` made contiguous, or for `None` a zeros mask
+/// over `keys` that attends to every key, of `like`'s dtype and device.
+fn mask_or_all_keys(mask: Option<&Tensor>, keys: usize, like: &Tensor) -> Result<Tensor> {
+    match mask {
+        Some(mask) => mask.contiguous(),
+        None => Tensor::zeros((1, 1, 1, keys), like.dtype(), like.device()),
+    }
+}
+
+/// The leading dimensions (batch, heads, queries) of a mask that broadcasts to scores of
+/// `scores` dimensions (batch, heads, queries, keys), or an error naming the op.
+fn mask_dims(op: &str, mask: &Layout, scores: (usize, usize, usize, usize)) -> Result<(usize, usize, usize)> {
+    let (b, h, q, k) = scores;
+    let (mb, mh, mq, mk) = mask.shape().dims4()?;
+    let fits = |m: usize, n: usize| m == 1 || m == n;
+    if mk != k || !fits(mb, b) || !fits(mh, h) || !fits(mq, q) {
+        bail!("{op}: a mask of shape {:?} does not broadcast to {:?}", mask.dims(), scores);
+    }
+    Ok((mb, mh, mq))
+}
+
 /// Where row `r` of a (b, h, q, k) tensor finds its mask row in a (mb, mh, mq, k) mask that
 /// broadcasts to it.
 fn mask_row(r: usize, (h, q): (usize, usize), (mb, mh, mq): (usize, usize, usize)) -> usize {
@@ -83,11 +101,7 @@ impl CustomOp2 for MaskedSoftmax {
         let x = values(self.name(), s1, l1)?;
         let mask = values(self.name(), s2, l2)?;
         let (b, h, q, k) = l1.shape().dims4()?;
-        let (mb, mh, mq, mk) = l2.shape().dims4()?;
-        let fits = |m: usize, n: usize| m == 1 || m == n;
-        if mk != k || !fits(mb, b) || !fits(mh, h) || !fits(mq, q) {
-            bail!("{}: a mask of shape {:?} does not broadcast to {:?}", self.name(), l2.dims(), l1.dims());
-        }
+        let (mb, mh, mq) = mask_dims(self.name(), l2, (b, h, q, k))?;
         let mut y = vec![0.0f32; x.len()];
         y.par_chunks_mut(k * ROWS_PER_TASK).enumerate().for_each(|(task, rows)| {
             for (i, out) in rows.chunks_exact_mut(k).enumerate() {
@@ -275,11 +289,7 @@ impl CustomOp3 for NormBackward {
 /// (batch, heads, T, T) scores never become a tensor, and the backward pass recomputes them
 /// rather than keeping them. The mask gets no gradient.
 pub fn attention(qkv: &Tensor, mask: Option<&Tensor>, heads: usize, scale: f64) -> Result<Tensor> {
-    let t = qkv.dim(1)?;
-    let mask = match mask {
-        Some(mask) => mask.contiguous()?,
-        None => Tensor::zeros((1, 1, 1, t), qkv.dtype(), qkv.device())?,
-    };
+    let mask = mask_or_all_keys(mask, qkv.dim(1)?, qkv)?;
     qkv.contiguous()?.apply_op2(&mask, Attention { heads, scale: scale as f32 })
 }
 
@@ -305,12 +315,8 @@ impl AttentionDims {
         if heads == 0 || three_d % (3 * heads) != 0 {
             bail!("{op}: {three_d} packed projections do not split into 3 x {heads} heads");
         }
-        let (mb, mh, mq, mk) = mask.shape().dims4()?;
-        let fits = |m: usize, n: usize| m == 1 || m == n;
-        if mk != t || !fits(mb, b) || !fits(mh, heads) || !fits(mq, t) {
-            bail!("{op}: a mask of shape {:?} does not broadcast to {:?}", mask.dims(), (b, heads, t, t));
-        }
-        Ok(Self { b, t, d: three_d / 3, heads, mask: (mb, mh, mq) })
+        let mask = mask_dims(op, mask, (b, heads, t, t))?;
+        Ok(Self { b, t, d: three_d / 3, heads, mask })
     }
 
     fn head_dim(&self) -> usize {
