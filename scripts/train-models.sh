@@ -14,7 +14,10 @@
 #  5. Polish: the last round's actor fine-tuned once more on the same data; the last actor ships.
 #     SCHEDULE orders steps 4 and 5 (default "dagger dagger polish": a word a stage, each
 #     fine-tuning the latest actor, "dagger" on a new round it drives, "polish" on the data so
-#     far).
+#     far; "dagger:SUITE" or "dagger:SUITE:TASKS", e.g. dagger:long or dagger:goal:3,5, on a
+#     round aimed at the tasks an actor fails, FOCUS_INITS states a task, the expert executing
+#     FOCUS_EXPERT_SHARE of the chunks: DAgger's mixing share decays, so the actor meets the
+#     states its own errors lead to).
 #  6. The control actor (no CoT), from scratch on the shipped reasoning actor's data.
 # Steps and data sizes are the defaults below; override them with the variables. The actors read
 # the part slots (drawer handles) from their first step here. The shipped weights came another
@@ -34,6 +37,8 @@ OUT=${OUT:-assets/models}
 WORK=${WORK:-data/train}
 INITS=${INITS:-160}
 DAGGER_INITS=${DAGGER_INITS:-120}
+FOCUS_INITS=${FOCUS_INITS:-240}
+FOCUS_EXPERT_SHARE=${FOCUS_EXPERT_SHARE:-0.1}
 SCHEDULE=${SCHEDULE:-dagger dagger polish}
 NOISE=${NOISE:-0.15}
 REASONER_STEPS=${REASONER_STEPS:-4000}
@@ -44,9 +49,15 @@ CHECKPOINT_EVERY=${CHECKPOINT_EVERY:-250}
 # A misspelt step fails here, not hours in.
 for step in $SCHEDULE; do
   case $step in
-    dagger | polish) ;;
+    dagger | polish | dagger:spatial | dagger:object | dagger:goal | dagger:long | dagger:all) ;;
+    dagger:spatial:* | dagger:object:* | dagger:goal:* | dagger:long:* | dagger:all:*)
+      [[ ${step#dagger:*:} =~ ^[0-9]+(-[0-9]+)?(,[0-9]+(-[0-9]+)?)*$ ]] || {
+        echo "SCHEDULE: step '$step': the tasks after the suite are ids and ranges, e.g. 3,5 or 0-9" >&2
+        exit 2
+      }
+      ;;
     *)
-      echo "SCHEDULE: unknown step '$step' in '$SCHEDULE' (the steps are dagger and polish)" >&2
+      echo "SCHEDULE: unknown step '$step' in '$SCHEDULE' (the steps are dagger, dagger:SUITE[:TASKS] and polish)" >&2
       exit 2
       ;;
   esac
@@ -91,18 +102,24 @@ finetune() {
 }
 # Session 13 found the actor undertrained after two rounds, not short of data: a polish (4000
 # more steps on the same data) took the check from 69.6 to 79.2 %, a second one did not move it.
-last=0 round=0
+last=0 round=0 first=$INITS
 for step in $SCHEDULE; do
   prev="$WORK/actor$last"
   case $step in
-    dagger)
+    dagger*)
       round=$((round + 1))
+      suite=all tasks=0-9 inits=$DAGGER_INITS share=0.2
+      if [ "$step" != dagger ]; then
+        IFS=: read -r _ suite tasks <<<"$step"
+        tasks=${tasks:-0-9} inits=$FOCUS_INITS share=$FOCUS_EXPERT_SHARE
+      fi
       # Each round's states follow the last one's (--first), so no training state is used
       # twice. The rollouts read the driver and the reasoner from one models folder.
       cp "$OUT"/reasoner.{json,safetensors} "$prev/"
-      stage "dagger$round" "" "$cotbus" data collect --suite all --driver reasoning --models "$prev" \
-        --expert-share 0.2 --reasoner-share 0.6 --first $((INITS + (round - 1) * DAGGER_INITS)) \
-        --inits "$DAGGER_INITS" --out "$WORK/dagger$round"
+      stage "dagger$round" "" "$cotbus" data collect --suite "$suite" --tasks "$tasks" --driver reasoning \
+        --models "$prev" --expert-share "$share" --reasoner-share 0.6 --first "$first" --inits "$inits" \
+        --out "$WORK/dagger$round"
+      first=$((first + inits))
       data="$data,$WORK/dagger$round"
       ;;
     polish) ;;
