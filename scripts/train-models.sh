@@ -17,7 +17,8 @@
 #     far; "dagger:SUITE" or "dagger:SUITE:TASKS", e.g. dagger:long or dagger:goal:3,5, on a
 #     round aimed at the tasks an actor fails, FOCUS_INITS states a task, the expert executing
 #     FOCUS_EXPERT_SHARE of the chunks: DAgger's mixing share decays, so the actor meets the
-#     states its own errors lead to).
+#     states its own errors lead to); a word ending in "+ema", e.g. polish+ema, saves the
+#     moving average of its fine-tune's weights (decay EMA) instead of the last step's.
 #  6. The control actor (no CoT), from scratch on the shipped reasoning actor's data.
 # Steps and data sizes are the defaults below; override them with the variables. The actors read
 # the part slots (drawer handles) from their first step here. The shipped weights came another
@@ -46,18 +47,24 @@ FIRST_STEPS=${FIRST_STEPS:-5000}
 FINETUNE_STEPS=${FINETUNE_STEPS:-4000}
 CONTROL_STEPS=${CONTROL_STEPS:-3000}
 CHECKPOINT_EVERY=${CHECKPOINT_EVERY:-250}
+EMA=${EMA:-0.999}
 # A misspelt step fails here, not hours in.
-for step in $SCHEDULE; do
+[[ $EMA =~ ^0?\.[0-9]+$ ]] || {
+  echo "EMA: '$EMA' is not a decay at least 0 and below 1, e.g. 0.999" >&2
+  exit 2
+}
+for word in $SCHEDULE; do
+  step=${word%+ema}
   case $step in
     dagger | polish | dagger:spatial | dagger:object | dagger:goal | dagger:long | dagger:all) ;;
     dagger:spatial:* | dagger:object:* | dagger:goal:* | dagger:long:* | dagger:all:*)
       [[ ${step#dagger:*:} =~ ^[0-9]+(-[0-9]+)?(,[0-9]+(-[0-9]+)?)*$ ]] || {
-        echo "SCHEDULE: step '$step': the tasks after the suite are ids and ranges, e.g. 3,5 or 0-9" >&2
+        echo "SCHEDULE: step '$word': the tasks after the suite are ids and ranges, e.g. 3,5 or 0-9" >&2
         exit 2
       }
       ;;
     *)
-      echo "SCHEDULE: unknown step '$step' in '$SCHEDULE' (the steps are dagger, dagger:SUITE[:TASKS] and polish)" >&2
+      echo "SCHEDULE: unknown step '$word' in '$SCHEDULE' (the steps are dagger, dagger:SUITE[:TASKS] and polish, each optionally ending in +ema)" >&2
       exit 2
       ;;
   esac
@@ -93,17 +100,20 @@ stage reasoner "$OUT/reasoner.json" \
 stage actor0 "$WORK/actor0/actor_reasoning.json" \
   "${train[@]}" actor --data "$WORK/demos" --steps "$FIRST_STEPS" --seed 0 --out "$WORK/actor0"
 data="$WORK/demos"
-# Stage actorN: the actor PREV fine-tuned on all the data so far ($data), seed N.
+# Stage actorN: the actor PREV fine-tuned on all the data so far ($data), seed N; with a third
+# argument, saving the moving average of its weights with that decay.
 finetune() {
-  local n=$1 prev=$2
+  local n=$1 prev=$2 ema=(${3:+--ema "$3"})
   stage "actor$n" "$WORK/actor$n/actor_reasoning.json" \
     "${train[@]}" actor --data "$data" --init "$prev" --lr 5e-4 --steps "$FINETUNE_STEPS" \
-    --seed "$n" --out "$WORK/actor$n"
+    --seed "$n" "${ema[@]}" --out "$WORK/actor$n"
 }
 # Session 13 found the actor undertrained after two rounds, not short of data: a polish (4000
 # more steps on the same data) took the check from 69.6 to 79.2 %, a second one did not move it.
 last=0 round=0 first=$INITS
-for step in $SCHEDULE; do
+for word in $SCHEDULE; do
+  step=${word%+ema} decay=
+  [ "$step" = "$word" ] || decay=$EMA
   prev="$WORK/actor$last"
   case $step in
     dagger*)
@@ -125,7 +135,7 @@ for step in $SCHEDULE; do
     polish) ;;
   esac
   last=$((last + 1))
-  finetune "$last" "$prev"
+  finetune "$last" "$prev" "$decay"
 done
 stage control "$OUT/actor_control.json" \
   "${train[@]}" control --data "$data" --steps "$CONTROL_STEPS" --seed 0 --out "$OUT"

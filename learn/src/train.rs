@@ -25,6 +25,11 @@ pub struct TrainConfig {
     /// ones (the minibatches are still drawn from `seed`).
     #[serde(default)]
     pub init: Option<String>,
+    /// An exponential moving average of the weights, with this decay a step (e.g. 0.999), is
+    /// what the run ends with instead of the last step's weights: behaviour cloning's usual
+    /// smoothing of the step-to-step noise that a closed loop compounds. None: the last weights.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ema: Option<f64>,
     /// Where the run saves checkpoints, and goes on from one it finds. It does not change what
     /// the run computes, so the manifest leaves it out.
     #[serde(skip)]
@@ -145,6 +150,7 @@ fn names_missing(
 /// With `cfg.checkpoint`, a checkpoint of this run found there is gone on from (its weights,
 /// moments and curve restored, the minibatch draws of its steps replayed), and one is saved every
 /// `every` steps; the caller removes it once the weights are saved ([`remove_checkpoint`]).
+/// With `cfg.ema`, the weights `varmap` ends with are the average's ([`Ema`]).
 pub fn fit(
     varmap: &VarMap,
     n: usize,
@@ -161,12 +167,16 @@ pub fn fit(
         load_into(varmap, Path::new(file))?;
     }
     let mut opt = AdamW::new(varmap, ParamsAdamW { lr: cfg.lr, weight_decay: 1e-4, ..Default::default() })?;
+    let mut ema = cfg.ema.map(|decay| Ema::new(&opt, decay)).transpose()?;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let mut curve = Vec::new();
     let mut done = 0;
     let mut earlier_s = 0.0;
     if let (Some(ck), Some(record)) = (&cfg.checkpoint, checkpoint_to_resume(cfg, n)?) {
-        opt.restore(&ck.file, &ck.file.with_file_name(&record.tensors), record.step)?;
+        let saved = opt.restore(&ck.file, &ck.file.with_file_name(&record.tensors), record.step)?;
+        if let Some(ema) = &mut ema {
+            ema.restore(&ck.file, &saved)?;
+        }
         for _ in 0..record.step {
             sample(&mut rng, n, cfg.batch.min(n));
         }
@@ -178,6 +188,9 @@ pub fn fit(
         let picks = sample(&mut rng, n, cfg.batch.min(n)).into_vec();
         let loss = loss_of(&picks)?;
         opt.step(&loss.backward()?)?;
+        if let Some(ema) = &mut ema {
+            ema.update(&opt, step)?;
+        }
         if step % 50 == 0 || step == cfg.steps || step == 1 {
             let l: f32 = loss.to_scalar()?;
             curve.push((step, l));
@@ -194,9 +207,12 @@ pub fn fit(
                     wall_s: earlier_s + started.elapsed().as_secs_f64(),
                     tensors: String::new(),
                 };
-                write_checkpoint(ck, &opt, record)?;
+                write_checkpoint(ck, &opt, ema.as_ref(), record)?;
             }
         }
+    }
+    if let Some(ema) = &ema {
+        ema.copy_into(&opt)?;
     }
     Ok(curve)
 }
@@ -272,14 +288,21 @@ fn check_same_run(
 /// Saves the tensors under a name of their own step, then the record that names them (each
 /// written aside and renamed into place), then removes the previous step's tensors: a run cut off
 /// at any point leaves a record whose tensors are there.
-fn write_checkpoint(ck: &Checkpointing, opt: &AdamW, mut record: CheckpointRecord) -> Result<(), TrainError> {
+fn write_checkpoint(
+    ck: &Checkpointing,
+    opt: &AdamW,
+    ema: Option<&Ema>,
+    mut record: CheckpointRecord,
+) -> Result<(), TrainError> {
     let io = |what: &Path, e: &dyn std::fmt::Display| TrainError::Io(format!("{}: {e}", what.display()));
     let previous = read_checkpoint(ck).ok().flatten().map(|r| r.tensors);
     let stem = ck.file.file_stem().map_or_else(|| "checkpoint".into(), |s| s.to_string_lossy().into_owned());
     record.tensors = format!("{stem}.step{}.safetensors", record.step);
     let tensors = ck.file.with_file_name(&record.tensors);
     let aside = tensors.with_extension("safetensors.partial");
-    candle_core::safetensors::save(&opt.tensors(), &aside)?;
+    let mut tensors_to_save = opt.tensors();
+    tensors_to_save.extend(ema.map(Ema::tensors).unwrap_or_default());
+    candle_core::safetensors::save(&tensors_to_save, &aside)?;
     std::fs::rename(&aside, &tensors).map_err(|e| io(&tensors, &e))?;
     let text = serde_json::to_string_pretty(&record).map_err(|e| TrainError::Io(e.to_string()))?;
     let aside = ck.file.with_extension("json.partial");
@@ -352,8 +375,9 @@ impl AdamW {
         all
     }
 
-    /// Sets weights and moments from the tensors a checkpoint (`record`) saved at step `step`.
-    fn restore(&mut self, record: &Path, file: &Path, step: usize) -> Result<(), TrainError> {
+    /// Sets weights and moments from the tensors a checkpoint (`record`) saved at step `step`,
+    /// and returns them all (an [`Ema`]'s are among them).
+    fn restore(&mut self, record: &Path, file: &Path, step: usize) -> Result<HashMap<String, Tensor>, TrainError> {
         let bad = |why| checkpoint_error(record, why);
         let saved = candle_core::safetensors::load(file, &Device::Cpu)
             .map_err(|e| bad(format!("its tensors {}: {e}", file.display())))?;
@@ -364,6 +388,60 @@ impl AdamW {
             }
         }
         self.step_t = step;
+        Ok(saved)
+    }
+}
+
+/// The moving average of the weights an optimizer steps: after step t each average `a` of a
+/// weight `w` becomes `d a + (1 - d) w`, with `d` the decay, held to (1 + t) / (10 + t) early on
+/// so the seeded (or fine-tuned from) weights it starts as fade within the run's first steps.
+struct Ema {
+    decay: f64,
+    /// The averages under `ema/` and their weights' names, in the order of the optimizer's.
+    averages: Vec<(String, Tensor)>,
+}
+
+impl Ema {
+    fn new(opt: &AdamW, decay: f64) -> candle_core::Result<Self> {
+        if !(0.0..1.0).contains(&decay) {
+            candle_core::bail!("the EMA decay is {decay}; it must be at least 0 and below 1 (e.g. 0.999)")
+        }
+        let averages = opt
+            .vars
+            .iter()
+            .map(|(name, theta, _, _)| Ok((format!("ema/{name}"), theta.as_tensor().copy()?)))
+            .collect::<candle_core::Result<_>>()?;
+        Ok(Self { decay, averages })
+    }
+
+    fn update(&mut self, opt: &AdamW, step: usize) -> candle_core::Result<()> {
+        let d = self.decay.min((1 + step) as f64 / (10 + step) as f64);
+        for ((_, average), (_, theta, _, _)) in self.averages.iter_mut().zip(&opt.vars) {
+            *average = ((&*average * d)? + (theta.as_tensor() * (1.0 - d))?)?;
+        }
+        Ok(())
+    }
+
+    fn tensors(&self) -> HashMap<String, Tensor> {
+        self.averages.iter().cloned().collect()
+    }
+
+    /// Sets the averages from a checkpoint's tensors (`record` names it in an error).
+    fn restore(&mut self, record: &Path, saved: &HashMap<String, Tensor>) -> Result<(), TrainError> {
+        for (key, average) in &mut self.averages {
+            let t = saved.get(key).ok_or_else(|| {
+                checkpoint_error(record, format!("it lacks tensor {key}, which a run with an EMA saves"))
+            })?;
+            *average = t.copy()?;
+        }
+        Ok(())
+    }
+
+    /// Makes the averages the optimizer's weights (the run's end).
+    fn copy_into(&self, opt: &AdamW) -> candle_core::Result<()> {
+        for ((_, average), (_, theta, _, _)) in self.averages.iter().zip(&opt.vars) {
+            theta.set(average)?;
+        }
         Ok(())
     }
 }
@@ -465,7 +543,7 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("cotbus-checkpoint-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let ck = Checkpointing { file: dir.join("net.checkpoint.json"), every: 10, run: "net on x".into() };
-        let plain = TrainConfig { steps: 35, batch: 8, lr: 1e-2, seed: 3, init: None, checkpoint: None };
+        let plain = TrainConfig { steps: 35, batch: 8, lr: 1e-2, seed: 3, init: None, ema: None, checkpoint: None };
         let (straight, net, x, y) = problem();
         let straight_curve = fit(&straight, 40, &plain, |p| loss_of(&net, &x, &y, p), |_, _| {}).unwrap();
 
@@ -529,6 +607,56 @@ mod tests {
 
         remove_checkpoint(&ck).unwrap();
         assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 0, "the record and its tensors are removed");
+        std::fs::remove_dir(&dir).unwrap();
+    }
+
+    #[test]
+    fn an_ema_run_ends_with_the_average_and_goes_on_from_a_checkpoint_with_it() {
+        let plain = TrainConfig { steps: 30, batch: 8, lr: 1e-2, seed: 5, init: None, ema: None, checkpoint: None };
+        let run = |cfg: &TrainConfig| {
+            let (varmap, net, x, y) = problem();
+            let curve = fit(&varmap, 40, cfg, |p| loss_of(&net, &x, &y, p), |_, _| {}).unwrap();
+            let full = loss_of(&net, &x, &y, &(0..40).collect::<Vec<_>>()).unwrap().to_scalar::<f32>().unwrap();
+            (weights(&varmap), curve, full)
+        };
+        let (last, last_curve, _) = run(&plain);
+        // A decay of 0 averages nothing in: the last weights.
+        assert_eq!(run(&TrainConfig { ema: Some(0.0), ..plain.clone() }).0, last);
+        let with_ema = TrainConfig { ema: Some(0.9), ..plain.clone() };
+        let (averaged, curve, full) = run(&with_ema);
+        assert_ne!(averaged, last, "the average is not the last step's weights");
+        assert_eq!(curve, last_curve, "the average does not change what is trained");
+        assert!(full < last_curve[0].1, "the average learned: {full} against {}", last_curve[0].1);
+        let (varmap, net, x, y) = problem();
+        let refused =
+            fit(&varmap, 40, &TrainConfig { ema: Some(1.0), ..plain.clone() }, |p| loss_of(&net, &x, &y, p), |_, _| {});
+        let err = refused.expect_err("a decay of 1 never moves the average").to_string();
+        assert!(err.contains("EMA decay is 1"), "{err}");
+
+        // Cut off after the checkpoint of step 20, the run goes on to the same average.
+        let dir = std::env::temp_dir().join(format!("cotbus-ema-checkpoint-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let ck = Checkpointing { file: dir.join("net.checkpoint.json"), every: 10, run: "net on x".into() };
+        let cfg = TrainConfig { checkpoint: Some(ck.clone()), ..with_ema.clone() };
+        let (cut, net, x, y) = problem();
+        let mut calls = 0;
+        let cut_off = fit(
+            &cut,
+            40,
+            &cfg,
+            |p| {
+                calls += 1;
+                if calls == 25 {
+                    return Err(candle_core::Error::Msg("cut off".into()));
+                }
+                loss_of(&net, &x, &y, p)
+            },
+            |_, _| {},
+        );
+        assert!(cut_off.is_err());
+        assert_eq!(read_checkpoint(&ck).unwrap().unwrap().step, 20);
+        assert_eq!(run(&cfg).0, averaged);
+        remove_checkpoint(&ck).unwrap();
         std::fs::remove_dir(&dir).unwrap();
     }
 }

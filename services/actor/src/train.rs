@@ -155,7 +155,7 @@ mod tests {
     #[test]
     fn a_run_is_a_function_of_its_seed() {
         let cfg = tiny();
-        let t = TrainConfig { steps: 5, batch: 4, lr: 1e-3, seed: 3, init: None, checkpoint: None };
+        let t = TrainConfig { steps: 5, batch: 4, lr: 1e-3, seed: 3, init: None, ema: None, checkpoint: None };
         let (_, _, a) = train(cfg.clone(), &samples(), &t, |_, _| {}).unwrap();
         let (_, _, b) = train(cfg.clone(), &samples(), &t, |_, _| {}).unwrap();
         let (_, _, c) = train(cfg, &samples(), &TrainConfig { seed: 4, ..t }, |_, _| {}).unwrap();
@@ -165,7 +165,7 @@ mod tests {
             train(
                 ActorModelConfig::small(20, false),
                 &[],
-                &TrainConfig { steps: 1, batch: 1, lr: 1e-3, seed: 0, init: None, checkpoint: None },
+                &TrainConfig { steps: 1, batch: 1, lr: 1e-3, seed: 0, init: None, ema: None, checkpoint: None },
                 |_, _| {}
             ),
             Err(TrainError::NoData)
@@ -175,7 +175,7 @@ mod tests {
     #[test]
     fn fine_tuning_starts_from_the_given_weights() {
         let cfg = tiny();
-        let t = TrainConfig { steps: 40, batch: 4, lr: 1e-2, seed: 3, init: None, checkpoint: None };
+        let t = TrainConfig { steps: 40, batch: 4, lr: 1e-2, seed: 3, init: None, ema: None, checkpoint: None };
         let (varmap, trained, curve) = train(cfg.clone(), &samples(), &t, |_, _| {}).unwrap();
         let dir = std::env::temp_dir().join(format!("cotbus-finetune-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();

@@ -56,6 +56,10 @@ pub struct TrainRequest {
     /// assets/models) instead of seeded random ones.
     #[arg(long)]
     pub init: Option<PathBuf>,
+    /// Save an exponential moving average of the weights, with this decay a step (e.g. 0.999),
+    /// instead of the last step's weights.
+    #[arg(long)]
+    pub ema: Option<f64>,
     #[arg(long, default_value_os_t = cotbus_actor::decoder::models_dir())]
     pub out: PathBuf,
     /// Save a checkpoint in --out every this many steps (0: none). Started again with the
@@ -103,7 +107,8 @@ pub fn run(req: &TrainRequest) -> Result<()> {
         every: req.checkpoint_every,
         run: format!("{which} (vocabulary of {}) on {data_name}", vocab.size()),
     };
-    let cfg = TrainConfig { steps, batch: 32, lr: req.lr, seed, init, checkpoint: Some(checkpoint.clone()) };
+    let cfg =
+        TrainConfig { steps, batch: 32, lr: req.lr, seed, init, ema: req.ema, checkpoint: Some(checkpoint.clone()) };
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     eprintln!("training the {which} on {} chunks ({} held out), {steps} steps", tr.len(), val.len());
     let earlier = checkpoint_to_resume(&cfg, tr.len())?;
