@@ -12,25 +12,21 @@
 #     session 12 the first round's actor trained from scratch, for 8000 steps, on 60 states a
 #     task: 5.7 h in all and 72.5 % on the check; docs/progress.md.)
 #  5. Polish: the last round's actor fine-tuned once more on the same data; the last actor ships.
-#     SCHEDULE orders steps 4 and 5 (default "dagger dagger polish": a word a stage, each
-#     fine-tuning the latest actor, "dagger" on a new round it drives, "polish" on the data so
-#     far; "dagger:SUITE" or "dagger:SUITE:TASKS", e.g. dagger:long or dagger:goal:3,5, on a
-#     round aimed at the tasks an actor fails, FOCUS_INITS states a task, the expert executing
-#     FOCUS_EXPERT_SHARE of the chunks: DAgger's mixing share decays, so the actor meets the
-#     states its own errors lead to); a word ending in "+ema", e.g. polish+ema, saves the
-#     moving average of its fine-tune's weights (decay EMA) instead of the last step's.
+#     SCHEDULE orders steps 4 and 5, a word a stage, each fine-tuning the latest actor:
+#     "dagger" on a new round it drives, "polish" on the data so far; "dagger:SUITE" or
+#     "dagger:SUITE:TASKS", e.g. dagger:long or dagger:goal:3,5, on a round aimed at the tasks an
+#     actor fails, FOCUS_INITS states a task, the expert executing FOCUS_EXPERT_SHARE of the
+#     chunks (DAgger's mixing share decays, so the actor meets the states its own errors lead
+#     to); a word ending in "+ema", e.g. polish+ema, saves the moving average of its fine-tune's
+#     weights (decay EMA) instead of the last step's. The default schedule is the one the
+#     shipped weights came from (sessions 16-17: 90.3 % under the paper's protocol; the plain
+#     "dagger dagger polish" plateaus at 82 % on the check, and the averaged weights are what
+#     lifted it, docs/progress.md, issue 5).
 #  6. The control actor (no CoT), from scratch on the shipped reasoning actor's data.
 # Steps and data sizes are the defaults below; override them with the variables. The actors read
-# the part slots (drawer handles) from their first step here. The shipped weights came another
-# way: the reasoner is session 2's (trained on 80 demonstration states per task, before DART
-# turned the hand), fine-tuned in session 7 on the reasoning actor's session-7 data; the
-# shipped actors are session 5's networks (trained without part slots, on the expert before it
-# learned to climb clear before closing the gripper, their first DAgger
-# round driven by session 4's actor), grown by the part slots and fine-tuned in session 6 on
-# fresh demonstrations and one DAgger round from the new expert; the reasoning actor was
-# fine-tuned again in session 7 the same way, on data from the expert whose fixture skills
-# re-aim the hand's turn before every row, and in session 8 on a DAgger round in which the
-# reasoner wrote 60 % of the CoTs (docs/progress.md, issue 5).
+# the part slots (drawer handles) from their first step. The weights shipped before session 17
+# came another way (a lineage over sessions 2-8 whose expert changed under it; README, "The
+# learned models").
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
@@ -40,7 +36,7 @@ INITS=${INITS:-160}
 DAGGER_INITS=${DAGGER_INITS:-120}
 FOCUS_INITS=${FOCUS_INITS:-240}
 FOCUS_EXPERT_SHARE=${FOCUS_EXPERT_SHARE:-0.1}
-SCHEDULE=${SCHEDULE:-dagger dagger polish}
+SCHEDULE=${SCHEDULE:-dagger dagger dagger:long polish polish+ema dagger:long+ema}
 NOISE=${NOISE:-0.15}
 REASONER_STEPS=${REASONER_STEPS:-4000}
 FIRST_STEPS=${FIRST_STEPS:-5000}
@@ -109,7 +105,8 @@ finetune() {
     --seed "$n" "${ema[@]}" --out "$WORK/actor$n"
 }
 # Session 13 found the actor undertrained after two rounds, not short of data: a polish (4000
-# more steps on the same data) took the check from 69.6 to 79.2 %, a second one did not move it.
+# more steps on the same data) took the check from 69.6 to 79.2 %, a second one did not move it;
+# in session 17 one saving the weights' moving average (polish+ema) took v4's from 82.1 to 85.8 %.
 last=0 round=0 first=$INITS
 for word in $SCHEDULE; do
   step=${word%+ema} decay=
