@@ -136,5 +136,5 @@ for word in $SCHEDULE; do
 done
 stage control "$OUT/actor_control.json" \
   "${train[@]}" control --data "$data" --steps "$CONTROL_STEPS" --seed 0 --out "$OUT"
-cp "$WORK/actor$last"/actor_reasoning.{json,safetensors} "$OUT/"
+cp "$WORK/actor$last"/actor_reasoning{.json,.safetensors,_loss.csv} "$OUT/"
 echo "trained all three in $(awk '{s += $2} END {printf "%.0f", s}' "$WORK/stages.log") s of stages ($WORK/stages.log); weights in $OUT"
