@@ -409,7 +409,7 @@ impl Ema {
         let averages = opt
             .vars
             .iter()
-            .map(|(name, theta, _, _)| Ok((format!("ema/{name}"), theta.as_tensor().copy()?)))
+            .map(|(name, theta, _, _)| Ok((format!("ema/{name}"), theta.as_tensor().detach().copy()?)))
             .collect::<candle_core::Result<_>>()?;
         Ok(Self { decay, averages })
     }
@@ -417,7 +417,10 @@ impl Ema {
     fn update(&mut self, opt: &AdamW, step: usize) -> candle_core::Result<()> {
         let d = self.decay.min((1 + step) as f64 / (10 + step) as f64);
         for ((_, average), (_, theta, _, _)) in self.averages.iter_mut().zip(&opt.vars) {
-            *average = ((&*average * d)? + (theta.as_tensor() * (1.0 - d))?)?;
+            // Detached: an average computed from the variable records the operation, which holds
+            // the previous average, and so on back to the first step (the memory grew by the
+            // model's size a step, 24 GB by step 6500 of a control run).
+            *average = ((&*average * d)? + (theta.as_tensor().detach() * (1.0 - d))?)?;
         }
         Ok(())
     }
@@ -632,6 +635,18 @@ mod tests {
             fit(&varmap, 40, &TrainConfig { ema: Some(1.0), ..plain.clone() }, |p| loss_of(&net, &x, &y, p), |_, _| {});
         let err = refused.expect_err("a decay of 1 never moves the average").to_string();
         assert!(err.contains("EMA decay is 1"), "{err}");
+
+        // The averages hold no graph back to earlier steps (one that did kept every earlier
+        // average alive).
+        let (varmap, net, x, y) = problem();
+        seed_weights(&varmap, 5).unwrap();
+        let mut opt = AdamW::new(&varmap, ParamsAdamW { lr: 1e-2, ..Default::default() }).unwrap();
+        let mut ema = Ema::new(&opt, 0.9).unwrap();
+        for step in 1..=3 {
+            opt.step(&loss_of(&net, &x, &y, &[0, 1, 2, 3]).unwrap().backward().unwrap()).unwrap();
+            ema.update(&opt, step).unwrap();
+        }
+        assert!(ema.averages.iter().all(|(_, average)| !average.track_op()), "an average records its operations");
 
         // Cut off after the checkpoint of step 20, the run goes on to the same average.
         let dir = std::env::temp_dir().join(format!("cotbus-ema-checkpoint-{}", std::process::id()));
