@@ -22,7 +22,8 @@
 #     shipped weights came from (sessions 16-17: 90.3 % under the paper's protocol; the plain
 #     "dagger dagger polish" plateaus at 82 % on the check, and the averaged weights are what
 #     lifted it, docs/progress.md, issue 5).
-#  6. The control actor (no CoT), from scratch on the shipped reasoning actor's data.
+#  6. The control actor (no CoT), from scratch on the shipped reasoning actor's data, saving the
+#     moving average of its weights (3000 steps left it at 1.5 % clean, 9000 at 62.2 %).
 # Steps and data sizes are the defaults below; override them with the variables. The actors read
 # the part slots (drawer handles) from their first step. The weights shipped before session 17
 # came another way (a lineage over sessions 2-8 whose expert changed under it; README, "The
@@ -41,7 +42,7 @@ NOISE=${NOISE:-0.15}
 REASONER_STEPS=${REASONER_STEPS:-4000}
 FIRST_STEPS=${FIRST_STEPS:-5000}
 FINETUNE_STEPS=${FINETUNE_STEPS:-4000}
-CONTROL_STEPS=${CONTROL_STEPS:-3000}
+CONTROL_STEPS=${CONTROL_STEPS:-9000}
 CHECKPOINT_EVERY=${CHECKPOINT_EVERY:-250}
 EMA=${EMA:-0.999}
 # A misspelt step fails here, not hours in.
@@ -135,6 +136,6 @@ for word in $SCHEDULE; do
   finetune "$last" "$prev" "$decay"
 done
 stage control "$OUT/actor_control.json" \
-  "${train[@]}" control --data "$data" --steps "$CONTROL_STEPS" --seed 0 --out "$OUT"
+  "${train[@]}" control --data "$data" --steps "$CONTROL_STEPS" --seed 0 --ema "$EMA" --out "$OUT"
 cp "$WORK/actor$last"/actor_reasoning{.json,.safetensors,_loss.csv} "$OUT/"
 echo "trained all three in $(awk '{s += $2} END {printf "%.0f", s}' "$WORK/stages.log") s of stages ($WORK/stages.log); weights in $OUT"
