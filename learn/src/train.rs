@@ -517,6 +517,26 @@ mod tests {
         all
     }
 
+    /// Trains the problem under `cfg` until its loss fails in step `step`, as a run killed there.
+    fn cut_off_in_step(cfg: &TrainConfig, step: usize) {
+        let (varmap, net, x, y) = problem();
+        let mut calls = 0;
+        let run = fit(
+            &varmap,
+            40,
+            cfg,
+            |p| {
+                calls += 1;
+                if calls == step {
+                    return Err(candle_core::Error::Msg("cut off".into()));
+                }
+                loss_of(&net, &x, &y, p)
+            },
+            |_, _| {},
+        );
+        assert!(run.is_err(), "the run was cut off");
+    }
+
     #[test]
     fn the_optimizer_steps_bit_for_bit_as_candles_adamw() {
         let params = ParamsAdamW { lr: 1e-2, weight_decay: 1e-4, ..Default::default() };
@@ -552,22 +572,7 @@ mod tests {
 
         // The run is cut off in its 26th step, after the checkpoint of step 20.
         let with_ck = TrainConfig { checkpoint: Some(ck.clone()), ..plain.clone() };
-        let (cut, net, x, y) = problem();
-        let mut calls = 0;
-        let cut_off = fit(
-            &cut,
-            40,
-            &with_ck,
-            |p| {
-                calls += 1;
-                if calls == 26 {
-                    return Err(candle_core::Error::Msg("cut off".into()));
-                }
-                loss_of(&net, &x, &y, p)
-            },
-            |_, _| {},
-        );
-        assert!(cut_off.is_err());
+        cut_off_in_step(&with_ck, 26);
         let record = read_checkpoint(&ck).unwrap().expect("a checkpoint was left");
         assert_eq!(record.step, 20);
         assert!(dir.join("net.checkpoint.step20.safetensors").is_file());
@@ -653,22 +658,7 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let ck = Checkpointing { file: dir.join("net.checkpoint.json"), every: 10, run: "net on x".into() };
         let cfg = TrainConfig { checkpoint: Some(ck.clone()), ..with_ema.clone() };
-        let (cut, net, x, y) = problem();
-        let mut calls = 0;
-        let cut_off = fit(
-            &cut,
-            40,
-            &cfg,
-            |p| {
-                calls += 1;
-                if calls == 25 {
-                    return Err(candle_core::Error::Msg("cut off".into()));
-                }
-                loss_of(&net, &x, &y, p)
-            },
-            |_, _| {},
-        );
-        assert!(cut_off.is_err());
+        cut_off_in_step(&cfg, 25);
         assert_eq!(read_checkpoint(&ck).unwrap().unwrap().step, 20);
         assert_eq!(run(&cfg).0, averaged);
         remove_checkpoint(&ck).unwrap();
