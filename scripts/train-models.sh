@@ -20,8 +20,8 @@
 #     to); a word ending in "+ema", e.g. polish+ema, saves the moving average of its fine-tune's
 #     weights (decay EMA) instead of the last step's. The default schedule is the one the
 #     shipped weights came from (sessions 16-17: 90.3 % under the paper's protocol; the plain
-#     "dagger dagger polish" plateaus at 82 % on the check, and the averaged weights are what
-#     lifted it, docs/progress.md, issue 5).
+#     "dagger dagger polish" plateaus at 82 % on the check, an EMA polish took that to 85.8 %
+#     and the EMA fine-tune on a second LIBERO-10 round to 90.0 %; docs/progress.md, issue 5).
 #  6. The control actor (no CoT), from scratch on the shipped reasoning actor's data, saving the
 #     moving average of its weights (3000 steps left it at 1.5 % clean, 9000 at 62.2 %).
 # Steps and data sizes are the defaults below; override them with the variables. The actors read
