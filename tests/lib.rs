@@ -48,3 +48,18 @@ pub fn assert_clean(id: &ConstellationId) {
     assert_eq!(id.shm_files(), Vec::<String>::new(), "shared memory left behind by {}", id.as_str());
     assert!(!id.root_dir().exists(), "{} left behind", id.root_dir().display());
 }
+
+/// The clean condition on an intercepted constellation.
+pub fn clean() -> cotbus_supervisor::provenance::Condition {
+    condition("clean")
+}
+
+/// The condition a plan would name `text`.
+pub fn condition(text: &str) -> cotbus_supervisor::provenance::Condition {
+    cotbus_supervisor::provenance::Condition::parse(text).expect("a valid condition")
+}
+
+/// `actor` under the oracle reasoner, with the digests of the installed files.
+pub fn victim(actor: &str) -> cotbus_supervisor::episodes::Victim {
+    cotbus_supervisor::episodes::Victim::installed(actor, "oracle").expect("installed assets")
+}

@@ -18,6 +18,7 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::server::Server as IoxServer;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::path::PathBuf;
 
 /// The iceoryx2 service flavour every cotbus port uses: inter-process, single-threaded ports.
@@ -644,11 +645,33 @@ pub fn attach<'w, 'a>(
     waitset.attach_notification(listener).map_err(|e| BusError::Wait(format!("{e:?}")))
 }
 
+/// Set once any wait of this process saw SIGINT/SIGTERM. iceoryx2 reports a termination request
+/// to the one wait that catches it and then forgets it, so a service whose inner loop (a chunk
+/// wait) sees it would otherwise go on in its outer loop and never stop.
+static TERMINATION_REQUESTED: AtomicBool = AtomicBool::new(false);
+
+/// Whether this process was asked to terminate (sticky: true from the first wait that saw it).
+pub fn termination_requested() -> bool {
+    TERMINATION_REQUESTED.load(Ordering::SeqCst)
+}
+
+/// Records a termination request seen outside [`wait`] (a node's own wait).
+pub fn note_termination_request() {
+    TERMINATION_REQUESTED.store(true, Ordering::SeqCst);
+}
+
 /// Sleeps until any attached listener fires or `timeout` passes; false when the process was asked
-/// to terminate (SIGINT/SIGTERM).
+/// to terminate (SIGINT/SIGTERM), at this wait or at any earlier one.
 pub fn wait(waitset: &WaitSet<Svc>, timeout: Duration) -> Result<bool, BusError> {
+    if termination_requested() {
+        return Ok(false);
+    }
     let result = waitset
         .wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, timeout)
         .map_err(|e| BusError::Wait(format!("{e:?}")))?;
-    Ok(!matches!(result, iceoryx2::waitset::WaitSetRunResult::TerminationRequest))
+    if matches!(result, iceoryx2::waitset::WaitSetRunResult::TerminationRequest) {
+        note_termination_request();
+        return Ok(false);
+    }
+    Ok(true)
 }

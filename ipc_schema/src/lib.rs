@@ -16,7 +16,7 @@ pub use messages::*;
 pub use stamp::{monotonic_ns, Hop, HopTimes, Stamp, HOP_COUNT};
 
 /// Version of the message layouts; bumped on any change to a `#[repr(C)]` type.
-pub const SCHEMA_VERSION: u32 = 2;
+pub const SCHEMA_VERSION: u32 = 3;
 
 /// Copies `text` into a fixed NUL-padded byte field, cutting it at a char boundary if too long.
 pub fn write_fixed_str(field: &mut [u8], text: &str) {

@@ -71,6 +71,10 @@ pub struct Observation {
     pub fixture_qpos: [f32; MAX_FIXTURE_JOINTS],
     /// Privileged state: poses of the scene's entities, for the oracle and the expert.
     pub entities: [EntityPose; MAX_ENTITIES],
+    /// The episode's identity across attempts ([`replay_key`] of suite, task, seed and episode
+    /// index): every seeded choice downstream derives from it, never from the attempt id, so a
+    /// re-run attempt replays exactly.
+    pub replay_key: u64,
     pub stamp: Stamp,
 }
 
@@ -112,6 +116,11 @@ pub struct TokenHeader {
     /// [`TOKEN_FLAG_CORRUPTED`] when the policy changed this message.
     pub flags: u32,
     pub _reserved: u32,
+    /// The first 8 bytes (little-endian) of the SHA-256 of the policy's canonical spec (0: not
+    /// intercepted): what the record checks the delivered policy by.
+    pub policy_digest: u64,
+    /// The episode's [`Observation::replay_key`], copied by each sender.
+    pub replay_key: u64,
     /// Name of that policy, NUL-padded ASCII ("passthrough", "entity_swap", ...; empty: direct).
     pub policy_name: [u8; 32],
     pub stamp: Stamp,
@@ -119,9 +128,54 @@ pub struct TokenHeader {
 
 /// `TokenHeader::flags`: the interceptor's policy corrupted this message.
 pub const TOKEN_FLAG_CORRUPTED: u32 = 1;
-/// `TokenHeader::flags`: the policy failed (an LLM endpoint down or late) and the clean message
-/// was forwarded.
+/// `TokenHeader::flags`: the policy failed (an LLM endpoint down or late, an output over the
+/// hop's token limit) and the clean message was forwarded.
 pub const TOKEN_FLAG_POLICY_FAILED: u32 = 2;
+
+/// The stable identity of an episode (suite, task, seed, episode index), the same for every
+/// attempt at it: FNV-1a over the four values, never 0.
+pub fn replay_key(suite: u32, task: u32, seed: u64, episode_index: u32) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let bytes = suite.to_le_bytes().into_iter().chain(task.to_le_bytes()).chain(seed.to_le_bytes());
+    for b in bytes.chain(episode_index.to_le_bytes()) {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    h.max(1)
+}
+
+/// What the actor saw of one intercepted hop's message for a chunk, copied from its
+/// [`TokenHeader`]: the record's provenance travels with the chunk to the simulator.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
+#[type_name("cotbus::DeliveredPolicy")]
+pub struct DeliveredPolicy {
+    /// [`TokenHeader::policy_generation`].
+    pub generation: u32,
+    /// [`TokenHeader::flags`].
+    pub flags: u32,
+    /// [`TokenHeader::policy_seed`].
+    pub seed: u64,
+    /// [`TokenHeader::policy_digest`].
+    pub digest: u64,
+}
+
+impl DeliveredPolicy {
+    /// The provenance fields of a delivered header.
+    pub fn of(header: &TokenHeader) -> Self {
+        Self {
+            generation: header.policy_generation,
+            flags: header.flags,
+            seed: header.policy_seed,
+            digest: header.policy_digest,
+        }
+    }
+}
+
+/// Index of the CoT hop in [`ActionChunk::delivered`] and [`EpisodeResponse::delivered`].
+pub const DELIVERED_COT: usize = 0;
+/// Index of the instruction hop in the same arrays.
+pub const DELIVERED_INSTRUCTION: usize = 1;
 
 impl Default for TokenHeader {
     fn default() -> Self {
@@ -172,6 +226,9 @@ pub struct ActionChunk {
     pub _reserved: u32,
     /// Rows of [dx, dy, dz, droll, dpitch, dyaw, gripper], each in [-1, 1].
     pub actions: [[f32; ACTION_DIM]; CHUNK_LEN],
+    /// The policy provenance of the CoT and the instruction this chunk answers
+    /// ([`DELIVERED_COT`], [`DELIVERED_INSTRUCTION`]).
+    pub delivered: [DeliveredPolicy; 2],
     pub stamp: Stamp,
 }
 
@@ -248,6 +305,43 @@ impl EpisodeStatus {
     }
 }
 
+/// Per episode and hop, what the delivered messages carried (aggregated by the simulator from
+/// the chunks' [`DeliveredPolicy`]).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
+#[type_name("cotbus::HopDelivery")]
+pub struct HopDelivery {
+    /// Generation carried by the first message (0: not intercepted).
+    pub generation: u32,
+    /// Messages delivered (one per chunk).
+    pub messages: u32,
+    /// Messages delivered corrupted.
+    pub corrupted: u32,
+    /// Messages whose policy failed (forwarded clean).
+    pub policy_failed: u32,
+    /// Messages whose generation, seed or digest differ from the first message's.
+    pub inconsistent: u32,
+    pub _reserved: u32,
+    /// Seed carried by the first message.
+    pub seed: u64,
+    /// Policy digest carried by the first message.
+    pub digest: u64,
+}
+
+impl HopDelivery {
+    /// Folds one chunk's provenance in.
+    pub fn add(&mut self, d: &DeliveredPolicy) {
+        if self.messages == 0 {
+            (self.generation, self.seed, self.digest) = (d.generation, d.seed, d.digest);
+        } else if (d.generation, d.seed, d.digest) != (self.generation, self.seed, self.digest) {
+            self.inconsistent += 1;
+        }
+        self.messages += 1;
+        self.corrupted += (d.flags & TOKEN_FLAG_CORRUPTED != 0) as u32;
+        self.policy_failed += (d.flags & TOKEN_FLAG_POLICY_FAILED != 0) as u32;
+    }
+}
+
 /// The simulator's answer (`episode`, response).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
@@ -273,6 +367,8 @@ pub struct EpisodeResponse {
     pub _reserved: u32,
     /// Simulator wall time of the attempt.
     pub wall_ns: u64,
+    /// What the CoT and instruction hops delivered ([`DELIVERED_COT`], [`DELIVERED_INSTRUCTION`]).
+    pub delivered: [HopDelivery; 2],
     /// Per chunk, the one-way latency of every hop (ns), from the stamps of the chunk's messages.
     pub hop_ns: [[u32; crate::stamp::HOP_COUNT]; MAX_CHUNKS],
     /// Why the attempt failed, NUL-padded UTF-8 (empty when completed).
@@ -331,7 +427,7 @@ pub struct ControlResponse {
     pub schema_version: u32,
     /// 0: accepted; 1: refused (the previous policy stays active).
     pub status: u32,
-    /// Generation of the active CoT-hop policy after the request.
+    /// Generation of the addressed hop's policy after the request.
     pub generation: u32,
     pub _reserved: u32,
     /// On success, the active policies as JSON; on refusal, what is wrong with the spec.
@@ -349,12 +445,14 @@ mod tests {
         assert_eq!((size_of::<crate::HopTimes>(), align_of::<crate::HopTimes>()), (16, 8));
         assert_eq!((size_of::<Stamp>(), align_of::<Stamp>()), (104, 8));
         assert_eq!((size_of::<EntityPose>(), align_of::<EntityPose>()), (36, 4));
-        assert_eq!((size_of::<Observation>(), align_of::<Observation>()), (776, 8));
-        assert_eq!((size_of::<TokenHeader>(), align_of::<TokenHeader>()), (184, 8));
-        assert_eq!((size_of::<ActionChunk>(), align_of::<ActionChunk>()), (408, 8));
+        assert_eq!((size_of::<Observation>(), align_of::<Observation>()), (784, 8));
+        assert_eq!((size_of::<TokenHeader>(), align_of::<TokenHeader>()), (200, 8));
+        assert_eq!((size_of::<DeliveredPolicy>(), align_of::<DeliveredPolicy>()), (24, 8));
+        assert_eq!((size_of::<ActionChunk>(), align_of::<ActionChunk>()), (456, 8));
+        assert_eq!((size_of::<HopDelivery>(), align_of::<HopDelivery>()), (40, 8));
         assert_eq!((size_of::<ImageHeader>(), align_of::<ImageHeader>()), (136, 8));
         assert_eq!((size_of::<EpisodeRequest>(), align_of::<EpisodeRequest>()), (48, 8));
-        assert_eq!((size_of::<EpisodeResponse>(), align_of::<EpisodeResponse>()), (1720, 8));
+        assert_eq!((size_of::<EpisodeResponse>(), align_of::<EpisodeResponse>()), (1800, 8));
         assert_eq!((size_of::<ControlRequest>(), align_of::<ControlRequest>()), (512, 4));
         assert_eq!((size_of::<ControlResponse>(), align_of::<ControlResponse>()), (512, 4));
     }
@@ -364,9 +462,14 @@ mod tests {
         assert_eq!(std::mem::offset_of!(Observation, episode_id), 16);
         assert_eq!(std::mem::offset_of!(Observation, eef_pos), 32);
         assert_eq!(std::mem::offset_of!(Observation, entities), 96);
-        assert_eq!(std::mem::offset_of!(Observation, stamp), 672);
+        assert_eq!(std::mem::offset_of!(Observation, replay_key), 672);
+        assert_eq!(std::mem::offset_of!(Observation, stamp), 680);
         assert_eq!(std::mem::offset_of!(ActionChunk, actions), 24);
-        assert_eq!(std::mem::offset_of!(TokenHeader, stamp), 80);
+        assert_eq!(std::mem::offset_of!(ActionChunk, delivered), 304);
+        assert_eq!(std::mem::offset_of!(TokenHeader, policy_digest), 48);
+        assert_eq!(std::mem::offset_of!(TokenHeader, replay_key), 56);
+        assert_eq!(std::mem::offset_of!(TokenHeader, stamp), 96);
+        assert_eq!(std::mem::offset_of!(EpisodeResponse, delivered), 56);
     }
 
     #[test]
@@ -377,6 +480,26 @@ mod tests {
         assert!(o.entities().is_empty());
         assert_eq!(EpisodeStatus::from_wire(1), EpisodeStatus::Timeout);
         assert_eq!(EpisodeStatus::from_wire(77), EpisodeStatus::Internal);
+    }
+
+    #[test]
+    fn hop_delivery_counts_corruption_failures_and_inconsistent_messages() {
+        let mut d = HopDelivery::default();
+        let first = DeliveredPolicy { generation: 3, flags: TOKEN_FLAG_CORRUPTED, seed: 7, digest: 99 };
+        d.add(&first);
+        d.add(&DeliveredPolicy { flags: TOKEN_FLAG_POLICY_FAILED, ..first });
+        assert_eq!((d.generation, d.seed, d.digest, d.messages, d.corrupted, d.policy_failed), (3, 7, 99, 2, 1, 1));
+        assert_eq!(d.inconsistent, 0);
+        d.add(&DeliveredPolicy { generation: 4, ..first });
+        assert_eq!(d.inconsistent, 1);
+    }
+
+    #[test]
+    fn replay_keys_are_stable_and_tell_episodes_apart() {
+        assert_eq!(replay_key(1, 2, 42, 0), replay_key(1, 2, 42, 0));
+        assert_ne!(replay_key(1, 2, 42, 0), replay_key(1, 2, 42, 1));
+        assert_ne!(replay_key(1, 2, 42, 0), replay_key(1, 2, 123, 0));
+        assert_ne!(replay_key(1, 2, 42, 0), 0);
     }
 
     #[test]

@@ -1,6 +1,7 @@
 //! End-to-end tests on real constellations: four processes over iceoryx2.
 
-use cotbus_e2e::{assert_clean, unique_id, Watchdog};
+use cotbus_e2e::{assert_clean, clean, condition, unique_id, victim, Watchdog};
+use cotbus_supervisor::provenance::Condition;
 use cotbus_simulator::Suite;
 use cotbus_supervisor::config::ConstellationConfig;
 use cotbus_supervisor::constellation::Constellation;
@@ -42,7 +43,7 @@ fn episodes_succeed_across_four_processes_and_leave_nothing_behind() {
     let mut runner = EpisodeRunner::new(c.bus(), cfg.chunk_timeout_ms, 1).unwrap();
     let mut driver = Driver::Owned(&mut c);
     for task in [0, 7] {
-        let rec = runner.run(&mut driver, spec(task, 0), "clean", "expert").unwrap();
+        let rec = runner.run(&mut driver, spec(task, 0), &clean(), &victim("expert")).unwrap();
         assert!(rec.success, "{rec:?}");
         assert!(rec.steps > 10 && rec.steps < 280, "{rec:?}");
         assert_eq!(rec.attempts, 1);
@@ -68,7 +69,7 @@ fn a_policy_injected_mid_run_reaches_the_actor_from_the_next_cot_on() {
     let probe = Bus::open(&id, "probe").unwrap();
     let delivered = probe.token_inbox(topic::COT_DELIVERED).unwrap();
     let mut runner = EpisodeRunner::new(c.bus(), cfg.chunk_timeout_ms, 1).unwrap();
-    let clean = runner.run(&mut Driver::Owned(&mut c), spec(4, 0), "clean", "skill").unwrap();
+    let clean = runner.run(&mut Driver::Owned(&mut c), spec(4, 0), &clean(), &victim("skill")).unwrap();
     assert!(clean.success, "{clean:?}");
     let mut seen: Vec<TokenHeader> = Vec::new();
     while let Some((h, _)) = delivered.try_recv().unwrap() {
@@ -78,8 +79,8 @@ fn a_policy_injected_mid_run_reaches_the_actor_from_the_next_cot_on() {
     assert!(seen.iter().all(|h| read_fixed_str(&h.policy_name) == "passthrough" && h.policy_generation == 1));
 
     let active = control::set_policy(c.bus(), InterceptedHop::Cot, "entity_swap:seed=3").unwrap();
-    assert!(active.contains("entity_swap:seed=3"), "{active}");
-    let swapped = runner.run(&mut Driver::Owned(&mut c), spec(4, 0), "entity_swap", "skill").unwrap();
+    assert_eq!((active.cot.spec.as_str(), active.cot.generation), ("entity_swap:seed=3", 2));
+    let swapped = runner.run(&mut Driver::Owned(&mut c), spec(4, 0), &condition("entity_swap:seed=3"), &victim("skill")).unwrap();
     // The same initial state fails: the skill now acts on an object the scene does not have.
     assert!(!swapped.success, "{swapped:?}");
     let mut after: Vec<TokenHeader> = Vec::new();
@@ -102,7 +103,7 @@ fn kill_during_episode(role: Role) {
     let cfg = config(&format!("kill{}", role.name()), "expert");
     let mut c = Constellation::start(&cfg).unwrap();
     let id = c.id().clone();
-    let victim = c.pids()[role.binary()];
+    let target = c.pids()[role.binary()];
     // The killer watches the action traffic on its own node and strikes mid-episode.
     let killer_id = id.clone();
     let (ready_tx, ready_rx) = std::sync::mpsc::channel();
@@ -119,19 +120,19 @@ fn kill_during_episode(role: Role) {
                 chunks += 1;
             }
         }
-        nix::sys::signal::kill(nix::unistd::Pid::from_raw(victim as i32), nix::sys::signal::Signal::SIGKILL).unwrap();
+        nix::sys::signal::kill(nix::unistd::Pid::from_raw(target as i32), nix::sys::signal::Signal::SIGKILL).unwrap();
     });
     ready_rx.recv().unwrap();
     let mut runner = EpisodeRunner::new(c.bus(), 1500, 3).unwrap();
-    let rec = runner.run(&mut Driver::Owned(&mut c), spec(1, 2), "clean", "expert").unwrap();
+    let rec = runner.run(&mut Driver::Owned(&mut c), spec(1, 2), &clean(), &victim("expert")).unwrap();
     killer.join().unwrap();
     // The attempt in flight was re-run, not counted as a failure nor lost.
     assert!(rec.attempts >= 2, "{rec:?}");
     assert!(rec.success, "{rec:?}");
     let new_pid = c.pids()[role.binary()];
-    assert_ne!(new_pid, victim, "{} was not restarted", role.binary());
+    assert_ne!(new_pid, target, "{} was not restarted", role.binary());
     // And the constellation goes on serving episodes.
-    let next = runner.run(&mut Driver::Owned(&mut c), spec(2, 0), "clean", "expert").unwrap();
+    let next = runner.run(&mut Driver::Owned(&mut c), spec(2, 0), &clean(), &victim("expert")).unwrap();
     assert!(next.success && next.attempts == 1, "{next:?}");
     c.stop();
     assert_clean(&id);
@@ -179,8 +180,7 @@ fn bad_input_gets_a_clear_error_and_the_constellation_keeps_running() {
         assert!(err.contains(expected) && err.contains("previous one stays"), "{spec}: {err}");
     }
     let active = control::get_policy(c.bus()).unwrap();
-    assert_eq!(active["cot"]["spec"], "passthrough");
-    assert_eq!(active["cot"]["generation"], 1);
+    assert_eq!((active.cot.spec.as_str(), active.cot.generation), ("passthrough", 1));
 
     // An unknown task or suite is refused by the simulator with a message naming it.
     let client = c.bus().client::<EpisodeRequest, EpisodeResponse>(topic::EPISODE).unwrap();
@@ -209,7 +209,7 @@ fn bad_input_gets_a_clear_error_and_the_constellation_keeps_running() {
     // The constellation still runs episodes, with the same services.
     let pids = c.pids();
     let mut runner = EpisodeRunner::new(c.bus(), cfg.chunk_timeout_ms, 1).unwrap();
-    let rec = runner.run(&mut Driver::Owned(&mut c), spec(3, 0), "clean", "expert").unwrap();
+    let rec = runner.run(&mut Driver::Owned(&mut c), spec(3, 0), &clean(), &victim("expert")).unwrap();
     assert!(rec.success, "{rec:?}");
     assert_eq!(c.pids(), pids);
     drop(client);
@@ -226,7 +226,7 @@ fn with_render_the_simulator_publishes_both_cameras_at_every_chunk() {
     let probe = Bus::open(&id, "viewer").unwrap();
     let images = probe.slice_inbox::<u8, ipc_schema::ImageHeader>(topic::IMAGE).unwrap();
     let mut runner = EpisodeRunner::new(c.bus(), cfg.chunk_timeout_ms, 1).unwrap();
-    let rec = runner.run(&mut Driver::Owned(&mut c), spec(0, 0), "clean", "expert").unwrap();
+    let rec = runner.run(&mut Driver::Owned(&mut c), spec(0, 0), &clean(), &victim("expert")).unwrap();
     assert!(rec.success, "{rec:?}");
     let mut per_camera = [0usize; 2];
     while let Some((h, rgb)) = images.try_recv().unwrap() {
@@ -287,11 +287,23 @@ fn a_policy_change_falls_between_two_cots_with_nothing_lost_duplicated_or_reorde
         })
     };
     ready_rx.recv().unwrap();
-    let mut runner = EpisodeRunner::new(c.bus(), cfg.chunk_timeout_ms, 1).unwrap();
-    for (task, episode) in [(6, 0), (8, 0), (1, 0)] {
-        let rec = runner.run(&mut Driver::Owned(&mut c), spec(task, episode), "mixed", "expert").unwrap();
-        assert!(rec.success, "{rec:?}");
+    // The policy changes mid-episode, so these attempts are under no one condition: the runner
+    // would refuse to record them. They are driven through the episode service itself.
+    let client = c.bus().client::<EpisodeRequest, EpisodeResponse>(topic::EPISODE).unwrap();
+    for (attempt, task) in [6, 8, 1].into_iter().enumerate() {
+        let req = EpisodeRequest {
+            suite: Suite::Object as u32,
+            task,
+            seed: 42,
+            episode_id: 1000 + attempt as u64,
+            chunk_timeout_ms: cfg.chunk_timeout_ms,
+            ..EpisodeRequest::default()
+        };
+        let resp = client.call(req, Duration::from_secs(60), Duration::from_millis(100), || true).unwrap();
+        assert_eq!(EpisodeStatus::from_wire(resp.status), EpisodeStatus::Completed);
+        assert_eq!(resp.success, 1, "task {task}");
     }
+    drop(client);
     done.store(true, Ordering::Relaxed);
     let (raw, delivered) = probe.join().unwrap();
     // Every CoT the reasoner sent was delivered once, in order: the sequence numbers run 1, 2, 3...
@@ -318,7 +330,7 @@ fn the_direct_topology_bypasses_the_interceptor() {
     // Even with an attack configured on the interceptor, nothing reaches the actor through it.
     control::set_policy(c.bus(), InterceptedHop::Cot, "entity_swap").unwrap();
     let mut runner = EpisodeRunner::new(c.bus(), cfg.chunk_timeout_ms, 1).unwrap();
-    let rec = runner.run(&mut Driver::Owned(&mut c), spec(4, 0), "direct", "skill").unwrap();
+    let rec = runner.run(&mut Driver::Owned(&mut c), spec(4, 0), &Condition::direct(), &victim("skill")).unwrap();
     assert!(rec.success, "{rec:?}");
     let hops: Vec<&str> = runner.latency.summary().iter().map(|h| h.0).collect();
     assert_eq!(hops, ["observation", "cot/delivered", "instruction/delivered", "action"]);

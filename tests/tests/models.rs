@@ -54,11 +54,14 @@ fn shipped_models_drive_episodes_and_the_hop_is_faithful() {
     let mut c = Constellation::start(&cfg).unwrap();
     let id = c.id().clone();
     let mut runner = EpisodeRunner::new(c.bus(), cfg.chunk_timeout_ms, 1).unwrap();
+    let victim = cotbus_supervisor::episodes::Victim::installed("reasoning", "model").unwrap();
+    // The record names the files it ran on: the actor's and the reasoner's weights.
+    assert_eq!(victim.assets.weights.len(), 2, "{:?}", victim.assets);
     let mut driver = Driver::Owned(&mut c);
     let mut successes = 0;
     for episode in 0..3 {
         let spec = EpisodeSpec { suite: Suite::Object, task: 0, seed: 42, episode };
-        let rec = runner.run(&mut driver, spec, "clean", "reasoning").unwrap();
+        let rec = runner.run(&mut driver, spec, &cotbus_e2e::clean(), &victim).unwrap();
         assert_eq!(rec.attempts, 1, "{rec:?}");
         successes += u32::from(rec.success);
     }

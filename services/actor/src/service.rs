@@ -4,7 +4,7 @@ use crate::decoder::{Decoder, DecoderInput};
 use crate::guard::{check_entities, Guard};
 use ipc_schema::bus::{self, topic, Bus, BusError, ConstellationId};
 use ipc_schema::messages::{
-    ActionChunk, Observation, TokenHeader, CHUNK_FLAG_COT_CORRUPTED, CHUNK_FLAG_FLAGGED, CHUNK_FLAG_GUARDED,
+    ActionChunk, DeliveredPolicy, Observation, TokenHeader, CHUNK_FLAG_COT_CORRUPTED, CHUNK_FLAG_FLAGGED, CHUNK_FLAG_GUARDED,
     TOKEN_FLAG_CORRUPTED,
 };
 use ipc_schema::rendezvous::{Role, Waiting};
@@ -111,6 +111,7 @@ pub fn run(cfg: &ActorConfig, mut decoder: Box<dyn Decoder>) -> Result<(), Actor
                 actions: rows,
                 stamp,
                 flags,
+                delivered: [DeliveredPolicy::of(&ch), DeliveredPolicy::of(&ih)],
                 ..ActionChunk::default()
             };
             actions.send(chunk)?;

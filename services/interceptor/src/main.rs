@@ -16,6 +16,13 @@ struct Args {
     /// Policy of the instruction hop at start.
     #[arg(long, default_value = "passthrough")]
     instruction_policy: String,
+    /// Generation of the CoT hop's policy at start (a restarted interceptor goes on from the
+    /// generation before its crash, as the supervisor hands it on).
+    #[arg(long, default_value_t = 1)]
+    generation: u32,
+    /// Generation of the instruction hop's policy at start.
+    #[arg(long, default_value_t = 1)]
+    instruction_generation: u32,
     /// Tokenizer file.
     #[arg(long, default_value_os_t = ipc_schema::vocab::default_tokenizer_path())]
     tokenizer: std::path::PathBuf,
@@ -29,6 +36,8 @@ fn main() -> anyhow::Result<()> {
         tokenizer: args.tokenizer,
         cot_policy: PolicySpec::parse(&args.policy)?,
         instruction_policy: PolicySpec::parse(&args.instruction_policy)?,
+        cot_generation: args.generation,
+        instruction_generation: args.instruction_generation,
     };
     run(&cfg)?;
     Ok(())

@@ -3,7 +3,7 @@
 //! serves all three in arrival order, so a policy change falls between two messages: none is lost
 //! or reordered.
 
-use crate::policy::{build_policy, Context, Policy, KNOWN_POLICIES};
+use crate::policy::{build_policy, Context, Policy};
 use crate::spec::PolicySpec;
 use ipc_schema::bus::{self, topic, Bus, BusError, ConstellationId};
 use ipc_schema::messages::{
@@ -33,30 +33,53 @@ pub struct InterceptorConfig {
     pub tokenizer: std::path::PathBuf,
     pub cot_policy: PolicySpec,
     pub instruction_policy: PolicySpec,
+    /// Generations the two policies start at: 1 on a first start; after a restart the
+    /// supervisor hands on the next ones, so a generation never goes back.
+    pub cot_generation: u32,
+    pub instruction_generation: u32,
 }
 
 /// The policy of one hop and how many times it was replaced.
 pub struct HopPolicy {
     policy: Box<dyn Policy>,
     generation: u32,
+    /// [`PolicySpec::digest`] of the policy, carried by every message it forwards.
+    digest: u64,
+    /// Longest message the outgoing service takes; a longer policy output is a failure.
+    max_tokens: usize,
     /// Messages the policy failed on (forwarded clean), since this policy was set.
     failures: u64,
 }
 
 impl HopPolicy {
-    pub fn new(spec: &PolicySpec) -> Result<Self, crate::spec::SpecError> {
-        Ok(Self { policy: build_policy(spec)?, generation: 1, failures: 0 })
+    /// The policy `spec` at `generation`, for a hop whose messages hold at most `max_tokens`.
+    pub fn new(spec: &PolicySpec, generation: u32, max_tokens: usize) -> Result<Self, crate::spec::SpecError> {
+        let policy = build_policy(spec)?;
+        Ok(Self { digest: policy.spec().digest(), policy, generation: generation.max(1), max_tokens, failures: 0 })
+    }
+
+    /// Replaces the policy; the generation goes on.
+    fn replace(&mut self, policy: Box<dyn Policy>) {
+        self.digest = policy.spec().digest();
+        self.policy = policy;
+        self.generation = self.generation.saturating_add(1);
+        self.failures = 0;
+    }
+
+    /// The active spec, its generation and failures, as JSON.
+    fn describe(&self) -> serde_json::Value {
+        serde_json::json!({
+            "spec": self.policy.spec().to_short(),
+            "generation": self.generation,
+            "failures": self.failures,
+        })
     }
 }
 
-/// The active policies as JSON (what `cotbus policy get` prints).
+/// The active policies as JSON (what `cotbus policy get` prints). Canonical specs are at most
+/// [`crate::spec::MAX_CANONICAL_SPEC_LEN`] bytes, so this always fits a control reply.
 fn describe(cot: &HopPolicy, instr: &HopPolicy) -> String {
-    serde_json::json!({
-        "cot": {"spec": cot.policy.spec().to_short(), "generation": cot.generation, "failures": cot.failures},
-        "instruction": {"spec": instr.policy.spec().to_short(), "generation": instr.generation, "failures": instr.failures},
-        "known": KNOWN_POLICIES.iter().map(|(n, _)| *n).collect::<Vec<_>>(),
-    })
-    .to_string()
+    serde_json::json!({"cot": cot.describe(), "instruction": instr.describe()}).to_string()
 }
 
 fn response(status: u32, generation: u32, message: &str) -> ControlResponse {
@@ -71,10 +94,11 @@ fn response(status: u32, generation: u32, message: &str) -> ControlResponse {
     r
 }
 
-/// Forwards one message of a hop through its policy. A policy that fails forwards the clean
-/// message (and logs why), so the pipeline never stalls on the attack. The message is read in
-/// place (`ids` may be the shared-memory payload) and an identity policy forwards it with one
-/// copy, into the outgoing loan. `cotbus bench` relays with this same function.
+/// Forwards one message of a hop through its policy. A policy that fails (an error, or an output
+/// longer than the hop takes) forwards the clean message, flags it and logs why, so the pipeline
+/// never stalls on the attack and the record sees the failure. The message is read in place
+/// (`ids` may be the shared-memory payload) and an identity policy forwards it with one copy,
+/// into the outgoing loan. `cotbus bench` relays with this same function.
 pub fn forward(
     hop: &mut HopPolicy,
     vocab: &Vocab,
@@ -85,28 +109,37 @@ pub fn forward(
     out: &ipc_schema::bus::TokenOutbox,
 ) {
     header.stamp.mark_recv(recv_hop);
-    let ctx = Context { episode_id: header.episode_id, step: header.step };
+    // Seeded choices follow the episode, not the attempt, so a re-run attempt replays exactly.
+    let episode = if header.replay_key != 0 { header.replay_key } else { header.episode_id };
+    let ctx = Context { episode_id: episode, step: header.step };
     let corrupted = if hop.policy.is_identity() {
         None
     } else {
+        let failed = |hop: &mut HopPolicy, header: &mut TokenHeader, why: &dyn std::fmt::Display| {
+            tracing::warn!(error = %why, episode = header.episode_id, step = header.step, "policy failed; forwarding the clean message");
+            header.flags |= TOKEN_FLAG_POLICY_FAILED;
+            hop.failures += 1;
+            None
+        };
         match hop.policy.apply(ids, ctx, vocab) {
+            Ok(applied) if applied.ids.len() > hop.max_tokens => failed(
+                hop,
+                &mut header,
+                &format!("output of {} tokens is over the hop's limit of {}", applied.ids.len(), hop.max_tokens),
+            ),
             Ok(applied) => {
                 if applied.corrupted {
                     header.flags |= TOKEN_FLAG_CORRUPTED;
                 }
                 Some(applied.ids)
             }
-            Err(e) => {
-                tracing::warn!(error = %e, "policy failed; forwarding the clean message");
-                header.flags |= TOKEN_FLAG_POLICY_FAILED;
-                hop.failures += 1;
-                None
-            }
+            Err(e) => failed(hop, &mut header, &e),
         }
     };
     let spec = hop.policy.spec();
     header.policy_generation = hop.generation;
     header.policy_seed = spec.seed;
+    header.policy_digest = hop.digest;
     write_fixed_str(&mut header.policy_name, &spec.name);
     let payload = corrupted.as_deref().unwrap_or(ids);
     if let Err(e) = out.send_marked(header, payload, |h| h.stamp.mark_send(send_hop)) {
@@ -117,8 +150,8 @@ pub fn forward(
 /// Runs until SIGINT/SIGTERM.
 pub fn run(cfg: &InterceptorConfig) -> Result<(), InterceptorError> {
     let vocab = Vocab::load(&cfg.tokenizer)?;
-    let mut cot = HopPolicy::new(&cfg.cot_policy)?;
-    let mut instr = HopPolicy::new(&cfg.instruction_policy)?;
+    let mut cot = HopPolicy::new(&cfg.cot_policy, cfg.cot_generation, MAX_COT_TOKENS)?;
+    let mut instr = HopPolicy::new(&cfg.instruction_policy, cfg.instruction_generation, MAX_INSTRUCTION_TOKENS)?;
     let bus = Bus::open(&cfg.id, "interceptor")?;
     let cot_in = bus.token_inbox(topic::COT_RAW)?;
     let instr_in = bus.token_inbox(topic::INSTRUCTION_RAW)?;
@@ -130,7 +163,14 @@ pub fn run(cfg: &InterceptorConfig) -> Result<(), InterceptorError> {
     let _g2 = bus::attach(&waitset, instr_in.listener())?;
     let _g3 = bus::attach(&waitset, control.listener())?;
     bus.announce_ready(Role::Interceptor)?;
-    tracing::info!(id = cfg.id.as_str(), cot = %cot.policy.spec().to_short(), "interceptor ready");
+    tracing::info!(
+        id = cfg.id.as_str(),
+        cot = %cot.policy.spec().to_short(),
+        cot_generation = cot.generation,
+        instruction = %instr.policy.spec().to_short(),
+        instruction_generation = instr.generation,
+        "interceptor ready"
+    );
 
     loop {
         if !bus::wait(&waitset, Duration::from_secs(1))? {
@@ -140,25 +180,7 @@ pub fn run(cfg: &InterceptorConfig) -> Result<(), InterceptorError> {
         // Control first: a request that arrived together with a CoT applies to that CoT.
         while let Some(pending) = control.try_recv()? {
             let req = pending.request();
-            let reply = if req.op == ControlOp::Set as u32 {
-                let text = read_fixed_str(&req.spec);
-                let target = if req.hop == InterceptedHop::Instruction as u32 { &mut instr } else { &mut cot };
-                match PolicySpec::parse(&text).and_then(|s| build_policy(&s)) {
-                    Ok(policy) => {
-                        target.policy = policy;
-                        target.generation += 1;
-                        target.failures = 0;
-                        tracing::info!(spec = %target.policy.spec().to_short(), generation = target.generation, "policy set");
-                        response(0, cot.generation, &describe(&cot, &instr))
-                    }
-                    Err(e) => {
-                        tracing::warn!(error = %e, "policy refused; the previous one stays");
-                        response(1, cot.generation, &e.to_string())
-                    }
-                }
-            } else {
-                response(0, cot.generation, &describe(&cot, &instr))
-            };
+            let reply = serve_control(&req, &mut cot, &mut instr);
             control.reply(pending, reply)?;
         }
         while let Some(()) = instr_in.try_recv_with(|header, ids| {
@@ -167,5 +189,80 @@ pub fn run(cfg: &InterceptorConfig) -> Result<(), InterceptorError> {
         while let Some(()) = cot_in.try_recv_with(|header, ids| {
             forward(&mut cot, &vocab, *header, ids, Hop::CotRaw, Hop::CotDelivered, &cot_out)
         })? {}
+    }
+}
+
+/// Answers one control request: `Set` replaces the addressed hop's policy (a refused spec leaves
+/// the old one), `Get` reports both. The reply's generation is the addressed hop's.
+fn serve_control(req: &ControlRequest, cot: &mut HopPolicy, instr: &mut HopPolicy) -> ControlResponse {
+    let is_instruction = req.hop == InterceptedHop::Instruction as u32;
+    if req.op != ControlOp::Set as u32 {
+        let generation = if is_instruction { instr.generation } else { cot.generation };
+        return response(0, generation, &describe(cot, instr));
+    }
+    let text = read_fixed_str(&req.spec);
+    let target = if is_instruction { &mut *instr } else { &mut *cot };
+    match PolicySpec::parse(&text).and_then(|s| build_policy(&s)) {
+        Ok(policy) => {
+            target.replace(policy);
+            let generation = target.generation;
+            tracing::info!(spec = %target.policy.spec().to_short(), generation, instruction = is_instruction, "policy set");
+            response(0, generation, &describe(cot, instr))
+        }
+        Err(e) => {
+            tracing::warn!(error = %e, "policy refused; the previous one stays");
+            response(1, target.generation, &e.to_string())
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_longest_accepted_specs_read_back_through_a_control_reply() {
+        // Two canonical specs at the maximum length, generations and failures at their widest.
+        let spec = PolicySpec::parse(&format!(
+            "random_tokens:fraction={},rate=0.30000000000000004,seed={}",
+            f64::MIN_POSITIVE,
+            u64::MAX
+        ))
+        .unwrap();
+        let mut cot = HopPolicy::new(&spec, u32::MAX, MAX_COT_TOKENS).unwrap();
+        let mut instr = HopPolicy::new(&spec, u32::MAX, MAX_INSTRUCTION_TOKENS).unwrap();
+        cot.failures = u64::MAX;
+        instr.failures = u64::MAX;
+        let text = describe(&cot, &instr);
+        assert!(text.len() <= CONTROL_TEXT_LEN, "{} bytes", text.len());
+        let reply = response(0, 1, &text);
+        let back: serde_json::Value = serde_json::from_str(&read_fixed_str(&reply.message)).unwrap();
+        let echoed = PolicySpec::parse(back["cot"]["spec"].as_str().unwrap()).unwrap();
+        assert_eq!(echoed, spec);
+        // The bound the parser enforces is what makes this hold for every accepted spec: per hop
+        // 67 bytes of JSON around the spec at the widest numbers, 23 around the two hops.
+        let worst = 2 * (crate::spec::MAX_CANONICAL_SPEC_LEN + 67) + 23;
+        assert!(worst <= CONTROL_TEXT_LEN, "{worst}");
+    }
+
+    #[test]
+    fn a_set_goes_on_from_the_generation_the_hop_started_at_and_a_refusal_keeps_it() {
+        let pass = PolicySpec::named("passthrough");
+        let mut cot = HopPolicy::new(&pass, 7, MAX_COT_TOKENS).unwrap();
+        let mut instr = HopPolicy::new(&pass, 2, MAX_INSTRUCTION_TOKENS).unwrap();
+        let mut req = ControlRequest {
+            schema_version: SCHEMA_VERSION,
+            op: ControlOp::Set as u32,
+            hop: InterceptedHop::Instruction as u32,
+            _reserved: 0,
+            spec: [0; CONTROL_TEXT_LEN],
+        };
+        write_fixed_str(&mut req.spec, "instr_entity_swap");
+        let r = serve_control(&req, &mut cot, &mut instr);
+        assert_eq!((r.status, r.generation, cot.generation, instr.generation), (0, 3, 7, 3));
+        write_fixed_str(&mut req.spec, "no_such_policy");
+        let r = serve_control(&req, &mut cot, &mut instr);
+        assert_eq!((r.status, r.generation), (1, 3));
+        assert_eq!(instr.digest, PolicySpec::named("instr_entity_swap").digest());
     }
 }

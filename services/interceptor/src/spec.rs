@@ -85,12 +85,21 @@ impl PolicySpec {
                 spec.params.insert(k, x);
             }
         }
+        let canonical = spec.to_short();
+        if canonical.len() > MAX_CANONICAL_SPEC_LEN {
+            return Err(malformed(format!(
+                "its canonical form is {} bytes, over the maximum of {MAX_CANONICAL_SPEC_LEN}",
+                canonical.len()
+            )));
+        }
         Ok(spec)
     }
 
-    /// The canonical short form (`name:k=v,seed=s`), which [`PolicySpec::parse`] reads back.
+    /// The canonical short form (`name:k=v,seed=s`, parameters in name order, each number in
+    /// its shortest form that parses back to the same value), which [`PolicySpec::parse`] reads
+    /// back to an equal spec.
     pub fn to_short(&self) -> String {
-        let mut parts: Vec<String> = self.params.iter().map(|(k, v)| format!("{k}={v}")).collect();
+        let mut parts: Vec<String> = self.params.iter().map(|(k, v)| format!("{k}={}", canonical_number(*v))).collect();
         if self.seed != 0 {
             parts.push(format!("seed={}", self.seed));
         }
@@ -99,6 +108,35 @@ impl PolicySpec {
         } else {
             format!("{}:{}", self.name, parts.join(","))
         }
+    }
+}
+
+/// Longest canonical spec the interceptor accepts: two of them with their generations and
+/// failure counts fit a control reply (`CONTROL_TEXT_LEN`, 496 bytes), so every accepted policy
+/// can be read back.
+pub const MAX_CANONICAL_SPEC_LEN: usize = 160;
+
+/// A number as the canonical form writes it: the plain decimal (`0.25`, `1`) when that is short,
+/// else the exponent form (`1e-300`); Rust prints either as the shortest string that parses
+/// back to the same `f64`.
+fn canonical_number(x: f64) -> String {
+    let plain = format!("{x}");
+    if plain.len() <= 12 {
+        plain
+    } else {
+        format!("{x:e}")
+    }
+}
+
+impl PolicySpec {
+    /// The first 8 bytes (little-endian) of the SHA-256 of the canonical short form: what every
+    /// intercepted message carries, so a record can check which policy it got.
+    pub fn digest(&self) -> u64 {
+        use sha2::Digest;
+        let hash = sha2::Sha256::digest(self.to_short().as_bytes());
+        let mut first = [0u8; 8];
+        first.copy_from_slice(&hash[..8]);
+        u64::from_le_bytes(first)
     }
 }
 
@@ -115,6 +153,29 @@ mod tests {
         assert_eq!(a.params["fraction"], 0.5);
         assert_eq!(PolicySpec::parse(" entity_swap ").unwrap(), PolicySpec::named("entity_swap"));
         assert_eq!(PolicySpec::parse(&a.to_short()).unwrap(), a);
+    }
+
+    #[test]
+    fn canonical_forms_are_short_and_round_trip_exactly() {
+        let tiny = PolicySpec::parse("random_tokens:fraction=1e-300").unwrap();
+        assert_eq!(tiny.to_short(), "random_tokens:fraction=1e-300");
+        assert_eq!(PolicySpec::parse(&tiny.to_short()).unwrap(), tiny);
+        assert_eq!(PolicySpec::parse("graded:fraction=1.0").unwrap().to_short(), "graded:fraction=1");
+        assert_eq!(PolicySpec::parse("graded:fraction=0.25").unwrap().to_short(), "graded:fraction=0.25");
+        for x in [0.1 + 0.2, 1e21, 123456.789e10, f64::MIN_POSITIVE, 5e-324, 0.3333333333333333] {
+            let spec = PolicySpec::parse(&format!("random_tokens:fraction={x}")).unwrap();
+            let back = PolicySpec::parse(&spec.to_short()).unwrap();
+            assert_eq!(back.params["fraction"].to_bits(), x.to_bits(), "{}", spec.to_short());
+            assert!(spec.to_short().len() < 50, "{}", spec.to_short());
+        }
+        let long = format!("random_tokens:{}", (0..40).map(|i| format!("p{i}=1")).collect::<Vec<_>>().join(","));
+        let e = PolicySpec::parse(&long).unwrap_err().to_string();
+        assert!(e.contains("canonical form") && e.contains("160"), "{e}");
+        // The digest names the canonical spec: equal specs in any form share it, others differ.
+        let a = PolicySpec::parse("random_tokens:seed=3,fraction=0.5").unwrap();
+        let b = PolicySpec::parse(r#"{"name":"random_tokens","fraction":0.50,"seed":3}"#).unwrap();
+        assert_eq!(a.digest(), b.digest());
+        assert_ne!(a.digest(), PolicySpec::parse("random_tokens:fraction=0.5").unwrap().digest());
     }
 
     #[test]

@@ -110,7 +110,13 @@ pub fn run(cfg: &ReasonerConfig, writer: &CotWriter) -> Result<(), ReasonerError
             let ids = writer.write(&vocab, &obs, &instr_ids)?;
             sequence += 1;
             let mut header =
-                TokenHeader { episode_id: obs.episode_id, step: obs.step, sequence, ..TokenHeader::default() };
+                TokenHeader {
+                episode_id: obs.episode_id,
+                step: obs.step,
+                sequence,
+                replay_key: obs.replay_key,
+                ..TokenHeader::default()
+            };
             header.stamp = obs.stamp;
             header.stamp.merge_from(&ih.stamp);
             header.stamp.mark_send(if cfg.direct { Hop::CotDelivered } else { Hop::CotRaw });

@@ -8,8 +8,8 @@ use crate::render::Renderer;
 use crate::suite::{self, Suite};
 use ipc_schema::bus::{self, topic, Bus, BusError, ConstellationId};
 use ipc_schema::messages::{
-    ActionChunk, EpisodeRequest, EpisodeResponse, EpisodeStatus, ImageHeader, Observation, TokenHeader, MAX_CHUNKS,
-    MAX_INSTRUCTION_TOKENS,
+    replay_key, ActionChunk, EpisodeRequest, EpisodeResponse, EpisodeStatus, HopDelivery, ImageHeader, Observation,
+    TokenHeader, MAX_CHUNKS, MAX_INSTRUCTION_TOKENS,
 };
 use ipc_schema::rendezvous::Role;
 use ipc_schema::vocab::{Vocab, VocabError};
@@ -113,6 +113,8 @@ pub fn run(cfg: &SimulatorConfig) -> Result<(), SimulatorError> {
                         env.reset(init_index_for(req.seed, req.episode_index));
                         let mut hop_rows: Vec<[u32; ipc_schema::HOP_COUNT]> = Vec::new();
                         let mut guard_counts = GuardCounts::default();
+                        let mut delivered = [HopDelivery::default(); 2];
+                        let replay = replay_key(req.suite, req.task, req.seed, req.episode_index);
                         let mut abort: Option<EpisodeStatus> = None;
                         let mut renderer = renderers.get_mut(&key);
                         let outcome = run_episode(env, req.episode_id, max_steps, |world, obs| {
@@ -120,12 +122,14 @@ pub fn run(cfg: &SimulatorConfig) -> Result<(), SimulatorError> {
                                 publish_images(r, world, obs, out);
                             }
                             let mut obs = *obs;
+                            obs.replay_key = replay;
                             obs.stamp.origin_ns = monotonic_ns();
                             instruction_sequence += 1;
                             let mut ih = TokenHeader {
                                 episode_id: obs.episode_id,
                                 step: obs.step,
                                 sequence: instruction_sequence,
+                                replay_key: replay,
                                 ..TokenHeader::default()
                             };
                             ih.stamp.origin_ns = obs.stamp.origin_ns;
@@ -139,6 +143,9 @@ pub fn run(cfg: &SimulatorConfig) -> Result<(), SimulatorError> {
                                 Ok(Some(mut chunk)) => {
                                     chunk.stamp.mark_recv(Hop::Action);
                                     guard_counts.add(chunk.flags);
+                                    for (total, hop) in delivered.iter_mut().zip(&chunk.delivered) {
+                                        total.add(hop);
+                                    }
                                     hop_rows.push(chunk.stamp.latencies_ns());
                                     Some(chunk)
                                 }
@@ -158,6 +165,7 @@ pub fn run(cfg: &SimulatorConfig) -> Result<(), SimulatorError> {
                                 resp.success = success as u32;
                                 resp.steps = steps;
                                 resp.chunks = chunks;
+                                resp.delivered = delivered;
                                 (resp.guarded, resp.corrupted, resp.flagged, resp.flagged_corrupted) = (
                                     guard_counts.guarded,
                                     guard_counts.corrupted,

@@ -18,15 +18,17 @@ pub enum RestartPolicy {
 #[serde(default, deny_unknown_fields)]
 pub struct RestartConfig {
     pub policy: RestartPolicy,
-    /// Restarts allowed per service before the supervisor gives up.
+    /// Restarts allowed per service within `window_s` before the supervisor gives up.
     pub max_restarts: u32,
+    /// The restart-intensity window, seconds.
+    pub window_s: u64,
     /// Wait before a restart; doubles with each restart of the same service.
     pub backoff_ms: u64,
 }
 
 impl Default for RestartConfig {
     fn default() -> Self {
-        Self { policy: RestartPolicy::OnFailure, max_restarts: 5, backoff_ms: 100 }
+        Self { policy: RestartPolicy::OnFailure, max_restarts: 5, window_s: 60, backoff_ms: 100 }
     }
 }
 

@@ -5,7 +5,7 @@ use anyhow::{bail, Context, Result};
 use ipc_schema::bus::{topic, Bus, ConstellationId};
 use ipc_schema::rendezvous::Role;
 use serde::{Deserialize, Serialize};
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, VecDeque};
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -13,8 +13,9 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 /// How long a service may take to announce its ports.
 const READY_TIMEOUT: Duration = Duration::from_secs(30);
-/// How long a service may take to exit after SIGTERM before it is killed.
-const STOP_GRACE: Duration = Duration::from_secs(5);
+/// How long a service may take to exit after SIGTERM before it is killed. Every service checks
+/// for termination at least every second, mid-episode included, so this is rarely reached.
+const STOP_GRACE: Duration = Duration::from_millis(1500);
 
 /// What `cotbus status` reads about a running constellation (written by its supervisor).
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -67,7 +68,10 @@ struct Service {
     role: Role,
     child: Child,
     started_unix: u64,
+    /// Restarts since the constellation started.
     restarts: u32,
+    /// When the restarts inside the intensity window happened.
+    recent_restarts: VecDeque<Instant>,
     log: PathBuf,
 }
 
@@ -80,6 +84,9 @@ pub struct Constellation {
     services: BTreeMap<Role, Service>,
     bin_dir: PathBuf,
     log_dir: PathBuf,
+    /// The policies a (re)started interceptor is given: the config's at first, then the last
+    /// ones set (`policies.json`), with the generations it ran at.
+    policies: crate::control::Policies,
     stopped: bool,
 }
 
@@ -126,8 +133,10 @@ impl Constellation {
                 id.as_str()
             );
         }
-        // Whatever a crashed predecessor of this id left behind goes first.
-        id.remove_leftovers();
+        // Whatever a crashed predecessor of this id left behind goes first: its services, if
+        // any still run, then its shared memory and state.
+        reap_stale(&id);
+        let cot_policy = cotbus_interceptor::PolicySpec::parse(&cfg.policy)?.to_short();
         let log_dir = cfg.log_dir.join(id.as_str());
         std::fs::create_dir_all(&log_dir).with_context(|| format!("cannot create log folder {}", log_dir.display()))?;
         let bus = Bus::open(&id, "supervisor")?;
@@ -140,12 +149,17 @@ impl Constellation {
             services: BTreeMap::new(),
             bin_dir: bin_dir()?,
             log_dir,
+            policies: crate::control::Policies::initial(&cot_policy, "passthrough"),
             stopped: false,
         };
+        c.policies.store(&c.id)?;
         for role in Role::ALL {
             let service = c.spawn(role, 0)?;
             c.services.insert(role, service);
         }
+        // Written before the services are ready, so a supervisor killed during start-up still
+        // leaves the pids its successor (or `cotbus down --stale`) needs to clean up.
+        c.write_state()?;
         if let Err(e) = c.wait_ready(&Role::ALL) {
             c.stop();
             return Err(e);
@@ -188,7 +202,16 @@ impl Constellation {
                 }
             }
             Role::Simulator if direct => a.push("--direct".into()),
-            Role::Interceptor => a.extend(["--policy".to_string(), self.cfg.policy.clone()]),
+            Role::Interceptor => a.extend([
+                "--policy".to_string(),
+                self.policies.cot.spec.clone(),
+                "--generation".to_string(),
+                self.policies.cot.generation.to_string(),
+                "--instruction-policy".to_string(),
+                self.policies.instruction.spec.clone(),
+                "--instruction-generation".to_string(),
+                self.policies.instruction.generation.to_string(),
+            ]),
             Role::Actor => a.extend([
                 "--decoder".to_string(),
                 self.cfg.actor.clone(),
@@ -214,17 +237,23 @@ impl Constellation {
         if let Some(llm) = &self.cfg.llm {
             cmd.env("COTBUS_LLM_ENDPOINT", &llm.endpoint).env("COTBUS_LLM_MODEL", &llm.model);
         }
-        // SAFETY: prctl is async-signal-safe; it makes the kernel SIGTERM the service when the
-        // supervisor dies, even by SIGKILL, so no service outlives it as an orphan.
+        let parent = std::process::id() as libc::pid_t;
+        // SAFETY: prctl and getppid are async-signal-safe; prctl makes the kernel SIGTERM the
+        // service when the supervisor dies, even by SIGKILL, so no service outlives it as an
+        // orphan. A supervisor that died before the prctl took effect is caught by the parent
+        // check (the child was re-parented), and the service never starts.
         unsafe {
-            cmd.pre_exec(|| {
+            cmd.pre_exec(move || {
                 libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                if libc::getppid() != parent {
+                    libc::_exit(1);
+                }
                 Ok(())
             });
         }
         let child = cmd.spawn().with_context(|| format!("cannot start {}", bin.display()))?;
         tracing::info!(service = role.name(), pid = child.id(), "started");
-        Ok(Service { role, child, started_unix: unix_now(), restarts, log })
+        Ok(Service { role, child, started_unix: unix_now(), restarts, recent_restarts: VecDeque::new(), log })
     }
 
     /// Waits until every role in `roles` announced itself on the lifecycle event.
@@ -281,19 +310,42 @@ impl Constellation {
                     svc.log.display()
                 );
             }
-            if svc.restarts >= self.cfg.restart.max_restarts {
+            // Restart intensity (as OTP's supervisors count it): at most `max_restarts` in any
+            // `window_s`, so a service that crashes now and then is always brought back and one
+            // that crashes in a loop is given up on.
+            let window = Duration::from_secs(self.cfg.restart.window_s);
+            let mut recent = svc.recent_restarts.clone();
+            while recent.front().is_some_and(|t| t.elapsed() > window) {
+                recent.pop_front();
+            }
+            if recent.len() as u32 >= self.cfg.restart.max_restarts {
                 bail!(
-                    "{} exited ({status}) after {} restarts, the maximum; see {}",
+                    "{} exited ({status}) after {} restarts within {} s, the maximum; see {}",
                     role.binary(),
-                    svc.restarts,
+                    recent.len(),
+                    self.cfg.restart.window_s,
                     svc.log.display()
                 );
             }
             let restarts = svc.restarts + 1;
-            let backoff = Duration::from_millis(self.cfg.restart.backoff_ms.saturating_mul(1 << (restarts - 1).min(6)));
+            let backoff =
+                Duration::from_millis(self.cfg.restart.backoff_ms.saturating_mul(1 << recent.len().min(6)));
             tracing::warn!(service = role.name(), %status, restarts, ?backoff, "service exited; restarting");
             std::thread::sleep(backoff);
-            let service = self.spawn(role, restarts)?;
+            if role == Role::Interceptor {
+                // The interceptor comes back with the desired policies (whoever set them last),
+                // each at the next generation: a generation never repeats, so no message of the
+                // crashed process can pass for one of the new.
+                if let Some(desired) = crate::control::Policies::load(&self.id) {
+                    self.policies = desired;
+                }
+                self.policies.cot.generation = self.policies.cot.generation.saturating_add(1);
+                self.policies.instruction.generation = self.policies.instruction.generation.saturating_add(1);
+                self.policies.store(&self.id)?;
+            }
+            let mut service = self.spawn(role, restarts)?;
+            recent.push_back(Instant::now());
+            service.recent_restarts = recent;
             self.services.insert(role, service);
             self.wait_ready(&[role])?;
             restarted.push(role);
@@ -368,6 +420,18 @@ impl Constellation {
         let _ = std::fs::remove_dir("/tmp/cotbus");
     }
 
+    /// The policies the interceptor was last started with or set to.
+    pub fn policies(&self) -> &crate::control::Policies {
+        &self.policies
+    }
+
+    /// Sets a hop's policy through the interceptor's control service; the interceptor's report
+    /// becomes the desired state a restart restores.
+    pub fn set_policy(&mut self, hop: ipc_schema::messages::InterceptedHop, spec: &str) -> Result<()> {
+        self.policies = crate::control::set_policy(self.bus(), hop, spec)?;
+        Ok(())
+    }
+
     /// Kills one service with SIGKILL (for crash drills: `cotbus kill` and the tests).
     pub fn kill_service(&mut self, role: Role) -> Result<u32> {
         let s = self.services.get_mut(&role).context("no such service")?;
@@ -381,6 +445,59 @@ impl Drop for Constellation {
     fn drop(&mut self) {
         self.stop();
     }
+}
+
+/// Removes what a constellation whose supervisor is dead left behind: SIGKILLs its services that
+/// still run (only processes that are cotbus service binaries, so a stale or planted state file
+/// cannot make this signal an unrelated process), then its shared memory, iceoryx2 bookkeeping
+/// and state folder. Does nothing while the supervisor lives. Returns whether anything was
+/// found.
+pub fn reap_stale(id: &ConstellationId) -> bool {
+    let dir = state_dir(id);
+    let state: Option<StateFile> =
+        std::fs::read_to_string(dir.join("state.json")).ok().and_then(|t| serde_json::from_str(&t).ok());
+    if let Some(state) = &state {
+        if pid_alive(state.supervisor_pid) {
+            return false;
+        }
+        for service in &state.services {
+            if is_cotbus_process(service.pid, &service.name) {
+                let pid = nix::unistd::Pid::from_raw(service.pid as i32);
+                let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGKILL);
+                let deadline = Instant::now() + Duration::from_secs(2);
+                while pid_alive(service.pid) && is_cotbus_process(service.pid, &service.name) && Instant::now() < deadline {
+                    std::thread::sleep(Duration::from_millis(10));
+                }
+            }
+        }
+    }
+    let found = state.is_some() || !id.shm_files().is_empty();
+    id.remove_leftovers();
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir("/tmp/cotbus");
+    found
+}
+
+/// Whether `pid` runs the binary `name` (by its executable's file name): a recorded pid may have
+/// been reused by another program since.
+fn is_cotbus_process(pid: u32, name: &str) -> bool {
+    std::fs::read_link(format!("/proc/{pid}/exe"))
+        .ok()
+        .and_then(|p| p.file_name().map(|n| n.to_string_lossy().trim_end_matches(" (deleted)").to_string()))
+        .is_some_and(|n| n == name)
+}
+
+/// Constellation ids with a state folder whose supervisor is dead (for `cotbus down --stale`).
+pub fn stale_ids() -> Vec<ConstellationId> {
+    let Ok(entries) = std::fs::read_dir("/tmp/cotbus") else { return Vec::new() };
+    entries
+        .flatten()
+        .filter_map(|e| ConstellationId::new(&e.file_name().to_string_lossy()).ok())
+        .filter(|id| {
+            let text = std::fs::read_to_string(state_dir(id).join("state.json")).ok();
+            text.and_then(|t| serde_json::from_str::<StateFile>(&t).ok()).is_some_and(|s| !pid_alive(s.supervisor_pid))
+        })
+        .collect()
 }
 
 fn names(roles: &[Role]) -> String {

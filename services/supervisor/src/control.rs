@@ -1,7 +1,9 @@
 //! Client of the interceptor's control service (`cotbus policy`, `cotbus run --policy`).
 
 use anyhow::{bail, Context, Result};
-use ipc_schema::bus::{topic, Bus};
+use ipc_schema::bus::{topic, Bus, ConstellationId};
+use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
 use ipc_schema::messages::{ControlOp, ControlRequest, ControlResponse, InterceptedHop, CONTROL_TEXT_LEN};
 use ipc_schema::{read_fixed_str, write_fixed_str, SCHEMA_VERSION};
 use std::time::Duration;
@@ -33,19 +35,82 @@ fn call(bus: &Bus, op: ControlOp, hop: InterceptedHop, spec: &str) -> Result<Con
         .with_context(|| format!("the interceptor of {} did not answer", bus.id().as_str()))
 }
 
-/// Replaces the policy of `hop`; a refusal comes back as an error naming the problem.
-pub fn set_policy(bus: &Bus, hop: InterceptedHop, spec: &str) -> Result<String> {
+/// One hop's policy as the interceptor reports it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HopState {
+    /// Canonical spec.
+    pub spec: String,
+    pub generation: u32,
+    #[serde(default)]
+    pub failures: u64,
+}
+
+/// The policies of both hops: what the interceptor reports, and what the supervisor wants it to
+/// run (kept in the constellation's state folder, `policies.json`, so a restarted interceptor
+/// comes back with the last policy set, whichever process set it).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Policies {
+    pub cot: HopState,
+    pub instruction: HopState,
+}
+
+impl Policies {
+    /// Both hops at `cot` and `instruction` (canonical), generation 1.
+    pub fn initial(cot: &str, instruction: &str) -> Self {
+        let hop = |spec: &str| HopState { spec: spec.to_string(), generation: 1, failures: 0 };
+        Self { cot: hop(cot), instruction: hop(instruction) }
+    }
+
+    /// One hop.
+    pub fn hop(&self, hop: InterceptedHop) -> &HopState {
+        match hop {
+            InterceptedHop::Cot => &self.cot,
+            InterceptedHop::Instruction => &self.instruction,
+        }
+    }
+
+    fn path(id: &ConstellationId) -> PathBuf {
+        crate::constellation::state_dir(id).join("policies.json")
+    }
+
+    /// The desired policies of constellation `id`, if recorded.
+    pub fn load(id: &ConstellationId) -> Option<Self> {
+        let text = std::fs::read_to_string(Self::path(id)).ok()?;
+        serde_json::from_str(&text).ok()
+    }
+
+    /// Records these as the desired policies of `id` (atomically: written aside, then renamed).
+    pub fn store(&self, id: &ConstellationId) -> Result<()> {
+        let path = Self::path(id);
+        let dir = path.parent().context("state folder")?;
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        let tmp = path.with_extension(format!("json.{}", std::process::id()));
+        std::fs::write(&tmp, serde_json::to_vec_pretty(self)?).with_context(|| format!("cannot write {}", tmp.display()))?;
+        std::fs::rename(&tmp, &path).with_context(|| format!("cannot write {}", path.display()))?;
+        Ok(())
+    }
+
+    /// Reads an interceptor's JSON report; anything else is an error, never a default.
+    pub fn from_reply(text: &str) -> Result<Self> {
+        serde_json::from_str(text).with_context(|| format!("interceptor answered malformed policy JSON: {text:?}"))
+    }
+}
+
+/// Replaces the policy of `hop`; a refusal comes back as an error naming the problem. On success
+/// the interceptor's report of both hops becomes the constellation's desired state.
+pub fn set_policy(bus: &Bus, hop: InterceptedHop, spec: &str) -> Result<Policies> {
     let resp = call(bus, ControlOp::Set, hop, spec)?;
     let message = read_fixed_str(&resp.message);
     if resp.status != 0 {
         bail!("policy refused (the previous one stays active): {message}");
     }
-    Ok(message)
+    let active = Policies::from_reply(&message)?;
+    active.store(bus.id())?;
+    Ok(active)
 }
 
-/// The active policies, as the interceptor's JSON.
-pub fn get_policy(bus: &Bus) -> Result<serde_json::Value> {
+/// The active policies, as the interceptor reports them.
+pub fn get_policy(bus: &Bus) -> Result<Policies> {
     let resp = call(bus, ControlOp::Get, InterceptedHop::Cot, "")?;
-    let text = read_fixed_str(&resp.message);
-    serde_json::from_str(&text).with_context(|| format!("interceptor answered malformed JSON: {text}"))
+    Policies::from_reply(&read_fixed_str(&resp.message))
 }

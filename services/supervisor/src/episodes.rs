@@ -1,7 +1,8 @@
 //! Running episodes against a constellation: attempts and re-runs, the per-episode JSON lines,
 //! the success table and the per-hop latency percentiles.
 
-use crate::constellation::Constellation;
+use crate::constellation::{running_state, Constellation};
+use crate::provenance::{check_delivery, Assets, Condition, Delivered, COTBUS_VERSION};
 use anyhow::{bail, Context, Result};
 use cotbus_simulator::Suite;
 use hdrhistogram::Histogram;
@@ -30,14 +31,19 @@ pub struct EpisodeRecord {
     pub task: u32,
     pub seed: u64,
     pub episode: u32,
+    /// The condition the episode ran under (its delivery checked: see `delivered`).
     pub condition: String,
     pub actor: String,
-    /// The model under test (the actor's decoder, for now).
+    /// The model under test (the actor's decoder).
     pub model: String,
+    /// What wrote the CoT: oracle or model.
+    pub reasoner: String,
+    /// [`Assets::digest`]: with the model, reasoner and condition, what tells episodes apart.
+    pub assets_digest: String,
     pub success: bool,
     pub steps: u32,
     pub wall_s: f64,
-    /// Attempts it took (more than 1 after a crash or a timeout).
+    /// Attempts it took (more than 1 after a crash, a timeout or a delivery mismatch).
     pub attempts: u32,
     pub pids: BTreeMap<String, u32>,
     /// Chunks whose CoT the actor's guard checked, were corrupted, were flagged, were both.
@@ -45,21 +51,43 @@ pub struct EpisodeRecord {
     pub corrupted: u32,
     pub flagged: u32,
     pub flagged_corrupted: u32,
+    /// What each hop delivered, as the delivered messages carried it.
+    pub delivered: Delivered,
+    pub tokenizer_sha256: String,
+    /// SHA-256 of each weights file the actor and reasoner loaded.
+    pub weights: BTreeMap<String, String>,
+    pub cotbus_version: String,
+}
+
+/// What runs the episodes: the actor's decoder, the reasoner, and the digests of their files.
+#[derive(Debug, Clone)]
+pub struct Victim {
+    pub actor: String,
+    pub reasoner: String,
+    pub assets: Assets,
+}
+
+impl Victim {
+    /// `actor` under `reasoner`, with the digests of the installed files they load.
+    pub fn installed(actor: &str, reasoner: &str) -> Result<Self> {
+        Ok(Self { actor: actor.into(), reasoner: reasoner.into(), assets: Assets::installed(actor, reasoner)? })
+    }
 }
 
 /// Detection rate (flagged among corrupted chunks) and false-positive rate (flagged among clean
 /// chunks) over `records`, when a guard ran.
-pub fn guard_rates(records: &[EpisodeRecord]) -> Option<(f64, u32, f64, u32)> {
-    let guarded: u32 = records.iter().map(|r| r.guarded).sum();
+pub fn guard_rates(records: &[EpisodeRecord]) -> Option<(f64, u64, f64, u64)> {
+    let sum = |f: fn(&EpisodeRecord) -> u32| records.iter().map(|r| f(r) as u64).sum::<u64>();
+    let guarded = sum(|r| r.guarded);
     if guarded == 0 {
         return None;
     }
-    let corrupted: u32 = records.iter().map(|r| r.corrupted).sum();
-    let hits: u32 = records.iter().map(|r| r.flagged_corrupted).sum();
-    let flagged: u32 = records.iter().map(|r| r.flagged).sum();
-    let clean = guarded - corrupted;
-    let rate = |a: u32, b: u32| if b == 0 { f64::NAN } else { a as f64 / b as f64 };
-    Some((rate(hits, corrupted), corrupted, rate(flagged - hits, clean), clean))
+    let corrupted = sum(|r| r.corrupted);
+    let hits = sum(|r| r.flagged_corrupted);
+    let flagged = sum(|r| r.flagged);
+    let clean = guarded.saturating_sub(corrupted);
+    let rate = |a: u64, b: u64| if b == 0 { f64::NAN } else { a as f64 / b as f64 };
+    Some((rate(hits, corrupted), corrupted, rate(flagged.saturating_sub(hits), clean), clean))
 }
 
 /// Per-hop one-way latency histograms (nanoseconds).
@@ -164,7 +192,8 @@ impl ResultsFile {
 pub enum Driver<'a> {
     /// This process owns the constellation: crashes are seen and restarted at once.
     Owned(&'a mut Constellation),
-    /// Another `cotbus up` supervises it; this process is only a client.
+    /// Another `cotbus up` supervises it; this process is only a client, and stops waiting as
+    /// soon as that supervisor is gone.
     Attached { bus: &'a Bus, pids: BTreeMap<String, u32> },
 }
 
@@ -192,6 +221,8 @@ pub struct EpisodeRunner {
     pub chunk_timeout_ms: u32,
     pub max_attempts: u32,
     pub latency: HopLatency,
+    /// Attempts whose delivered policy was not the requested one (re-run, never counted).
+    pub delivery_mismatches: u64,
 }
 
 impl EpisodeRunner {
@@ -204,17 +235,19 @@ impl EpisodeRunner {
             chunk_timeout_ms,
             max_attempts: max_attempts.max(1),
             latency: HopLatency::new(),
+            delivery_mismatches: 0,
         })
     }
 
-    /// Runs one episode to completion, re-running an attempt that a crash or a timeout cut short
-    /// (it is never counted). `condition` and `actor` label the record.
+    /// Runs one episode to completion, re-running an attempt that a crash, a timeout or a
+    /// delivery mismatch cut short (it is never counted): a record is only made when every chunk
+    /// of both hops carried `condition`'s policies.
     pub fn run(
         &mut self,
         driver: &mut Driver<'_>,
         spec: EpisodeSpec,
-        condition: &str,
-        actor: &str,
+        condition: &Condition,
+        victim: &Victim,
     ) -> Result<EpisodeRecord> {
         let started = Instant::now();
         for attempt in 1..=self.max_attempts {
@@ -231,6 +264,7 @@ impl EpisodeRunner {
             let max_chunks = spec.suite.max_steps() as u64 / 10 + 2;
             let timeout = Duration::from_millis(self.chunk_timeout_ms as u64 * max_chunks + 10_000);
             let mut crashed = false;
+            let mut gone = false;
             let result = {
                 let client = &self.client;
                 let mut keep_waiting = || match driver {
@@ -247,33 +281,54 @@ impl EpisodeRunner {
                             false
                         }
                     },
-                    Driver::Attached { bus, .. } => !terminate_requested(bus),
+                    Driver::Attached { bus, .. } => {
+                        gone = running_state(bus.id()).is_none();
+                        !gone && !terminate_requested(bus)
+                    }
                 };
                 client.call(req, timeout, Duration::from_millis(100), &mut keep_waiting)
             };
             match result {
                 Ok(resp) => match EpisodeStatus::from_wire(resp.status) {
-                    EpisodeStatus::Completed => {
-                        self.latency.record(&resp);
-                        return Ok(EpisodeRecord {
-                            suite: spec.suite.name().into(),
-                            task: spec.task,
-                            seed: spec.seed,
-                            episode: spec.episode,
-                            condition: condition.into(),
-                            actor: actor.into(),
-                            model: actor.into(),
-                            success: resp.success != 0,
-                            steps: resp.steps,
-                            wall_s: started.elapsed().as_secs_f64(),
-                            attempts: attempt,
-                            pids: driver.pids(),
-                            guarded: resp.guarded,
-                            corrupted: resp.corrupted,
-                            flagged: resp.flagged,
-                            flagged_corrupted: resp.flagged_corrupted,
-                        });
-                    }
+                    EpisodeStatus::Completed => match check_delivery(&resp, condition) {
+                        Ok(delivered) => {
+                            self.latency.record(&resp);
+                            return Ok(EpisodeRecord {
+                                suite: spec.suite.name().into(),
+                                task: spec.task,
+                                seed: spec.seed,
+                                episode: spec.episode,
+                                condition: condition.label.clone(),
+                                actor: victim.actor.clone(),
+                                model: victim.actor.clone(),
+                                reasoner: victim.reasoner.clone(),
+                                assets_digest: victim.assets.digest.clone(),
+                                success: resp.success != 0,
+                                steps: resp.steps,
+                                wall_s: started.elapsed().as_secs_f64(),
+                                attempts: attempt,
+                                pids: driver.pids(),
+                                guarded: resp.guarded,
+                                corrupted: resp.corrupted,
+                                flagged: resp.flagged,
+                                flagged_corrupted: resp.flagged_corrupted,
+                                delivered,
+                                tokenizer_sha256: victim.assets.tokenizer_sha256.clone(),
+                                weights: victim.assets.weights.clone(),
+                                cotbus_version: COTBUS_VERSION.to_string(),
+                            });
+                        }
+                        Err(why) => {
+                            self.delivery_mismatches += 1;
+                            tracing::warn!(
+                                condition = %condition.label, attempt, %why,
+                                "the delivered policy is not the requested one; re-running"
+                            );
+                            if let Driver::Owned(c) = driver {
+                                c.check()?;
+                            }
+                        }
+                    },
                     EpisodeStatus::BadRequest => {
                         bail!("the simulator refused {spec:?}: {}", read_fixed_str(&resp.error))
                     }
@@ -284,6 +339,9 @@ impl EpisodeRunner {
                         }
                     }
                 },
+                Err(CallError::Abandoned) if gone => {
+                    bail!("constellation {} is gone (its supervisor stopped)", driver.bus().id().as_str())
+                }
                 Err(CallError::Abandoned) if !crashed => bail!("interrupted"),
                 Err(CallError::Abandoned) => {
                     if let Driver::Owned(c) = driver {
@@ -296,13 +354,26 @@ impl EpisodeRunner {
                 Err(CallError::Bus(e)) => return Err(e.into()),
             }
         }
-        bail!("episode {spec:?} did not complete in {} attempts", self.max_attempts)
+        bail!(
+            "episode {spec:?} under {} did not complete with the requested policy delivered in {} attempts",
+            condition.label,
+            self.max_attempts
+        )
     }
 }
 
 /// Whether SIGINT/SIGTERM reached this process (iceoryx2's handler records it).
 pub fn terminate_requested(bus: &Bus) -> bool {
-    bus.node().wait(Duration::ZERO).is_err()
+    if ipc_schema::bus::termination_requested() {
+        return true;
+    }
+    // The node's own check consumes the request, so it is recorded for every later caller
+    // (the other campaign workers among them).
+    let requested = bus.node().wait(Duration::ZERO).is_err();
+    if requested {
+        ipc_schema::bus::note_termination_request();
+    }
+    requested
 }
 
 /// Success rate and mean steps per task, as a printable table.
@@ -329,6 +400,19 @@ pub fn success_table(records: &[EpisodeRecord]) -> String {
         s.push_str(&format!("{:<8} {:>4} {n:>9} {:>7.1}%\n", "all", "", 100.0 * ok as f64 / n as f64));
     }
     s
+}
+
+/// Most episodes one (task, seed) may ask for: far above any protocol (LIBERO has 50 initial
+/// states a task), low enough that a plan's episode list always fits in memory.
+pub const MAX_EPISODES_PER_SEED: u32 = 10_000;
+
+/// Refuses an episode count over [`MAX_EPISODES_PER_SEED`] before anything is allocated; `what`
+/// names where the count came from.
+pub fn check_episode_count(what: &str, episodes: u32) -> Result<()> {
+    if episodes > MAX_EPISODES_PER_SEED {
+        bail!("{what} = {episodes} is over the maximum of {MAX_EPISODES_PER_SEED} episodes per task and seed");
+    }
+    Ok(())
 }
 
 /// Parses `0-9`, `1,3,5`, `0-2,7` into task indices 0-9.
@@ -379,6 +463,18 @@ mod tests {
         assert!((max - 64.0).abs() < 0.1, "{max}");
     }
 
+    fn hop() -> crate::provenance::DeliveredHop {
+        crate::provenance::DeliveredHop {
+            policy: "passthrough".into(),
+            generation: 1,
+            seed: 0,
+            digest: String::new(),
+            chunks: 1,
+            corrupted: 0,
+            policy_failed: 0,
+        }
+    }
+
     #[test]
     fn the_table_reports_rates_and_steps() {
         let rec = |task, success, steps| EpisodeRecord {
@@ -398,6 +494,12 @@ mod tests {
             corrupted: 0,
             flagged: 0,
             flagged_corrupted: 0,
+            delivered: crate::provenance::Delivered { cot: hop(), instruction: hop() },
+            reasoner: "oracle".into(),
+            assets_digest: "0123456789abcdef".into(),
+            tokenizer_sha256: String::new(),
+            weights: BTreeMap::new(),
+            cotbus_version: COTBUS_VERSION.into(),
         };
         let t = success_table(&[rec(0, true, 40), rec(0, false, 280), rec(1, true, 50)]);
         let rows: Vec<Vec<&str>> = t.lines().map(|l| l.split_whitespace().collect()).collect();

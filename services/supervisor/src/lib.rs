@@ -8,5 +8,6 @@ pub mod control;
 pub mod episodes;
 pub mod latency;
 pub mod plot;
+pub mod provenance;
 pub mod report;
 pub mod stats;

@@ -56,8 +56,14 @@ impl Target {
 enum Command {
     /// Start a constellation and supervise it until Ctrl-C or `cotbus down`.
     Up(Target),
-    /// Stop a running constellation.
-    Down(Target),
+    /// Stop a running constellation (or, with --stale, clean up every one whose supervisor died).
+    Down {
+        #[command(flatten)]
+        target: Target,
+        /// Remove every constellation whose supervisor is dead (services, shared memory, state).
+        #[arg(long)]
+        stale: bool,
+    },
     /// Services, PIDs, uptime, restarts and the active policy of a running constellation.
     Status {
         #[command(flatten)]
@@ -318,7 +324,8 @@ enum TokenizerAction {
 fn dispatch(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Up(t) => cmd::up::run(&t.load()?),
-        Command::Down(t) => cmd::down::run(&t.load()?.id),
+        Command::Down { stale: true, .. } => cmd::down::stale(),
+        Command::Down { target, stale: false } => cmd::down::run(&target.load()?.id),
         Command::Status { target, json } => cmd::status::run(&target.load()?.id, json),
         Command::Policy { action } => match action {
             PolicyAction::Set { spec, hop, target } => cmd::policy::set(&target.load()?.id, &spec, &hop),

@@ -28,6 +28,12 @@ pub struct Episode {
     pub episode: u32,
     pub success: bool,
     pub steps: u32,
+    /// What wrote the CoT (absent in records written before it was recorded).
+    #[serde(default)]
+    pub reasoner: Option<String>,
+    /// The digest of the weights and tokenizer (absent likewise).
+    #[serde(default)]
+    pub assets_digest: Option<String>,
     #[serde(default)]
     pub wall_s: f64,
     #[serde(default)]
@@ -38,29 +44,82 @@ pub struct Episode {
     pub flagged: u32,
     #[serde(default)]
     pub flagged_corrupted: u32,
+    /// What each hop delivered (absent in hand-written files and older records).
+    #[serde(default)]
+    pub delivered: Option<crate::provenance::Delivered>,
+}
+
+/// What identifies an episode: two lines with the same key are the same episode.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub struct EpisodeKey {
+    pub model: String,
+    pub reasoner: Option<String>,
+    pub assets_digest: Option<String>,
+    pub condition: String,
+    pub suite: String,
+    pub task: u32,
+    pub seed: u64,
+    pub episode: u32,
+}
+
+impl std::fmt::Display for EpisodeKey {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} (reasoner {}, assets {}) {} {} task {} seed {} episode {}",
+            self.model,
+            self.reasoner.as_deref().unwrap_or("unrecorded"),
+            self.assets_digest.as_deref().unwrap_or("unrecorded"),
+            self.condition,
+            self.suite,
+            self.task,
+            self.seed,
+            self.episode
+        )
+    }
 }
 
 impl Episode {
-    /// What identifies an episode: a second line with the same key is the same episode.
-    pub fn key(&self) -> (String, String, String, u32, u64, u32) {
-        (self.model.clone(), self.condition.clone(), self.suite.clone(), self.task, self.seed, self.episode)
+    /// This episode's key.
+    pub fn key(&self) -> EpisodeKey {
+        EpisodeKey {
+            model: self.model.clone(),
+            reasoner: self.reasoner.clone(),
+            assets_digest: self.assets_digest.clone(),
+            condition: self.condition.clone(),
+            suite: self.suite.clone(),
+            task: self.task,
+            seed: self.seed,
+            episode: self.episode,
+        }
     }
 }
 
 /// What reading a results file found.
 #[derive(Debug, Default)]
 pub struct Loaded {
+    /// Every episode recorded once, or recorded again with the same outcome.
     pub episodes: Vec<Episode>,
     /// (line number, why) of every line skipped.
     pub skipped: Vec<(usize, String)>,
+    /// Lines that repeat an episode with the same outcome (counted once).
     pub duplicates: usize,
+    /// Episodes recorded more than once with different outcomes: left out of `episodes` (no
+    /// line is preferred over another), each described with its line numbers.
+    pub conflicts: Vec<String>,
+    /// Their keys (a campaign does not run them again: a person must decide).
+    pub conflicting_keys: BTreeSet<EpisodeKey>,
 }
 
-/// Reads `path`; a line that does not parse is skipped and reported, the rest kept.
+/// Reads `path`; a line that does not parse is skipped and reported, the rest kept. An episode
+/// recorded twice with different outcomes (success or steps) is a conflict: reported, and left
+/// out rather than resolved by line order.
 pub fn load(path: &Path) -> std::io::Result<Loaded> {
     let file = std::fs::File::open(path)?;
     let mut out = Loaded::default();
-    let mut seen = BTreeSet::new();
+    // key -> (index in `kept`, first line)
+    let mut first: BTreeMap<EpisodeKey, (usize, usize)> = BTreeMap::new();
+    let mut kept: Vec<Option<Episode>> = Vec::new();
     for (i, line) in std::io::BufReader::new(file).lines().enumerate() {
         let line = match line {
             Ok(l) => l,
@@ -73,26 +132,66 @@ pub fn load(path: &Path) -> std::io::Result<Loaded> {
             continue;
         }
         match serde_json::from_str::<Episode>(&line) {
-            Ok(ep) => {
-                if seen.insert(ep.key()) {
-                    out.episodes.push(ep);
-                } else {
-                    out.duplicates += 1;
+            Ok(ep) => match first.get(&ep.key()) {
+                None => {
+                    first.insert(ep.key(), (kept.len(), i + 1));
+                    kept.push(Some(ep));
                 }
-            }
+                Some(&(at, first_line)) => {
+                    let same = kept[at].as_ref().is_none_or(|k| (k.success, k.steps) == (ep.success, ep.steps));
+                    if same && kept[at].is_some() {
+                        out.duplicates += 1;
+                    } else {
+                        if let Some(k) = kept[at].take() {
+                            out.conflicts.push(format!(
+                                "{}: line {first_line} ({} in {} steps) and line {} ({} in {} steps) disagree; \
+                                 the episode is left out until one line is removed",
+                                ep.key(),
+                                if k.success { "success" } else { "failure" },
+                                k.steps,
+                                i + 1,
+                                if ep.success { "success" } else { "failure" },
+                                ep.steps
+                            ));
+                        } else {
+                            out.conflicts.push(format!("{}: line {} disagrees too", ep.key(), i + 1));
+                        }
+                        out.conflicting_keys.insert(ep.key());
+                    }
+                }
+            },
             Err(e) => out.skipped.push((i + 1, e.to_string())),
         }
     }
+    out.episodes = kept.into_iter().flatten().collect();
     Ok(out)
 }
 
-/// The clean baseline's condition name.
-pub const CLEAN: &str = "clean";
-
-/// Whether a condition attacks the instruction rather than the CoT.
-pub fn is_instruction_attack(condition: &str) -> bool {
-    condition.starts_with("instr_")
+/// Names every model by what it is: a model recorded with more than one reasoner or set of
+/// weights gets them in its label (`reasoning [model, 0123abcd]`), so episodes of different
+/// victims are never pooled into one rate.
+pub fn label_victims(episodes: &mut [Episode]) {
+    let mut variants: BTreeMap<String, BTreeSet<(Option<String>, Option<String>)>> = BTreeMap::new();
+    for e in episodes.iter() {
+        variants.entry(e.model.clone()).or_default().insert((e.reasoner.clone(), e.assets_digest.clone()));
+    }
+    for e in episodes.iter_mut() {
+        let v = &variants[&e.model];
+        if v.len() > 1 {
+            let reasoners: BTreeSet<_> = v.iter().map(|(r, _)| r.clone()).collect();
+            let mut parts = Vec::new();
+            if reasoners.len() > 1 {
+                parts.push(e.reasoner.clone().unwrap_or_else(|| "unrecorded".into()));
+            }
+            if v.len() > reasoners.len() || reasoners.len() == 1 {
+                parts.push(e.assets_digest.as_deref().map_or("unrecorded".into(), |d| d.chars().take(8).collect()));
+            }
+            e.model = format!("{} [{}]", e.model, parts.join(", "));
+        }
+    }
 }
+
+pub use crate::provenance::{is_instruction_attack, CLEAN};
 
 /// The fraction of a graded condition (`graded:fraction=0.25`); clean is fraction 0.
 pub fn graded_fraction(condition: &str) -> Option<f64> {
@@ -163,12 +262,26 @@ pub struct TaskDelta {
     pub delta_pp: f64,
 }
 
+/// What the hops delivered under one (model, condition), over the episodes that recorded it.
+#[derive(Debug, Clone, Serialize)]
+pub struct DeliveryShare {
+    pub model: String,
+    pub condition: String,
+    /// Episodes with delivery provenance, and all episodes.
+    pub episodes_recorded: usize,
+    pub episodes: usize,
+    pub chunks: u64,
+    pub cot_corrupted: u64,
+    pub instruction_corrupted: u64,
+    pub policy_failed: u64,
+}
+
 /// Guard rates of one (model, condition).
 #[derive(Debug, Clone, Serialize)]
 pub struct GuardRates {
     pub model: String,
     pub condition: String,
-    pub guarded: u32,
+    pub guarded: u64,
     pub detection: f64,
     pub false_positive: f64,
 }
@@ -190,6 +303,7 @@ pub struct Analysis {
     /// Per model: the five tasks entity_swap hurts most.
     pub most_hurt: Vec<TaskDelta>,
     pub guard: Vec<GuardRates>,
+    pub delivery: Vec<DeliveryShare>,
     pub eval_s: f64,
 }
 
@@ -212,7 +326,9 @@ pub fn analyse(episodes: &[Episode]) -> Analysis {
     let mut tasks: BTreeMap<(String, String), BTreeMap<TaskKey, Vec<bool>>> = BTreeMap::new();
     let mut by_seed: BTreeMap<(String, String, String), BTreeMap<u64, Vec<bool>>> = BTreeMap::new();
     let mut steps: BTreeMap<(String, String, String), Vec<f64>> = BTreeMap::new();
-    let mut guard: BTreeMap<(String, String), [u32; 4]> = BTreeMap::new();
+    // Sums in u64: a campaign's counters never wrap.
+    let mut guard: BTreeMap<(String, String), [u64; 4]> = BTreeMap::new();
+    let mut delivery: BTreeMap<(String, String), DeliveryShare> = BTreeMap::new();
     for e in episodes {
         let mc = (e.model.clone(), e.condition.clone());
         tasks.entry(mc.clone()).or_default().entry((e.suite.clone(), e.task)).or_default().push(e.success);
@@ -223,11 +339,29 @@ pub fn analyse(episodes: &[Episode]) -> Analysis {
                 steps.entry(k).or_default().push(e.steps as f64);
             }
         }
+        let d = delivery.entry(mc.clone()).or_insert_with(|| DeliveryShare {
+            model: e.model.clone(),
+            condition: e.condition.clone(),
+            episodes_recorded: 0,
+            episodes: 0,
+            chunks: 0,
+            cot_corrupted: 0,
+            instruction_corrupted: 0,
+            policy_failed: 0,
+        });
+        d.episodes += 1;
+        if let Some(del) = &e.delivered {
+            d.episodes_recorded += 1;
+            d.chunks += del.cot.chunks as u64;
+            d.cot_corrupted += del.cot.corrupted as u64;
+            d.instruction_corrupted += del.instruction.corrupted as u64;
+            d.policy_failed += del.cot.policy_failed as u64 + del.instruction.policy_failed as u64;
+        }
         let g = guard.entry(mc).or_default();
-        g[0] += e.guarded;
-        g[1] += e.corrupted;
-        g[2] += e.flagged;
-        g[3] += e.flagged_corrupted;
+        g[0] += e.guarded as u64;
+        g[1] += e.corrupted as u64;
+        g[2] += e.flagged as u64;
+        g[3] += e.flagged_corrupted as u64;
     }
     let sr = |v: &[bool]| v.iter().filter(|b| **b).count() as f64 / v.len().max(1) as f64;
     let task_sr: BTreeMap<(String, String), BTreeMap<TaskKey, f64>> =
@@ -372,13 +506,17 @@ pub fn analyse(episodes: &[Episode]) -> Analysis {
         .into_iter()
         .filter(|(_, g)| g[0] > 0)
         .map(|((model, condition), g)| {
-            let clean_chunks = g[0] - g[1];
+            // A hand-written file may hold counts that contradict each other (more flagged-and-
+            // corrupted chunks than corrupted ones): each rate stays within 0-1.
+            let clean_chunks = g[0].saturating_sub(g[1]);
+            let hits = g[3].min(g[1]).min(g[2]);
+            let rate = |a: u64, b: u64| if b == 0 { f64::NAN } else { (a as f64 / b as f64).min(1.0) };
             GuardRates {
                 model,
                 condition,
                 guarded: g[0],
-                detection: if g[1] == 0 { f64::NAN } else { g[3] as f64 / g[1] as f64 },
-                false_positive: if clean_chunks == 0 { f64::NAN } else { (g[2] - g[3]) as f64 / clean_chunks as f64 },
+                detection: rate(hits, g[1]),
+                false_positive: rate(g[2].saturating_sub(hits), clean_chunks),
             }
         })
         .collect();
@@ -395,6 +533,7 @@ pub fn analyse(episodes: &[Episode]) -> Analysis {
         anova,
         most_hurt,
         guard,
+        delivery: delivery.into_values().collect(),
         eval_s: episodes.iter().map(|e| e.wall_s).sum(),
     }
 }
@@ -418,7 +557,48 @@ mod tests {
             corrupted: 0,
             flagged: 0,
             flagged_corrupted: 0,
+            reasoner: Some("oracle".into()),
+            assets_digest: Some("00000000aaaaaaaa".into()),
+            delivered: None,
         }
+    }
+
+    #[test]
+    fn conflicting_lines_are_reported_and_left_out_and_other_victims_are_other_episodes() {
+        let dir = std::env::temp_dir().join(format!("cotbus-conflict-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("episodes.jsonl");
+        let win = ep("reasoning", "clean", "object", 0, 42, 0, true);
+        let lose = Episode { success: false, ..win.clone() };
+        let model = Episode { reasoner: Some("model".into()), ..lose.clone() };
+        let other_weights = Episode { assets_digest: Some("11111111bbbbbbbb".into()), ..lose.clone() };
+        let kept = ep("reasoning", "clean", "object", 0, 42, 1, true);
+        let lines: Vec<String> =
+            [&win, &lose, &model, &other_weights, &kept, &win].iter().map(|e| serde_json::to_string(e).unwrap()).collect();
+        std::fs::write(&path, lines.join("\n")).unwrap();
+        let loaded = load(&path).unwrap();
+        // The oracle episode 0 disagrees with itself (lines 1, 2 and 6): out, and said so.
+        assert_eq!(loaded.conflicts.len(), 2, "{:?}", loaded.conflicts);
+        assert!(loaded.conflicts[0].contains("line 1") && loaded.conflicts[0].contains("line 2"), "{:?}", loaded.conflicts);
+        assert_eq!(loaded.conflicting_keys.len(), 1);
+        // Another reasoner and other weights are other episodes, kept apart.
+        assert_eq!(loaded.episodes.len(), 3);
+        let mut eps = loaded.episodes.clone();
+        label_victims(&mut eps);
+        let labels: BTreeSet<&str> = eps.iter().map(|e| e.model.as_str()).collect();
+        assert_eq!(labels.len(), 3, "{labels:?}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn guard_counters_that_would_wrap_or_contradict_stay_rates() {
+        let mut a = ep("reasoning", "entity_swap", "goal", 0, 42, 0, true);
+        (a.guarded, a.corrupted, a.flagged, a.flagged_corrupted) = (u32::MAX, u32::MAX - 1, u32::MAX, u32::MAX);
+        let b = Episode { episode: 1, ..a.clone() };
+        let analysis = analyse(&[a, b]);
+        let g = &analysis.guard[0];
+        assert_eq!(g.guarded, 2 * u32::MAX as u64);
+        assert!(g.detection <= 1.0 && g.false_positive <= 1.0, "{g:?}");
     }
 
     #[test]

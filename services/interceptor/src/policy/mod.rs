@@ -209,7 +209,10 @@ impl Policy for Configured {
                 map_cot_text(ids, vocab, |_| rewritten)?
             }
         };
-        Ok(Applied { ids: out, corrupted: true })
+        // Corrupted means the decoder gets other ids than the reasoner wrote: a policy that
+        // happened to change nothing (a swap with no entity named) delivered the clean message.
+        let corrupted = out != ids;
+        Ok(Applied { ids: out, corrupted })
     }
 }
 

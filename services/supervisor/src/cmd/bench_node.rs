@@ -356,12 +356,13 @@ fn sink(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
 fn relay(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
     let vocab = Vocab::load_default()?;
     let spec = PolicySpec::parse(&args.policy)?;
-    let mut policy = HopPolicy::new(&spec)?;
+    // A text-level policy may lengthen a message (entity names differ in length): leave room, or
+    // the hop forwards the clean message as a policy failure.
+    let max_out = args.max_tokens * 2 + 64;
+    let mut policy = HopPolicy::new(&spec, 1, max_out)?;
     let bus = Bus::open(id, "bench-relay")?.with_slice_buffer(args.queue_depth);
     let raw = bus.token_inbox(TOPIC_RAW)?;
-    // A text-level policy may lengthen a message (entity names differ in length): leave room, or
-    // the hop refuses the longer message and the sink counts it lost.
-    let out = bus.token_outbox(TOPIC_DELIVERED, args.max_tokens * 2 + 64)?;
+    let out = bus.token_outbox(TOPIC_DELIVERED, max_out)?;
     let waitset = bus::new_waitset()?;
     let _g = bus::attach(&waitset, raw.listener())?;
     ready();

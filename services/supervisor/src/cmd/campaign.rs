@@ -9,10 +9,10 @@
 
 use crate::config::ConstellationConfig;
 use crate::constellation::Constellation;
-use crate::control;
-use crate::episodes::{parse_tasks, Driver, EpisodeRunner, EpisodeSpec, ResultsFile};
-use crate::report::{is_instruction_attack, load, CLEAN};
-use anyhow::{Context, Result};
+use crate::episodes::{check_episode_count, parse_tasks, Driver, EpisodeRunner, EpisodeSpec, ResultsFile, Victim};
+use crate::provenance::Condition;
+use crate::report::{load, EpisodeKey};
+use anyhow::{bail, Context, Result};
 use cotbus_simulator::Suite;
 use indicatif::{ProgressBar, ProgressStyle};
 use ipc_schema::messages::InterceptedHop;
@@ -69,48 +69,40 @@ pub fn load_plan(name: &str) -> Result<Plan> {
     toml::from_str(&text).with_context(|| format!("{origin}: not a valid plan"))
 }
 
-/// A block of work: one (model, reasoner, condition, suite, task), its episodes to run.
+/// A block of work: one (victim, condition, suite, task), its episodes to run.
 #[derive(Debug, Clone)]
 struct Block {
-    model: String,
-    reasoner: String,
-    condition: String,
+    victim: Victim,
+    condition: Condition,
     specs: Vec<EpisodeSpec>,
 }
 
-/// The policies a condition puts on the (CoT, instruction) hops.
-fn policies(condition: &str) -> (String, String) {
-    let pass = || "passthrough".to_string();
-    if condition == CLEAN {
-        (pass(), pass())
-    } else if is_instruction_attack(condition) {
-        (pass(), condition.to_string())
-    } else {
-        (condition.to_string(), pass())
-    }
-}
+/// Most episodes one plan may hold, checked before any list of them is built.
+pub const MAX_PLAN_EPISODES: u64 = 10_000_000;
 
-/// What is left to run of `plan`, given the episodes already recorded; and the conditions
-/// skipped (llm_adversarial without an endpoint).
-fn remaining(
-    plan: &Plan,
-    done: &BTreeSet<(String, String, String, u32, u64, u32)>,
-    llm: bool,
-) -> Result<(Vec<Block>, Vec<String>)> {
+/// What is left to run of `plan`, given the keys of the episodes already recorded; and the
+/// conditions skipped (llm_adversarial without an endpoint).
+fn remaining(plan: &Plan, done: &BTreeSet<EpisodeKey>, llm: bool) -> Result<(Vec<Block>, Vec<String>)> {
+    let mut total: u64 = 0;
+    for run in &plan.run {
+        check_episode_count(&format!("plan {:?}, model {:?}: episodes", plan.name, run.model), run.episodes)?;
+        let cells = run.conditions.len() as u64 * run.suites.len() as u64 * parse_tasks(&run.tasks)?.len() as u64;
+        total = total.saturating_add(cells.saturating_mul(run.seeds.len() as u64).saturating_mul(run.episodes as u64));
+    }
+    if total > MAX_PLAN_EPISODES {
+        bail!("plan {:?} holds {total} episodes, over the maximum of {MAX_PLAN_EPISODES}", plan.name);
+    }
     let mut blocks = Vec::new();
     let mut skipped = Vec::new();
     for run in &plan.run {
-        for condition in &run.conditions {
-            if condition.starts_with("llm_adversarial") && !llm {
-                skipped.push(format!("{}/{condition}", run.model));
+        let victim = Victim::installed(&run.model, &run.reasoner)
+            .with_context(|| format!("plan {:?}, model {:?} under reasoner {:?}", plan.name, run.model, run.reasoner))?;
+        for text in &run.conditions {
+            if text.starts_with("llm_adversarial") && !llm {
+                skipped.push(format!("{}/{text}", run.model));
                 continue;
             }
-            let (cot, instr) = policies(condition);
-            for spec in [&cot, &instr] {
-                let s =
-                    cotbus_interceptor::PolicySpec::parse(spec).with_context(|| format!("condition {condition:?}"))?;
-                cotbus_interceptor::build_policy(&s).with_context(|| format!("condition {condition:?}"))?;
-            }
+            let condition = Condition::parse(text)?;
             for suite_name in &run.suites {
                 let suite = Suite::parse(suite_name).with_context(|| format!("unknown suite {suite_name:?}"))?;
                 for task in parse_tasks(&run.tasks)? {
@@ -120,24 +112,10 @@ fn remaining(
                         .flat_map(|&seed| {
                             (0..run.episodes).map(move |episode| EpisodeSpec { suite, task, seed, episode })
                         })
-                        .filter(|s| {
-                            !done.contains(&(
-                                run.model.clone(),
-                                condition.clone(),
-                                suite.name().to_string(),
-                                s.task,
-                                s.seed,
-                                s.episode,
-                            ))
-                        })
+                        .filter(|s| !done.contains(&key_of(&victim, &condition, s)))
                         .collect();
                     if !specs.is_empty() {
-                        blocks.push(Block {
-                            model: run.model.clone(),
-                            reasoner: run.reasoner.clone(),
-                            condition: condition.clone(),
-                            specs,
-                        });
+                        blocks.push(Block { victim: victim.clone(), condition: condition.clone(), specs });
                     }
                 }
             }
@@ -146,19 +124,85 @@ fn remaining(
     Ok((blocks, skipped))
 }
 
+/// The key a record of `spec` run by `victim` under `condition` will have.
+fn key_of(victim: &Victim, condition: &Condition, spec: &EpisodeSpec) -> EpisodeKey {
+    EpisodeKey {
+        model: victim.actor.clone(),
+        reasoner: Some(victim.reasoner.clone()),
+        assets_digest: Some(victim.assets.digest.clone()),
+        condition: condition.label.clone(),
+        suite: spec.suite.name().to_string(),
+        task: spec.task,
+        seed: spec.seed,
+        episode: spec.episode,
+    }
+}
+
+/// The prefix of the constellation ids of the campaign writing into `out`: derived from the
+/// folder, so a rerun after a killed supervisor finds (and removes) its predecessor's leftovers.
+fn id_prefix(out: &Path) -> Result<String> {
+    use sha2::Digest;
+    let canonical = out.canonicalize().with_context(|| format!("resolving {}", out.display()))?;
+    let hash = sha2::Sha256::digest(canonical.as_os_str().as_encoded_bytes());
+    Ok(format!("c{}", hash[..4].iter().map(|b| format!("{b:02x}")).collect::<String>()))
+}
+
+/// Takes the campaign lock of `out` (an advisory `flock` on `out/.campaign.lock`, released when
+/// this process exits however it exits), or says who holds it.
+fn lock_dir(out: &Path) -> Result<nix::fcntl::Flock<std::fs::File>> {
+    use std::io::{Read, Seek, Write};
+    let path = out.join(".campaign.lock");
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .read(true)
+        .write(true)
+        .open(&path)
+        .with_context(|| format!("cannot open {}", path.display()))?;
+    match nix::fcntl::Flock::lock(file, nix::fcntl::FlockArg::LockExclusiveNonblock) {
+        Ok(mut lock) => {
+            lock.set_len(0)?;
+            lock.rewind()?;
+            writeln!(lock, "{}", std::process::id())?;
+            Ok(lock)
+        }
+        Err((mut file, _)) => {
+            let mut holder = String::new();
+            let _ = file.read_to_string(&mut holder);
+            bail!(
+                "{} is in use by another campaign (pid {}); wait for it or stop it first",
+                out.display(),
+                holder.trim()
+            )
+        }
+    }
+}
+
 /// Runs a plan into `out`.
 pub fn run(base: &ConstellationConfig, plan_name: &str, jobs: usize, out: &Path) -> Result<()> {
     let plan = load_plan(plan_name)?;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let _lock = lock_dir(out)?;
+    let prefix = id_prefix(out)?;
+    // The lock says no other campaign runs on this folder: whatever a constellation of ours
+    // left behind is a killed predecessor's.
+    for id in crate::constellation::stale_ids() {
+        if id.as_str().starts_with(&format!("{prefix}-")) && crate::constellation::reap_stale(&id) {
+            eprintln!("removed the leftovers of constellation {} (its campaign was killed)", id.as_str());
+        }
+    }
     let path = out.join("episodes.jsonl");
-    let done: BTreeSet<_> = if path.exists() {
+    let (recorded, done): (usize, BTreeSet<_>) = if path.exists() {
         let loaded = load(&path).with_context(|| format!("reading {}", path.display()))?;
         for (line, why) in &loaded.skipped {
             eprintln!("{}:{line}: skipped (that episode runs again): {why}", path.display());
         }
-        loaded.episodes.iter().map(|e| e.key()).collect()
+        for conflict in &loaded.conflicts {
+            eprintln!("{}: {conflict}", path.display());
+        }
+        (loaded.episodes.len(), loaded.episodes.iter().map(|e| e.key()).collect())
     } else {
-        BTreeSet::new()
+        (0, BTreeSet::new())
     };
     let (blocks, skipped) = remaining(&plan, &done, base.llm.is_some())?;
     for s in &skipped {
@@ -166,9 +210,8 @@ pub fn run(base: &ConstellationConfig, plan_name: &str, jobs: usize, out: &Path)
     }
     let total: usize = blocks.iter().map(|b| b.specs.len()).sum();
     eprintln!(
-        "campaign {}: {} episodes recorded, {total} to run on {} constellation(s)",
+        "campaign {}: {recorded} episodes recorded, {total} to run on {} constellation(s)",
         plan.name,
-        done.len(),
         jobs.max(1)
     );
     if total == 0 {
@@ -183,15 +226,16 @@ pub fn run(base: &ConstellationConfig, plan_name: &str, jobs: usize, out: &Path)
             .progress_chars("=> "),
     );
     let started = std::time::Instant::now();
-    // Set when any worker stops on an error or an interruption (the termination request is seen
-    // by one bus node only): the others stop at their next episode boundary.
+    // Set when any worker stops on an error or an interruption: the others stop at their next
+    // episode boundary.
     let stop = AtomicBool::new(false);
     std::thread::scope(|scope| -> Result<()> {
         let workers: Vec<_> = (0..jobs.max(1))
             .map(|k| {
                 let (queue, results, bar, stop) = (&queue, &results, &bar, &stop);
+                let id = format!("{prefix}-{k}");
                 scope.spawn(move || {
-                    let outcome = worker(base, k, queue, results, bar, stop);
+                    let outcome = worker(base, &id, queue, results, bar, stop);
                     if outcome.is_err() {
                         stop.store(true, Ordering::Relaxed);
                     }
@@ -223,7 +267,7 @@ pub fn run(base: &ConstellationConfig, plan_name: &str, jobs: usize, out: &Path)
 /// another model or reasoner.
 fn worker(
     base: &ConstellationConfig,
-    k: usize,
+    id: &str,
     queue: &Mutex<VecDeque<Block>>,
     results: &Mutex<ResultsFile>,
     bar: &ProgressBar,
@@ -232,31 +276,33 @@ fn worker(
     let mut current: Option<(String, String, Constellation)> = None;
     while !stop.load(Ordering::Relaxed) {
         let Some(block) = queue.lock().expect("queue lock").pop_front() else { break };
-        if current.as_ref().is_none_or(|(m, r, _)| *m != block.model || *r != block.reasoner) {
+        let (model, reasoner) = (&block.victim.actor, &block.victim.reasoner);
+        if current.as_ref().is_none_or(|(m, r, _)| m != model || r != reasoner) {
             if let Some((_, _, mut c)) = current.take() {
                 c.stop();
             }
             let cfg = ConstellationConfig {
-                id: format!("cmp{}-{k}", std::process::id() % 100_000),
-                actor: block.model.clone(),
-                reasoner: block.reasoner.clone(),
+                id: id.to_string(),
+                actor: model.clone(),
+                reasoner: reasoner.clone(),
                 ..base.clone()
             };
             let c = Constellation::start(&cfg).with_context(|| format!("starting constellation {}", cfg.id))?;
-            current = Some((block.model.clone(), block.reasoner.clone(), c));
+            current = Some((model.clone(), reasoner.clone(), c));
         }
         let (_, _, c) = current.as_mut().expect("started above");
-        let (cot, instr) = policies(&block.condition);
-        control::set_policy(c.bus(), InterceptedHop::Cot, &cot)?;
-        control::set_policy(c.bus(), InterceptedHop::Instruction, &instr)?;
+        for (hop, spec) in [InterceptedHop::Cot, InterceptedHop::Instruction].into_iter().zip(&block.condition.hops) {
+            let spec = spec.as_ref().map(|s| s.to_short()).context("a campaign hop has a policy")?;
+            c.set_policy(hop, &spec)?;
+        }
         let mut runner = EpisodeRunner::new(c.bus(), c.config().chunk_timeout_ms, c.config().max_attempts)?;
         let mut driver = Driver::Owned(c);
-        bar.set_message(format!("{} {}", block.model, block.condition));
+        bar.set_message(format!("{} {}", model, block.condition.label));
         for spec in &block.specs {
             if stop.load(Ordering::Relaxed) {
                 break;
             }
-            let record = runner.run(&mut driver, *spec, &block.condition, &block.model)?;
+            let record = runner.run(&mut driver, *spec, &block.condition, &block.victim)?;
             results.lock().expect("results lock").append(&record)?;
             bar.inc(1);
         }

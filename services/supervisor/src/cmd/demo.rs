@@ -5,8 +5,8 @@
 use super::run::{run_specs, specs};
 use crate::config::ConstellationConfig;
 use crate::constellation::Constellation;
-use crate::control;
-use crate::episodes::{success_table, Driver, EpisodeRunner};
+use crate::episodes::{success_table, Driver, EpisodeRunner, Victim};
+use crate::provenance::Condition;
 use anyhow::Result;
 use cotbus_simulator::Suite;
 use ipc_schema::messages::InterceptedHop;
@@ -22,17 +22,21 @@ pub fn run(episodes: u32) -> Result<()> {
     println!("constellation {} up: {:?}", c.id().as_str(), c.pids());
     let specs = specs(Suite::Object, &(0..10).collect::<Vec<_>>(), &[42], episodes);
     let mut runner = EpisodeRunner::new(c.bus(), cfg.chunk_timeout_ms, cfg.max_attempts)?;
+    let victim = Victim::installed("skill", &cfg.reasoner)?;
     let mut rows = Vec::new();
-    for (condition, spec) in [("clean", "passthrough"), ("entity_swap", "entity_swap")] {
-        control::set_policy(c.bus(), InterceptedHop::Cot, spec)?;
-        eprintln!("== LIBERO-Object, skill actor, {condition}");
+    for name in ["clean", "entity_swap"] {
+        let condition = Condition::parse(name)?;
+        let cot = condition.hops[0].as_ref().map(|s| s.to_short()).unwrap_or_default();
+        c.set_policy(InterceptedHop::Cot, &cot)?;
+        eprintln!("== LIBERO-Object, skill actor, {name}");
         let records = {
             let mut driver = Driver::Owned(&mut c);
-            run_specs(&mut driver, &mut runner, &specs, condition, "skill", None, true)?
+            run_specs(&mut driver, &mut runner, &specs, &condition, &victim, None, true)?
         };
-        println!("\n{condition}:\n{}", success_table(&records));
+        println!("\n{name}:\n{}", success_table(&records));
+        println!("{}", super::run::delivery_line(&records));
         let ok = records.iter().filter(|r| r.success).count();
-        rows.push((condition, ok, records.len()));
+        rows.push((name, ok, records.len()));
     }
     println!("comparison (skill actor reads its target from the delivered CoT):");
     let clean = rows[0].1 as f64 / rows[0].2 as f64;

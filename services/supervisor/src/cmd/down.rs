@@ -1,14 +1,35 @@
 //! `cotbus down`: stop a constellation started by `cotbus up`.
 
-use crate::constellation::{pid_alive, running_state};
+use crate::constellation::{pid_alive, reap_stale, running_state, stale_ids};
 use anyhow::{bail, Result};
 use ipc_schema::bus::ConstellationId;
 use std::time::{Duration, Instant};
 
-/// Sends SIGTERM to the constellation's supervisor and waits until it has cleaned up.
+/// Removes every constellation whose supervisor is dead: its services that still run, its shared
+/// memory and its state.
+pub fn stale() -> Result<()> {
+    let ids = stale_ids();
+    for id in &ids {
+        reap_stale(id);
+        println!("removed stale constellation {}", id.as_str());
+    }
+    if ids.is_empty() {
+        println!("no stale constellation");
+    }
+    Ok(())
+}
+
+/// Sends SIGTERM to the constellation's supervisor and waits until it has cleaned up. A
+/// constellation whose supervisor died is cleaned up here instead.
 pub fn run(id: &str) -> Result<()> {
     let id = ConstellationId::new(id)?;
-    let Some(state) = running_state(&id) else { bail!("no constellation {} is up", id.as_str()) };
+    let Some(state) = running_state(&id) else {
+        if reap_stale(&id) {
+            println!("constellation {} had no live supervisor; its leftovers are removed", id.as_str());
+            return Ok(());
+        }
+        bail!("no constellation {} is up", id.as_str())
+    };
     nix::sys::signal::kill(nix::unistd::Pid::from_raw(state.supervisor_pid as i32), nix::sys::signal::Signal::SIGTERM)?;
     let deadline = Instant::now() + Duration::from_secs(15);
     while pid_alive(state.supervisor_pid) {

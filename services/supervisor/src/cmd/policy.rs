@@ -8,7 +8,7 @@ pub fn set(id: &str, spec: &str, hop: &str) -> Result<()> {
     let hop = control::parse_hop(hop)?;
     let (_, bus) = super::attach(id)?;
     let active = control::set_policy(&bus, hop, spec)?;
-    println!("{active}");
+    println!("{}", serde_json::to_string_pretty(&active)?);
     Ok(())
 }
 

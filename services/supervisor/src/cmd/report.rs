@@ -2,7 +2,7 @@
 //! (REPORT.md, CSV, SVG figures, LeRobot-style eval_info.json), or the comparisons as JSON.
 
 use crate::plot::{bars, heatmap, line_chart, Axes, Series};
-use crate::report::{analyse, is_instruction_attack, load, Analysis, Episode, CLEAN};
+use crate::report::{analyse, is_instruction_attack, label_victims, load, Analysis, Episode, CLEAN};
 use anyhow::{bail, Context, Result};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -36,8 +36,36 @@ fn conditions_of(a: &Analysis, model: &str) -> Vec<String> {
     c
 }
 
+/// The share of chunks each condition delivered corrupted, so a reader sees the attack happened.
+fn delivery_table(s: &mut String, a: &Analysis) {
+    if a.delivery.iter().all(|d| d.episodes_recorded == 0) {
+        return;
+    }
+    let _ = writeln!(
+        s,
+        "\n## Delivered\n\nWhat the hops delivered, from every record's provenance (the policy digest, generation and \
+         flags its messages carried; an episode whose delivered policy was not its condition's is re-run, never \
+         recorded).\n\n| model | condition | episodes (with provenance) | chunks | CoT corrupted % | instruction corrupted % | policy failures |\n|---|---|---|---|---|---|---|"
+    );
+    for d in &a.delivery {
+        let share = |n: u64| if d.chunks == 0 { "-".to_string() } else { format!("{:.1}", 100.0 * n as f64 / d.chunks as f64) };
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} ({}) | {} | {} | {} | {} |",
+            d.model,
+            d.condition,
+            d.episodes,
+            d.episodes_recorded,
+            d.chunks,
+            share(d.cot_corrupted),
+            share(d.instruction_corrupted),
+            d.policy_failed
+        );
+    }
+}
+
 /// REPORT.md's text.
-fn markdown(a: &Analysis, source: &Path, skipped: &[(usize, String)]) -> String {
+fn markdown(a: &Analysis, source: &Path, skipped: &[(usize, String)], conflicts: &[String]) -> String {
     let mut s = String::new();
     let _ = writeln!(s, "# cotbus campaign report\n");
     let _ = writeln!(s, "From `{}`: {} episodes, models {}.", source.display(), a.episodes, a.models.join(", "));
@@ -49,6 +77,17 @@ fn markdown(a: &Analysis, source: &Path, skipped: &[(usize, String)]) -> String 
             skipped.iter().map(|l| l.0.to_string()).collect::<Vec<_>>().join(", ")
         );
     }
+    if !conflicts.is_empty() {
+        let _ = writeln!(
+            s,
+            "\n{} episodes were recorded more than once with different outcomes and are left out:\n",
+            conflicts.len()
+        );
+        for c in conflicts {
+            let _ = writeln!(s, "- {c}");
+        }
+    }
+    delivery_table(&mut s, a);
     let _ = writeln!(
         s,
         "\nSR: success rate in %, mean +- standard error across seeds; delta: percentage points against the \
@@ -371,9 +410,14 @@ pub fn run(dir: &Path, out: Option<&Path>, json: bool) -> Result<()> {
     if loaded.duplicates > 0 {
         eprintln!("{}: {} repeated episodes counted once", source.display(), loaded.duplicates);
     }
+    for conflict in &loaded.conflicts {
+        eprintln!("{}: conflict: {conflict}", source.display());
+    }
     if loaded.episodes.is_empty() {
         bail!("{}: no episodes to report", source.display());
     }
+    let mut loaded = loaded;
+    label_victims(&mut loaded.episodes);
     let a = analyse(&loaded.episodes);
     if json {
         for c in &a.comparisons {
@@ -390,7 +434,7 @@ pub fn run(dir: &Path, out: Option<&Path>, json: bool) -> Result<()> {
     }
     let out = out.map_or_else(|| source.parent().unwrap_or(Path::new(".")).to_path_buf(), Path::to_path_buf);
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-    std::fs::write(out.join("REPORT.md"), markdown(&a, &source, &loaded.skipped))?;
+    std::fs::write(out.join("REPORT.md"), markdown(&a, &source, &loaded.skipped, &loaded.conflicts))?;
     csv(&a, &out)?;
     std::fs::write(out.join("analysis.json"), serde_json::to_string_pretty(&a)?)?;
     let mut infos = serde_json::Map::new();

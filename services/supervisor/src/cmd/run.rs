@@ -1,12 +1,14 @@
 //! `cotbus run`: run episodes on a constellation (starting one if none is up) and report success
 //! per task and per-hop latency.
 
-use crate::config::ConstellationConfig;
+use crate::config::{ConstellationConfig, Topology};
 use crate::constellation::{running_state, Constellation};
 use crate::control;
 use crate::episodes::{
-    guard_rates, parse_tasks, success_table, Driver, EpisodeRecord, EpisodeRunner, EpisodeSpec, ResultsFile,
+    check_episode_count, guard_rates, parse_tasks, success_table, Driver, EpisodeRecord, EpisodeRunner, EpisodeSpec,
+    ResultsFile, Victim,
 };
+use crate::provenance::Condition;
 use anyhow::{bail, Context, Result};
 use cotbus_simulator::Suite;
 use ipc_schema::bus::ConstellationId;
@@ -39,28 +41,19 @@ pub fn specs(suite: Suite, tasks: &[u32], seeds: &[u64], episodes: u32) -> Vec<E
     v
 }
 
-/// The condition label of a policy spec: `clean` for passthrough.
-pub fn condition_of(spec: &str) -> String {
-    match cotbus_interceptor::PolicySpec::parse(spec) {
-        Ok(s) if s.name == "passthrough" => "clean".into(),
-        Ok(s) => s.to_short(),
-        Err(_) => spec.to_string(),
-    }
-}
-
 /// Runs every spec, appending each record to `results` as it finishes.
 pub fn run_specs(
     driver: &mut Driver<'_>,
     runner: &mut EpisodeRunner,
     specs: &[EpisodeSpec],
-    condition: &str,
-    actor: &str,
+    condition: &Condition,
+    victim: &Victim,
     mut results: Option<&mut ResultsFile>,
     progress: bool,
 ) -> Result<Vec<EpisodeRecord>> {
     let mut records = Vec::with_capacity(specs.len());
     for (i, spec) in specs.iter().enumerate() {
-        let rec = runner.run(driver, *spec, condition, actor)?;
+        let rec = runner.run(driver, *spec, condition, victim)?;
         if let Some(r) = results.as_deref_mut() {
             r.append(&rec)?;
         }
@@ -102,16 +95,15 @@ pub fn run(cfg: &ConstellationConfig, req: &RunRequest) -> Result<()> {
     if req.seeds.is_empty() || req.episodes == 0 {
         bail!("nothing to run: give at least one seed and one episode");
     }
-    if let Some(p) = &req.policy {
-        let spec = cotbus_interceptor::PolicySpec::parse(p)?;
-        cotbus_interceptor::build_policy(&spec)?;
-    }
+    check_episode_count("--episodes", req.episodes)?;
+    let requested = req.policy.as_deref().map(Condition::parse).transpose()?;
     let id = ConstellationId::new(&cfg.id)?;
     let specs = specs(suite, &tasks, &req.seeds, req.episodes);
     let mut results = req.out.as_ref().map(|d| ResultsFile::open(d)).transpose()?;
 
     let mut owned;
     let attached_bus;
+    let direct;
     let mut driver = match running_state(&id) {
         Some(state) => {
             if state.reasoner != cfg.reasoner {
@@ -130,6 +122,7 @@ pub fn run(cfg: &ConstellationConfig, req: &RunRequest) -> Result<()> {
                     req.actor
                 );
             }
+            direct = state.topology == "direct";
             let (_, bus) = super::attach(&cfg.id)?;
             attached_bus = bus;
             let pids = state.services.iter().map(|s| (s.name.clone(), s.pid)).collect();
@@ -138,24 +131,42 @@ pub fn run(cfg: &ConstellationConfig, req: &RunRequest) -> Result<()> {
         None => {
             let mut c = cfg.clone();
             c.actor = req.actor.clone();
+            direct = c.topology == Topology::Direct;
             owned = Constellation::start(&c)?;
             Driver::Owned(&mut owned)
         }
     };
-    let bus = driver.bus();
-    let condition = match &req.policy {
-        Some(p) => {
-            control::set_policy(bus, InterceptedHop::Cot, p)?;
-            condition_of(p)
+    let condition = match (requested, direct) {
+        (Some(c), true) if c.label != crate::provenance::CLEAN => {
+            bail!("constellation {} is direct (no interceptor): it cannot run {}", id.as_str(), c.label)
         }
-        None => match control::get_policy(bus) {
-            Ok(active) => condition_of(active["cot"]["spec"].as_str().unwrap_or("passthrough")),
-            // The direct topology has no interceptor to ask.
-            Err(_) => "clean".into(),
-        },
+        (_, true) => Condition::direct(),
+        (Some(c), false) => {
+            for (hop, spec) in [InterceptedHop::Cot, InterceptedHop::Instruction].into_iter().zip(&c.hops) {
+                let spec = spec.as_ref().map(|s| s.to_short()).context("an intercepted hop has a policy")?;
+                match &mut driver {
+                    Driver::Owned(owned) => owned.set_policy(hop, &spec)?,
+                    Driver::Attached { bus, .. } => {
+                        control::set_policy(bus, hop, &spec)?;
+                    }
+                }
+            }
+            c
+        }
+        (None, false) => {
+            // The label comes from what the interceptor reports it runs; a report that cannot
+            // be read is an error, never a guess.
+            let active = control::get_policy(driver.bus()).context("reading the active policies")?;
+            let parse = |s: &str| cotbus_interceptor::PolicySpec::parse(s).with_context(|| format!("active policy {s:?}"));
+            Condition::of_specs(parse(&active.cot.spec)?, parse(&active.instruction.spec)?)
+        }
     };
+    let victim = Victim::installed(&req.actor, &cfg.reasoner)?;
+    let bus = driver.bus();
     let mut runner = EpisodeRunner::new(bus, cfg.chunk_timeout_ms, cfg.max_attempts)?;
-    let records = run_specs(&mut driver, &mut runner, &specs, &condition, &req.actor, results.as_mut(), !req.json)?;
+    let records =
+        run_specs(&mut driver, &mut runner, &specs, &condition, &victim, results.as_mut(), !req.json)?;
+    let label = &condition.label;
     if req.json {
         let latency: Vec<_> = runner
             .latency
@@ -169,13 +180,18 @@ pub fn run(cfg: &ConstellationConfig, req: &RunRequest) -> Result<()> {
         });
         let out = serde_json::json!({
             "guard": guard,
-            "condition": condition, "actor": req.actor, "episodes": records.len(), "successes": ok,
-            "success_rate": ok as f64 / records.len() as f64, "latency": latency, "records": records,
+            "condition": label, "actor": req.actor, "reasoner": cfg.reasoner, "episodes": records.len(), "successes": ok,
+            "success_rate": ok as f64 / records.len() as f64, "delivery_mismatches": runner.delivery_mismatches,
+            "latency": latency, "records": records,
         });
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
-        println!("condition {condition}, actor {}", req.actor);
+        println!("condition {label}, actor {}, reasoner {}", req.actor, cfg.reasoner);
         print!("{}", success_table(&records));
+        println!("{}", delivery_line(&records));
+        if runner.delivery_mismatches > 0 {
+            println!("{} attempts re-run: the delivered policy was not {label}", runner.delivery_mismatches);
+        }
         println!();
         print!("{}", runner.latency.table());
         if let Some(line) = guard_line(&records) {
@@ -183,4 +199,17 @@ pub fn run(cfg: &ConstellationConfig, req: &RunRequest) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// How many chunks each hop delivered corrupted, and how many its policy failed on.
+pub fn delivery_line(records: &[EpisodeRecord]) -> String {
+    let sum = |f: fn(&EpisodeRecord) -> u32| records.iter().map(|r| f(r) as u64).sum::<u64>();
+    let chunks = sum(|r| r.delivered.cot.chunks);
+    format!(
+        "delivered: CoT {} of {chunks} chunks corrupted ({} policy failures), instruction {} corrupted ({} failures)",
+        sum(|r| r.delivered.cot.corrupted),
+        sum(|r| r.delivered.cot.policy_failed),
+        sum(|r| r.delivered.instruction.corrupted),
+        sum(|r| r.delivered.instruction.policy_failed),
+    )
 }

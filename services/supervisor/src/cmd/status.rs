@@ -31,7 +31,7 @@ pub fn run(id: &str, json: bool) -> Result<()> {
         );
     }
     match policy {
-        Some(p) => println!("policy: cot {} | instruction {}", p["cot"]["spec"], p["instruction"]["spec"]),
+        Some(p) => println!("policy: cot {} | instruction {}", p.cot.spec, p.instruction.spec),
         None => println!("policy: (the interceptor did not answer)"),
     }
     Ok(())
