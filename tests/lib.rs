@@ -63,3 +63,29 @@ pub fn condition(text: &str) -> cotbus_supervisor::provenance::Condition {
 pub fn victim(actor: &str) -> cotbus_supervisor::episodes::Victim {
     cotbus_supervisor::episodes::Victim::installed(actor, "oracle").expect("installed assets")
 }
+
+/// SIGKILLs `pid` once `chunks` action chunks of constellation `id` went by (mid-episode). The
+/// watcher is subscribed when this returns, so no chunk is missed.
+pub fn kill_after_chunks(id: &ConstellationId, pid: u32, chunks: usize) -> std::thread::JoinHandle<()> {
+    use ipc_schema::bus::{self, topic, Bus};
+    let id = id.clone();
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+    let killer = std::thread::spawn(move || {
+        let node = Bus::open(&id, "killer").expect("killer node");
+        let actions = node.inbox::<ipc_schema::ActionChunk>(topic::ACTION).expect("action inbox");
+        let waitset = bus::new_waitset().expect("waitset");
+        let _g = bus::attach(&waitset, actions.listener()).expect("attach");
+        ready_tx.send(()).expect("ready");
+        let mut seen = 0;
+        while seen < chunks {
+            bus::wait(&waitset, Duration::from_secs(1)).expect("wait");
+            while actions.try_recv().expect("receive").is_some() {
+                seen += 1;
+            }
+        }
+        nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid as i32), nix::sys::signal::Signal::SIGKILL)
+            .expect("kill");
+    });
+    ready_rx.recv().expect("killer ready");
+    killer
+}

@@ -104,25 +104,7 @@ fn kill_during_episode(role: Role) {
     let mut c = Constellation::start(&cfg).unwrap();
     let id = c.id().clone();
     let target = c.pids()[role.binary()];
-    // The killer watches the action traffic on its own node and strikes mid-episode.
-    let killer_id = id.clone();
-    let (ready_tx, ready_rx) = std::sync::mpsc::channel();
-    let killer = std::thread::spawn(move || {
-        let bus = Bus::open(&killer_id, "killer").unwrap();
-        let actions = bus.inbox::<ipc_schema::ActionChunk>(topic::ACTION).unwrap();
-        let waitset = ipc_schema::bus::new_waitset().unwrap();
-        let _g = ipc_schema::bus::attach(&waitset, actions.listener()).unwrap();
-        ready_tx.send(()).unwrap();
-        let mut chunks = 0;
-        while chunks < 3 {
-            ipc_schema::bus::wait(&waitset, Duration::from_secs(1)).unwrap();
-            while actions.try_recv().unwrap().is_some() {
-                chunks += 1;
-            }
-        }
-        nix::sys::signal::kill(nix::unistd::Pid::from_raw(target as i32), nix::sys::signal::Signal::SIGKILL).unwrap();
-    });
-    ready_rx.recv().unwrap();
+    let killer = cotbus_e2e::kill_after_chunks(&id, target, 3);
     let mut runner = EpisodeRunner::new(c.bus(), 1500, 3).unwrap();
     let rec = runner.run(&mut Driver::Owned(&mut c), spec(1, 2), &clean(), &victim("expert")).unwrap();
     killer.join().unwrap();

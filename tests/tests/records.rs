@@ -1,0 +1,85 @@
+//! Records that tell the truth: an attack survives a crashed interceptor, a delivered policy is
+//! checked on every chunk, and the CLI's records name what ran.
+
+use cotbus_e2e::{assert_clean, condition, kill_after_chunks, unique_id, victim, Watchdog};
+use cotbus_simulator::Suite;
+use cotbus_supervisor::config::ConstellationConfig;
+use cotbus_supervisor::constellation::Constellation;
+use cotbus_supervisor::episodes::{Driver, EpisodeRunner, EpisodeSpec};
+use ipc_schema::messages::InterceptedHop;
+use std::process::Command;
+use std::time::Duration;
+
+fn cotbus() -> Command {
+    Command::new(cotbus_supervisor::constellation::bin_dir().unwrap().join("cotbus"))
+}
+
+#[test]
+fn an_attack_survives_a_kill_9_of_the_interceptor() {
+    let _w = Watchdog::arm("attack survives", Duration::from_secs(240));
+    let cfg = ConstellationConfig {
+        id: unique_id("swapkill").as_str().to_string(),
+        actor: "skill".into(),
+        ..ConstellationConfig::default()
+    };
+    let mut c = Constellation::start(&cfg).unwrap();
+    let id = c.id().clone();
+    c.set_policy(InterceptedHop::Cot, "entity_swap").unwrap();
+    assert_eq!(c.policies().cot.generation, 2);
+    let before = c.pids()["cotbus-interceptor"];
+    // Mid-way through the first episode (an entity-swapped skill runs to the step limit).
+    let killer = kill_after_chunks(&id, before, 8);
+    let mut runner = EpisodeRunner::new(c.bus(), 1500, 3).unwrap();
+    let (swap, skill) = (condition("entity_swap"), victim("skill"));
+    let records: Vec<_> = (0..3)
+        .map(|task| {
+            let spec = EpisodeSpec { suite: Suite::Object, task, seed: 42, episode: 0 };
+            runner.run(&mut Driver::Owned(&mut c), spec, &swap, &skill).unwrap()
+        })
+        .collect();
+    killer.join().unwrap();
+    assert_ne!(c.pids()["cotbus-interceptor"], before, "the interceptor was not restarted");
+    assert!(records[0].attempts >= 2, "the episode cut by the crash was not re-run: {:?}", records[0]);
+    // The restarted interceptor runs the attack at the next generation, never back at 1.
+    assert_eq!((c.policies().cot.spec.as_str(), c.policies().cot.generation), ("entity_swap", 3));
+    for r in &records {
+        assert_eq!(r.condition, "entity_swap");
+        assert_eq!(r.delivered.cot.policy, "entity_swap", "{r:?}");
+        assert_eq!(r.delivered.cot.generation, 3, "{r:?}");
+        assert!(r.delivered.cot.chunks > 0 && r.delivered.cot.corrupted == r.delivered.cot.chunks, "{r:?}");
+        assert_eq!(r.delivered.instruction.policy, "passthrough");
+        assert!(!r.success, "an entity-swapped skill succeeded: {r:?}");
+    }
+    c.stop();
+    assert_clean(&id);
+}
+
+#[test]
+fn a_run_records_the_exact_policy_it_delivered_even_with_a_long_number() {
+    let _w = Watchdog::arm("tiny fraction", Duration::from_secs(240));
+    let id = unique_id("tinyfrac");
+    let out = std::env::temp_dir().join(format!("cotbus-tiny-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let status = cotbus()
+        .args(["run", "--id", id.as_str(), "--suite", "object", "--tasks", "0", "--seeds", "42", "--episodes", "2"])
+        .args(["--actor", "skill", "--policy", "random_tokens:fraction=1e-300", "--out"])
+        .arg(&out)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let text = std::fs::read_to_string(out.join("episodes.jsonl")).unwrap();
+    let records: Vec<serde_json::Value> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(records.len(), 2);
+    for r in &records {
+        assert_eq!(r["condition"], "random_tokens:fraction=1e-300", "{r}");
+        assert_eq!(r["delivered"]["cot"]["policy"], "random_tokens:fraction=1e-300", "{r}");
+        assert_eq!(r["reasoner"], "oracle");
+        assert_eq!(r["assets_digest"].as_str().unwrap().len(), 16);
+        assert_eq!(r["tokenizer_sha256"].as_str().unwrap().len(), 64);
+        assert!(r["cotbus_version"].is_string());
+        // A fraction this small replaces no token: the chunks were delivered clean, and say so.
+        assert_eq!(r["delivered"]["cot"]["corrupted"], 0, "{r}");
+    }
+    std::fs::remove_dir_all(&out).unwrap();
+    assert_clean(&id);
+}
