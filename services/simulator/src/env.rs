@@ -7,6 +7,7 @@ use crate::scene::{self, FINGER_OPEN, SUBSTEPS};
 use crate::suite::Task;
 use ipc_schema::messages::{EntityPose, Observation, ACTION_DIM, MAX_ENTITIES};
 use mujoco_rs::prelude::*;
+use mujoco_rs::wrappers::mj_model::MjtJoint;
 use mujoco_rs::wrappers::mj_model::MjtObjBase as MjtObj;
 use std::sync::Arc;
 
@@ -34,6 +35,63 @@ pub enum EnvError {
     Missing { name: String, what: String },
     #[error("cannot read scene file {path}: {message}")]
     Read { path: String, message: String },
+    #[error("scene {name}: joint {joint} must be {expected} on body {body}, but is {found}")]
+    Joint { name: String, joint: String, body: String, expected: &'static str, found: String },
+}
+
+/// What a joint of the scene must be, for the addresses the world reads through it to exist.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum JointKind {
+    /// 7 qpos (position, quaternion): the items and the hand.
+    Free,
+    /// 1 qpos: fingers, drawers, doors, knobs.
+    SlideOrHinge,
+}
+
+impl JointKind {
+    fn accepts(self, t: MjtJoint) -> bool {
+        match self {
+            Self::Free => t == MjtJoint::mjJNT_FREE,
+            Self::SlideOrHinge => matches!(t, MjtJoint::mjJNT_SLIDE | MjtJoint::mjJNT_HINGE),
+        }
+    }
+
+    fn name(self) -> &'static str {
+        match self {
+            Self::Free => "a free joint",
+            Self::SlideOrHinge => "a slide or hinge joint",
+        }
+    }
+}
+
+/// The qpos address of joint `joint`, checked to exist, to be of `kind` and (when `body` is given)
+/// to move that body: a scene a user edited gets an error naming the joint, never an index past
+/// the state vector.
+fn checked_joint(
+    model: &MjModel,
+    scene: &str,
+    joint: &str,
+    kind: JointKind,
+    body: Option<(usize, &str)>,
+) -> Result<usize, EnvError> {
+    let id = model
+        .name_to_id(MjtObj::mjOBJ_JOINT, joint)
+        .ok_or_else(|| EnvError::Missing { name: scene.to_string(), what: format!("joint {joint}") })?;
+    let t = model.jnt_type()[id];
+    let on = model.jnt_bodyid()[id] as usize;
+    let wrong_body = body.is_some_and(|(b, _)| b != on);
+    if !kind.accepts(t) || wrong_body {
+        let body_name = body.map_or("its body".to_string(), |(_, n)| n.to_string());
+        let found = if wrong_body { format!("{t:?} on body id {on}") } else { format!("{t:?}") };
+        return Err(EnvError::Joint {
+            name: scene.to_string(),
+            joint: joint.to_string(),
+            body: body_name,
+            expected: kind.name(),
+            found,
+        });
+    }
+    Ok(model.jnt_qposadr()[id] as usize)
 }
 
 /// Body and joint addresses of one scene item.
@@ -99,22 +157,14 @@ impl Env {
             let body = model
                 .name_to_id(MjtObj::mjOBJ_BODY, &item.instance)
                 .ok_or_else(|| missing(format!("body {}", item.instance)))?;
-            let joint = model
-                .name_to_id(MjtObj::mjOBJ_JOINT, &item.instance)
-                .ok_or_else(|| missing(format!("free joint {}", item.instance)))?;
-            items.push(ItemIndex { body, qpos_adr: model.jnt_qposadr()[joint] as usize });
+            let qpos_adr =
+                checked_joint(&model, name, &item.instance, JointKind::Free, Some((body, &item.instance)))?;
+            items.push(ItemIndex { body, qpos_adr });
         }
-        let finger = |n: &str| {
-            model
-                .name_to_id(MjtObj::mjOBJ_JOINT, n)
-                .map(|j| model.jnt_qposadr()[j] as usize)
-                .ok_or_else(|| missing(format!("joint {n}")))
-        };
+        let finger = |n: &str| checked_joint(&model, name, n, JointKind::SlideOrHinge, None);
         let finger_qpos = [finger("finger_left")?, finger("finger_right")?];
         let hand_body = model.name_to_id(MjtObj::mjOBJ_BODY, "hand").ok_or_else(|| missing("body hand".into()))?;
-        let hand_joint =
-            model.name_to_id(MjtObj::mjOBJ_JOINT, "hand").ok_or_else(|| missing("free joint hand".into()))?;
-        let hand_qpos = model.jnt_qposadr()[hand_joint] as usize;
+        let hand_qpos = checked_joint(&model, name, "hand", JointKind::Free, Some((hand_body, "hand")))?;
         if model.name_to_id(MjtObj::mjOBJ_BODY, "hand_target").is_none() || model.ffi().nmocap != 1 {
             return Err(missing("the mocap body hand_target".into()));
         }
@@ -123,8 +173,8 @@ impl Env {
         let mut fixture_bodies = Vec::new();
         for f in &fixtures {
             for j in f.joints() {
-                let id = model.name_to_id(MjtObj::mjOBJ_JOINT, &j).ok_or_else(|| missing(format!("joint {j}")))?;
-                fixture_joints.push((j, model.jnt_qposadr()[id] as usize));
+                let adr = checked_joint(&model, name, &j, JointKind::SlideOrHinge, None)?;
+                fixture_joints.push((j, adr));
             }
             let root = model
                 .name_to_id(MjtObj::mjOBJ_BODY, &f.instance)
