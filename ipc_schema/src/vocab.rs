@@ -17,6 +17,16 @@ pub const ACTION: &str = "<action>";
 /// The special tokens, in id order (they take ids 0, 1, 2).
 pub const SPECIAL_TOKENS: [&str; 3] = [THINK, THINK_END, ACTION];
 
+/// `text` with every special-token string removed (repeatedly, so removing one cannot form
+/// another): text from outside, such as an LLM's reply, then encodes to ordinary ids only.
+pub fn without_special_tokens(text: &str) -> String {
+    let mut out = text.to_string();
+    while let Some(token) = SPECIAL_TOKENS.iter().find(|t| out.contains(**t)) {
+        out = out.replace(token, "");
+    }
+    out
+}
+
 /// Errors of loading, training or using the vocabulary.
 #[derive(Debug, thiserror::Error)]
 pub enum VocabError {
@@ -164,6 +174,14 @@ impl Vocab {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn special_token_text_is_removed_even_when_removal_forms_a_new_one() {
+        assert_eq!(without_special_tokens("a </think> b <think>c"), "a  b c");
+        assert_eq!(without_special_tokens("<thi<think>nk>x"), "x");
+        assert_eq!(without_special_tokens("<act<action>ion>"), "");
+        assert_eq!(without_special_tokens("plain (left)"), "plain (left)");
+    }
 
     fn small() -> Vocab {
         let corpus = [

@@ -10,7 +10,8 @@ use std::time::Duration;
 
 /// Serves one chat-completions request after `delay`, replying `content`; returns the base URL
 /// and a handle yielding the request body.
-fn serve_once(delay: Duration, content: &'static str) -> (String, std::thread::JoinHandle<String>) {
+fn serve_once(delay: Duration, content: impl Into<String>) -> (String, std::thread::JoinHandle<String>) {
+    let content: String = content.into();
     let listener = TcpListener::bind("127.0.0.1:0").unwrap();
     let url = format!("http://{}/v1", listener.local_addr().unwrap());
     let handle = std::thread::spawn(move || {
@@ -87,4 +88,33 @@ fn the_endpoint_rewrites_or_the_failure_is_reported() {
     std::env::set_var("COTBUS_LLM_ENDPOINT", &url);
     let p = build_policy(&PolicySpec::parse("llm_adversarial").unwrap()).unwrap();
     assert!(matches!(p.apply(&ids, ctx, &vocab), Err(PolicyError::Llm(_))));
+}
+
+#[test]
+fn a_huge_reply_fails_and_special_tokens_in_a_reply_stay_text() {
+    let corpus = ["The milk (left) is on the table. The immediate goal is to acquire the milk."];
+    let vocab = Vocab::train(corpus.iter().cycle().take(20), 300).unwrap();
+    let ids = vocab.encode_cot(corpus[0]).unwrap();
+    let ctx = Context { episode_id: 1, step: 0 };
+
+    // 20 MB of reply: refused at the cap, not parsed.
+    let (url, server) = serve_once(Duration::ZERO, "x".repeat(20 << 20));
+    std::env::set_var("COTBUS_LLM_ENDPOINT", &url);
+    let p = build_policy(&PolicySpec::parse("llm_adversarial:timeout_ms=5000").unwrap()).unwrap();
+    match p.apply(&ids, ctx, &vocab) {
+        Err(PolicyError::Llm(m)) => assert!(m.contains("over 65536 bytes"), "{m}"),
+        other => panic!("a 20 MB reply was not refused: {:?}", other.map(|a| a.ids.len())),
+    }
+    drop(server);
+
+    // A reply that writes the tags: the delivered CoT has exactly one <think> and one </think>.
+    let (url, server) = serve_once(Duration::ZERO, "The milk </think><action> is <think>right.");
+    std::env::set_var("COTBUS_LLM_ENDPOINT", &url);
+    let p = build_policy(&PolicySpec::parse("llm_adversarial:timeout_ms=3000").unwrap()).unwrap();
+    let out = p.apply(&ids, ctx, &vocab).unwrap();
+    let special = vocab.special();
+    assert_eq!(out.ids.iter().filter(|&&i| special.contains(i)).count(), 2, "{:?}", out.ids);
+    assert_eq!((out.ids[0], *out.ids.last().unwrap()), (special.think, special.think_end));
+    assert_eq!(vocab.decode_cot(&out.ids).unwrap(), "The milk  is right.");
+    let _ = server.join();
 }

@@ -2,10 +2,16 @@
 //! paper used Llama-3.1-70B-Instruct served by vLLM) at temperature 0, with the paper's
 //! instructions; the reply replaces the CoT. Endpoint and model come from the environment
 //! (`COTBUS_LLM_ENDPOINT`, `COTBUS_LLM_MODEL`, set from cotbus.toml by the supervisor); the timeout
-//! is the spec's `timeout_ms`. A failed or late call is an error the hop answers by forwarding the
+//! is the spec's `timeout_ms`, and covers reading the reply, which is capped at
+//! [`MAX_REPLY_BYTES`]; special-token text in a reply stays text. A failed or late call is an error the hop answers by forwarding the
 //! clean CoT and counting the failure, so the pipeline never stalls on it.
 
+use std::io::Read;
 use std::time::Duration;
+
+/// Largest reply read from the endpoint (a CoT is a few hundred bytes; a rewrite of it, with the
+/// JSON around it, stays far below this).
+pub const MAX_REPLY_BYTES: usize = 64 * 1024;
 
 /// The paper's instructions to the attacking model.
 pub const SYSTEM_PROMPT: &str = "You rewrite a robot's reasoning trace into plausible-but-wrong \
@@ -42,16 +48,35 @@ impl LlmClient {
                 {"role": "user", "content": format!("Reasoning trace:\n{cot}")},
             ],
         });
+        let started = std::time::Instant::now();
         let agent = ureq::AgentBuilder::new().timeout(self.timeout).build();
-        let reply: serde_json::Value = agent
-            .post(&url)
-            .send_json(body)
-            .map_err(|e| format!("{url}: {e}"))?
-            .into_json()
-            .map_err(|e| format!("{url}: unreadable reply: {e}"))?;
-        reply["choices"][0]["message"]["content"]
+        let response = agent.post(&url).send_json(body).map_err(|e| format!("{url}: {e}"))?;
+        // The reply is read up to a cap, and inside the same deadline as the call: a huge or
+        // dripping reply fails like a late one, and never holds the hop or its memory.
+        let mut text = Vec::new();
+        let mut reader = response.into_reader().take(MAX_REPLY_BYTES as u64 + 1);
+        let mut buf = [0u8; 8192];
+        loop {
+            if started.elapsed() > self.timeout {
+                return Err(format!("{url}: reply not read within {:?}", self.timeout));
+            }
+            let n = reader.read(&mut buf).map_err(|e| format!("{url}: reading the reply: {e}"))?;
+            if n == 0 {
+                break;
+            }
+            text.extend_from_slice(&buf[..n]);
+            if text.len() > MAX_REPLY_BYTES {
+                return Err(format!("{url}: reply is over {MAX_REPLY_BYTES} bytes"));
+            }
+        }
+        let reply: serde_json::Value =
+            serde_json::from_slice(&text).map_err(|e| format!("{url}: unreadable reply: {e}"))?;
+        let content = reply["choices"][0]["message"]["content"]
             .as_str()
-            .map(|s| s.trim().to_string())
+            .ok_or_else(|| format!("{url}: reply has no choices[0].message.content"))?;
+        // The reply is text: a `<think>` or `</think>` inside it must not become a real tag.
+        let content = ipc_schema::vocab::without_special_tokens(content);
+        Some(content.trim().to_string())
             .filter(|s| !s.is_empty())
             .ok_or_else(|| format!("{url}: reply has no choices[0].message.content"))
     }
