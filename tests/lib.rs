@@ -67,6 +67,16 @@ pub fn victim(actor: &str) -> cotbus_supervisor::episodes::Victim {
 /// SIGKILLs `pid` once `chunks` action chunks of constellation `id` went by (mid-episode). The
 /// watcher is subscribed when this returns, so no chunk is missed.
 pub fn kill_after_chunks(id: &ConstellationId, pid: u32, chunks: usize) -> std::thread::JoinHandle<()> {
+    signal_after_chunks(id, pid, chunks, nix::sys::signal::Signal::SIGKILL)
+}
+
+/// Sends `signal` to `pid` once `chunks` action chunks of constellation `id` went by.
+pub fn signal_after_chunks(
+    id: &ConstellationId,
+    pid: u32,
+    chunks: usize,
+    signal: nix::sys::signal::Signal,
+) -> std::thread::JoinHandle<()> {
     use ipc_schema::bus::{self, topic, Bus};
     let id = id.clone();
     let (ready_tx, ready_rx) = std::sync::mpsc::channel();
@@ -83,9 +93,28 @@ pub fn kill_after_chunks(id: &ConstellationId, pid: u32, chunks: usize) -> std::
                 seen += 1;
             }
         }
-        nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid as i32), nix::sys::signal::Signal::SIGKILL)
-            .expect("kill");
+        nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid as i32), signal).expect("signal");
     });
     ready_rx.recv().expect("killer ready");
     killer
+}
+
+/// Whether `pid` runs (exists and is not a zombie waiting for its parent to reap it).
+pub fn running(pid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .ok()
+        .and_then(|s| s.rsplit_once(") ").map(|(_, rest)| !rest.starts_with('Z')))
+        .unwrap_or(false)
+}
+
+/// Polls until `pid` no longer runs or `limit` passes; returns how long it took, or `None`.
+pub fn wait_gone(pid: u32, limit: Duration) -> Option<Duration> {
+    let start = Instant::now();
+    while running(pid) {
+        if start.elapsed() > limit {
+            return None;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    Some(start.elapsed())
 }

@@ -3,7 +3,7 @@
 //! supervisor once) ends with the same episodes and report as an uninterrupted run: none lost,
 //! none counted twice, none under the wrong condition.
 
-use cotbus_e2e::Watchdog;
+use cotbus_e2e::{running, Watchdog};
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command};
@@ -97,15 +97,6 @@ fn report_json(out: &Path) -> String {
     let report = cotbus().arg("report").arg(out).arg("--json").output().unwrap();
     assert!(report.status.success(), "{}", String::from_utf8_lossy(&report.stderr));
     String::from_utf8(report.stdout).unwrap()
-}
-
-/// A process that exists and is not a zombie (a killed supervisor's children are re-parented, and
-/// the new parent may reap them late).
-fn running(pid: u32) -> bool {
-    std::fs::read_to_string(format!("/proc/{pid}/stat"))
-        .ok()
-        .and_then(|s| s.rsplit_once(") ").map(|(_, rest)| !rest.starts_with('Z')))
-        .unwrap_or(false)
 }
 
 /// The state files of the constellations `supervisor` runs: (id, service name -> pid, restarts).

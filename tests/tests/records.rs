@@ -6,7 +6,8 @@ use cotbus_simulator::Suite;
 use cotbus_supervisor::config::ConstellationConfig;
 use cotbus_supervisor::constellation::Constellation;
 use cotbus_supervisor::episodes::{Driver, EpisodeRunner, EpisodeSpec};
-use ipc_schema::messages::InterceptedHop;
+use ipc_schema::bus::topic;
+use ipc_schema::messages::{EpisodeRequest, EpisodeResponse, EpisodeStatus, InterceptedHop};
 use std::process::Command;
 use std::time::Duration;
 
@@ -81,5 +82,36 @@ fn a_run_records_the_exact_policy_it_delivered_even_with_a_long_number() {
         assert_eq!(r["delivered"]["cot"]["corrupted"], 0, "{r}");
     }
     std::fs::remove_dir_all(&out).unwrap();
+    assert_clean(&id);
+}
+
+#[test]
+fn sigterm_stops_the_simulator_mid_episode_within_a_second() {
+    let _w = Watchdog::arm("sigterm mid-episode", Duration::from_secs(120));
+    let cfg = ConstellationConfig {
+        id: unique_id("sigterm").as_str().to_string(),
+        actor: "skill".into(),
+        restart: cotbus_supervisor::config::RestartConfig {
+            policy: cotbus_supervisor::config::RestartPolicy::Never,
+            ..Default::default()
+        },
+        ..ConstellationConfig::default()
+    };
+    let mut c = Constellation::start(&cfg).unwrap();
+    let id = c.id().clone();
+    // An entity-swapped skill runs all 280 steps: the signal lands inside the chunk wait.
+    c.set_policy(InterceptedHop::Cot, "entity_swap").unwrap();
+    let simulator = c.pids()["cotbus-simulator"];
+    let signaller = cotbus_e2e::signal_after_chunks(&id, simulator, 5, nix::sys::signal::Signal::SIGTERM);
+    let client = c.bus().client::<EpisodeRequest, EpisodeResponse>(topic::EPISODE).unwrap();
+    let req = EpisodeRequest { suite: 1, task: 0, seed: 42, episode_id: 9, chunk_timeout_ms: 3000, ..Default::default() };
+    let resp = client.call(req, Duration::from_secs(30), Duration::from_millis(50), || true).unwrap();
+    // The attempt is given up as aborted (never completed), then the process exits.
+    assert_eq!(EpisodeStatus::from_wire(resp.status), EpisodeStatus::Aborted);
+    signaller.join().unwrap();
+    let took = cotbus_e2e::wait_gone(simulator, Duration::from_secs(1));
+    assert!(took.is_some(), "the simulator still runs 1 s after SIGTERM mid-episode");
+    drop(client);
+    c.stop();
     assert_clean(&id);
 }

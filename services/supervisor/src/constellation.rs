@@ -27,6 +27,10 @@ pub struct StateFile {
     pub reasoner: String,
     pub topology: String,
     pub services: Vec<ServiceState>,
+    /// Whether every service announced its ports (false while starting up: the pids are written
+    /// first, so a successor can clean up after a supervisor killed during start-up).
+    #[serde(default)]
+    pub ready: bool,
 }
 
 fn default_reasoner() -> String {
@@ -48,11 +52,11 @@ pub fn state_dir(id: &ConstellationId) -> PathBuf {
     PathBuf::from(format!("/tmp/cotbus/{}", id.as_str()))
 }
 
-/// Reads the state file of a constellation whose supervisor is still alive.
+/// Reads the state file of a constellation that is up: its supervisor alive, its services ready.
 pub fn running_state(id: &ConstellationId) -> Option<StateFile> {
     let text = std::fs::read_to_string(state_dir(id).join("state.json")).ok()?;
     let state: StateFile = serde_json::from_str(&text).ok()?;
-    pid_alive(state.supervisor_pid).then_some(state)
+    (state.ready && pid_alive(state.supervisor_pid)).then_some(state)
 }
 
 /// Whether a process exists.
@@ -159,12 +163,12 @@ impl Constellation {
         }
         // Written before the services are ready, so a supervisor killed during start-up still
         // leaves the pids its successor (or `cotbus down --stale`) needs to clean up.
-        c.write_state()?;
+        c.write_state(false)?;
         if let Err(e) = c.wait_ready(&Role::ALL) {
             c.stop();
             return Err(e);
         }
-        c.write_state()?;
+        c.write_state(true)?;
         Ok(c)
     }
 
@@ -351,12 +355,12 @@ impl Constellation {
             restarted.push(role);
         }
         if !restarted.is_empty() {
-            self.write_state()?;
+            self.write_state(true)?;
         }
         Ok(restarted)
     }
 
-    fn write_state(&self) -> Result<()> {
+    fn write_state(&self, ready: bool) -> Result<()> {
         let state = StateFile {
             id: self.id.as_str().to_string(),
             supervisor_pid: std::process::id(),
@@ -374,6 +378,7 @@ impl Constellation {
                     log: s.log.clone(),
                 })
                 .collect(),
+            ready,
         };
         let dir = state_dir(&self.id);
         std::fs::create_dir_all(&dir)?;
