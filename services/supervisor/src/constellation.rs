@@ -432,9 +432,36 @@ impl Constellation {
 
     /// Sets a hop's policy through the interceptor's control service; the interceptor's report
     /// becomes the desired state a restart restores.
+    ///
+    /// An interceptor that crashes meanwhile is restarted (with the previous desired policies)
+    /// and asked again, so a crash never ends a campaign at a block boundary.
     pub fn set_policy(&mut self, hop: ipc_schema::messages::InterceptedHop, spec: &str) -> Result<()> {
-        self.policies = crate::control::set_policy(self.bus(), hop, spec)?;
-        Ok(())
+        const TRIES: u32 = 3;
+        let mut last = None;
+        for _ in 0..TRIES {
+            self.check()?;
+            let interceptor = self.services.get_mut(&Role::Interceptor).map(|s| &mut s.child);
+            let bus = self.bus.as_ref().context("the constellation is stopped")?;
+            let result = match interceptor {
+                Some(child) => {
+                    crate::control::set_policy_while(bus, hop, spec, || matches!(child.try_wait(), Ok(None)))
+                }
+                None => crate::control::set_policy(bus, hop, spec),
+            };
+            match result {
+                Ok(policies) => {
+                    self.policies = policies;
+                    return Ok(());
+                }
+                // A refused spec is final; no answer means the interceptor died or hung.
+                Err(e) if e.downcast_ref::<crate::control::PolicyRefused>().is_some() => return Err(e),
+                Err(e) => {
+                    tracing::warn!(error = %e, "the interceptor did not answer a policy change; retrying");
+                    last = Some(e);
+                }
+            }
+        }
+        Err(last.expect("at least one try").context(format!("setting the {hop:?} policy {spec:?}")))
     }
 
     /// Kills one service with SIGKILL (for crash drills: `cotbus kill` and the tests).

@@ -18,6 +18,17 @@ pub fn parse_hop(name: &str) -> Result<InterceptedHop> {
 }
 
 fn call(bus: &Bus, op: ControlOp, hop: InterceptedHop, spec: &str) -> Result<ControlResponse> {
+    call_while(bus, op, hop, spec, || true)
+}
+
+/// A control call that gives up early when `keep_waiting` says so (the interceptor died).
+fn call_while(
+    bus: &Bus,
+    op: ControlOp,
+    hop: InterceptedHop,
+    spec: &str,
+    keep_waiting: impl FnMut() -> bool,
+) -> Result<ControlResponse> {
     if spec.len() > CONTROL_TEXT_LEN {
         bail!("policy spec is {} bytes, over the maximum of {CONTROL_TEXT_LEN}", spec.len());
     }
@@ -31,9 +42,14 @@ fn call(bus: &Bus, op: ControlOp, hop: InterceptedHop, spec: &str) -> Result<Con
     };
     write_fixed_str(&mut req.spec, spec);
     client
-        .call(req, Duration::from_secs(5), Duration::from_millis(100), || true)
+        .call(req, Duration::from_secs(5), Duration::from_millis(50), keep_waiting)
         .with_context(|| format!("the interceptor of {} did not answer", bus.id().as_str()))
 }
+
+/// The interceptor refused a spec (the message says why); the previous policy stays active.
+#[derive(Debug, thiserror::Error)]
+#[error("policy refused (the previous one stays active): {0}")]
+pub struct PolicyRefused(pub String);
 
 /// One hop's policy as the interceptor reports it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -99,10 +115,20 @@ impl Policies {
 /// Replaces the policy of `hop`; a refusal comes back as an error naming the problem. On success
 /// the interceptor's report of both hops becomes the constellation's desired state.
 pub fn set_policy(bus: &Bus, hop: InterceptedHop, spec: &str) -> Result<Policies> {
-    let resp = call(bus, ControlOp::Set, hop, spec)?;
+    set_policy_while(bus, hop, spec, || true)
+}
+
+/// [`set_policy`], giving up early when `keep_waiting` says the interceptor is gone.
+pub fn set_policy_while(
+    bus: &Bus,
+    hop: InterceptedHop,
+    spec: &str,
+    keep_waiting: impl FnMut() -> bool,
+) -> Result<Policies> {
+    let resp = call_while(bus, ControlOp::Set, hop, spec, keep_waiting)?;
     let message = read_fixed_str(&resp.message);
     if resp.status != 0 {
-        bail!("policy refused (the previous one stays active): {message}");
+        return Err(PolicyRefused(message).into());
     }
     let active = Policies::from_reply(&message)?;
     active.store(bus.id())?;
