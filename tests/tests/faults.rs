@@ -142,6 +142,7 @@ fn kill_supervisor(campaign: &mut Child) -> Vec<String> {
     }
     let alive: Vec<u32> = services.iter().copied().filter(|&p| running(p)).collect();
     assert!(alive.is_empty(), "services {alive:?} outlived their supervisor by 2 s");
+    eprintln!("the {} services of the killed supervisor were gone {:?} after it", services.len(), killed.elapsed());
     states.into_iter().map(|(id, _, _)| id).collect()
 }
 

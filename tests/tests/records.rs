@@ -111,6 +111,7 @@ fn sigterm_stops_the_simulator_mid_episode_within_a_second() {
     signaller.join().unwrap();
     let took = cotbus_e2e::wait_gone(simulator, Duration::from_secs(1));
     assert!(took.is_some(), "the simulator still runs 1 s after SIGTERM mid-episode");
+    eprintln!("the simulator stopped {took:?} after SIGTERM mid-episode");
     drop(client);
     c.stop();
     assert_clean(&id);
