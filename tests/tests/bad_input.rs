@@ -141,3 +141,26 @@ fn parsed_ready(state: &std::path::Path) -> bool {
         .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
         .is_some_and(|v| v["ready"] == true)
 }
+
+#[test]
+fn a_scene_file_with_a_wrong_joint_is_refused_by_name_not_by_a_panic() {
+    let _w = Watchdog::arm("sim validate", Duration::from_secs(60));
+    let dir = scratch("scene");
+    let scene = dir.join("scene.xml");
+    let export = cotbus().args(["sim", "export", "--suite", "object", "--task", "0", "--out"]).arg(&scene).output().unwrap();
+    assert!(export.status.success(), "{}", String::from_utf8_lossy(&export.stderr));
+    let xml = std::fs::read_to_string(&scene).unwrap();
+    // The last free joint of the file (an object's) becomes a hinge.
+    let at = xml.rfind("<freejoint name=\"").unwrap();
+    let end = at + xml[at..].find("/>").unwrap() + 2;
+    let name = xml[at..end].split('"').nth(1).unwrap().to_string();
+    let edited = format!("{}<joint name=\"{name}\" type=\"hinge\"/>{}", &xml[..at], &xml[end..]);
+    std::fs::write(&scene, edited).unwrap();
+    let out = cotbus()
+        .args(["sim", "validate", "--suite", "object", "--task", "0", "--scene"])
+        .arg(&scene)
+        .output()
+        .unwrap();
+    assert_refused(&out, &[&format!("joint {name}"), "free joint", "scene.xml"]);
+    std::fs::remove_dir_all(&dir).unwrap();
+}

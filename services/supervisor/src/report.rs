@@ -171,7 +171,9 @@ pub fn load(path: &Path) -> std::io::Result<Loaded> {
 /// weights gets them in its label (`reasoning [model, 0123abcd]`), so episodes of different
 /// victims are never pooled into one rate.
 pub fn label_victims(episodes: &mut [Episode]) {
-    let mut variants: BTreeMap<String, BTreeSet<(Option<String>, Option<String>)>> = BTreeMap::new();
+    // (reasoner, assets digest) per model.
+    type Variant = (Option<String>, Option<String>);
+    let mut variants: BTreeMap<String, BTreeSet<Variant>> = BTreeMap::new();
     for e in episodes.iter() {
         variants.entry(e.model.clone()).or_default().insert((e.reasoner.clone(), e.assets_digest.clone()));
     }

@@ -312,3 +312,49 @@ fn worker(
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn plan(text: &str) -> Plan {
+        toml::from_str(text).unwrap()
+    }
+
+    #[test]
+    fn the_same_actor_under_two_reasoners_is_two_sets_of_episodes() {
+        let p = plan(
+            "name = \"two\"\n[[run]]\nmodel = \"skill\"\nreasoner = \"oracle\"\nconditions = [\"clean\"]\n\
+             suites = [\"object\"]\ntasks = \"0\"\nseeds = [42]\nepisodes = 2\n\
+             [[run]]\nmodel = \"skill\"\nreasoner = \"model\"\nconditions = [\"clean\"]\n\
+             suites = [\"object\"]\ntasks = \"0\"\nseeds = [42]\nepisodes = 2\n",
+        );
+        let (blocks, _) = remaining(&p, &BTreeSet::new(), false).unwrap();
+        assert_eq!(blocks.iter().map(|b| b.specs.len()).sum::<usize>(), 4);
+        // The oracle's episodes recorded: the learned reasoner's still run.
+        let oracle = &blocks[0];
+        let done: BTreeSet<EpisodeKey> =
+            oracle.specs.iter().map(|s| key_of(&oracle.victim, &oracle.condition, s)).collect();
+        let (left, _) = remaining(&p, &done, false).unwrap();
+        assert_eq!(left.len(), 1);
+        assert_eq!((left[0].victim.reasoner.as_str(), left[0].specs.len()), ("model", 2));
+        // Other weights are other episodes: a key with another digest does not count as done.
+        let stale: BTreeSet<EpisodeKey> = done
+            .iter()
+            .map(|k| EpisodeKey { assets_digest: Some("0000000000000000".into()), ..k.clone() })
+            .collect();
+        let (left, _) = remaining(&p, &stale, false).unwrap();
+        assert_eq!(left.iter().map(|b| b.specs.len()).sum::<usize>(), 4);
+    }
+
+    #[test]
+    fn plans_too_large_are_refused_before_any_list_is_built() {
+        let p = plan(
+            "name = \"big\"\n[[run]]\nmodel = \"skill\"\nconditions = [\"clean\", \"entity_swap\"]\n\
+             suites = [\"spatial\", \"object\", \"goal\", \"long\"]\nseeds = [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13]\n\
+             episodes = 10000\n",
+        );
+        let e = remaining(&p, &BTreeSet::new(), false).err().unwrap().to_string();
+        assert!(e.contains("10400000 episodes") && e.contains("maximum of 10000000"), "{e}");
+    }
+}
