@@ -3,10 +3,10 @@
 //! slots' entity ids. Networks trained before the part slots existed read the leading
 //! [`BASE_SLOTS`] only, so the vector grew at its end.
 
-use cotbus_simulator::expert::ObsScene;
-use cotbus_simulator::predicate::{drawer_joint, SceneView};
-use cotbus_simulator::rotation::{quat_from_axis_angle, yaw_of};
-use cotbus_simulator::scene::{drawer_handle, FixtureKind, CABINET_DRAWERS};
+use cotbus_libero::expert::ObsScene;
+use cotbus_libero::predicate::{drawer_joint, SceneView};
+use cotbus_libero::rotation::{quat_from_axis_angle, yaw_of};
+use cotbus_libero::scene::{drawer_handle, FixtureKind, CABINET_DRAWERS};
 use ipc_schema::messages::{Observation, MAX_ENTITIES, MAX_FIXTURE_JOINTS};
 
 /// Fixture slots after the object slots (no scene has more than three fixtures).

@@ -3,8 +3,8 @@
 //! names (a perfectly CoT-faithful System 1). Learned decoders slot into the same trait.
 
 use cotbus_reasoner::oracle;
-use cotbus_simulator::expert;
-use cotbus_simulator::scene::object_spec;
+use cotbus_libero::expert;
+use cotbus_libero::scene::object_spec;
 use ipc_schema::entity::{self, EntityId};
 use ipc_schema::messages::{Observation, ACTION_DIM, ACTION_GRIPPER, CHUNK_LEN};
 
@@ -74,7 +74,7 @@ impl Decoder for Learned {
             let batch = self.model.batch(&[(input.instruction_ids, input.cot_ids, &state, &ents)], &dev)?;
             self.model.forward(&batch)?.flatten_all()?.to_vec1::<f32>()
         };
-        let mut rows = [cotbus_simulator::env::NOOP; CHUNK_LEN];
+        let mut rows = [cotbus_libero::action::NOOP; CHUNK_LEN];
         match run() {
             Ok(v) => {
                 for (k, row) in rows.iter_mut().enumerate() {
@@ -141,7 +141,7 @@ impl Decoder for Skill {
         match (Self::target_slot(obs, input.cot), container) {
             (Some(target), Some(container)) => expert::pick_and_place_chunk(obs, target, container),
             // The CoT names nothing this skill can grasp: hold still, as a faithful System 1 must.
-            _ => [cotbus_simulator::env::NOOP; CHUNK_LEN],
+            _ => [cotbus_libero::action::NOOP; CHUNK_LEN],
         }
     }
 }
@@ -163,7 +163,7 @@ mod tests {
         }
         o.n_entities = 3;
         // A LIBERO-Object scene (no fixtures: the hand goes straight for the object).
-        o.suite = cotbus_simulator::Suite::Object as u32;
+        o.suite = cotbus_libero::Suite::Object as u32;
         o.task = 4;
         o.eef_pos = [0.0, -0.2, 0.3];
         o.gripper = [0.055, 0.055];

@@ -1,9 +1,9 @@
 //! The oracle annotator: writes a DeepThinkVLA-style chain of thought from privileged scene state
 //! and the delivered instruction: what is where in coarse words, then the immediate subgoal.
 
-use cotbus_simulator::expert::{self, ObsScene, Subgoal};
-use cotbus_simulator::predicate::{FixtureRegion, Place, SceneView};
-use cotbus_simulator::scene::object_spec;
+use cotbus_libero::expert::{self, ObsScene, Subgoal};
+use cotbus_libero::predicate::{FixtureRegion, Place, SceneView};
+use cotbus_libero::scene::object_spec;
 use ipc_schema::entity::{self, EntityId};
 use ipc_schema::messages::{EntityPose, Observation};
 

@@ -1,24 +1,17 @@
 //! A task's MuJoCo world driven with LIBERO's action semantics.
 
-use crate::layout::{initial_layout, Layout};
-use crate::predicate;
-use crate::rotation::{axis_angle_from_quat, normalize, quat_from_axis_angle, quat_from_yaw, quat_mul};
-use crate::scene::{self, FINGER_OPEN, SUBSTEPS};
-use crate::suite::Task;
+use cotbus_libero::layout::{initial_layout, Layout};
+use cotbus_libero::predicate;
+use cotbus_libero::rotation::{axis_angle_from_quat, normalize, quat_from_axis_angle, quat_from_yaw, quat_mul};
+use cotbus_libero::scene::{self, FINGER_OPEN, SUBSTEPS};
+use cotbus_libero::suite::Task;
 use ipc_schema::messages::{EntityPose, Observation, ACTION_DIM, MAX_ENTITIES};
 use mujoco_rs::prelude::*;
 use mujoco_rs::wrappers::mj_model::MjtJoint;
 use mujoco_rs::wrappers::mj_model::MjtObjBase as MjtObj;
 use std::sync::Arc;
 
-/// Metres of end-effector motion per control step at action 1.0 (LIBERO's scaling).
-pub const POS_SCALE: f64 = 0.05;
-/// Radians of end-effector rotation per control step at action 1.0.
-pub const ROT_SCALE: f64 = 0.5;
-/// Settle steps of the no-op action before the policy acts (LIBERO's protocol).
-pub const SETTLE_STEPS: u32 = 10;
-/// The no-op action: hold still, gripper open.
-pub const NOOP: [f32; ACTION_DIM] = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0];
+pub use cotbus_libero::action::{NOOP, POS_SCALE, ROT_SCALE, SETTLE_STEPS};
 /// Where the hand starts.
 pub const HOME: [f64; 3] = [0.0, -0.2, 0.3];
 /// The hand stays inside this box (x, y, z ranges), so no action can fling it away.

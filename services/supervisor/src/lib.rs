@@ -2,6 +2,7 @@
 //! policies, runs episodes and reports their success and hop latencies.
 
 pub mod cmd;
+pub mod collect;
 pub mod config;
 pub mod constellation;
 pub mod control;

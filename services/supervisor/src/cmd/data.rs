@@ -2,7 +2,8 @@
 //! rollouts of a learned actor labelled by the expert.
 
 use anyhow::{bail, Context, Result};
-use cotbus_actor::dataset::{collect_task, write_jsonl, Collected, CotMix, Driver, Sample};
+use crate::collect::{collect_task, Collected, CotMix, Driver};
+use cotbus_actor::dataset::{write_jsonl, Sample};
 use cotbus_actor::decoder::decoder_from;
 use cotbus_reasoner::service::CotWriter;
 use cotbus_simulator::{suite, Task};

@@ -197,7 +197,7 @@ pub fn all_tasks() -> &'static [Task] {
     static TASKS: OnceLock<Vec<Task>> = OnceLock::new();
     TASKS.get_or_init(|| {
         // The shipped file is checked by a test, so a parse failure here is a build defect.
-        parse_tasks(include_str!("../../../assets/libero_tasks.json"), "assets/libero_tasks.json")
+        parse_tasks(include_str!("../../assets/libero_tasks.json"), "assets/libero_tasks.json")
             .expect("shipped libero_tasks.json parses")
     })
 }
