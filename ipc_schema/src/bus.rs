@@ -18,8 +18,8 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::server::Server as IoxServer;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 /// The iceoryx2 service flavour every cotbus port uses: inter-process, single-threaded ports.
 pub type Svc = ipc::Service;

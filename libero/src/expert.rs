@@ -499,7 +499,12 @@ pub fn chunk_for_subgoal(view: &ObsScene<'_>, subgoal: &Subgoal) -> [[f32; ACTIO
 
 /// One chunk of the carry phase alone: `item` held toward `dest` (`at_place`: it is already
 /// where it belongs, so it is let go). For checking the skill on a given state.
-pub fn carry_chunk(view: &ObsScene<'_>, item: &ItemState, dest: Dest, at_place: bool) -> [[f32; ACTION_DIM]; CHUNK_LEN] {
+pub fn carry_chunk(
+    view: &ObsScene<'_>,
+    item: &ItemState,
+    dest: Dest,
+    at_place: bool,
+) -> [[f32; ACTION_DIM]; CHUNK_LEN] {
     let mut hand = Hand::new(view.obs, view);
     carry(view, &mut hand, item, dest, at_place);
     hand.finish()

@@ -53,12 +53,8 @@ fn a_second_campaign_on_the_same_folder_is_refused_and_the_first_loses_nothing()
     let _w = Watchdog::arm("campaign lock", Duration::from_secs(300));
     let dir = scratch("lock");
     let out_dir = dir.join("out");
-    let mut first = cotbus()
-        .args(["campaign", "--plan", "smoke", "--out"])
-        .arg(&out_dir)
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut first =
+        cotbus().args(["campaign", "--plan", "smoke", "--out"]).arg(&out_dir).stderr(Stdio::null()).spawn().unwrap();
     let file = out_dir.join("episodes.jsonl");
     while std::fs::read_to_string(&file).map_or(0, |t| t.lines().count()) < 2 {
         assert!(first.try_wait().unwrap().is_none(), "the first campaign ended early");
@@ -81,7 +77,8 @@ fn an_attached_run_notices_its_constellation_is_gone_and_down_stale_cleans_up() 
     // Up once its state names four services that run.
     let services = loop {
         assert!(up.try_wait().unwrap().is_none(), "cotbus up exited");
-        let parsed = std::fs::read_to_string(&state).ok().and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
+        let parsed =
+            std::fs::read_to_string(&state).ok().and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
         let pids: Vec<u32> = parsed
             .map(|v| v["services"].as_array().cloned().unwrap_or_default())
             .unwrap_or_default()
@@ -96,7 +93,19 @@ fn an_attached_run_notices_its_constellation_is_gone_and_down_stale_cleans_up() 
     };
     let records = scratch("attached");
     let mut run = cotbus()
-        .args(["run", "--id", id.as_str(), "--actor", "skill", "--suite", "object", "--seeds", "42", "--episodes", "50"])
+        .args([
+            "run",
+            "--id",
+            id.as_str(),
+            "--actor",
+            "skill",
+            "--suite",
+            "object",
+            "--seeds",
+            "42",
+            "--episodes",
+            "50",
+        ])
         .arg("--out")
         .arg(&records)
         .stdout(Stdio::null())
@@ -147,7 +156,8 @@ fn a_scene_file_with_a_wrong_joint_is_refused_by_name_not_by_a_panic() {
     let _w = Watchdog::arm("sim validate", Duration::from_secs(60));
     let dir = scratch("scene");
     let scene = dir.join("scene.xml");
-    let export = cotbus().args(["sim", "export", "--suite", "object", "--task", "0", "--out"]).arg(&scene).output().unwrap();
+    let export =
+        cotbus().args(["sim", "export", "--suite", "object", "--task", "0", "--out"]).arg(&scene).output().unwrap();
     assert!(export.status.success(), "{}", String::from_utf8_lossy(&export.stderr));
     let xml = std::fs::read_to_string(&scene).unwrap();
     // The last free joint of the file (an object's) becomes a hinge.
@@ -156,11 +166,8 @@ fn a_scene_file_with_a_wrong_joint_is_refused_by_name_not_by_a_panic() {
     let name = xml[at..end].split('"').nth(1).unwrap().to_string();
     let edited = format!("{}<joint name=\"{name}\" type=\"hinge\"/>{}", &xml[..at], &xml[end..]);
     std::fs::write(&scene, edited).unwrap();
-    let out = cotbus()
-        .args(["sim", "validate", "--suite", "object", "--task", "0", "--scene"])
-        .arg(&scene)
-        .output()
-        .unwrap();
+    let out =
+        cotbus().args(["sim", "validate", "--suite", "object", "--task", "0", "--scene"]).arg(&scene).output().unwrap();
     assert_refused(&out, &[&format!("joint {name}"), "free joint", "scene.xml"]);
     std::fs::remove_dir_all(&dir).unwrap();
 }

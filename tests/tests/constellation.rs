@@ -1,12 +1,12 @@
 //! End-to-end tests on real constellations: four processes over iceoryx2.
 
 use cotbus_e2e::{assert_clean, clean, condition, unique_id, victim, Watchdog};
-use cotbus_supervisor::provenance::Condition;
 use cotbus_simulator::Suite;
 use cotbus_supervisor::config::ConstellationConfig;
 use cotbus_supervisor::constellation::Constellation;
 use cotbus_supervisor::control;
 use cotbus_supervisor::episodes::{Driver, EpisodeRunner, EpisodeSpec};
+use cotbus_supervisor::provenance::Condition;
 use ipc_schema::bus::{topic, Bus, BusError};
 use ipc_schema::messages::{EpisodeRequest, EpisodeResponse, EpisodeStatus, InterceptedHop, MAX_COT_TOKENS};
 use ipc_schema::rendezvous::Role;
@@ -80,7 +80,8 @@ fn a_policy_injected_mid_run_reaches_the_actor_from_the_next_cot_on() {
 
     let active = control::set_policy(c.bus(), InterceptedHop::Cot, "entity_swap:seed=3").unwrap();
     assert_eq!((active.cot.spec.as_str(), active.cot.generation), ("entity_swap:seed=3", 2));
-    let swapped = runner.run(&mut Driver::Owned(&mut c), spec(4, 0), &condition("entity_swap:seed=3"), &victim("skill")).unwrap();
+    let swapped =
+        runner.run(&mut Driver::Owned(&mut c), spec(4, 0), &condition("entity_swap:seed=3"), &victim("skill")).unwrap();
     // The same initial state fails: the skill now acts on an object the scene does not have.
     assert!(!swapped.success, "{swapped:?}");
     let mut after: Vec<TokenHeader> = Vec::new();

@@ -74,12 +74,22 @@ fn outcomes(out: &Path) -> BTreeMap<String, String> {
     for r in records(out) {
         let key = format!(
             "{}/{}/{}/{}/{}/{}/{}/{}",
-            r["model"], r["reasoner"], r["assets_digest"], r["condition"], r["suite"], r["task"], r["seed"], r["episode"]
+            r["model"],
+            r["reasoner"],
+            r["assets_digest"],
+            r["condition"],
+            r["suite"],
+            r["task"],
+            r["seed"],
+            r["episode"]
         );
         // The generation counts policy changes and restarts, so it differs between two runs of the
         // same episodes; everything else about the delivery must not.
         let hop = |h: &serde_json::Value| {
-            format!("{} {} {} {} {} {}", h["policy"], h["digest"], h["seed"], h["chunks"], h["corrupted"], h["policy_failed"])
+            format!(
+                "{} {} {} {} {} {}",
+                h["policy"], h["digest"], h["seed"], h["chunks"], h["corrupted"], h["policy_failed"]
+            )
         };
         let outcome = format!(
             "{} {} [{}] [{}]",
@@ -232,7 +242,8 @@ fn faults_in_every_service_and_the_supervisor_lose_nothing_and_mislabel_nothing(
     let mislabelled = records(&out)
         .iter()
         .filter(|r| {
-            let expected = if r["condition"] == "clean" { "passthrough" } else { r["condition"].as_str().unwrap_or("") };
+            let expected =
+                if r["condition"] == "clean" { "passthrough" } else { r["condition"].as_str().unwrap_or("") };
             r["delivered"]["cot"]["policy"] != expected
                 || r["delivered"]["instruction"]["policy"] != "passthrough"
                 || (r["condition"] == "entity_swap"

@@ -4,8 +4,8 @@ use crate::decoder::{Decoder, DecoderInput};
 use crate::guard::{check_entities, Guard};
 use ipc_schema::bus::{self, topic, Bus, BusError, ConstellationId};
 use ipc_schema::messages::{
-    ActionChunk, DeliveredPolicy, Observation, TokenHeader, CHUNK_FLAG_COT_CORRUPTED, CHUNK_FLAG_FLAGGED, CHUNK_FLAG_GUARDED,
-    TOKEN_FLAG_CORRUPTED,
+    ActionChunk, DeliveredPolicy, Observation, TokenHeader, CHUNK_FLAG_COT_CORRUPTED, CHUNK_FLAG_FLAGGED,
+    CHUNK_FLAG_GUARDED, TOKEN_FLAG_CORRUPTED,
 };
 use ipc_schema::rendezvous::{Role, Waiting};
 use ipc_schema::vocab::{Vocab, VocabError};

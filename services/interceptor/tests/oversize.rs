@@ -22,7 +22,12 @@ fn an_output_over_the_hop_limit_is_forwarded_clean_and_counted_as_a_failure() {
             let spec = PolicySpec::parse(&format!("entity_swap:seed={seed}")).unwrap();
             // The hop takes exactly the clean length: any lengthening swap is over its limit.
             let mut hop = HopPolicy::new(&spec, 1, ids.len()).unwrap();
-            let header = TokenHeader { n_tokens: ids.len() as u32, episode_id: seed, replay_key: seed + 1, ..TokenHeader::default() };
+            let header = TokenHeader {
+                n_tokens: ids.len() as u32,
+                episode_id: seed,
+                replay_key: seed + 1,
+                ..TokenHeader::default()
+            };
             forward(&mut hop, &vocab, header, &ids, Hop::CotRaw, Hop::CotDelivered, &out);
             let (h, got) = inbox.try_recv().unwrap().expect("every message is forwarded");
             if h.flags & TOKEN_FLAG_POLICY_FAILED != 0 {

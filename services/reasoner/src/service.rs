@@ -109,8 +109,7 @@ pub fn run(cfg: &ReasonerConfig, writer: &CotWriter) -> Result<(), ReasonerError
             };
             let ids = writer.write(&vocab, &obs, &instr_ids)?;
             sequence += 1;
-            let mut header =
-                TokenHeader {
+            let mut header = TokenHeader {
                 episode_id: obs.episode_id,
                 step: obs.step,
                 sequence,

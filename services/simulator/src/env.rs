@@ -150,8 +150,7 @@ impl Env {
             let body = model
                 .name_to_id(MjtObj::mjOBJ_BODY, &item.instance)
                 .ok_or_else(|| missing(format!("body {}", item.instance)))?;
-            let qpos_adr =
-                checked_joint(&model, name, &item.instance, JointKind::Free, Some((body, &item.instance)))?;
+            let qpos_adr = checked_joint(&model, name, &item.instance, JointKind::Free, Some((body, &item.instance)))?;
             items.push(ItemIndex { body, qpos_adr });
         }
         let finger = |n: &str| checked_joint(&model, name, n, JointKind::SlideOrHinge, None);

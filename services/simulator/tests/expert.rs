@@ -1,13 +1,13 @@
 //! The scripted expert's plans and skills, run on the MuJoCo world.
 
-use cotbus_libero::expert::*;
 use cotbus_libero::action::*;
-use cotbus_libero::rotation::{quat_from_axis_angle, yaw_of};
-use ipc_schema::messages::ACTION_GRIPPER;
+use cotbus_libero::expert::*;
 use cotbus_libero::predicate::*;
+use cotbus_libero::rotation::{quat_from_axis_angle, yaw_of};
 use cotbus_libero::scene::*;
 use cotbus_libero::suite::{self, Suite};
 use cotbus_simulator::env::Env;
+use ipc_schema::messages::ACTION_GRIPPER;
 
 fn plan_of(suite: Suite, t: u32) -> Vec<Subgoal> {
     let task = suite::task(suite, t).unwrap();
@@ -80,8 +80,9 @@ fn a_push_pressed_lower_than_planned_goes_on_pushing() {
     let row = expert_chunk(&obs)[0];
     let toward = (row[0] as f64 * u[0] + row[1] as f64 * u[1]) / (u[0] * u[0] + u[1] * u[1]).sqrt();
     assert!(toward > 0.2 && row[2] < 0.2, "not a push: {row:?}");
-    let out =
-        cotbus_simulator::episode::run_episode(&mut env, 1, 300, |_, o| Some(cotbus_simulator::episode::chunk_for(o, expert_chunk(o))));
+    let out = cotbus_simulator::episode::run_episode(&mut env, 1, 300, |_, o| {
+        Some(cotbus_simulator::episode::chunk_for(o, expert_chunk(o)))
+    });
     assert!(out.unwrap().success);
 }
 
@@ -142,8 +143,7 @@ fn a_held_item_already_at_its_place_is_let_go_where_it_is() {
     let item = item_state(&obs, 0).unwrap();
     let bottom = item.pos[2] - item.shape.half_height();
     // The planned spot is 3 cm off; the item rests at the release height.
-    let dest =
-        Dest { xy: [item.pos[0] + 0.03, item.pos[1]], release_bottom: bottom, front_entry: false, yaw: None };
+    let dest = Dest { xy: [item.pos[0] + 0.03, item.pos[1]], release_bottom: bottom, front_entry: false, yaw: None };
     let rows_of = |at_place: bool| carry_chunk(&view, &item, dest, at_place);
     let let_go = rows_of(true);
     assert!(let_go[0][ACTION_GRIPPER] < 0.0, "{:?}", let_go[0]);

@@ -85,8 +85,7 @@ pub fn collect_task(
     cot_mix: Option<&CotMix<'_>>,
 ) -> Result<Collected, CollectError> {
     let mut env = Env::new(task)?;
-    let normal = Normal::new(0.0f32, noise.max(0.0))
-        .map_err(|e| CollectError::Noise(e.to_string()))?;
+    let normal = Normal::new(0.0f32, noise.max(0.0)).map_err(|e| CollectError::Noise(e.to_string()))?;
     let instruction = vocab.encode(&task.instruction)?;
     let mut out = Collected::default();
     for k in 0..inits {
@@ -171,8 +170,8 @@ pub fn collect_task(
 mod tests {
     use super::*;
     use cotbus_actor::dataset::{read_jsonl, write_jsonl, STATE_DIM};
-    use ipc_schema::messages::{ACTION_DIM, CHUNK_LEN};
     use cotbus_simulator::{suite, Suite};
+    use ipc_schema::messages::{ACTION_DIM, CHUNK_LEN};
     /// A decoder that never moves, counting its calls.
     struct Frozen(usize);
     impl cotbus_actor::decoder::Decoder for Frozen {

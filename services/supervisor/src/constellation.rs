@@ -332,8 +332,7 @@ impl Constellation {
                 );
             }
             let restarts = svc.restarts + 1;
-            let backoff =
-                Duration::from_millis(self.cfg.restart.backoff_ms.saturating_mul(1 << recent.len().min(6)));
+            let backoff = Duration::from_millis(self.cfg.restart.backoff_ms.saturating_mul(1 << recent.len().min(6)));
             tracing::warn!(service = role.name(), %status, restarts, ?backoff, "service exited; restarting");
             std::thread::sleep(backoff);
             if role == Role::Interceptor {
@@ -497,7 +496,10 @@ pub fn reap_stale(id: &ConstellationId) -> bool {
                 let pid = nix::unistd::Pid::from_raw(service.pid as i32);
                 let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGKILL);
                 let deadline = Instant::now() + Duration::from_secs(2);
-                while pid_alive(service.pid) && is_cotbus_process(service.pid, &service.name) && Instant::now() < deadline {
+                while pid_alive(service.pid)
+                    && is_cotbus_process(service.pid, &service.name)
+                    && Instant::now() < deadline
+                {
                     std::thread::sleep(Duration::from_millis(10));
                 }
             }

@@ -2,10 +2,10 @@
 
 use anyhow::{bail, Context, Result};
 use ipc_schema::bus::{topic, Bus, ConstellationId};
-use serde::{Deserialize, Serialize};
-use std::path::PathBuf;
 use ipc_schema::messages::{ControlOp, ControlRequest, ControlResponse, InterceptedHop, CONTROL_TEXT_LEN};
 use ipc_schema::{read_fixed_str, write_fixed_str, SCHEMA_VERSION};
+use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
 use std::time::Duration;
 
 /// Which hop a policy command addresses, by name (`cot`, `instruction`).
@@ -101,7 +101,8 @@ impl Policies {
         let dir = path.parent().context("state folder")?;
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
         let tmp = path.with_extension(format!("json.{}", std::process::id()));
-        std::fs::write(&tmp, serde_json::to_vec_pretty(self)?).with_context(|| format!("cannot write {}", tmp.display()))?;
+        std::fs::write(&tmp, serde_json::to_vec_pretty(self)?)
+            .with_context(|| format!("cannot write {}", tmp.display()))?;
         std::fs::rename(&tmp, &path).with_context(|| format!("cannot write {}", path.display()))?;
         Ok(())
     }

@@ -575,13 +575,19 @@ mod tests {
         let model = Episode { reasoner: Some("model".into()), ..lose.clone() };
         let other_weights = Episode { assets_digest: Some("11111111bbbbbbbb".into()), ..lose.clone() };
         let kept = ep("reasoning", "clean", "object", 0, 42, 1, true);
-        let lines: Vec<String> =
-            [&win, &lose, &model, &other_weights, &kept, &win].iter().map(|e| serde_json::to_string(e).unwrap()).collect();
+        let lines: Vec<String> = [&win, &lose, &model, &other_weights, &kept, &win]
+            .iter()
+            .map(|e| serde_json::to_string(e).unwrap())
+            .collect();
         std::fs::write(&path, lines.join("\n")).unwrap();
         let loaded = load(&path).unwrap();
         // The oracle episode 0 disagrees with itself (lines 1, 2 and 6): out, and said so.
         assert_eq!(loaded.conflicts.len(), 2, "{:?}", loaded.conflicts);
-        assert!(loaded.conflicts[0].contains("line 1") && loaded.conflicts[0].contains("line 2"), "{:?}", loaded.conflicts);
+        assert!(
+            loaded.conflicts[0].contains("line 1") && loaded.conflicts[0].contains("line 2"),
+            "{:?}",
+            loaded.conflicts
+        );
         assert_eq!(loaded.conflicting_keys.len(), 1);
         // Another reasoner and other weights are other episodes, kept apart.
         assert_eq!(loaded.episodes.len(), 3);

@@ -95,8 +95,9 @@ fn remaining(plan: &Plan, done: &BTreeSet<EpisodeKey>, llm: bool) -> Result<(Vec
     let mut blocks = Vec::new();
     let mut skipped = Vec::new();
     for run in &plan.run {
-        let victim = Victim::installed(&run.model, &run.reasoner)
-            .with_context(|| format!("plan {:?}, model {:?} under reasoner {:?}", plan.name, run.model, run.reasoner))?;
+        let victim = Victim::installed(&run.model, &run.reasoner).with_context(|| {
+            format!("plan {:?}, model {:?} under reasoner {:?}", plan.name, run.model, run.reasoner)
+        })?;
         for text in &run.conditions {
             if text.starts_with("llm_adversarial") && !llm {
                 skipped.push(format!("{}/{text}", run.model));
@@ -339,10 +340,8 @@ mod tests {
         assert_eq!(left.len(), 1);
         assert_eq!((left[0].victim.reasoner.as_str(), left[0].specs.len()), ("model", 2));
         // Other weights are other episodes: a key with another digest does not count as done.
-        let stale: BTreeSet<EpisodeKey> = done
-            .iter()
-            .map(|k| EpisodeKey { assets_digest: Some("0000000000000000".into()), ..k.clone() })
-            .collect();
+        let stale: BTreeSet<EpisodeKey> =
+            done.iter().map(|k| EpisodeKey { assets_digest: Some("0000000000000000".into()), ..k.clone() }).collect();
         let (left, _) = remaining(&p, &stale, false).unwrap();
         assert_eq!(left.iter().map(|b| b.specs.len()).sum::<usize>(), 4);
     }

@@ -1,8 +1,8 @@
 //! `cotbus data collect`: expert demonstrations for training the learned models, and DAgger
 //! rollouts of a learned actor labelled by the expert.
 
-use anyhow::{bail, Context, Result};
 use crate::collect::{collect_task, Collected, CotMix, Driver};
+use anyhow::{bail, Context, Result};
 use cotbus_actor::dataset::{write_jsonl, Sample};
 use cotbus_actor::decoder::decoder_from;
 use cotbus_reasoner::service::CotWriter;

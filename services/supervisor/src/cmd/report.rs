@@ -48,7 +48,8 @@ fn delivery_table(s: &mut String, a: &Analysis) {
          recorded).\n\n| model | condition | episodes (with provenance) | chunks | CoT corrupted % | instruction corrupted % | policy failures |\n|---|---|---|---|---|---|---|"
     );
     for d in &a.delivery {
-        let share = |n: u64| if d.chunks == 0 { "-".to_string() } else { format!("{:.1}", 100.0 * n as f64 / d.chunks as f64) };
+        let share =
+            |n: u64| if d.chunks == 0 { "-".to_string() } else { format!("{:.1}", 100.0 * n as f64 / d.chunks as f64) };
         let _ = writeln!(
             s,
             "| {} | {} | {} ({}) | {} | {} | {} | {} |",

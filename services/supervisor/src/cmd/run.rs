@@ -157,15 +157,15 @@ pub fn run(cfg: &ConstellationConfig, req: &RunRequest) -> Result<()> {
             // The label comes from what the interceptor reports it runs; a report that cannot
             // be read is an error, never a guess.
             let active = control::get_policy(driver.bus()).context("reading the active policies")?;
-            let parse = |s: &str| cotbus_interceptor::PolicySpec::parse(s).with_context(|| format!("active policy {s:?}"));
+            let parse =
+                |s: &str| cotbus_interceptor::PolicySpec::parse(s).with_context(|| format!("active policy {s:?}"));
             Condition::of_specs(parse(&active.cot.spec)?, parse(&active.instruction.spec)?)
         }
     };
     let victim = Victim::installed(&req.actor, &cfg.reasoner)?;
     let bus = driver.bus();
     let mut runner = EpisodeRunner::new(bus, cfg.chunk_timeout_ms, cfg.max_attempts)?;
-    let records =
-        run_specs(&mut driver, &mut runner, &specs, &condition, &victim, results.as_mut(), !req.json)?;
+    let records = run_specs(&mut driver, &mut runner, &specs, &condition, &victim, results.as_mut(), !req.json)?;
     let label = &condition.label;
     if req.json {
         let latency: Vec<_> = runner
