@@ -4,8 +4,10 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
 if cargo nextest --version >/dev/null 2>&1; then
-  # One process per test suits iceoryx2; every test uses its own constellation id.
-  cargo nextest run --release --locked --workspace --no-fail-fast
+  # One process per test suits iceoryx2; every test uses its own constellation id. The fast
+  # library tests first, then the end-to-end ones (.config/nextest.toml).
+  cargo nextest run --release --locked --workspace --no-fail-fast --profile unit
+  cargo nextest run --release --locked --workspace --no-fail-fast --profile e2e
 else
   cargo test --release --locked --workspace --no-fail-fast
 fi

@@ -45,9 +45,7 @@ pub fn state_vector(obs: &Observation) -> Vec<f32> {
     v.extend_from_slice(&obs.gripper);
     v.extend_from_slice(&obs.fixture_qpos);
     let mut slot = |pos: [f32; 3], yaw: f32| {
-        for k in 0..3 {
-            v.push((pos[k] - obs.eef_pos[k]) / REL_SCALE);
-        }
+        v.extend(pos.iter().zip(&obs.eef_pos).map(|(p, e)| (p - e) / REL_SCALE));
         v.extend_from_slice(&pos);
         let d = 2.0 * (yaw - hand_yaw);
         v.extend_from_slice(&[d.sin(), d.cos()]);

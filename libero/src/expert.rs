@@ -125,7 +125,7 @@ pub enum Subgoal {
 
 fn offset_for(k: usize) -> [f64; 2] {
     // Items sharing a place are set side by side, a hand's width apart.
-    if k % 2 == 0 {
+    if k.is_multiple_of(2) {
         [-0.045, -0.02]
     } else {
         [0.045, 0.02]
@@ -370,8 +370,8 @@ impl Hand {
 
     /// Emits one row moving by `motion` (action units) and turning by `dyaw`.
     fn push(&mut self, motion: [f64; 3], dyaw: f64, gripper: f64) {
-        for k in 0..3 {
-            self.pos[k] += motion[k] * POS_SCALE;
+        for (p, m) in self.pos.iter_mut().zip(motion) {
+            *p += m * POS_SCALE;
         }
         self.yaw += dyaw * ROT_SCALE;
         self.gripper = gripper;

@@ -88,8 +88,6 @@ impl Decoder for Learned {
     }
 }
 
-/// The gripper's column in an action row.
-
 /// The gripper command as executed: closed (+1) or open (-1). The demonstrations' gripper is
 /// binary, so the regression head's value is a decision, not a setting: a half-way value
 /// (near a phase change, where the net averages the two) would leave the fingers half-closed

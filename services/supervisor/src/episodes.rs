@@ -123,7 +123,7 @@ impl HopLatency {
         Hop::ALL
             .iter()
             .zip(&self.hists)
-            .filter(|(_, h)| h.len() > 0)
+            .filter(|(_, h)| !h.is_empty())
             .map(|(hop, h)| {
                 let us = |v: u64| v as f64 / 1000.0;
                 let s = crate::latency::LatencySummary::of(h);

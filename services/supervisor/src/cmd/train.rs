@@ -131,7 +131,7 @@ pub fn run(req: &TrainRequest) -> Result<()> {
         bar.set_position(step as u64);
         bar.set_message(format!("loss {loss:.4}"));
         // Without a terminal the bar is hidden; a log still shows where the run is.
-        if bar.is_hidden() && (step % 500 == 0 || step == steps) {
+        if bar.is_hidden() && (step.is_multiple_of(500) || step == steps) {
             eprintln!("  step {step:>6}  loss {loss:.5}  ({:.0} s)", started.elapsed().as_secs_f64());
         }
     };
