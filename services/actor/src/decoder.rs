@@ -2,9 +2,9 @@
 //! `skill` reads the target from the delivered CoT and runs the scripted skill on the object it
 //! names (a perfectly CoT-faithful System 1). Learned decoders slot into the same trait.
 
+use cotbus_libero::cot as oracle;
 use cotbus_libero::expert;
 use cotbus_libero::scene::object_spec;
-use cotbus_reasoner::oracle;
 use ipc_schema::entity::{self, EntityId};
 use ipc_schema::messages::{Observation, ACTION_DIM, ACTION_GRIPPER, CHUNK_LEN};
 

@@ -2,5 +2,6 @@
 //! ids, once per 10-step chunk.
 
 pub mod model;
-pub mod oracle;
+/// The oracle annotator: the CoT grammar, in `cotbus-libero` (the skill actor reads it too).
+pub use cotbus_libero::cot as oracle;
 pub mod service;

@@ -1,6 +1,6 @@
 //! The reasoner's loop: observation + delivered instruction in, CoT tokens out.
 
-use crate::oracle;
+use cotbus_libero::cot as oracle;
 use ipc_schema::bus::{self, topic, Bus, BusError, ConstellationId};
 use ipc_schema::messages::{Observation, TokenHeader, MAX_COT_TOKENS};
 use ipc_schema::rendezvous::{Role, Waiting};

@@ -157,6 +157,12 @@ impl Env {
         let finger_qpos = [finger("finger_left")?, finger("finger_right")?];
         let hand_body = model.name_to_id(MjtObj::mjOBJ_BODY, "hand").ok_or_else(|| missing("body hand".into()))?;
         let hand_qpos = checked_joint(&model, name, "hand", JointKind::Free, Some((hand_body, "hand")))?;
+        // The gripper is driven through actuators 0 and 1 (the two fingers' position servos).
+        for (index, finger) in ["finger_left", "finger_right"].into_iter().enumerate() {
+            if model.name_to_id(MjtObj::mjOBJ_ACTUATOR, finger) != Some(index) {
+                return Err(missing(format!("actuator {index}, the position servo {finger}")));
+            }
+        }
         if model.name_to_id(MjtObj::mjOBJ_BODY, "hand_target").is_none() || model.ffi().nmocap != 1 {
             return Err(missing("the mocap body hand_target".into()));
         }

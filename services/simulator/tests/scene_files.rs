@@ -28,6 +28,10 @@ fn a_hinge_where_a_free_joint_belongs_is_refused_by_name() {
     assert!(msg.contains("joint hand") && msg.contains("free joint"), "{msg}");
     let finger = xml.replacen("name=\"finger_left\" type=\"slide\"", "name=\"finger_left\" type=\"ball\"", 1);
     assert!(Env::from_mjcf(&task, &finger, "finger.xml").is_err());
+    // A scene without one of the finger servos (a line dropped) is refused, naming it.
+    let servo = xml.lines().filter(|l| !l.contains("<position name=\"finger_right\"")).collect::<Vec<_>>().join("\n");
+    let msg = Env::from_mjcf(&task, &servo, "servo.xml").err().expect("refused").to_string();
+    assert!(msg.contains("finger_right"), "{msg}");
 }
 
 /// Ways a scene file goes wrong: cut short, a line dropped, a joint's type changed.
@@ -81,7 +85,7 @@ fn apply(xml: &str, m: &Mutation) -> String {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 48, ..ProptestConfig::default() })]
+    #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
 
     #[test]
     fn mutated_scene_files_load_or_are_refused_never_panic(suite_at in 0usize..4, task in 0u32..10, m in mutation()) {
