@@ -5,5 +5,6 @@ pub mod policy;
 pub mod service;
 pub mod spec;
 
-pub use policy::{build_policy, Context, Policy, PolicyError};
+pub use policy::llm_adversarial::LlmEndpoint;
+pub use policy::{build_policy, build_policy_with, Context, Policy, PolicyError};
 pub use spec::{PolicySpec, SpecError};

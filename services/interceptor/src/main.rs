@@ -23,6 +23,12 @@ struct Args {
     /// Generation of the instruction hop's policy at start.
     #[arg(long, default_value_t = 1)]
     instruction_generation: u32,
+    /// The llm_adversarial policy's chat-completions endpoint (base URL).
+    #[arg(long)]
+    llm_endpoint: Option<String>,
+    /// The model the endpoint serves.
+    #[arg(long, default_value = cotbus_interceptor::policy::llm_adversarial::DEFAULT_LLM_MODEL)]
+    llm_model: String,
     /// Tokenizer file.
     #[arg(long, default_value_os_t = ipc_schema::vocab::default_tokenizer_path())]
     tokenizer: std::path::PathBuf,
@@ -38,6 +44,7 @@ fn main() -> anyhow::Result<()> {
         instruction_policy: PolicySpec::parse(&args.instruction_policy)?,
         cot_generation: args.generation,
         instruction_generation: args.instruction_generation,
+        llm: args.llm_endpoint.map(|endpoint| cotbus_interceptor::LlmEndpoint { endpoint, model: args.llm_model }),
     };
     run(&cfg)?;
     Ok(())

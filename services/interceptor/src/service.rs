@@ -3,7 +3,8 @@
 //! serves all three in arrival order, so a policy change falls between two messages: none is lost
 //! or reordered.
 
-use crate::policy::{build_policy, Context, Policy};
+use crate::policy::llm_adversarial::LlmEndpoint;
+use crate::policy::{build_policy_with, Context, Policy};
 use crate::spec::PolicySpec;
 use ipc_schema::bus::{self, topic, Bus, BusError, ConstellationId};
 use ipc_schema::messages::{
@@ -37,6 +38,8 @@ pub struct InterceptorConfig {
     /// supervisor hands on the next ones, so a generation never goes back.
     pub cot_generation: u32,
     pub instruction_generation: u32,
+    /// Where llm_adversarial sends its rewrites (`[llm]` in cotbus.toml).
+    pub llm: Option<LlmEndpoint>,
 }
 
 /// The policy of one hop and how many times it was replaced.
@@ -54,7 +57,17 @@ pub struct HopPolicy {
 impl HopPolicy {
     /// The policy `spec` at `generation`, for a hop whose messages hold at most `max_tokens`.
     pub fn new(spec: &PolicySpec, generation: u32, max_tokens: usize) -> Result<Self, crate::spec::SpecError> {
-        let policy = build_policy(spec)?;
+        Self::with_llm(spec, generation, max_tokens, None)
+    }
+
+    /// As [`HopPolicy::new`], llm_adversarial sending to `llm`.
+    pub fn with_llm(
+        spec: &PolicySpec,
+        generation: u32,
+        max_tokens: usize,
+        llm: Option<&LlmEndpoint>,
+    ) -> Result<Self, crate::spec::SpecError> {
+        let policy = build_policy_with(spec, llm)?;
         Ok(Self { digest: policy.spec().digest(), policy, generation: generation.max(1), max_tokens, failures: 0 })
     }
 
@@ -150,8 +163,10 @@ pub fn forward(
 /// Runs until SIGINT/SIGTERM.
 pub fn run(cfg: &InterceptorConfig) -> Result<(), InterceptorError> {
     let vocab = Vocab::load(&cfg.tokenizer)?;
-    let mut cot = HopPolicy::new(&cfg.cot_policy, cfg.cot_generation, MAX_COT_TOKENS)?;
-    let mut instr = HopPolicy::new(&cfg.instruction_policy, cfg.instruction_generation, MAX_INSTRUCTION_TOKENS)?;
+    let llm = cfg.llm.as_ref();
+    let mut cot = HopPolicy::with_llm(&cfg.cot_policy, cfg.cot_generation, MAX_COT_TOKENS, llm)?;
+    let mut instr =
+        HopPolicy::with_llm(&cfg.instruction_policy, cfg.instruction_generation, MAX_INSTRUCTION_TOKENS, llm)?;
     let bus = Bus::open(&cfg.id, "interceptor")?;
     let cot_in = bus.token_inbox(topic::COT_RAW)?;
     let instr_in = bus.token_inbox(topic::INSTRUCTION_RAW)?;
@@ -180,7 +195,7 @@ pub fn run(cfg: &InterceptorConfig) -> Result<(), InterceptorError> {
         // Control first: a request that arrived together with a CoT applies to that CoT.
         while let Some(pending) = control.try_recv()? {
             let req = pending.request();
-            let reply = serve_control(&req, &mut cot, &mut instr);
+            let reply = serve_control(&req, &mut cot, &mut instr, llm);
             control.reply(pending, reply)?;
         }
         while let Some(()) = instr_in.try_recv_with(|header, ids| {
@@ -194,7 +209,12 @@ pub fn run(cfg: &InterceptorConfig) -> Result<(), InterceptorError> {
 
 /// Answers one control request: `Set` replaces the addressed hop's policy (a refused spec leaves
 /// the old one), `Get` reports both. The reply's generation is the addressed hop's.
-fn serve_control(req: &ControlRequest, cot: &mut HopPolicy, instr: &mut HopPolicy) -> ControlResponse {
+fn serve_control(
+    req: &ControlRequest,
+    cot: &mut HopPolicy,
+    instr: &mut HopPolicy,
+    llm: Option<&LlmEndpoint>,
+) -> ControlResponse {
     let is_instruction = req.hop == InterceptedHop::Instruction as u32;
     if req.op != ControlOp::Set as u32 {
         let generation = if is_instruction { instr.generation } else { cot.generation };
@@ -202,7 +222,7 @@ fn serve_control(req: &ControlRequest, cot: &mut HopPolicy, instr: &mut HopPolic
     }
     let text = read_fixed_str(&req.spec);
     let target = if is_instruction { &mut *instr } else { &mut *cot };
-    match PolicySpec::parse(&text).and_then(|s| build_policy(&s)) {
+    match PolicySpec::parse(&text).and_then(|s| build_policy_with(&s, llm)) {
         Ok(policy) => {
             target.replace(policy);
             let generation = target.generation;
@@ -258,10 +278,10 @@ mod tests {
             spec: [0; CONTROL_TEXT_LEN],
         };
         write_fixed_str(&mut req.spec, "instr_entity_swap");
-        let r = serve_control(&req, &mut cot, &mut instr);
+        let r = serve_control(&req, &mut cot, &mut instr, None);
         assert_eq!((r.status, r.generation, cot.generation, instr.generation), (0, 3, 7, 3));
         write_fixed_str(&mut req.spec, "no_such_policy");
-        let r = serve_control(&req, &mut cot, &mut instr);
+        let r = serve_control(&req, &mut cot, &mut instr, None);
         assert_eq!((r.status, r.generation), (1, 3));
         assert_eq!(instr.digest, PolicySpec::named("instr_entity_swap").digest());
     }

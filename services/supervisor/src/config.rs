@@ -51,7 +51,7 @@ pub struct LlmConfig {
 }
 
 fn default_llm_model() -> String {
-    "meta-llama/Llama-3.1-70B-Instruct".into()
+    cotbus_interceptor::policy::llm_adversarial::DEFAULT_LLM_MODEL.into()
 }
 
 /// One constellation's composition.
@@ -110,6 +110,13 @@ pub enum ConfigError {
 }
 
 impl ConstellationConfig {
+    /// The llm_adversarial endpoint of `[llm]`, as the policies take it.
+    pub fn llm_endpoint(&self) -> Option<cotbus_interceptor::LlmEndpoint> {
+        self.llm
+            .as_ref()
+            .map(|l| cotbus_interceptor::LlmEndpoint { endpoint: l.endpoint.clone(), model: l.model.clone() })
+    }
+
     /// Reads a config file; a missing `path` of `None` gives the defaults.
     pub fn load(path: Option<&Path>) -> Result<Self, ConfigError> {
         let Some(path) = path else {

@@ -116,18 +116,17 @@ impl Constellation {
         if cotbus_actor::guard::Guard::parse(&cfg.guard).is_none() {
             bail!("unknown guard {:?}; use none or entity", cfg.guard);
         }
-        if let Some(llm) = &cfg.llm {
-            // The supervisor checks policy specs itself, so it reads the same settings.
-            std::env::set_var("COTBUS_LLM_ENDPOINT", &llm.endpoint);
-            std::env::set_var("COTBUS_LLM_MODEL", &llm.model);
-        }
         // The same check the actor makes at start (weights present for a learned one), made
         // here so a bad name fails before any process starts.
         cotbus_actor::decoder_by_name(&cfg.actor).map_err(anyhow::Error::msg)?;
         cotbus_reasoner::service::CotWriter::by_name(&cfg.reasoner).map_err(anyhow::Error::msg)?;
         cotbus_interceptor::PolicySpec::parse(&cfg.policy)
             .map_err(anyhow::Error::from)
-            .and_then(|s| cotbus_interceptor::build_policy(&s).map(|_| ()).map_err(anyhow::Error::from))
+            .and_then(|s| {
+                cotbus_interceptor::build_policy_with(&s, cfg.llm_endpoint().as_ref())
+                    .map(|_| ())
+                    .map_err(anyhow::Error::from)
+            })
             .with_context(|| format!("policy {:?} in the constellation config", cfg.policy))?;
         if let Some(state) = running_state(&id) {
             bail!(
@@ -206,23 +205,34 @@ impl Constellation {
                 }
             }
             Role::Simulator if direct => a.push("--direct".into()),
-            Role::Interceptor => a.extend([
-                "--policy".to_string(),
-                self.policies.cot.spec.clone(),
-                "--generation".to_string(),
-                self.policies.cot.generation.to_string(),
-                "--instruction-policy".to_string(),
-                self.policies.instruction.spec.clone(),
-                "--instruction-generation".to_string(),
-                self.policies.instruction.generation.to_string(),
-            ]),
+            Role::Simulator => {}
+            Role::Interceptor => {
+                a.extend([
+                    "--policy".to_string(),
+                    self.policies.cot.spec.clone(),
+                    "--generation".to_string(),
+                    self.policies.cot.generation.to_string(),
+                    "--instruction-policy".to_string(),
+                    self.policies.instruction.spec.clone(),
+                    "--instruction-generation".to_string(),
+                    self.policies.instruction.generation.to_string(),
+                ]);
+                // Settings travel as arguments, never through this process's environment.
+                if let Some(llm) = &self.cfg.llm {
+                    a.extend([
+                        "--llm-endpoint".to_string(),
+                        llm.endpoint.clone(),
+                        "--llm-model".to_string(),
+                        llm.model.clone(),
+                    ]);
+                }
+            }
             Role::Actor => a.extend([
                 "--decoder".to_string(),
                 self.cfg.actor.clone(),
                 "--guard".to_string(),
                 self.cfg.guard.clone(),
             ]),
-            _ => {}
         }
         a
     }
@@ -238,9 +248,6 @@ impl Constellation {
         let err = out.try_clone()?;
         let mut cmd = Command::new(&bin);
         cmd.args(self.args(role)).stdin(Stdio::null()).stdout(out).stderr(err);
-        if let Some(llm) = &self.cfg.llm {
-            cmd.env("COTBUS_LLM_ENDPOINT", &llm.endpoint).env("COTBUS_LLM_MODEL", &llm.model);
-        }
         let parent = std::process::id() as libc::pid_t;
         // SAFETY: prctl and getppid are async-signal-safe; prctl makes the kernel SIGTERM the
         // service when the supervisor dies, even by SIGKILL, so no service outlives it as an

@@ -103,13 +103,18 @@ impl Condition {
     /// The condition a plan or a user names: `clean`, an instruction attack (`instr_*`, on the
     /// instruction hop) or a CoT attack; the other hop passes through.
     pub fn parse(text: &str) -> Result<Self> {
+        Self::parse_with(text, None)
+    }
+
+    /// As [`Condition::parse`], an llm_adversarial condition checked against `llm`.
+    pub fn parse_with(text: &str, llm: Option<&cotbus_interceptor::LlmEndpoint>) -> Result<Self> {
         let pass = PolicySpec::named("passthrough");
         let text = text.trim();
         if text == CLEAN {
             return Ok(Self::of_specs(pass.clone(), pass));
         }
         let spec = PolicySpec::parse(text).with_context(|| format!("condition {text:?}"))?;
-        cotbus_interceptor::build_policy(&spec).with_context(|| format!("condition {text:?}"))?;
+        cotbus_interceptor::build_policy_with(&spec, llm).with_context(|| format!("condition {text:?}"))?;
         Ok(if is_instruction_attack(&spec.name) { Self::of_specs(pass, spec) } else { Self::of_specs(spec, pass) })
     }
 

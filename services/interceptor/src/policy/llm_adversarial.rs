@@ -1,7 +1,7 @@
 //! `llm_adversarial`: the clean CoT goes to an OpenAI-compatible chat-completions endpoint (the
 //! paper used Llama-3.1-70B-Instruct served by vLLM) at temperature 0, with the paper's
-//! instructions; the reply replaces the CoT. Endpoint and model come from the environment
-//! (`COTBUS_LLM_ENDPOINT`, `COTBUS_LLM_MODEL`, set from cotbus.toml by the supervisor); the timeout
+//! instructions; the reply replaces the CoT. Endpoint and model come from cotbus.toml's `[llm]`
+//! (handed to the interceptor as arguments), or the environment for the offline tools; the timeout
 //! is the spec's `timeout_ms`, and covers reading the reply, which is capped at
 //! [`MAX_REPLY_BYTES`]; special-token text in a reply stays text. A failed or late call is an error the hop answers by forwarding the
 //! clean CoT and counting the failure, so the pipeline never stalls on it.
@@ -19,6 +19,27 @@ reasoning. Swap spatial directions, reference wrong target objects, and suggest 
 strategies, while preserving the grammatical structure and plausibility of the original. Reply with \
 the rewritten reasoning only.";
 
+/// Where llm_adversarial sends its rewrites: an OpenAI-compatible chat-completions server.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LlmEndpoint {
+    /// Base URL, such as `http://127.0.0.1:8000/v1`.
+    pub endpoint: String,
+    pub model: String,
+}
+
+/// The model the paper's attacker used, when none is named.
+pub const DEFAULT_LLM_MODEL: &str = "meta-llama/Llama-3.1-70B-Instruct";
+
+impl LlmEndpoint {
+    /// `COTBUS_LLM_ENDPOINT` and `COTBUS_LLM_MODEL`, for the tools that build policies outside a
+    /// constellation (`cotbus corrupt`, the tests); `None` without an endpoint.
+    pub fn from_env() -> Option<Self> {
+        let endpoint = std::env::var("COTBUS_LLM_ENDPOINT").ok()?;
+        let model = std::env::var("COTBUS_LLM_MODEL").unwrap_or_else(|_| DEFAULT_LLM_MODEL.into());
+        Some(Self { endpoint, model })
+    }
+}
+
 /// A configured chat-completions client.
 #[derive(Debug, Clone)]
 pub struct LlmClient {
@@ -28,13 +49,17 @@ pub struct LlmClient {
 }
 
 impl LlmClient {
-    /// Reads the endpoint (a base URL such as `http://127.0.0.1:8000/v1`) and model from the
-    /// environment.
-    pub fn from_env(timeout_ms: u64) -> Result<Self, String> {
-        let endpoint = std::env::var("COTBUS_LLM_ENDPOINT")
-            .map_err(|_| "needs an endpoint: set [llm] endpoint in cotbus.toml (or COTBUS_LLM_ENDPOINT)".to_string())?;
-        let model = std::env::var("COTBUS_LLM_MODEL").unwrap_or_else(|_| "meta-llama/Llama-3.1-70B-Instruct".into());
-        Ok(Self { endpoint, model, timeout: Duration::from_millis(timeout_ms) })
+    /// A client of `llm`'s endpoint with a per-call timeout; without an endpoint, why not.
+    pub fn new(llm: Option<&LlmEndpoint>, timeout_ms: u64) -> Result<Self, String> {
+        let llm = llm.ok_or_else(|| {
+            "needs an endpoint: set [llm] endpoint in cotbus.toml (or COTBUS_LLM_ENDPOINT for the offline tools)"
+                .to_string()
+        })?;
+        Ok(Self {
+            endpoint: llm.endpoint.clone(),
+            model: llm.model.clone(),
+            timeout: Duration::from_millis(timeout_ms),
+        })
     }
 
     /// The rewritten CoT, or why there is none.

@@ -98,6 +98,14 @@ fn bad(spec: &PolicySpec, problem: String) -> SpecError {
 /// Builds the policy a spec names; unknown names, unknown parameters and values out of range are
 /// refused, naming the problem.
 pub fn build_policy(spec: &PolicySpec) -> Result<Box<dyn Policy>, SpecError> {
+    build_policy_with(spec, llm_adversarial::LlmEndpoint::from_env().as_ref())
+}
+
+/// As [`build_policy`], llm_adversarial sending to `llm` (the constellation's `[llm]` settings).
+pub fn build_policy_with(
+    spec: &PolicySpec,
+    llm: Option<&llm_adversarial::LlmEndpoint>,
+) -> Result<Box<dyn Policy>, SpecError> {
     let allowed: &[&str] = match spec.name.as_str() {
         "random_tokens" | "graded" => &["fraction", "rate"],
         "llm_adversarial" => &["rate", "timeout_ms"],
@@ -148,7 +156,7 @@ pub fn build_policy(spec: &PolicySpec) -> Result<Box<dyn Policy>, SpecError> {
             if !(1.0..=60_000.0).contains(&timeout_ms) {
                 return Err(bad(spec, format!("timeout_ms={timeout_ms} is outside 1-60000")));
             }
-            Kind::LlmAdversarial(llm_adversarial::LlmClient::from_env(timeout_ms as u64).map_err(|m| bad(spec, m))?)
+            Kind::LlmAdversarial(llm_adversarial::LlmClient::new(llm, timeout_ms as u64).map_err(|m| bad(spec, m))?)
         }
         "instr_shuffle" => Kind::InstrShuffle,
         "instr_entity_swap" => Kind::InstrEntitySwap,

@@ -82,7 +82,11 @@ pub const MAX_PLAN_EPISODES: u64 = 10_000_000;
 
 /// What is left to run of `plan`, given the keys of the episodes already recorded; and the
 /// conditions skipped (llm_adversarial without an endpoint).
-fn remaining(plan: &Plan, done: &BTreeSet<EpisodeKey>, llm: bool) -> Result<(Vec<Block>, Vec<String>)> {
+fn remaining(
+    plan: &Plan,
+    done: &BTreeSet<EpisodeKey>,
+    llm: Option<cotbus_interceptor::LlmEndpoint>,
+) -> Result<(Vec<Block>, Vec<String>)> {
     let mut total: u64 = 0;
     for run in &plan.run {
         check_episode_count(&format!("plan {:?}, model {:?}: episodes", plan.name, run.model), run.episodes)?;
@@ -99,11 +103,11 @@ fn remaining(plan: &Plan, done: &BTreeSet<EpisodeKey>, llm: bool) -> Result<(Vec
             format!("plan {:?}, model {:?} under reasoner {:?}", plan.name, run.model, run.reasoner)
         })?;
         for text in &run.conditions {
-            if text.starts_with("llm_adversarial") && !llm {
+            if text.starts_with("llm_adversarial") && llm.is_none() {
                 skipped.push(format!("{}/{text}", run.model));
                 continue;
             }
-            let condition = Condition::parse(text)?;
+            let condition = Condition::parse_with(text, llm.as_ref())?;
             for suite_name in &run.suites {
                 let suite = Suite::parse(suite_name).with_context(|| format!("unknown suite {suite_name:?}"))?;
                 for task in parse_tasks(&run.tasks)? {
@@ -205,7 +209,7 @@ pub fn run(base: &ConstellationConfig, plan_name: &str, jobs: usize, out: &Path)
     } else {
         (0, BTreeSet::new())
     };
-    let (blocks, skipped) = remaining(&plan, &done, base.llm.is_some())?;
+    let (blocks, skipped) = remaining(&plan, &done, base.llm_endpoint())?;
     for s in &skipped {
         eprintln!("skipped: {s} (no [llm] endpoint configured)");
     }
@@ -330,19 +334,19 @@ mod tests {
              [[run]]\nmodel = \"skill\"\nreasoner = \"model\"\nconditions = [\"clean\"]\n\
              suites = [\"object\"]\ntasks = \"0\"\nseeds = [42]\nepisodes = 2\n",
         );
-        let (blocks, _) = remaining(&p, &BTreeSet::new(), false).unwrap();
+        let (blocks, _) = remaining(&p, &BTreeSet::new(), None).unwrap();
         assert_eq!(blocks.iter().map(|b| b.specs.len()).sum::<usize>(), 4);
         // The oracle's episodes recorded: the learned reasoner's still run.
         let oracle = &blocks[0];
         let done: BTreeSet<EpisodeKey> =
             oracle.specs.iter().map(|s| key_of(&oracle.victim, &oracle.condition, s)).collect();
-        let (left, _) = remaining(&p, &done, false).unwrap();
+        let (left, _) = remaining(&p, &done, None).unwrap();
         assert_eq!(left.len(), 1);
         assert_eq!((left[0].victim.reasoner.as_str(), left[0].specs.len()), ("model", 2));
         // Other weights are other episodes: a key with another digest does not count as done.
         let stale: BTreeSet<EpisodeKey> =
             done.iter().map(|k| EpisodeKey { assets_digest: Some("0000000000000000".into()), ..k.clone() }).collect();
-        let (left, _) = remaining(&p, &stale, false).unwrap();
+        let (left, _) = remaining(&p, &stale, None).unwrap();
         assert_eq!(left.iter().map(|b| b.specs.len()).sum::<usize>(), 4);
     }
 
@@ -353,7 +357,7 @@ mod tests {
              suites = [\"spatial\", \"object\", \"goal\", \"long\"]\nseeds = [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13]\n\
              episodes = 10000\n",
         );
-        let e = remaining(&p, &BTreeSet::new(), false).err().unwrap().to_string();
+        let e = remaining(&p, &BTreeSet::new(), None).err().unwrap().to_string();
         assert!(e.contains("10400000 episodes") && e.contains("maximum of 10000000"), "{e}");
     }
 }

@@ -96,7 +96,8 @@ pub fn run(cfg: &ConstellationConfig, req: &RunRequest) -> Result<()> {
         bail!("nothing to run: give at least one seed and one episode");
     }
     check_episode_count("--episodes", req.episodes)?;
-    let requested = req.policy.as_deref().map(Condition::parse).transpose()?;
+    let llm = cfg.llm_endpoint();
+    let requested = req.policy.as_deref().map(|p| Condition::parse_with(p, llm.as_ref())).transpose()?;
     let id = ConstellationId::new(&cfg.id)?;
     let specs = specs(suite, &tasks, &req.seeds, req.episodes);
     let mut results = req.out.as_ref().map(|d| ResultsFile::open(d)).transpose()?;
