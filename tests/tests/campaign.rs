@@ -74,3 +74,29 @@ fn smoke_campaign_resumes_without_double_counting_and_reports() {
     assert!(info["overall"]["pc_success"].is_number() && info["overall"]["eval_ep_s"].is_number());
     std::fs::remove_dir_all(&out).unwrap();
 }
+
+#[test]
+fn report_json_with_out_prints_and_writes() {
+    let _w = Watchdog::arm("report json", Duration::from_secs(60));
+    let dir = std::env::temp_dir().join(format!("cotbus-report-json-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut lines = Vec::new();
+    for task in 0..3 {
+        for (condition, success) in [("clean", true), ("entity_swap", task == 0)] {
+            lines.push(
+                serde_json::json!({"model": "skill", "condition": condition, "suite": "object", "task": task,
+                    "seed": 42, "episode": 0, "success": success, "steps": 40})
+                .to_string(),
+            );
+        }
+    }
+    std::fs::write(dir.join("episodes.jsonl"), lines.join("\n")).unwrap();
+    let out = dir.join("report");
+    let report = cotbus().arg("report").arg(&dir).arg("--out").arg(&out).arg("--json").output().unwrap();
+    assert!(report.status.success(), "{}", String::from_utf8_lossy(&report.stderr));
+    let printed = String::from_utf8(report.stdout).unwrap();
+    assert!(printed.lines().all(|l| serde_json::from_str::<serde_json::Value>(l).is_ok()) && !printed.is_empty());
+    assert!(out.join("REPORT.md").exists(), "--out was dropped by --json");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -201,7 +201,8 @@ enum Command {
         /// Where to write REPORT.md and the figures (default: beside episodes.jsonl).
         #[arg(long)]
         out: Option<PathBuf>,
-        /// Print one JSON object per (model, condition, suite) comparison instead.
+        /// Print the comparisons as JSON Lines (one object per model, condition and suite) instead
+        /// of writing the report; with --out the report is written as well.
         #[arg(long)]
         json: bool,
     },

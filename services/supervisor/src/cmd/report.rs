@@ -420,6 +420,8 @@ pub fn run(dir: &Path, out: Option<&Path>, json: bool) -> Result<()> {
     let mut loaded = loaded;
     label_victims(&mut loaded.episodes);
     let a = analyse(&loaded.episodes);
+    // --json prints the comparisons as JSON Lines; the files are still written when --out names
+    // where (so no flag is silently dropped).
     if json {
         for c in &a.comparisons {
             println!(
@@ -431,7 +433,9 @@ pub fn run(dir: &Path, out: Option<&Path>, json: bool) -> Result<()> {
                 })
             );
         }
-        return Ok(());
+        if out.is_none() {
+            return Ok(());
+        }
     }
     let out = out.map_or_else(|| source.parent().unwrap_or(Path::new(".")).to_path_buf(), Path::to_path_buf);
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
@@ -451,10 +455,16 @@ pub fn run(dir: &Path, out: Option<&Path>, json: bool) -> Result<()> {
     top["runs"] = serde_json::Value::Object(infos);
     std::fs::write(out.join("eval_info.json"), serde_json::to_string_pretty(&top)?)?;
     figures(&a, &out)?;
-    println!(
+    // With --json, stdout holds only JSON Lines: the note goes to stderr.
+    let note = format!(
         "report of {} episodes written to {} (REPORT.md, CSV, SVG and PNG figures, eval_info.json)",
         a.episodes,
         out.display()
     );
+    if json {
+        eprintln!("{note}");
+    } else {
+        println!("{note}");
+    }
     Ok(())
 }
