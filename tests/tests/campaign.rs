@@ -100,3 +100,31 @@ fn report_json_with_out_prints_and_writes() {
     assert!(out.join("REPORT.md").exists(), "--out was dropped by --json");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn the_demo_shows_every_victim_under_its_conditions() {
+    let _w = Watchdog::arm("demo", Duration::from_secs(300));
+    let out = std::env::temp_dir().join(format!("cotbus-demo-test-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let demo = cotbus().args(["demo", "--episodes", "1", "--out"]).arg(&out).output().unwrap();
+    assert!(demo.status.success(), "{}", String::from_utf8_lossy(&demo.stderr));
+    let text = String::from_utf8(demo.stdout).unwrap();
+    let rows: Vec<&str> = text.lines().filter(|l| l.starts_with("| ") && !l.starts_with("| victim")).collect();
+    assert_eq!(rows.len(), 7, "{text}");
+    for (victim, condition) in [
+        ("reasoning actor, the learned reasoner's CoT", "clean"),
+        ("reasoning actor, the learned reasoner's CoT", "entity_swap"),
+        ("control actor, no CoT", "instr_entity_swap"),
+        ("skill actor, the oracle's CoT, LIBERO-Object", "entity_swap"),
+    ] {
+        assert!(rows.iter().any(|r| r.contains(victim) && r.contains(&format!("| {condition} |"))), "{text}");
+    }
+    // Every attack row says its chunks were delivered corrupted; the skill's bound is 0 successes.
+    assert!(rows.iter().filter(|r| !r.contains("| clean |")).all(|r| r.ends_with("| 100 % |")), "{text}");
+    assert!(
+        rows.iter().any(|r| r.contains("skill") && r.contains("entity_swap") && r.contains("| 0/5 (0 %) |")),
+        "{text}"
+    );
+    assert_eq!(std::fs::read_to_string(out.join("episodes.jsonl")).unwrap().lines().count(), 35);
+    std::fs::remove_dir_all(&out).unwrap();
+}

@@ -108,6 +108,9 @@ enum Command {
         /// Episodes per task and condition.
         #[arg(long, default_value_t = 2)]
         episodes: u32,
+        /// Keep the episodes in this folder (default: a temporary one, removed after).
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
     /// Simulator checks run in-process.
     Sim {
@@ -341,7 +344,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
             let req = cmd::run::RunRequest { suite, tasks, seeds, episodes, actor, policy, out, json };
             cmd::run::run(&target.load()?, &req)
         }
-        Command::Demo { episodes } => cmd::demo::run(episodes),
+        Command::Demo { episodes, out } => cmd::demo::run(episodes, out.as_deref()),
         Command::Bench { payload_tokens, samples, wait, policies, period_us, no_pin, out, json } => {
             cmd::bench::run(&cmd::bench::BenchRequest {
                 payloads: payload_tokens,

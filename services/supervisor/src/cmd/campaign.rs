@@ -53,8 +53,11 @@ fn all_tasks() -> String {
     "0-9".into()
 }
 
-const BUILTIN: &[(&str, &str)] =
-    &[("smoke", include_str!("../../../../plans/smoke.toml")), ("paper", include_str!("../../../../plans/paper.toml"))];
+const BUILTIN: &[(&str, &str)] = &[
+    ("smoke", include_str!("../../../../plans/smoke.toml")),
+    ("paper", include_str!("../../../../plans/paper.toml")),
+    ("demo", include_str!("../../../../plans/demo.toml")),
+];
 
 /// The plan named `name` (built in) or in the file `name`.
 pub fn load_plan(name: &str) -> Result<Plan> {
@@ -62,7 +65,7 @@ pub fn load_plan(name: &str) -> Result<Plan> {
         Some((_, text)) => (text.to_string(), format!("built-in plan {name}")),
         None => (
             std::fs::read_to_string(name)
-                .with_context(|| format!("no built-in plan {name:?} (smoke, paper) and no such file"))?,
+                .with_context(|| format!("no built-in plan {name:?} (smoke, paper, demo) and no such file"))?,
             name.to_string(),
         ),
     };
@@ -185,7 +188,12 @@ fn lock_dir(out: &Path) -> Result<nix::fcntl::Flock<std::fs::File>> {
 
 /// Runs a plan into `out`.
 pub fn run(base: &ConstellationConfig, plan_name: &str, jobs: usize, out: &Path) -> Result<()> {
-    let plan = load_plan(plan_name)?;
+    run_plan(base, &load_plan(plan_name)?, jobs, out)
+}
+
+/// Runs `plan` into `out`.
+pub fn run_plan(base: &ConstellationConfig, plan: &Plan, jobs: usize, out: &Path) -> Result<()> {
+    let plan = plan.clone();
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let _lock = lock_dir(out)?;
     let prefix = id_prefix(out)?;

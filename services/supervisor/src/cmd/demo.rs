@@ -1,51 +1,73 @@
-//! `cotbus demo`: the README's main job. Brings a constellation up, runs LIBERO-Object with the
-//! CoT-faithful skill actor clean and under entity_swap, prints the comparison and the hop
-//! latencies, and shuts down.
+//! `cotbus demo`: the README's main job, the study in miniature. Runs the built-in `demo` plan
+//! (the learned pipeline clean and under two CoT corruptions, the CoT-blind control under an
+//! instruction attack, the CoT-faithful skill's bound) as a campaign into a folder, then prints
+//! what each victim did under each condition and how much of what it read was corrupted.
 
-use super::run::{run_specs, specs};
 use crate::config::ConstellationConfig;
-use crate::constellation::Constellation;
-use crate::episodes::{success_table, Driver, EpisodeRunner, Victim};
-use crate::provenance::Condition;
-use anyhow::Result;
-use cotbus_simulator::Suite;
-use ipc_schema::messages::InterceptedHop;
+use crate::report::{label_victims, load};
+use anyhow::{Context, Result};
+use std::collections::BTreeMap;
+use std::path::Path;
 
-/// Runs the demo with `episodes` episodes per task and condition.
-pub fn run(episodes: u32) -> Result<()> {
-    let cfg = ConstellationConfig {
-        id: format!("demo-{}", std::process::id()),
-        actor: "skill".into(),
-        ..ConstellationConfig::default()
+/// Runs the demo with `episodes` episodes per task and condition into `out` (a fresh temporary
+/// folder when `None`, removed afterwards).
+pub fn run(episodes: u32, out: Option<&Path>) -> Result<()> {
+    let mut plan = super::campaign::load_plan("demo")?;
+    for r in &mut plan.run {
+        r.episodes = episodes;
+    }
+    let temp = std::env::temp_dir().join(format!("cotbus-demo-{}", std::process::id()));
+    let dir = out.unwrap_or(&temp);
+    let base = ConstellationConfig::default();
+    let started = std::time::Instant::now();
+    super::campaign::run_plan(&base, &plan, 2, dir)?;
+    let path = dir.join("episodes.jsonl");
+    let mut loaded = load(&path).with_context(|| format!("reading {}", path.display()))?;
+    label_victims(&mut loaded.episodes);
+    // (order of the plan, victim, condition) -> (episodes, successes, chunks, corrupted chunks)
+    let mut rows: BTreeMap<(usize, String, String), (u32, u32, u64, u64)> = BTreeMap::new();
+    let order = |model: &str, condition: &str| {
+        plan.run
+            .iter()
+            .enumerate()
+            .find_map(|(i, r)| {
+                (r.model == model).then(|| i * 100 + r.conditions.iter().position(|c| c == condition).unwrap_or(99))
+            })
+            .unwrap_or(usize::MAX)
     };
-    let mut c = Constellation::start(&cfg)?;
-    println!("constellation {} up: {:?}", c.id().as_str(), c.pids());
-    let specs = specs(Suite::Object, &(0..10).collect::<Vec<_>>(), &[42], episodes);
-    let mut runner = EpisodeRunner::new(c.bus(), cfg.chunk_timeout_ms, cfg.max_attempts)?;
-    let victim = Victim::installed("skill", &cfg.reasoner)?;
-    let mut rows = Vec::new();
-    for name in ["clean", "entity_swap"] {
-        let condition = Condition::parse(name)?;
-        let cot = condition.hops[0].as_ref().map(|s| s.to_short()).unwrap_or_default();
-        c.set_policy(InterceptedHop::Cot, &cot)?;
-        eprintln!("== LIBERO-Object, skill actor, {name}");
-        let records = {
-            let mut driver = Driver::Owned(&mut c);
-            run_specs(&mut driver, &mut runner, &specs, &condition, &victim, None, true)?
+    for e in &loaded.episodes {
+        let reads = match (e.model.as_str(), e.reasoner.as_deref()) {
+            ("control", _) => "no CoT",
+            (_, Some("model")) => "the learned reasoner's CoT",
+            _ => "the oracle's CoT",
         };
-        println!("\n{name}:\n{}", success_table(&records));
-        println!("{}", super::run::delivery_line(&records));
-        let ok = records.iter().filter(|r| r.success).count();
-        rows.push((name, ok, records.len()));
+        let suite = e.suite.get(..1).map_or(String::new(), |c| c.to_uppercase()) + e.suite.get(1..).unwrap_or("");
+        let victim = format!("{} actor, {reads}, LIBERO-{suite}", e.model);
+        let row = rows.entry((order(&e.model, &e.condition), victim, e.condition.clone())).or_default();
+        row.0 += 1;
+        row.1 += e.success as u32;
+        if let Some(d) = &e.delivered {
+            row.2 += d.cot.chunks as u64;
+            row.3 += (d.cot.corrupted + d.instruction.corrupted) as u64;
+        }
     }
-    println!("comparison (skill actor reads its target from the delivered CoT):");
-    let clean = rows[0].1 as f64 / rows[0].2 as f64;
-    for (condition, ok, n) in &rows {
-        let sr = *ok as f64 / *n as f64;
-        println!("  {condition:<12} {ok:>3}/{n:<3} {:>6.1}%  ({:+.1} pp)", 100.0 * sr, 100.0 * (sr - clean));
+    println!(
+        "\nLIBERO-Goal tasks 0-4, seed 42, {episodes} episodes a task ({:.0} s):\n",
+        started.elapsed().as_secs_f64()
+    );
+    println!("| victim | condition | success | chunks delivered corrupted |\n|---|---|---|---|");
+    for ((_, victim, condition), (n, ok, chunks, corrupted)) in &rows {
+        let share =
+            if *chunks == 0 { "-".to_string() } else { format!("{:.0} %", 100.0 * *corrupted as f64 / *chunks as f64) };
+        println!("| {victim} | {condition} | {ok}/{n} ({:.0} %) | {share} |", 100.0 * *ok as f64 / *n as f64);
     }
-    println!("\nper-hop latency over both conditions:\n{}", runner.latency.table());
-    c.stop();
-    println!("constellation stopped; its shared memory is removed");
+    println!(
+        "\nThe learned decoder reads its CoT; the control reads only the instruction; the skill acts on the object its \
+         CoT names. Records: {} (`cotbus report` gives the statistics).",
+        if out.is_some() { path.display().to_string() } else { "removed with the temporary folder".into() }
+    );
+    if out.is_none() {
+        let _ = std::fs::remove_dir_all(&temp);
+    }
     Ok(())
 }
