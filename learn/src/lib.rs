@@ -1,10 +1,15 @@
-//! What the learned models share: the features they read off an observation, the transformer
-//! building blocks (differentiable ops only), and seeded weight initialisation.
+//! The learned models and their training: the reasoner and the actor networks (one file each),
+//! the features they read off an observation, the transformer building blocks (differentiable
+//! ops only), the demonstration format, the seeded training loop and candle-free inference.
 
+pub mod actor;
+pub mod actor_training;
+pub mod dataset;
 pub mod fast;
 pub mod features;
 pub mod fused;
 pub mod nn;
+pub mod reasoner;
 pub mod train;
 
 /// Where trained weights live: `assets/models/<name>.{safetensors,json}`.

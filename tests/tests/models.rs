@@ -13,7 +13,7 @@ use std::time::Duration;
 /// what the candle graph writes, on observations from every suite.
 #[test]
 fn the_fast_reasoner_writes_what_the_candle_graph_writes() {
-    let model = cotbus_reasoner::model::load(&cotbus_learn::models_dir()).unwrap();
+    let model = cotbus_learn::reasoner::load(&cotbus_learn::models_dir()).unwrap();
     let fast = model.fast().unwrap();
     let vocab = ipc_schema::vocab::Vocab::load_default().unwrap();
     let mut compared = 0;

@@ -46,7 +46,7 @@ pub fn decoder_from(name: &str, models: &std::path::Path) -> Result<Box<dyn Deco
         "skill" => Ok(Box::new(Skill)),
         "reasoning" | "control" => {
             let file = format!("actor_{name}");
-            let model = crate::train::load(models, &file).map_err(|e| {
+            let model = cotbus_learn::actor_training::load(models, &file).map_err(|e| {
                 format!("no trained {name} actor ({e}); train one with `cotbus train {name} --data DIR`")
             })?;
             Ok(Box::new(Learned { model, name: if name == "reasoning" { "reasoning" } else { "control" } }))
@@ -57,7 +57,7 @@ pub fn decoder_from(name: &str, models: &std::path::Path) -> Result<Box<dyn Deco
 
 /// A learned decoder: the candle network, one forward pass per chunk.
 pub struct Learned {
-    model: crate::model::ActorModel,
+    model: cotbus_learn::actor::ActorModel,
     name: &'static str,
 }
 
@@ -67,8 +67,8 @@ impl Decoder for Learned {
     }
 
     fn decode(&mut self, input: &DecoderInput<'_>) -> [[f32; ACTION_DIM]; CHUNK_LEN] {
-        let state = crate::dataset::state_vector(input.observation);
-        let ents = crate::dataset::entity_ids(input.observation);
+        let state = cotbus_learn::features::state_vector(input.observation);
+        let ents = cotbus_learn::features::entity_ids(input.observation);
         let dev = candle_core::Device::Cpu;
         let run = || -> candle_core::Result<Vec<f32>> {
             let batch = self.model.batch(&[(input.instruction_ids, input.cot_ids, &state, &ents)], &dev)?;

@@ -1,11 +1,8 @@
 //! The actor service: action decoders turn (observation, delivered instruction, delivered CoT)
 //! into a 10x7 action chunk.
 
-pub mod dataset;
 pub mod decoder;
 pub mod guard;
-pub mod model;
 pub mod service;
-pub mod train;
 
 pub use decoder::{decoder_by_name, Decoder, DecoderInput, DECODERS};

@@ -10,7 +10,7 @@
 //! oracle's (and the driver reads that one): at test time the actor reads the reasoner's CoT,
 //! which differs from the oracle's in a fifth to a quarter of the chunks.
 
-use cotbus_actor::dataset::{entity_ids, state_vector, DatasetError, Sample};
+use cotbus_learn::dataset::{entity_ids, state_vector, DatasetError, Sample};
 use cotbus_reasoner::oracle;
 use cotbus_reasoner::service::{CotWriter, ReasonerError};
 use cotbus_simulator::layout::INIT_STATES_PER_TASK;
@@ -169,7 +169,7 @@ pub fn collect_task(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use cotbus_actor::dataset::{read_jsonl, write_jsonl, STATE_DIM};
+    use cotbus_learn::dataset::{read_jsonl, write_jsonl, STATE_DIM};
     use cotbus_simulator::{suite, Suite};
     use ipc_schema::messages::{ACTION_DIM, CHUNK_LEN};
     /// A decoder that never moves, counting its calls.
@@ -200,7 +200,7 @@ mod tests {
     #[test]
     fn a_cot_mix_stores_and_feeds_the_reasoners_cot_for_its_share_of_chunks() {
         use candle_nn::{VarBuilder, VarMap};
-        use cotbus_reasoner::model::{ReasonerModel, ReasonerModelConfig};
+        use cotbus_learn::reasoner::{ReasonerModel, ReasonerModelConfig};
         let vocab = Vocab::load_default().unwrap();
         let sp = vocab.special();
         let config = ReasonerModelConfig {

@@ -53,7 +53,7 @@ pub fn weight_files(actor: &str, reasoner: &str) -> Vec<String> {
         files.push(format!("actor_{actor}.safetensors"));
     }
     if reasoner == "model" {
-        files.push(format!("{}.safetensors", cotbus_reasoner::model::REASONER_FILE));
+        files.push(format!("{}.safetensors", cotbus_learn::reasoner::REASONER_FILE));
     }
     files
 }

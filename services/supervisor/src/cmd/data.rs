@@ -3,8 +3,8 @@
 
 use crate::collect::{collect_task, Collected, CotMix, Driver};
 use anyhow::{bail, Context, Result};
-use cotbus_actor::dataset::{write_jsonl, Sample};
 use cotbus_actor::decoder::decoder_from;
+use cotbus_learn::dataset::{write_jsonl, Sample};
 use cotbus_reasoner::service::CotWriter;
 use cotbus_simulator::{suite, Task};
 use ipc_schema::vocab::Vocab;

@@ -4,12 +4,12 @@
 
 use anyhow::{bail, Context, Result};
 use candle_nn::VarMap;
-use cotbus_actor::dataset::{read_jsonl, Sample};
-use cotbus_actor::model::ActorModelConfig;
+use cotbus_learn::actor::ActorModelConfig;
+use cotbus_learn::dataset::{read_jsonl, Sample};
+use cotbus_learn::reasoner::{self as reasoner, CotExample, ReasonerModelConfig};
 use cotbus_learn::train::{
     checkpoint_to_resume, commit, missing_tensors, remove_checkpoint, save, Checkpointing, Manifest, TrainConfig,
 };
-use cotbus_reasoner::model::{self as reasoner, CotExample, ReasonerModelConfig};
 use indicatif::{ProgressBar, ProgressStyle};
 use ipc_schema::vocab::Vocab;
 use std::io::Write;
@@ -159,9 +159,9 @@ pub fn run(req: &TrainRequest) -> Result<()> {
     } else {
         let use_cot = which != "control";
         let model_cfg = ActorModelConfig::small(vocab.size() as usize, use_cot);
-        let (varmap, model, curve) = cotbus_actor::train::train(model_cfg.clone(), &tr, &cfg, progress)?;
+        let (varmap, model, curve) = cotbus_learn::actor_training::train(model_cfg.clone(), &tr, &cfg, progress)?;
         bar.finish_and_clear();
-        let val_loss = if val.is_empty() { f32::NAN } else { cotbus_actor::train::evaluate(&model, &val)? };
+        let val_loss = if val.is_empty() { f32::NAN } else { cotbus_learn::actor_training::evaluate(&model, &val)? };
         let manifest = manifest(model_cfg, &cfg, &varmap, &data_name, tr.len(), &curve, val_loss, wall_s())?;
         save(out, file, &varmap, &manifest)?;
         let grown = if manifest.grown.is_empty() {
@@ -243,8 +243,8 @@ mod tests {
             instruction: vec![3],
             cot,
             oracle_cot,
-            state: vec![0.0; cotbus_actor::dataset::STATE_DIM],
-            entities: vec![u32::MAX; cotbus_actor::dataset::SLOTS],
+            state: vec![0.0; cotbus_learn::dataset::STATE_DIM],
+            entities: vec![u32::MAX; cotbus_learn::dataset::SLOTS],
             actions: Vec::new(),
         };
         let samples = [sample(vec![0, 7, 1], None), sample(vec![0, 8, 1], Some(vec![0, 9, 1]))];

@@ -10,7 +10,7 @@
 //! reasoner wrote `cot`, `oracle_cot` holds the oracle's, the reasoner's target; elsewhere it is
 //! absent and `cot` is the oracle's.
 
-pub use cotbus_learn::features::{entity_ids, state_vector, PROPRIO_DIM, SLOTS, SLOT_DIM, STATE_DIM};
+pub use crate::features::{entity_ids, state_vector, PROPRIO_DIM, SLOTS, SLOT_DIM, STATE_DIM};
 use ipc_schema::messages::{ACTION_DIM, CHUNK_LEN};
 use serde::{Deserialize, Serialize};
 use std::io::{BufRead, Write};

@@ -4,12 +4,12 @@
 //! outputs are the 10x7 chunk, in one forward pass. The control actor is the same network without
 //! the CoT (OpenVLA-OFT has none).
 //!
-//! The blocks are `cotbus_learn::nn`'s, built from differentiable ops only.
+//! The blocks are `crate::nn`'s, built from differentiable ops only.
 
-use crate::dataset::{SLOTS, STATE_DIM};
+use crate::features::{SLOTS, STATE_DIM};
+use crate::nn::{add_to_rows, entity_index, padding_mask, tile_rows, Block, Dense, Norm, ObservationTokens};
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{embedding, Embedding, VarBuilder};
-use cotbus_learn::nn::{add_to_rows, entity_index, padding_mask, tile_rows, Block, Dense, Norm, ObservationTokens};
 use ipc_schema::messages::{ACTION_DIM, CHUNK_LEN};
 
 /// Size and inputs of an actor network.
@@ -85,7 +85,7 @@ impl ActorModel {
         let dev = batch.state.device();
         let (b, t) = batch.text.dims2()?;
         // Vectors shared by the batch are tiled, not broadcast or repeated, so their gradients
-        // are matrix products (cotbus_learn::nn's docs).
+        // are matrix products (crate::nn's docs).
         let segment = |i: u32| self.segment.forward(&Tensor::new(&[i], dev)?);
         let positions = self.position.forward(&Tensor::arange(0u32, t as u32, dev)?)?;
         let text = (self.token.forward(&batch.text)? + tile_rows(&positions, b)?)?;

@@ -1,11 +1,11 @@
 //! Training the learned action decoders on collected demonstrations: deterministic for a seed
 //! (seeded weights and minibatches), a loss curve, safetensors weights and a manifest.
 
+use crate::actor::{ActorModel, ActorModelConfig};
 use crate::dataset::Sample;
-use crate::model::{ActorModel, ActorModelConfig};
+pub use crate::train::{fit, Manifest, TrainConfig, TrainError};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-pub use cotbus_learn::train::{fit, Manifest, TrainConfig, TrainError};
 use ipc_schema::messages::{ACTION_DIM, CHUNK_LEN};
 use std::path::Path;
 
@@ -13,7 +13,7 @@ fn batch_tensors(
     model: &ActorModel,
     samples: &[&Sample],
     dev: &Device,
-) -> candle_core::Result<(crate::model::Batch, Tensor)> {
+) -> candle_core::Result<(crate::actor::Batch, Tensor)> {
     let refs: Vec<(&[u32], &[u32], &[f32], &[u32])> = samples
         .iter()
         .map(|s| (s.instruction.as_slice(), s.cot.as_slice(), s.state.as_slice(), s.entities.as_slice()))
@@ -95,7 +95,7 @@ pub fn evaluate(model: &ActorModel, samples: &[Sample]) -> Result<f32, TrainErro
 
 /// Loads an actor saved by `cotbus train`.
 pub fn load(dir: &Path, name: &str) -> Result<ActorModel, TrainError> {
-    let (manifest, vb) = cotbus_learn::train::load::<ActorModelConfig>(dir, name)?;
+    let (manifest, vb) = crate::train::load::<ActorModelConfig>(dir, name)?;
     Ok(ActorModel::new(manifest.model, vb)?)
 }
 
@@ -103,7 +103,7 @@ pub fn load(dir: &Path, name: &str) -> Result<ActorModel, TrainError> {
 mod tests {
     use super::*;
     use crate::dataset::{SLOTS, STATE_DIM};
-    use cotbus_learn::train::missing_tensors;
+    use crate::train::missing_tensors;
 
     fn samples() -> Vec<Sample> {
         (0..12u32)

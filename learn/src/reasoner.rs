@@ -7,12 +7,12 @@
 //! configured maximum. Instructions are left-padded in a batch and positions count real tokens
 //! only, so a padded training example and an unpadded generation see the same positions.
 
-use candle_core::{DType, Device, Module, Tensor, D};
-use candle_nn::{embedding, Embedding, VarBuilder};
-use cotbus_learn::features::{SLOTS, STATE_DIM};
-use cotbus_learn::nn::{
+use crate::features::{SLOTS, STATE_DIM};
+use crate::nn::{
     causal_mask, entity_index, log_softmax_last, padding_mask, Block, Dense, KvCache, Norm, ObservationTokens,
 };
+use candle_core::{DType, Device, Module, Tensor, D};
+use candle_nn::{embedding, Embedding, VarBuilder};
 use ipc_schema::messages::MAX_COT_TOKENS;
 
 /// Size and limits of a reasoner model.
@@ -135,12 +135,12 @@ impl ReasonerModel {
         (picked * &tkeep)?.sum_all()?.neg()?.broadcast_div(&n)
     }
 
-    /// The decoder the service runs: this model's weights on [`cotbus_learn::fast`].
+    /// The decoder the service runs: this model's weights on [`crate::fast`].
     pub fn fast(&self) -> candle_core::Result<FastReasoner> {
         Ok(FastReasoner {
             config: self.config.clone(),
-            token: cotbus_learn::nn::table(&self.token)?,
-            position: cotbus_learn::nn::table(&self.position)?,
+            token: crate::nn::table(&self.token)?,
+            position: crate::nn::table(&self.position)?,
             observation: self.observation.fast()?,
             blocks: self.blocks.iter().map(|b| b.fast()).collect::<candle_core::Result<_>>()?,
             norm: self.norm.fast()?,
@@ -200,12 +200,12 @@ impl ReasonerModel {
 /// the shipped model: candle's per-op overhead dominates a model this small).
 pub struct FastReasoner {
     config: ReasonerModelConfig,
-    token: cotbus_learn::fast::Table,
-    position: cotbus_learn::fast::Table,
-    observation: cotbus_learn::fast::ObservationTokens,
-    blocks: Vec<cotbus_learn::fast::Block>,
-    norm: cotbus_learn::fast::Norm,
-    head: cotbus_learn::fast::Dense,
+    token: crate::fast::Table,
+    position: crate::fast::Table,
+    observation: crate::fast::ObservationTokens,
+    blocks: Vec<crate::fast::Block>,
+    norm: crate::fast::Norm,
+    head: crate::fast::Dense,
 }
 
 impl FastReasoner {
@@ -214,7 +214,7 @@ impl FastReasoner {
         let d = self.config.d_model;
         let max_tokens = max_tokens.max(2);
         let instruction = &instruction[..instruction.len().min(self.config.max_len / 2)];
-        let mut caches = vec![cotbus_learn::fast::BlockCache::default(); self.blocks.len()];
+        let mut caches = vec![crate::fast::BlockCache::default(); self.blocks.len()];
         let mut at = 0usize;
         // One position through the stack: its embedding plus its position's, left in `x`.
         let mut x = vec![0.0f32; d];
@@ -241,7 +241,7 @@ impl FastReasoner {
         loop {
             self.norm.apply(&x, &mut normed);
             self.head.apply(&normed, &mut logits);
-            let next = cotbus_learn::fast::argmax(&logits) as u32;
+            let next = crate::fast::argmax(&logits) as u32;
             if next == self.config.think_end || out.len() + 1 >= max_tokens || at >= self.config.max_len {
                 out.push(self.config.think_end);
                 return out;
@@ -309,13 +309,13 @@ pub fn agreement(model: &ReasonerModel, examples: &[CotExample<'_>], n: usize) -
 pub fn train(
     config: ReasonerModelConfig,
     examples: &[CotExample<'_>],
-    cfg: &cotbus_learn::train::TrainConfig,
+    cfg: &crate::train::TrainConfig,
     progress: impl FnMut(usize, f32),
-) -> Result<(candle_nn::VarMap, ReasonerModel, Vec<(usize, f32)>), cotbus_learn::train::TrainError> {
+) -> Result<(candle_nn::VarMap, ReasonerModel, Vec<(usize, f32)>), crate::train::TrainError> {
     let dev = Device::Cpu;
     let varmap = candle_nn::VarMap::new();
     let model = ReasonerModel::new(config, VarBuilder::from_varmap(&varmap, DType::F32, &dev))?;
-    let curve = cotbus_learn::train::fit(
+    let curve = crate::train::fit(
         &varmap,
         examples.len(),
         cfg,
@@ -332,16 +332,16 @@ pub fn train(
 pub const REASONER_FILE: &str = "reasoner";
 
 /// Loads a reasoner saved by `cotbus train reasoner`.
-pub fn load(dir: &std::path::Path) -> Result<ReasonerModel, cotbus_learn::train::TrainError> {
-    let (manifest, vb) = cotbus_learn::train::load::<ReasonerModelConfig>(dir, REASONER_FILE)?;
+pub fn load(dir: &std::path::Path) -> Result<ReasonerModel, crate::train::TrainError> {
+    let (manifest, vb) = crate::train::load::<ReasonerModelConfig>(dir, REASONER_FILE)?;
     Ok(ReasonerModel::new(manifest.model, vb)?)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::train::TrainConfig;
     use candle_nn::VarMap;
-    use cotbus_learn::train::TrainConfig;
 
     fn data() -> Vec<(Vec<u32>, Vec<f32>, Vec<u32>, Vec<u32>)> {
         // The CoT's middle token depends on the observation, its length on the instruction.
@@ -413,14 +413,14 @@ mod tests {
         }
         let raw_map = VarMap::new();
         let raw = ReasonerModel::new(tiny(), VarBuilder::from_varmap(&raw_map, DType::F32, &Device::Cpu)).unwrap();
-        cotbus_learn::nn::seed_weights(&raw_map, 9).unwrap();
+        crate::nn::seed_weights(&raw_map, 9).unwrap();
         let raw_fast = raw.fast().unwrap();
         for e in &ex {
             let want = raw.generate(e.instruction, e.state, e.entities, 40).unwrap();
             assert_eq!(raw_fast.generate(e.instruction, e.state, e.entities, 40), want);
         }
         let dir = std::env::temp_dir().join(format!("cotbus-reasoner-{}", std::process::id()));
-        let manifest = cotbus_learn::train::Manifest {
+        let manifest = crate::train::Manifest {
             model: tiny(),
             train: cfg,
             data: "memory".into(),
@@ -431,7 +431,7 @@ mod tests {
             commit: "test".into(),
             grown: vec![],
         };
-        cotbus_learn::train::save(&dir, REASONER_FILE, &varmap, &manifest).unwrap();
+        crate::train::save(&dir, REASONER_FILE, &varmap, &manifest).unwrap();
         let loaded = load(&dir).unwrap();
         for e in &ex {
             assert_eq!(
