@@ -183,11 +183,11 @@ pub struct ObservationTokens {
 
 impl ObservationTokens {
     /// The observation's tokens, one row of `d` per token (proprioception first, then the
-    /// slots read); `entities` are raw ids (mapped by [`crate::nn::entity_index`] here).
+    /// slots read); `entities` are raw ids (mapped by [`crate::features::entity_index`] here).
     pub fn tokens(&self, state: &[f32], entities: &[u32]) -> Vec<Vec<f32>> {
         use crate::features::{BASE_SLOTS, PROPRIO_DIM, SLOT_DIM};
         let d = self.proprio.outputs();
-        let slots = crate::nn::slots_read(self.part_segment.is_some());
+        let slots = crate::features::slots_read(self.part_segment.is_some());
         let mut out = Vec::with_capacity(1 + slots);
         let mut p = vec![0.0; d];
         self.proprio.apply(&state[..PROPRIO_DIM], &mut p);
@@ -199,7 +199,7 @@ impl ObservationTokens {
             let features = &state[PROPRIO_DIM + k * SLOT_DIM..PROPRIO_DIM + (k + 1) * SLOT_DIM];
             let mut t = vec![0.0; d];
             self.slot.apply(features, &mut t);
-            let e = self.entity.row(crate::nn::entity_index(entities[k]) as usize);
+            let e = self.entity.row(crate::features::entity_index(entities[k]) as usize);
             let segment = match &self.part_segment {
                 Some(part) if k >= BASE_SLOTS => part,
                 _ => &self.slot_segment,

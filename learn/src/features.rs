@@ -7,6 +7,7 @@ use cotbus_libero::expert::ObsScene;
 use cotbus_libero::predicate::{drawer_joint, SceneView};
 use cotbus_libero::rotation::{quat_from_axis_angle, yaw_of};
 use cotbus_libero::scene::{drawer_handle, FixtureKind, CABINET_DRAWERS};
+use ipc_schema::entity::ENTITIES;
 use ipc_schema::messages::{Observation, MAX_ENTITIES, MAX_FIXTURE_JOINTS};
 
 /// Fixture slots after the object slots (no scene has more than three fixtures).
@@ -97,6 +98,24 @@ pub fn entity_ids(obs: &Observation) -> Vec<u32> {
     let parts = view.as_ref().map_or_else(Vec::new, parts_of);
     ids.extend((0..MAX_PARTS).map(|k| parts.get(k).map_or(u32::MAX, |p| p.0)));
     ids
+}
+
+/// Slots a network reads: the object and fixture slots, and the part slots with `parts`.
+pub fn slots_read(parts: bool) -> usize {
+    if parts {
+        SLOTS
+    } else {
+        BASE_SLOTS
+    }
+}
+
+/// The embedding row of an entity id (one shared row for empty slots and unknown ids).
+pub fn entity_index(id: u32) -> u32 {
+    if (id as usize) < ENTITIES.len() {
+        id
+    } else {
+        ENTITIES.len() as u32
+    }
 }
 
 #[cfg(test)]

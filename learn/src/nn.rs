@@ -8,7 +8,8 @@
 //! an actor training step (d_model 96, batch 32), those sums for the biases and norm gains were
 //! 44 % of the main thread's time; a tiled vector's gradient is a matrix product instead.
 
-use crate::features::{BASE_SLOTS, MAX_PARTS, PROPRIO_DIM, SLOTS, SLOT_DIM};
+pub use crate::features::{entity_index, slots_read};
+use crate::features::{BASE_SLOTS, MAX_PARTS, PROPRIO_DIM, SLOT_DIM};
 use candle_core::{DType, Device, Module, Tensor, D};
 use candle_nn::{linear, Linear, VarBuilder, VarMap};
 use ipc_schema::entity::ENTITIES;
@@ -223,15 +224,6 @@ pub struct ObservationTokens {
     part_segment: Option<Tensor>,
 }
 
-/// Slots a network reads: the object and fixture slots, and the part slots with `parts`.
-pub fn slots_read(parts: bool) -> usize {
-    if parts {
-        SLOTS
-    } else {
-        BASE_SLOTS
-    }
-}
-
 impl ObservationTokens {
     pub fn new(d: usize, parts: bool, vb: VarBuilder) -> candle_core::Result<Self> {
         Ok(Self {
@@ -297,15 +289,6 @@ pub fn table(e: &candle_nn::Embedding) -> candle_core::Result<crate::fast::Table
     Ok(crate::fast::Table { rows: values(e.embeddings())?, d })
 }
 
-/// The embedding row of an entity id (one shared row for empty slots and unknown ids).
-pub fn entity_index(id: u32) -> u32 {
-    if (id as usize) < ENTITIES.len() {
-        id
-    } else {
-        ENTITIES.len() as u32
-    }
-}
-
 /// The additive mask of causal attention over `t` new positions after `past` cached ones:
 /// (1, 1, t, past + t).
 pub fn causal_mask(t: usize, past: usize, dev: &Device) -> candle_core::Result<Tensor> {
@@ -349,6 +332,7 @@ pub fn seed_weights(varmap: &VarMap, seed: u64) -> candle_core::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::features::SLOTS;
 
     #[test]
     fn cached_decoding_matches_the_full_causal_pass() {
