@@ -103,7 +103,7 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
-    /// The main job: LIBERO-Object with the skill actor, clean and under entity_swap.
+    /// The main job: the study in miniature (learned pipeline, control, skill bound), about 15 s.
     Demo {
         /// Episodes per task and condition.
         #[arg(long, default_value_t = 2)]
