@@ -8,9 +8,9 @@
 #     chunks in five, the expert the fifth, the expert labels every chunk; the learned reasoner
 #     writes the CoT of 60 % of the chunks, the oracle the rest, since at test time the actor
 #     reads the reasoner's CoT and must act right where it differs); the next actor is the
-#     previous one fine-tuned on the demonstrations and every DAgger round so far. (Until
-#     session 12 the first round's actor trained from scratch, for 8000 steps, on 60 states a
-#     task: 5.7 h in all and 72.5 % on the check; docs/progress.md.)
+#     previous one fine-tuned on the demonstrations and every DAgger round so far. (A first
+#     round's actor trained from scratch instead, for 8000 steps, on 60 states a task, took
+#     5.7 h in all and scored 72.5 % on the check; docs/progress.md.)
 #  5. Polish: the last round's actor fine-tuned once more on the same data; the last actor ships.
 #     SCHEDULE orders steps 4 and 5, a word a stage, each fine-tuning the latest actor:
 #     "dagger" on a new round it drives, "polish" on the data so far; "dagger:SUITE" or
@@ -19,15 +19,14 @@
 #     chunks (DAgger's mixing share decays, so the actor meets the states its own errors lead
 #     to); a word ending in "+ema", e.g. polish+ema, saves the moving average of its fine-tune's
 #     weights (decay EMA) instead of the last step's. The default schedule is the one the
-#     shipped weights came from (sessions 16-17: 90.3 % under the paper's protocol; the plain
-#     "dagger dagger polish" plateaus at 82 % on the check, an EMA polish took that to 85.8 %
-#     and the EMA fine-tune on a second LIBERO-10 round to 90.0 %; docs/progress.md, issue 5).
+#     shipped weights came from (90.3 % under the paper's protocol; the plain "dagger dagger
+#     polish" plateaus at 82 % on the check, an EMA polish took that to 85.8 % and the EMA
+#     fine-tune on a second LIBERO-10 round to 90.0 %; docs/models.md).
 #  6. The control actor (no CoT), from scratch on the shipped reasoning actor's data, saving the
 #     moving average of its weights (3000 steps left it at 1.5 % clean, 9000 at 62.2 %).
 # Steps and data sizes are the defaults below; override them with the variables. The actors read
-# the part slots (drawer handles) from their first step. The weights shipped before session 17
-# came another way (a lineage over sessions 2-8 whose expert changed under it; README, "The
-# learned models").
+# the part slots (drawer handles) from their first step. The weights shipped before 2026-12-18
+# came another way (a lineage whose expert changed under it; docs/progress.md).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
@@ -70,7 +69,7 @@ cotbus=./target/release/cotbus
 train=("$cotbus" train --checkpoint-every "$CHECKPOINT_EVERY")
 mkdir -p "$OUT" "$WORK"
 # Resumable: each stage leaves a marker in $WORK and appends its wall time to $WORK/stages.log,
-# so a run cut off (by a session's end) goes on from the first unfinished stage when started
+# so a run cut off goes on from the first unfinished stage when started
 # again with the same WORK, and the total is the sum of the stages' times. A training stage cut
 # off goes on from its last checkpoint (every $CHECKPOINT_EVERY steps, in its --out folder);
 # its time is the one its manifest gives, which counts the training before the cut.
@@ -105,9 +104,9 @@ finetune() {
     "${train[@]}" actor --data "$data" --init "$prev" --lr 5e-4 --steps "$FINETUNE_STEPS" \
     --seed "$n" "${ema[@]}" --out "$WORK/actor$n"
 }
-# Session 13 found the actor undertrained after two rounds, not short of data: a polish (4000
-# more steps on the same data) took the check from 69.6 to 79.2 %, a second one did not move it;
-# in session 17 one saving the weights' moving average (polish+ema) took v4's from 82.1 to 85.8 %.
+# The actor was undertrained after two rounds, not short of data: a polish (4000 more steps on
+# the same data) took the check from 69.6 to 79.2 %, a second one did not move it; one saving the
+# weights' moving average (polish+ema) took an 82.1 % actor to 85.8 %.
 last=0 round=0 first=$INITS
 for word in $SCHEDULE; do
   step=${word%+ema} decay=

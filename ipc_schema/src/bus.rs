@@ -316,7 +316,7 @@ impl Bus {
         max_len: usize,
     ) -> Result<SliceOutbox<T, H>, BusError> {
         let (full, service) = self.slice_service::<T, H>(topic)?;
-        // The default slice length is 1 (FACTS.md): size the loans for the longest allowed message.
+        // iceoryx2's default maximum slice length is 1: size the loans for the longest allowed message.
         let publisher = service
             .publisher_builder()
             .initial_max_slice_len(max_len)

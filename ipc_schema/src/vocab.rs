@@ -100,7 +100,7 @@ impl Vocab {
 
     /// Trains a byte-level BPE on `corpus`. Byte-level pre-tokenizer and decoder without a prefix
     /// space, NFC as the only normalizer and the full byte alphabet make decode(encode(t)) == t for
-    /// any text, unseen words and spaces around special tokens included (FACTS.md).
+    /// any text, unseen words and spaces around special tokens included.
     pub fn train<I, S>(corpus: I, vocab_size: usize) -> Result<Self, VocabError>
     where
         I: Iterator<Item = S> + Send,

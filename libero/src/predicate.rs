@@ -1,5 +1,6 @@
-//! Goal predicates with LIBERO's semantics (thresholds from FACTS.md), evaluated on the world
-//! every control step: On, In, Open, Close, TurnOn, and conjunctions of them.
+//! Goal predicates with LIBERO's semantics and thresholds (a drawer is open below -0.14, a door
+//! below -1.3, the stove on from 0.5), evaluated on the world every control step: On, In, Open,
+//! Close, TurnOn, and conjunctions of them.
 
 use crate::rotation::rotate;
 use crate::scene::{
