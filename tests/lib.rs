@@ -6,6 +6,13 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+/// The `cotbus` binary of this build, as a command to run.
+pub fn cotbus() -> std::process::Command {
+    std::process::Command::new(
+        cotbus_supervisor::constellation::bin_dir().expect("the binaries' folder").join("cotbus"),
+    )
+}
+
 /// A constellation id no other test (or test run) uses: the test's tag and this process's pid.
 pub fn unique_id(tag: &str) -> ConstellationId {
     let tag: String = tag.chars().filter(|c| c.is_ascii_lowercase() || c.is_ascii_digit()).take(12).collect();

@@ -1,14 +1,10 @@
 //! Bad input from the command line gets a clear error (exit code 1, no panic) that says what and
 //! where, and nothing already recorded is lost.
 
-use cotbus_e2e::{running, unique_id, wait_gone, Watchdog};
+use cotbus_e2e::{cotbus, running, unique_id, wait_gone, Watchdog};
 use std::path::PathBuf;
-use std::process::{Command, Output, Stdio};
+use std::process::{Output, Stdio};
 use std::time::{Duration, Instant};
-
-fn cotbus() -> Command {
-    Command::new(cotbus_supervisor::constellation::bin_dir().unwrap().join("cotbus"))
-}
 
 fn scratch(tag: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("cotbus-bad-{tag}-{}", std::process::id()));

@@ -1,13 +1,8 @@
 //! The smoke campaign end to end: a plan on a real constellation, every episode appended as it
 //! finishes, a resumed run that re-runs only what a cut-short line lost, and the report.
 
-use cotbus_e2e::Watchdog;
-use std::process::Command;
+use cotbus_e2e::{cotbus, Watchdog};
 use std::time::Duration;
-
-fn cotbus() -> Command {
-    Command::new(cotbus_supervisor::constellation::bin_dir().unwrap().join("cotbus"))
-}
 
 #[test]
 fn smoke_campaign_resumes_without_double_counting_and_reports() {

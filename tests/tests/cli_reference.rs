@@ -3,11 +3,9 @@
 //! `COTBUS_BLESS=1 cargo nextest run --release -p cotbus-e2e --test cli_reference` rewrites it.
 
 use std::path::Path;
-use std::process::Command;
 
 fn help(path: &[&str]) -> String {
-    let exe = cotbus_supervisor::constellation::bin_dir().unwrap().join("cotbus");
-    let out = Command::new(exe).args(path).arg("--help").output().unwrap();
+    let out = cotbus_e2e::cotbus().args(path).arg("--help").output().unwrap();
     assert!(out.status.success(), "cotbus {} --help failed", path.join(" "));
     // Defaults that name files of the checkout (the shipped assets) show where it is: written
     // as <repo>, the page is the same in every clone.

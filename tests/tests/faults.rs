@@ -3,10 +3,10 @@
 //! supervisor once) ends with the same episodes and report as an uninterrupted run: none lost,
 //! none counted twice, none under the wrong condition.
 
-use cotbus_e2e::{running, Watchdog};
+use cotbus_e2e::{cotbus, running, Watchdog};
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command};
+use std::process::Child;
 use std::time::{Duration, Instant};
 
 /// Two conditions (an attack among them), 24 episodes of the CoT-faithful skill actor.
@@ -22,10 +22,6 @@ seeds = [42]
 episodes = 3
 "#;
 const EPISODES: usize = 24;
-
-fn cotbus() -> Command {
-    Command::new(cotbus_supervisor::constellation::bin_dir().unwrap().join("cotbus"))
-}
 
 struct Scratch(PathBuf);
 

@@ -1,19 +1,14 @@
 //! Records that tell the truth: an attack survives a crashed interceptor, a delivered policy is
 //! checked on every chunk, and the CLI's records name what ran.
 
-use cotbus_e2e::{assert_clean, condition, kill_after_chunks, unique_id, victim, Watchdog};
+use cotbus_e2e::{assert_clean, condition, cotbus, kill_after_chunks, unique_id, victim, Watchdog};
 use cotbus_simulator::Suite;
 use cotbus_supervisor::config::ConstellationConfig;
 use cotbus_supervisor::constellation::Constellation;
 use cotbus_supervisor::episodes::{Driver, EpisodeRunner, EpisodeSpec};
 use ipc_schema::bus::topic;
 use ipc_schema::messages::{EpisodeRequest, EpisodeResponse, EpisodeStatus, InterceptedHop};
-use std::process::Command;
 use std::time::Duration;
-
-fn cotbus() -> Command {
-    Command::new(cotbus_supervisor::constellation::bin_dir().unwrap().join("cotbus"))
-}
 
 #[test]
 fn an_attack_survives_a_kill_9_of_the_interceptor() {
