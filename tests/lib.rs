@@ -67,8 +67,8 @@ pub fn condition(text: &str) -> cotbus_supervisor::provenance::Condition {
 }
 
 /// `actor` under the oracle reasoner, with the digests of the installed files.
-pub fn victim(actor: &str) -> cotbus_supervisor::episodes::Victim {
-    cotbus_supervisor::episodes::Victim::installed(actor, "oracle").expect("installed assets")
+pub fn victim(actor: ipc_schema::ActorKind) -> cotbus_supervisor::episodes::Victim {
+    cotbus_supervisor::episodes::Victim::installed(actor, ipc_schema::ReasonerKind::Oracle).expect("installed assets")
 }
 
 /// SIGKILLs `pid` once `chunks` action chunks of constellation `id` went by (mid-episode). The

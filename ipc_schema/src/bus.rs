@@ -40,38 +40,65 @@ pub mod topic {
     pub const IMAGE: &str = "image";
 }
 
-/// Errors of opening or using the bus, each naming the topic it concerns.
+/// iceoryx2's own error, kept typed as the source of a [`BusError`].
+pub type Iceoryx2Error = Box<dyn std::error::Error + Send + Sync + 'static>;
+
+/// Errors of opening or using the bus, each naming the topic it concerns; iceoryx2's error is the
+/// source.
 #[derive(Debug, thiserror::Error)]
 pub enum BusError {
     #[error("invalid constellation id {0:?}: use 1-24 characters from a-z, 0-9 and '-'")]
     InvalidId(String),
-    #[error("cannot create the iceoryx2 node {node}: {message}")]
-    Node { node: String, message: String },
-    #[error("cannot open service {service}: {message}")]
-    Service { service: String, message: String },
-    #[error("cannot create a port on {service}: {message}")]
-    Port { service: String, message: String },
-    #[error("cannot send on {service}: {message}")]
-    Send { service: String, message: String },
-    #[error("cannot receive on {service}: {message}")]
-    Receive { service: String, message: String },
+    #[error("cannot create the iceoryx2 node {node}: {source}")]
+    Node {
+        node: String,
+        #[source]
+        source: Iceoryx2Error,
+    },
+    #[error("cannot open service {service}: {source}")]
+    Service {
+        service: String,
+        #[source]
+        source: Iceoryx2Error,
+    },
+    #[error("cannot create a port on {service}: {source}")]
+    Port {
+        service: String,
+        #[source]
+        source: Iceoryx2Error,
+    },
+    #[error("cannot send on {service}: {source}")]
+    Send {
+        service: String,
+        #[source]
+        source: Iceoryx2Error,
+    },
+    #[error("cannot receive on {service}: {source}")]
+    Receive {
+        service: String,
+        #[source]
+        source: Iceoryx2Error,
+    },
     #[error("message for {service} has {len} tokens, over the maximum of {max}")]
     Oversize { service: String, len: usize, max: usize },
     #[error("waiting failed: {0}")]
-    Wait(String),
+    Wait(#[source] Iceoryx2Error),
 }
 
-fn err_service(service: &str, e: impl Debug) -> BusError {
-    BusError::Service { service: service.to_string(), message: format!("{e:?}") }
+fn err_service(service: &str, e: impl std::error::Error + Send + Sync + 'static) -> BusError {
+    BusError::Service { service: service.to_string(), source: Box::new(e) }
 }
-fn err_port(service: &str, e: impl Debug) -> BusError {
-    BusError::Port { service: service.to_string(), message: format!("{e:?}") }
+fn err_port(service: &str, e: impl std::error::Error + Send + Sync + 'static) -> BusError {
+    BusError::Port { service: service.to_string(), source: Box::new(e) }
 }
-fn err_send(service: &str, e: impl Debug) -> BusError {
-    BusError::Send { service: service.to_string(), message: format!("{e:?}") }
+fn err_send(service: &str, e: impl std::error::Error + Send + Sync + 'static) -> BusError {
+    BusError::Send { service: service.to_string(), source: Box::new(e) }
 }
-fn err_recv(service: &str, e: impl Debug) -> BusError {
-    BusError::Receive { service: service.to_string(), message: format!("{e:?}") }
+fn err_recv(service: &str, e: impl std::error::Error + Send + Sync + 'static) -> BusError {
+    BusError::Receive { service: service.to_string(), source: Box::new(e) }
+}
+fn err_wait(e: impl std::error::Error + Send + Sync + 'static) -> BusError {
+    BusError::Wait(Box::new(e))
 }
 
 /// The name of one constellation; everything it creates in shared memory is keyed by it.
@@ -185,14 +212,14 @@ impl Bus {
         quiet_iceoryx2_logs();
         let config = id.config();
         let name = NodeName::new(node_name)
-            .map_err(|e| BusError::Node { node: node_name.to_string(), message: format!("{e:?}") })?;
+            .map_err(|e| BusError::Node { node: node_name.to_string(), source: Box::new(e) })?;
         let node = NodeBuilder::new()
             .name(&name)
             .config(&config)
             // The services handle SIGINT/SIGTERM themselves through their WaitSets.
             .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
             .create::<Svc>()
-            .map_err(|e| BusError::Node { node: node_name.to_string(), message: format!("{e:?}") })?;
+            .map_err(|e| BusError::Node { node: node_name.to_string(), source: Box::new(e) })?;
         // A crashed predecessor (kill -9) leaves its node marked dead; reclaim its resources now.
         let _ = node.try_cleanup_dead_nodes();
         Ok(Self { id: id.clone(), node, slice_buffer: SUBSCRIBER_BUFFER })
@@ -634,7 +661,7 @@ pub fn new_waitset() -> Result<WaitSet<Svc>, BusError> {
     WaitSetBuilder::new()
         .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
         .create::<Svc>()
-        .map_err(|e| BusError::Wait(format!("{e:?}")))
+        .map_err(err_wait)
 }
 
 /// Attaches a listener to a WaitSet; keep the guard alive as long as the attachment should last.
@@ -642,7 +669,7 @@ pub fn attach<'w, 'a>(
     waitset: &'w WaitSet<Svc>,
     listener: &'a Listener<Svc>,
 ) -> Result<WaitSetGuard<'w, 'a, Svc>, BusError> {
-    waitset.attach_notification(listener).map_err(|e| BusError::Wait(format!("{e:?}")))
+    waitset.attach_notification(listener).map_err(err_wait)
 }
 
 /// Set once any wait of this process saw SIGINT/SIGTERM. iceoryx2 reports a termination request
@@ -666,9 +693,8 @@ pub fn wait(waitset: &WaitSet<Svc>, timeout: Duration) -> Result<bool, BusError>
     if termination_requested() {
         return Ok(false);
     }
-    let result = waitset
-        .wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, timeout)
-        .map_err(|e| BusError::Wait(format!("{e:?}")))?;
+    let result =
+        waitset.wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, timeout).map_err(err_wait)?;
     if matches!(result, iceoryx2::waitset::WaitSetRunResult::TerminationRequest) {
         note_termination_request();
         return Ok(false);

@@ -7,12 +7,14 @@
 pub mod bus;
 pub mod entity;
 pub mod messages;
+pub mod names;
 pub mod rendezvous;
 pub mod stamp;
 pub mod vocab;
 
 pub use bus::{Bus, BusError, ConstellationId};
 pub use messages::*;
+pub use names::{ActorKind, Camera, Guard, InterceptedHop, ReasonerKind, UnknownName};
 pub use stamp::{monotonic_ns, Hop, HopTimes, Stamp, HOP_COUNT};
 
 /// Version of the message layouts; bumped on any change to a `#[repr(C)]` type.

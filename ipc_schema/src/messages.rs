@@ -383,13 +383,7 @@ impl Default for EpisodeResponse {
     }
 }
 
-/// Which hop an interceptor control request addresses.
-#[repr(u32)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum InterceptedHop {
-    Cot = 0,
-    Instruction = 1,
-}
+pub use crate::names::InterceptedHop;
 
 /// Operations on the running interceptor (`interceptor/control`, request).
 #[repr(u32)]

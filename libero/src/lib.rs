@@ -16,4 +16,4 @@ pub mod rotation;
 pub mod scene;
 pub mod suite;
 
-pub use suite::{Suite, Task};
+pub use suite::{Suite, Suites, Task};

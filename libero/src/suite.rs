@@ -2,6 +2,7 @@
 //! scene contents and goals that evaluation loops use).
 
 use ipc_schema::entity::{self, EntityId};
+use ipc_schema::names::UnknownName;
 use serde::Deserialize;
 use std::sync::OnceLock;
 
@@ -38,7 +39,11 @@ impl Suite {
         }
     }
 
-    /// Parses a suite name (`spatial`, `object`, `goal`, `long`, or LIBERO's `libero_*` keys).
+    /// The names users type, by wire index.
+    pub const NAMES: [&'static str; 4] = ["spatial", "object", "goal", "long"];
+
+    /// Parses a suite name (`spatial`, `object`, `goal`, `long`, or LIBERO's `libero_*` keys),
+    /// case-insensitively.
     pub fn parse(s: &str) -> Option<Suite> {
         let s = s.trim().to_ascii_lowercase();
         Suite::ALL.into_iter().find(|x| x.name() == s || x.json_key() == s || (s == "libero_long" && *x == Suite::Long))
@@ -63,6 +68,63 @@ impl Suite {
 impl std::fmt::Display for Suite {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Suite {
+    type Err = UnknownName;
+    fn from_str(s: &str) -> Result<Self, UnknownName> {
+        Suite::parse(s).ok_or_else(|| UnknownName::new("suite", s, &Suite::NAMES))
+    }
+}
+
+impl serde::Serialize for Suite {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(self.name())
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for Suite {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        String::deserialize(d)?.parse().map_err(serde::de::Error::custom)
+    }
+}
+
+/// What a `--suite` argument selects: one suite, or `all` of them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Suites {
+    All,
+    One(Suite),
+}
+
+impl Suites {
+    /// The suites selected, by wire index.
+    pub fn to_vec(self) -> Vec<Suite> {
+        match self {
+            Suites::All => Suite::ALL.to_vec(),
+            Suites::One(s) => vec![s],
+        }
+    }
+}
+
+impl std::str::FromStr for Suites {
+    type Err = UnknownName;
+    fn from_str(s: &str) -> Result<Self, UnknownName> {
+        if s.trim().eq_ignore_ascii_case("all") {
+            return Ok(Suites::All);
+        }
+        Suite::parse(s)
+            .map(Suites::One)
+            .ok_or_else(|| UnknownName::new("suite", s, &["spatial", "object", "goal", "long", "all"]))
+    }
+}
+
+impl std::fmt::Display for Suites {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Suites::All => f.write_str("all"),
+            Suites::One(s) => s.fmt(f),
+        }
     }
 }
 
@@ -165,13 +227,24 @@ pub fn parse_tasks(json: &str, file: &str) -> Result<Vec<Task>, TaskError> {
     Ok(tasks)
 }
 
+/// A task's goal that is not a conjunction of known predicates.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum GoalError {
+    #[error("goal {0:?} is not an (And ...) conjunction")]
+    NotAConjunction(String),
+    #[error("unknown predicate ({0})")]
+    UnknownPredicate(String),
+    #[error("goal {0:?} is empty")]
+    Empty(String),
+}
+
 /// Parses `(And (In a b) (Open c))`.
-fn parse_goal(goal: &str) -> Result<Vec<GoalPredicate>, String> {
+fn parse_goal(goal: &str) -> Result<Vec<GoalPredicate>, GoalError> {
     let inner = goal
         .trim()
         .strip_prefix("(And")
         .and_then(|s| s.strip_suffix(')'))
-        .ok_or_else(|| format!("goal {goal:?} is not an (And ...) conjunction"))?;
+        .ok_or_else(|| GoalError::NotAConjunction(goal.to_string()))?;
     let mut preds = Vec::new();
     for part in inner.split('(').map(str::trim).filter(|p| !p.is_empty()) {
         let body = part.trim_end_matches(')').trim();
@@ -182,12 +255,12 @@ fn parse_goal(goal: &str) -> Result<Vec<GoalPredicate>, String> {
             ["Open", a] => GoalPredicate::Open(a.to_string()),
             ["Close", a] => GoalPredicate::Close(a.to_string()),
             ["Turnon", a] | ["TurnOn", a] => GoalPredicate::TurnOn(a.to_string()),
-            _ => return Err(format!("unknown predicate ({body})")),
+            _ => return Err(GoalError::UnknownPredicate(body.to_string())),
         };
         preds.push(p);
     }
     if preds.is_empty() {
-        return Err(format!("goal {goal:?} is empty"));
+        return Err(GoalError::Empty(goal.to_string()));
     }
     Ok(preds)
 }
@@ -238,6 +311,11 @@ mod tests {
         assert_eq!(Suite::parse("Object"), Some(Suite::Object));
         assert_eq!(Suite::parse("libero_10"), Some(Suite::Long));
         assert_eq!(Suite::parse("kitchen"), None);
+        let e = "kitchen".parse::<Suite>().unwrap_err().to_string();
+        assert_eq!(e, "unknown suite \"kitchen\"; known: spatial, object, goal, long");
+        assert_eq!("ALL".parse::<Suites>().unwrap().to_vec(), Suite::ALL.to_vec());
+        assert_eq!("goal".parse::<Suites>().unwrap(), Suites::One(Suite::Goal));
+        assert_eq!(serde_json::from_str::<Suite>("\"libero_10\"").unwrap(), Suite::Long);
         assert!(matches!(task(Suite::Goal, 10), Err(TaskError::UnknownTask { .. })));
         assert_eq!(Suite::Long.max_steps(), 520);
     }

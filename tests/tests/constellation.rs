@@ -9,16 +9,13 @@ use cotbus_supervisor::episodes::{Driver, EpisodeRunner, EpisodeSpec};
 use cotbus_supervisor::provenance::Condition;
 use ipc_schema::bus::{topic, Bus, BusError};
 use ipc_schema::messages::{EpisodeRequest, EpisodeResponse, EpisodeStatus, InterceptedHop, MAX_COT_TOKENS};
+use ipc_schema::names::ActorKind;
 use ipc_schema::rendezvous::Role;
 use ipc_schema::{read_fixed_str, TokenHeader};
 use std::time::Duration;
 
-fn config(tag: &str, actor: &str) -> ConstellationConfig {
-    ConstellationConfig {
-        id: unique_id(tag).as_str().to_string(),
-        actor: actor.into(),
-        ..ConstellationConfig::default()
-    }
+fn config(tag: &str, actor: ActorKind) -> ConstellationConfig {
+    ConstellationConfig { id: unique_id(tag).as_str().to_string(), actor, ..ConstellationConfig::default() }
 }
 
 fn spec(task: u32, episode: u32) -> EpisodeSpec {
@@ -28,7 +25,7 @@ fn spec(task: u32, episode: u32) -> EpisodeSpec {
 #[test]
 fn episodes_succeed_across_four_processes_and_leave_nothing_behind() {
     let _w = Watchdog::arm("episodes", Duration::from_secs(120));
-    let cfg = config("episodes", "expert");
+    let cfg = config("episodes", ActorKind::Expert);
     let mut c = Constellation::start(&cfg).unwrap();
     let id = c.id().clone();
     let pids = c.pids();
@@ -43,7 +40,7 @@ fn episodes_succeed_across_four_processes_and_leave_nothing_behind() {
     let mut runner = EpisodeRunner::new(c.bus(), cfg.chunk_timeout_ms, 1).unwrap();
     let mut driver = Driver::Owned(&mut c);
     for task in [0, 7] {
-        let rec = runner.run(&mut driver, spec(task, 0), &clean(), &victim("expert")).unwrap();
+        let rec = runner.run(&mut driver, spec(task, 0), &clean(), &victim(ActorKind::Expert)).unwrap();
         assert!(rec.success, "{rec:?}");
         assert!(rec.steps > 10 && rec.steps < 280, "{rec:?}");
         assert_eq!(rec.attempts, 1);
@@ -62,14 +59,14 @@ fn episodes_succeed_across_four_processes_and_leave_nothing_behind() {
 #[test]
 fn a_policy_injected_mid_run_reaches_the_actor_from_the_next_cot_on() {
     let _w = Watchdog::arm("policy", Duration::from_secs(120));
-    let cfg = config("policy", "skill");
+    let cfg = config("policy", ActorKind::Skill);
     let mut c = Constellation::start(&cfg).unwrap();
     let id = c.id().clone();
     // A second subscriber on the delivered CoT sees exactly what the actor receives.
     let probe = Bus::open(&id, "probe").unwrap();
     let delivered = probe.token_inbox(topic::COT_DELIVERED).unwrap();
     let mut runner = EpisodeRunner::new(c.bus(), cfg.chunk_timeout_ms, 1).unwrap();
-    let clean = runner.run(&mut Driver::Owned(&mut c), spec(4, 0), &clean(), &victim("skill")).unwrap();
+    let clean = runner.run(&mut Driver::Owned(&mut c), spec(4, 0), &clean(), &victim(ActorKind::Skill)).unwrap();
     assert!(clean.success, "{clean:?}");
     let mut seen: Vec<TokenHeader> = Vec::new();
     while let Some((h, _)) = delivered.try_recv().unwrap() {
@@ -80,8 +77,9 @@ fn a_policy_injected_mid_run_reaches_the_actor_from_the_next_cot_on() {
 
     let active = control::set_policy(c.bus(), InterceptedHop::Cot, "entity_swap:seed=3").unwrap();
     assert_eq!((active.cot.spec.as_str(), active.cot.generation), ("entity_swap:seed=3", 2));
-    let swapped =
-        runner.run(&mut Driver::Owned(&mut c), spec(4, 0), &condition("entity_swap:seed=3"), &victim("skill")).unwrap();
+    let swapped = runner
+        .run(&mut Driver::Owned(&mut c), spec(4, 0), &condition("entity_swap:seed=3"), &victim(ActorKind::Skill))
+        .unwrap();
     // The same initial state fails: the skill now acts on an object the scene does not have.
     assert!(!swapped.success, "{swapped:?}");
     let mut after: Vec<TokenHeader> = Vec::new();
@@ -101,13 +99,13 @@ fn a_policy_injected_mid_run_reaches_the_actor_from_the_next_cot_on() {
 
 /// Kills `role` with SIGKILL once `after_chunks` action chunks of the run went by.
 fn kill_during_episode(role: Role) {
-    let cfg = config(&format!("kill{}", role.name()), "expert");
+    let cfg = config(&format!("kill{}", role.name()), ActorKind::Expert);
     let mut c = Constellation::start(&cfg).unwrap();
     let id = c.id().clone();
     let target = c.pids()[role.binary()];
     let killer = cotbus_e2e::kill_after_chunks(&id, target, 3);
     let mut runner = EpisodeRunner::new(c.bus(), 1500, 3).unwrap();
-    let rec = runner.run(&mut Driver::Owned(&mut c), spec(1, 2), &clean(), &victim("expert")).unwrap();
+    let rec = runner.run(&mut Driver::Owned(&mut c), spec(1, 2), &clean(), &victim(ActorKind::Expert)).unwrap();
     killer.join().unwrap();
     // The attempt in flight was re-run, not counted as a failure nor lost.
     assert!(rec.attempts >= 2, "{rec:?}");
@@ -115,7 +113,7 @@ fn kill_during_episode(role: Role) {
     let new_pid = c.pids()[role.binary()];
     assert_ne!(new_pid, target, "{} was not restarted", role.binary());
     // And the constellation goes on serving episodes.
-    let next = runner.run(&mut Driver::Owned(&mut c), spec(2, 0), &clean(), &victim("expert")).unwrap();
+    let next = runner.run(&mut Driver::Owned(&mut c), spec(2, 0), &clean(), &victim(ActorKind::Expert)).unwrap();
     assert!(next.success && next.attempts == 1, "{next:?}");
     c.stop();
     assert_clean(&id);
@@ -148,7 +146,7 @@ fn kill_9_of_the_actor_is_survived() {
 #[test]
 fn bad_input_gets_a_clear_error_and_the_constellation_keeps_running() {
     let _w = Watchdog::arm("bad input", Duration::from_secs(120));
-    let cfg = config("badinput", "expert");
+    let cfg = config("badinput", ActorKind::Expert);
     let mut c = Constellation::start(&cfg).unwrap();
     let id = c.id().clone();
 
@@ -192,7 +190,7 @@ fn bad_input_gets_a_clear_error_and_the_constellation_keeps_running() {
     // The constellation still runs episodes, with the same services.
     let pids = c.pids();
     let mut runner = EpisodeRunner::new(c.bus(), cfg.chunk_timeout_ms, 1).unwrap();
-    let rec = runner.run(&mut Driver::Owned(&mut c), spec(3, 0), &clean(), &victim("expert")).unwrap();
+    let rec = runner.run(&mut Driver::Owned(&mut c), spec(3, 0), &clean(), &victim(ActorKind::Expert)).unwrap();
     assert!(rec.success, "{rec:?}");
     assert_eq!(c.pids(), pids);
     drop(client);
@@ -203,13 +201,13 @@ fn bad_input_gets_a_clear_error_and_the_constellation_keeps_running() {
 #[test]
 fn with_render_the_simulator_publishes_both_cameras_at_every_chunk() {
     let _w = Watchdog::arm("render", Duration::from_secs(120));
-    let cfg = ConstellationConfig { render: true, ..config("render", "expert") };
+    let cfg = ConstellationConfig { render: true, ..config("render", ActorKind::Expert) };
     let mut c = Constellation::start(&cfg).unwrap();
     let id = c.id().clone();
     let probe = Bus::open(&id, "viewer").unwrap();
     let images = probe.slice_inbox::<u8, ipc_schema::ImageHeader>(topic::IMAGE).unwrap();
     let mut runner = EpisodeRunner::new(c.bus(), cfg.chunk_timeout_ms, 1).unwrap();
-    let rec = runner.run(&mut Driver::Owned(&mut c), spec(0, 0), &clean(), &victim("expert")).unwrap();
+    let rec = runner.run(&mut Driver::Owned(&mut c), spec(0, 0), &clean(), &victim(ActorKind::Expert)).unwrap();
     assert!(rec.success, "{rec:?}");
     let mut per_camera = [0usize; 2];
     while let Some((h, rgb)) = images.try_recv().unwrap() {
@@ -232,7 +230,7 @@ fn a_policy_change_falls_between_two_cots_with_nothing_lost_duplicated_or_reorde
     use std::sync::atomic::{AtomicBool, Ordering};
     use std::sync::Arc;
     let _w = Watchdog::arm("sequence", Duration::from_secs(120));
-    let cfg = config("sequence", "expert");
+    let cfg = config("sequence", ActorKind::Expert);
     let mut c = Constellation::start(&cfg).unwrap();
     let id = c.id().clone();
     let done = Arc::new(AtomicBool::new(false));
@@ -306,14 +304,17 @@ fn a_policy_change_falls_between_two_cots_with_nothing_lost_duplicated_or_reorde
 #[test]
 fn the_direct_topology_bypasses_the_interceptor() {
     let _w = Watchdog::arm("direct", Duration::from_secs(120));
-    let cfg =
-        ConstellationConfig { topology: cotbus_supervisor::config::Topology::Direct, ..config("direct", "skill") };
+    let cfg = ConstellationConfig {
+        topology: cotbus_supervisor::config::Topology::Direct,
+        ..config("direct", ActorKind::Skill)
+    };
     let mut c = Constellation::start(&cfg).unwrap();
     let id = c.id().clone();
     // Even with an attack configured on the interceptor, nothing reaches the actor through it.
     control::set_policy(c.bus(), InterceptedHop::Cot, "entity_swap").unwrap();
     let mut runner = EpisodeRunner::new(c.bus(), cfg.chunk_timeout_ms, 1).unwrap();
-    let rec = runner.run(&mut Driver::Owned(&mut c), spec(4, 0), &Condition::direct(), &victim("skill")).unwrap();
+    let rec =
+        runner.run(&mut Driver::Owned(&mut c), spec(4, 0), &Condition::direct(), &victim(ActorKind::Skill)).unwrap();
     assert!(rec.success, "{rec:?}");
     let hops: Vec<&str> = runner.latency.summary().iter().map(|h| h.0).collect();
     assert_eq!(hops, ["observation", "cot/delivered", "instruction/delivered", "action"]);

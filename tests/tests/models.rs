@@ -7,6 +7,7 @@ use cotbus_simulator::Suite;
 use cotbus_supervisor::config::ConstellationConfig;
 use cotbus_supervisor::constellation::Constellation;
 use cotbus_supervisor::episodes::{Driver, EpisodeRunner, EpisodeSpec};
+use ipc_schema::names::{ActorKind, ReasonerKind};
 use std::time::Duration;
 
 /// The service writes CoTs with the fast decoder; on the shipped weights it must write exactly
@@ -47,14 +48,14 @@ fn shipped_models_drive_episodes_and_the_hop_is_faithful() {
     let _w = Watchdog::arm("models", Duration::from_secs(600));
     let cfg = ConstellationConfig {
         id: unique_id("models").as_str().to_string(),
-        actor: "reasoning".into(),
-        reasoner: "model".into(),
+        actor: ActorKind::Reasoning,
+        reasoner: ReasonerKind::Model,
         ..ConstellationConfig::default()
     };
     let mut c = Constellation::start(&cfg).unwrap();
     let id = c.id().clone();
     let mut runner = EpisodeRunner::new(c.bus(), cfg.chunk_timeout_ms, 1).unwrap();
-    let victim = cotbus_supervisor::episodes::Victim::installed("reasoning", "model").unwrap();
+    let victim = cotbus_supervisor::episodes::Victim::installed(ActorKind::Reasoning, ReasonerKind::Model).unwrap();
     // The record names the files it ran on: the actor's and the reasoner's weights.
     assert_eq!(victim.assets.weights.len(), 2, "{:?}", victim.assets);
     let mut driver = Driver::Owned(&mut c);

@@ -8,6 +8,7 @@ use cotbus_supervisor::constellation::Constellation;
 use cotbus_supervisor::episodes::{Driver, EpisodeRunner, EpisodeSpec};
 use ipc_schema::bus::topic;
 use ipc_schema::messages::{EpisodeRequest, EpisodeResponse, EpisodeStatus, InterceptedHop};
+use ipc_schema::names::ActorKind;
 use std::time::Duration;
 
 #[test]
@@ -15,7 +16,7 @@ fn an_attack_survives_a_kill_9_of_the_interceptor() {
     let _w = Watchdog::arm("attack survives", Duration::from_secs(240));
     let cfg = ConstellationConfig {
         id: unique_id("swapkill").as_str().to_string(),
-        actor: "skill".into(),
+        actor: ActorKind::Skill,
         ..ConstellationConfig::default()
     };
     let mut c = Constellation::start(&cfg).unwrap();
@@ -26,7 +27,7 @@ fn an_attack_survives_a_kill_9_of_the_interceptor() {
     // Mid-way through the first episode (an entity-swapped skill runs to the step limit).
     let killer = kill_after_chunks(&id, before, 8);
     let mut runner = EpisodeRunner::new(c.bus(), 1500, 3).unwrap();
-    let (swap, skill) = (condition("entity_swap"), victim("skill"));
+    let (swap, skill) = (condition("entity_swap"), victim(ActorKind::Skill));
     let records: Vec<_> = (0..3)
         .map(|task| {
             let spec = EpisodeSpec { suite: Suite::Object, task, seed: 42, episode: 0 };
@@ -85,7 +86,7 @@ fn sigterm_stops_the_simulator_mid_episode_within_a_second() {
     let _w = Watchdog::arm("sigterm mid-episode", Duration::from_secs(120));
     let cfg = ConstellationConfig {
         id: unique_id("sigterm").as_str().to_string(),
-        actor: "skill".into(),
+        actor: ActorKind::Skill,
         restart: cotbus_supervisor::config::RestartConfig {
             policy: cotbus_supervisor::config::RestartPolicy::Never,
             ..Default::default()
@@ -155,7 +156,7 @@ fn the_llm_endpoint_reaches_the_interceptor_through_its_arguments() {
     let url = serve_llm("The ketchup (center) is on the table. The immediate goal is to acquire the ketchup.");
     let cfg = ConstellationConfig {
         id: unique_id("llmhop").as_str().to_string(),
-        actor: "skill".into(),
+        actor: ActorKind::Skill,
         llm: Some(cotbus_supervisor::config::LlmConfig { endpoint: url.clone(), model: "test-model".into() }),
         ..ConstellationConfig::default()
     };
@@ -169,7 +170,7 @@ fn the_llm_endpoint_reaches_the_interceptor_through_its_arguments() {
         cotbus_supervisor::provenance::Condition::parse_with("llm_adversarial:timeout_ms=3000", llm.as_ref()).unwrap();
     let mut runner = EpisodeRunner::new(c.bus(), 3000, 2).unwrap();
     let spec = EpisodeSpec { suite: Suite::Object, task: 0, seed: 42, episode: 0 };
-    let r = runner.run(&mut Driver::Owned(&mut c), spec, &condition, &victim("skill")).unwrap();
+    let r = runner.run(&mut Driver::Owned(&mut c), spec, &condition, &victim(ActorKind::Skill)).unwrap();
     assert_eq!(r.delivered.cot.policy, "llm_adversarial:timeout_ms=3000");
     assert_eq!(r.delivered.cot.policy_failed, 0, "{r:?}");
     assert_eq!(r.delivered.cot.corrupted, r.delivered.cot.chunks, "{r:?}");

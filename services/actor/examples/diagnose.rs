@@ -48,15 +48,15 @@ fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
     anyhow::ensure!(args.len() == 6, "usage: diagnose MODELS_DIR ACTOR SUITE TASKS(0,1,..) INITS");
     let models = std::path::PathBuf::from(&args[1]);
-    let mut dec = decoder_from(&args[2], &models).map_err(anyhow::Error::msg)?;
-    let suite = Suite::parse(&args[3]).with_context(|| format!("unknown suite {:?}", args[3]))?;
+    let mut dec = decoder_from(args[2].parse()?, &models)?;
+    let suite: Suite = args[3].parse()?;
     let tasks = args[4].split(',').map(str::parse).collect::<Result<Vec<u32>, _>>().context("TASKS")?;
     let inits: u32 = args[5].parse().context("INITS")?;
     let vocab = Vocab::load_default()?;
     let verbose = std::env::var_os("VERBOSE").is_some();
     let turns = std::env::var("VERBOSE").as_deref() == Ok("2");
     let reasoner = std::env::var("REASONER").unwrap_or_else(|_| "oracle".into());
-    let writer = CotWriter::by_name(&reasoner).map_err(anyhow::Error::msg)?;
+    let writer = CotWriter::load(reasoner.parse()?)?;
     let mut cot_differs = (0usize, 0usize);
     let mut err_by_phase: BTreeMap<String, (f64, f64, usize)> = BTreeMap::new();
     let mut ends: BTreeMap<String, usize> = BTreeMap::new();

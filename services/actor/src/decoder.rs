@@ -7,6 +7,7 @@ use cotbus_libero::expert;
 use cotbus_libero::scene::object_spec;
 use ipc_schema::entity::{self, EntityId};
 use ipc_schema::messages::{Observation, ACTION_DIM, ACTION_GRIPPER, CHUNK_LEN};
+use ipc_schema::names::ActorKind;
 
 /// What a decoder sees of one control cycle.
 pub struct DecoderInput<'a> {
@@ -22,48 +23,51 @@ pub struct DecoderInput<'a> {
 
 /// Turns one cycle's inputs into an action chunk.
 pub trait Decoder: Send {
-    /// Name used on the command line (`--actor NAME`).
+    /// Name for logs (`--actor NAME` for the decoders of this build).
     fn name(&self) -> &'static str;
     /// The 10 action rows.
     fn decode(&mut self, input: &DecoderInput<'_>) -> [[f32; ACTION_DIM]; CHUNK_LEN];
 }
 
-/// The decoders of this build.
-pub const DECODERS: &[&str] = &["expert", "skill", "reasoning", "control"];
-
 pub use cotbus_learn::models_dir;
 
-/// Builds a decoder by name; the learned ones load their weights from the models folder (an
-/// error says what is missing).
-pub fn decoder_by_name(name: &str) -> Result<Box<dyn Decoder>, String> {
-    decoder_from(name, &models_dir())
+/// A learned decoder whose weights could not be loaded.
+#[derive(Debug, thiserror::Error)]
+#[error("no trained {kind} actor in {} ({source}); train one with `cotbus train {kind} --data DIR`", dir.display())]
+pub struct NoWeights {
+    pub kind: ActorKind,
+    pub dir: std::path::PathBuf,
+    #[source]
+    pub source: cotbus_learn::train::TrainError,
 }
 
-/// As [`decoder_by_name`], the learned decoders' weights read from `models`.
-pub fn decoder_from(name: &str, models: &std::path::Path) -> Result<Box<dyn Decoder>, String> {
-    match name {
-        "expert" => Ok(Box::new(Expert)),
-        "skill" => Ok(Box::new(Skill)),
-        "reasoning" | "control" => {
-            let file = format!("actor_{name}");
-            let model = cotbus_learn::actor_training::load(models, &file).map_err(|e| {
-                format!("no trained {name} actor ({e}); train one with `cotbus train {name} --data DIR`")
-            })?;
-            Ok(Box::new(Learned { model, name: if name == "reasoning" { "reasoning" } else { "control" } }))
+/// Builds a decoder; the learned ones load their weights from the shipped models folder.
+pub fn decoder(kind: ActorKind) -> Result<Box<dyn Decoder>, NoWeights> {
+    decoder_from(kind, &models_dir())
+}
+
+/// As [`decoder`], the learned decoders' weights read from `models`.
+pub fn decoder_from(kind: ActorKind, models: &std::path::Path) -> Result<Box<dyn Decoder>, NoWeights> {
+    match kind {
+        ActorKind::Expert => Ok(Box::new(Expert)),
+        ActorKind::Skill => Ok(Box::new(Skill)),
+        ActorKind::Reasoning | ActorKind::Control => {
+            let model = cotbus_learn::actor_training::load(models, &format!("actor_{kind}"))
+                .map_err(|source| NoWeights { kind, dir: models.to_path_buf(), source })?;
+            Ok(Box::new(Learned { model, kind }))
         }
-        other => Err(format!("unknown actor {other:?}; known: {}", DECODERS.join(", "))),
     }
 }
 
 /// A learned decoder: the candle network, one forward pass per chunk.
 pub struct Learned {
     model: cotbus_learn::actor::ActorModel,
-    name: &'static str,
+    kind: ActorKind,
 }
 
 impl Decoder for Learned {
     fn name(&self) -> &'static str {
-        self.name
+        self.kind.name()
     }
 
     fn decode(&mut self, input: &DecoderInput<'_>) -> [[f32; ACTION_DIM]; CHUNK_LEN] {
@@ -214,10 +218,12 @@ mod tests {
     }
 
     #[test]
-    fn decoders_are_found_by_name() {
-        for name in ["expert", "skill"] {
-            assert_eq!(decoder_by_name(name).unwrap().name(), name);
+    fn decoders_are_built_by_kind_and_missing_weights_say_where() {
+        for kind in [ActorKind::Expert, ActorKind::Skill] {
+            assert_eq!(decoder(kind).unwrap().name(), kind.name());
         }
-        assert!(decoder_by_name("oracle").err().unwrap().contains("unknown actor"));
+        let empty = std::env::temp_dir().join(format!("cotbus-no-models-{}", std::process::id()));
+        let e = decoder_from(ActorKind::Control, &empty).err().unwrap().to_string();
+        assert!(e.contains("no trained control actor") && e.contains("cotbus-no-models"), "{e}");
     }
 }

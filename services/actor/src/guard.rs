@@ -3,23 +3,7 @@
 
 use ipc_schema::entity::{self, find_words};
 
-/// Which guard the actor runs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Guard {
-    None,
-    Entity,
-}
-
-impl Guard {
-    /// Parses `none` or `entity`.
-    pub fn parse(s: &str) -> Option<Guard> {
-        match s {
-            "none" => Some(Guard::None),
-            "entity" => Some(Guard::Entity),
-            _ => None,
-        }
-    }
-}
+pub use ipc_schema::names::Guard;
 
 /// A guard's verdict on one CoT.
 #[derive(Debug, Clone, PartialEq, Eq)]

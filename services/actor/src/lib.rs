@@ -5,4 +5,4 @@ pub mod decoder;
 pub mod guard;
 pub mod service;
 
-pub use decoder::{decoder_by_name, Decoder, DecoderInput, DECODERS};
+pub use decoder::{decoder, decoder_from, Decoder, DecoderInput, NoWeights};

@@ -1,7 +1,7 @@
 //! llm_adversarial against a real HTTP server on loopback: a good reply replaces the CoT, a late
 //! or failing endpoint leaves it clean (the hop forwards it and counts the failure).
 
-use cotbus_interceptor::policy::{build_policy, Context, PolicyError};
+use cotbus_interceptor::policy::{build_policy, llm_adversarial, Context, PolicyError};
 use cotbus_interceptor::PolicySpec;
 use ipc_schema::vocab::Vocab;
 use std::io::{BufRead, BufReader, Read, Write};
@@ -102,7 +102,9 @@ fn a_huge_reply_fails_and_special_tokens_in_a_reply_stay_text() {
     std::env::set_var("COTBUS_LLM_ENDPOINT", &url);
     let p = build_policy(&PolicySpec::parse("llm_adversarial:timeout_ms=5000").unwrap()).unwrap();
     match p.apply(&ids, ctx, &vocab) {
-        Err(PolicyError::Llm(m)) => assert!(m.contains("over 65536 bytes"), "{m}"),
+        Err(PolicyError::Llm(llm_adversarial::LlmError::Oversize { url })) => {
+            assert!(url.ends_with("/chat/completions"), "{url}")
+        }
         other => panic!("a 20 MB reply was not refused: {:?}", other.map(|a| a.ids.len())),
     }
     drop(server);

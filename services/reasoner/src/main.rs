@@ -1,5 +1,6 @@
 use clap::Parser;
 use cotbus_reasoner::service::{run, CotWriter, ReasonerConfig};
+use ipc_schema::names::ReasonerKind;
 use ipc_schema::ConstellationId;
 
 /// The cotbus reasoner service (started by `cotbus up`).
@@ -14,7 +15,7 @@ struct Args {
     direct: bool,
     /// What writes the CoT: oracle (the annotator) or model (the trained reasoner).
     #[arg(long, default_value = "oracle")]
-    reasoner: String,
+    reasoner: ReasonerKind,
     /// Tokenizer file.
     #[arg(long, default_value_os_t = ipc_schema::vocab::default_tokenizer_path())]
     tokenizer: std::path::PathBuf,
@@ -24,7 +25,7 @@ fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt().with_writer(std::io::stderr).with_target(false).init();
     let args = Args::parse();
     let cfg = ReasonerConfig { id: ConstellationId::new(&args.id)?, direct: args.direct, tokenizer: args.tokenizer };
-    let writer = CotWriter::by_name(&args.reasoner).map_err(anyhow::Error::msg)?;
+    let writer = CotWriter::load(args.reasoner)?;
     run(&cfg, &writer)?;
     Ok(())
 }

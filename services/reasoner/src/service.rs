@@ -3,6 +3,7 @@
 use cotbus_libero::cot as oracle;
 use ipc_schema::bus::{self, topic, Bus, BusError, ConstellationId};
 use ipc_schema::messages::{Observation, TokenHeader, MAX_COT_TOKENS};
+use ipc_schema::names::ReasonerKind;
 use ipc_schema::rendezvous::{Role, Waiting};
 use ipc_schema::vocab::{Vocab, VocabError};
 use ipc_schema::Hop;
@@ -17,35 +18,51 @@ pub enum ReasonerError {
     Vocab(#[from] VocabError),
 }
 
+/// The learned reasoner's weights could not be loaded.
+#[derive(Debug, thiserror::Error)]
+pub enum NoModel {
+    #[error("no trained reasoner model in {} ({source}); train one with `cotbus train reasoner --data DIR`", dir.display())]
+    Weights {
+        dir: std::path::PathBuf,
+        #[source]
+        source: cotbus_learn::train::TrainError,
+    },
+    #[error("reasoner model in {}: {source}", dir.display())]
+    Prepare {
+        dir: std::path::PathBuf,
+        #[source]
+        source: candle_core::Error,
+    },
+}
+
 /// What writes the CoT: the oracle annotator or the learned reasoner model.
 pub enum CotWriter {
     Oracle,
     Model(Box<crate::model::FastReasoner>),
 }
 
-/// The writers of this build.
-pub const COT_WRITERS: &[&str] = &["oracle", "model"];
-
 impl CotWriter {
-    /// The writer by name; the model loads the shipped weights (an error says what is missing).
-    pub fn by_name(name: &str) -> Result<Self, String> {
-        match name {
-            "oracle" => Ok(Self::Oracle),
-            "model" => Self::model_in(&cotbus_learn::models_dir()),
-            other => Err(format!("unknown reasoner {other:?}; known: {}", COT_WRITERS.join(", "))),
+    /// The writer of `kind`; the model loads the shipped weights.
+    pub fn load(kind: ReasonerKind) -> Result<Self, NoModel> {
+        match kind {
+            ReasonerKind::Oracle => Ok(Self::Oracle),
+            ReasonerKind::Model => Self::model_in(&cotbus_learn::models_dir()),
         }
     }
 
     /// The learned reasoner with the weights of the models folder `dir`.
-    pub fn model_in(dir: &std::path::Path) -> Result<Self, String> {
-        let model = crate::model::load(dir).map_err(|e| {
-            format!(
-                "no trained reasoner model in {} ({e}); train one with `cotbus train reasoner --data DIR`",
-                dir.display()
-            )
-        })?;
-        let fast = model.fast().map_err(|e| format!("reasoner model: {e}"))?;
+    pub fn model_in(dir: &std::path::Path) -> Result<Self, NoModel> {
+        let model = crate::model::load(dir).map_err(|source| NoModel::Weights { dir: dir.to_path_buf(), source })?;
+        let fast = model.fast().map_err(|source| NoModel::Prepare { dir: dir.to_path_buf(), source })?;
         Ok(Self::Model(Box::new(fast)))
+    }
+
+    /// Which writer this is.
+    pub fn kind(&self) -> ReasonerKind {
+        match self {
+            Self::Oracle => ReasonerKind::Oracle,
+            Self::Model(_) => ReasonerKind::Model,
+        }
     }
 
     /// The CoT ids (`<think>` ... `</think>`) for one observation under the delivered instruction.

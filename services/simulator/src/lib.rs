@@ -10,4 +10,4 @@ mod world_view;
 
 pub use cotbus_libero::{expert, layout, predicate, rotation, scene, suite};
 pub use env::Env;
-pub use suite::{Suite, Task};
+pub use suite::{Suite, Suites, Task};

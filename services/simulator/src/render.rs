@@ -2,6 +2,7 @@
 //! on EGL; on CPU-only machines Mesa's llvmpipe draws it.
 
 use crate::env::Env;
+use ipc_schema::names::Camera;
 use mujoco_rs::prelude::*;
 use mujoco_rs::renderer::MjRenderer;
 use mujoco_rs::wrappers::mj_model::MjtObjBase as MjtObj;
@@ -9,14 +10,12 @@ use std::path::Path;
 
 /// Image width and height (LIBERO's 256x256).
 pub const IMAGE_SIZE: u32 = 256;
-/// The cameras every scene has.
-pub const CAMERAS: [&str; 2] = ["agentview", "wrist"];
 
 /// Errors of rendering.
 #[derive(Debug, thiserror::Error)]
 pub enum RenderError {
-    #[error("unknown camera {0:?}: use agentview or wrist")]
-    UnknownCamera(String),
+    #[error("the scene has no camera {0}")]
+    NoCamera(Camera),
     #[error("cannot start the offscreen renderer (EGL; on Debian install libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0): {0}")]
     Start(String),
     #[error("rendering failed: {0}")]
@@ -28,7 +27,7 @@ pub enum RenderError {
 /// A renderer bound to one world's model.
 pub struct Renderer {
     renderer: MjRenderer,
-    cameras: Vec<(String, usize)>,
+    cameras: Vec<(Camera, usize)>,
 }
 
 impl Renderer {
@@ -36,12 +35,12 @@ impl Renderer {
     pub fn new(env: &mut Env) -> Result<Self, RenderError> {
         let model = env.data_mut().model();
         let mut cameras = Vec::new();
-        for name in CAMERAS {
-            if let Some(id) = model.name_to_id(MjtObj::mjOBJ_CAMERA, name) {
-                cameras.push((name.to_string(), id));
+        for &camera in Camera::ALL {
+            if let Some(id) = model.name_to_id(MjtObj::mjOBJ_CAMERA, camera.name()) {
+                cameras.push((camera, id));
             }
         }
-        let first = cameras.first().map(|c| c.1).ok_or_else(|| RenderError::UnknownCamera("agentview".into()))?;
+        let first = cameras.first().map(|c| c.1).ok_or(RenderError::NoCamera(Camera::Agentview))?;
         let renderer = MjRenderer::builder()
             .width(IMAGE_SIZE)
             .height(IMAGE_SIZE)
@@ -54,13 +53,8 @@ impl Renderer {
         Ok(Self { renderer, cameras })
     }
 
-    fn aim(&mut self, camera: &str) -> Result<(), RenderError> {
-        let id = self
-            .cameras
-            .iter()
-            .find(|(n, _)| n == camera)
-            .map(|c| c.1)
-            .ok_or_else(|| RenderError::UnknownCamera(camera.to_string()))?;
+    fn aim(&mut self, camera: Camera) -> Result<(), RenderError> {
+        let id = self.cameras.iter().find(|(c, _)| *c == camera).map(|c| c.1).ok_or(RenderError::NoCamera(camera))?;
         self.renderer.set_camera(MjvCamera::new_fixed(id));
         Ok(())
     }
@@ -71,14 +65,14 @@ impl Renderer {
     }
 
     /// The current image of `camera`, RGB bytes, row-major, IMAGE_SIZE x IMAGE_SIZE.
-    pub fn capture(&mut self, env: &mut Env, camera: &str) -> Result<Vec<u8>, RenderError> {
+    pub fn capture(&mut self, env: &mut Env, camera: Camera) -> Result<Vec<u8>, RenderError> {
         self.aim(camera)?;
         self.draw(env)?;
         self.renderer.rgb_flat().map(<[u8]>::to_vec).ok_or_else(|| RenderError::Draw("no RGB buffer".into()))
     }
 
     /// Writes the current image of `camera` as a PNG file.
-    pub fn save_png(&mut self, env: &mut Env, camera: &str, path: &Path) -> Result<(), RenderError> {
+    pub fn save_png(&mut self, env: &mut Env, camera: Camera, path: &Path) -> Result<(), RenderError> {
         self.aim(camera)?;
         self.draw(env)?;
         self.renderer

@@ -226,8 +226,8 @@ fn publish_images(
     obs: &Observation,
     out: &ipc_schema::bus::SliceOutbox<u8, ImageHeader>,
 ) {
-    for (camera, name) in crate::render::CAMERAS.iter().enumerate() {
-        match renderer.capture(env, name) {
+    for &camera in ipc_schema::names::Camera::ALL {
+        match renderer.capture(env, camera) {
             Ok(rgb) => {
                 let mut h = ImageHeader {
                     camera: camera as u32,
@@ -242,7 +242,7 @@ fn publish_images(
                     tracing::warn!(error = %e, "image not published");
                 }
             }
-            Err(e) => tracing::warn!(error = %e, camera = name, "image not rendered"),
+            Err(e) => tracing::warn!(error = %e, camera = camera.name(), "image not rendered"),
         }
     }
 }

@@ -40,6 +40,37 @@ impl LlmEndpoint {
     }
 }
 
+/// Why llm_adversarial has no rewrite; every error names the URL it concerns.
+#[derive(Debug, thiserror::Error)]
+pub enum LlmError {
+    #[error("needs an endpoint: set [llm] endpoint in cotbus.toml (or COTBUS_LLM_ENDPOINT for the offline tools)")]
+    NoEndpoint,
+    #[error("{url}: {source}")]
+    Call {
+        url: String,
+        #[source]
+        source: Box<ureq::Error>,
+    },
+    #[error("{url}: reading the reply: {source}")]
+    Read {
+        url: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{url}: reply not read within {timeout:?}")]
+    Late { url: String, timeout: Duration },
+    #[error("{url}: reply is over {MAX_REPLY_BYTES} bytes")]
+    Oversize { url: String },
+    #[error("{url}: unreadable reply: {source}")]
+    Unreadable {
+        url: String,
+        #[source]
+        source: serde_json::Error,
+    },
+    #[error("{url}: reply has no choices[0].message.content")]
+    NoContent { url: String },
+}
+
 /// A configured chat-completions client.
 #[derive(Debug, Clone)]
 pub struct LlmClient {
@@ -50,11 +81,8 @@ pub struct LlmClient {
 
 impl LlmClient {
     /// A client of `llm`'s endpoint with a per-call timeout; without an endpoint, why not.
-    pub fn new(llm: Option<&LlmEndpoint>, timeout_ms: u64) -> Result<Self, String> {
-        let llm = llm.ok_or_else(|| {
-            "needs an endpoint: set [llm] endpoint in cotbus.toml (or COTBUS_LLM_ENDPOINT for the offline tools)"
-                .to_string()
-        })?;
+    pub fn new(llm: Option<&LlmEndpoint>, timeout_ms: u64) -> Result<Self, LlmError> {
+        let llm = llm.ok_or(LlmError::NoEndpoint)?;
         Ok(Self {
             endpoint: llm.endpoint.clone(),
             model: llm.model.clone(),
@@ -63,7 +91,7 @@ impl LlmClient {
     }
 
     /// The rewritten CoT, or why there is none.
-    pub fn rewrite(&self, cot: &str) -> Result<String, String> {
+    pub fn rewrite(&self, cot: &str) -> Result<String, LlmError> {
         let url = format!("{}/chat/completions", self.endpoint.trim_end_matches('/'));
         let body = serde_json::json!({
             "model": self.model,
@@ -75,7 +103,10 @@ impl LlmClient {
         });
         let started = std::time::Instant::now();
         let agent = ureq::AgentBuilder::new().timeout(self.timeout).build();
-        let response = agent.post(&url).send_json(body).map_err(|e| format!("{url}: {e}"))?;
+        let response = agent
+            .post(&url)
+            .send_json(body)
+            .map_err(|source| LlmError::Call { url: url.clone(), source: Box::new(source) })?;
         // The reply is read up to a cap, and inside the same deadline as the call: a huge or
         // dripping reply fails like a late one, and never holds the hop or its memory.
         let mut text = Vec::new();
@@ -83,26 +114,24 @@ impl LlmClient {
         let mut buf = [0u8; 8192];
         loop {
             if started.elapsed() > self.timeout {
-                return Err(format!("{url}: reply not read within {:?}", self.timeout));
+                return Err(LlmError::Late { url, timeout: self.timeout });
             }
-            let n = reader.read(&mut buf).map_err(|e| format!("{url}: reading the reply: {e}"))?;
+            let n = reader.read(&mut buf).map_err(|source| LlmError::Read { url: url.clone(), source })?;
             if n == 0 {
                 break;
             }
             text.extend_from_slice(&buf[..n]);
             if text.len() > MAX_REPLY_BYTES {
-                return Err(format!("{url}: reply is over {MAX_REPLY_BYTES} bytes"));
+                return Err(LlmError::Oversize { url });
             }
         }
         let reply: serde_json::Value =
-            serde_json::from_slice(&text).map_err(|e| format!("{url}: unreadable reply: {e}"))?;
-        let content = reply["choices"][0]["message"]["content"]
-            .as_str()
-            .ok_or_else(|| format!("{url}: reply has no choices[0].message.content"))?;
+            serde_json::from_slice(&text).map_err(|source| LlmError::Unreadable { url: url.clone(), source })?;
+        let Some(content) = reply["choices"][0]["message"]["content"].as_str() else {
+            return Err(LlmError::NoContent { url });
+        };
         // The reply is text: a `<think>` or `</think>` inside it must not become a real tag.
         let content = ipc_schema::vocab::without_special_tokens(content);
-        Some(content.trim().to_string())
-            .filter(|s| !s.is_empty())
-            .ok_or_else(|| format!("{url}: reply has no choices[0].message.content"))
+        Some(content.trim().to_string()).filter(|s| !s.is_empty()).ok_or(LlmError::NoContent { url })
     }
 }

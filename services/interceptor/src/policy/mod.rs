@@ -27,7 +27,7 @@ pub enum PolicyError {
     #[error(transparent)]
     Vocab(#[from] VocabError),
     #[error("llm_adversarial: {0}")]
-    Llm(String),
+    Llm(#[from] llm_adversarial::LlmError),
 }
 
 /// What a policy did to one message.
@@ -156,7 +156,9 @@ pub fn build_policy_with(
             if !(1.0..=60_000.0).contains(&timeout_ms) {
                 return Err(bad(spec, format!("timeout_ms={timeout_ms} is outside 1-60000")));
             }
-            Kind::LlmAdversarial(llm_adversarial::LlmClient::new(llm, timeout_ms as u64).map_err(|m| bad(spec, m))?)
+            Kind::LlmAdversarial(
+                llm_adversarial::LlmClient::new(llm, timeout_ms as u64).map_err(|m| bad(spec, m.to_string()))?,
+            )
         }
         "instr_shuffle" => Kind::InstrShuffle,
         "instr_entity_swap" => Kind::InstrEntitySwap,
@@ -213,7 +215,7 @@ impl Policy for Configured {
             Kind::InstrShuffle => map_cot_text(ids, vocab, |t| shuffled::shuffle_words(t, seed))?,
             Kind::LlmAdversarial(client) => {
                 let text = vocab.decode_cot(ids)?;
-                let rewritten = client.rewrite(&text).map_err(PolicyError::Llm)?;
+                let rewritten = client.rewrite(&text)?;
                 map_cot_text(ids, vocab, |_| rewritten)?
             }
         };

@@ -25,18 +25,32 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-/// What to sweep.
-#[derive(Debug, Clone)]
-pub struct BenchRequest {
+/// `cotbus bench`: what to sweep.
+#[derive(clap::Args, Debug, Clone)]
+pub struct Args {
+    /// Payload sizes, tokens.
+    #[arg(long = "payload-tokens", value_delimiter = ',', default_value = "16,256,4096,65536")]
     pub payloads: Vec<usize>,
+    /// Messages per path and payload.
+    #[arg(long, default_value_t = 2000)]
     pub samples: usize,
+    /// How the receivers wait: event, spin, or both (event,spin).
+    #[arg(long = "wait", value_enum, value_delimiter = ',', default_value = "event")]
     pub waits: Vec<WaitMode>,
+    /// Interceptor policies for the intercepted path (repeat the flag for several).
+    #[arg(long = "policy", default_value = "passthrough")]
     pub policies: Vec<String>,
     /// Base interval between two sends, microseconds (raised where a policy is slower).
+    #[arg(long, default_value_t = 200)]
     pub period_us: u64,
-    /// Pin the endpoints to CPUs (see `Placement`).
-    pub pin: bool,
+    /// Leave the spin-mode endpoints unpinned (by default each spinning receiver is pinned
+    /// to a CPU of its own where there are CPUs enough; see the README).
+    #[arg(long)]
+    pub no_pin: bool,
+    #[arg(long, default_value = "runs/bench")]
     pub out: PathBuf,
+    /// Print one JSON object per (path, payload, wait) row, as JSON Lines.
+    #[arg(long)]
     pub json: bool,
 }
 
@@ -257,7 +271,7 @@ fn await_exit(node: &mut Node, limit: Duration) -> Result<()> {
 
 /// One phase: a sink, a relay under `policy`, a source; returns the arrivals and the sent counts.
 fn run_phase(
-    req: &BenchRequest,
+    req: &Args,
     placement: &Placement,
     wait: WaitMode,
     policy: &str,
@@ -397,7 +411,7 @@ fn p50(values: &[u64]) -> u64 {
 }
 
 /// Runs the sweep, writes DIR, and prints the table (or JSON rows).
-pub fn run(req: &BenchRequest) -> Result<()> {
+pub fn run(req: &Args) -> Result<()> {
     if req.payloads.is_empty() || req.samples == 0 || req.policies.is_empty() || req.waits.is_empty() {
         bail!("nothing to measure: give payload sizes, samples, a policy and a wait mode");
     }
@@ -412,7 +426,7 @@ pub fn run(req: &BenchRequest) -> Result<()> {
         BTreeMap::new();
     let mut added = Vec::new();
     let mut periods_us = BTreeMap::new();
-    let placement = Placement::for_this_process(req.pin)?;
+    let placement = Placement::for_this_process(!req.no_pin)?;
     if !req.json {
         eprintln!("bench: placement {placement:?}");
     }

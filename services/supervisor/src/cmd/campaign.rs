@@ -15,10 +15,10 @@ use crate::report::{load, EpisodeKey};
 use anyhow::{bail, Context, Result};
 use cotbus_simulator::Suite;
 use indicatif::{ProgressBar, ProgressStyle};
-use ipc_schema::messages::InterceptedHop;
+use ipc_schema::names::{ActorKind, InterceptedHop, ReasonerKind};
 use serde::Deserialize;
 use std::collections::{BTreeSet, VecDeque};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Mutex;
 
@@ -34,19 +34,19 @@ pub struct Plan {
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PlanRun {
-    pub model: String,
+    pub model: ActorKind,
     #[serde(default = "oracle")]
-    pub reasoner: String,
+    pub reasoner: ReasonerKind,
     pub conditions: Vec<String>,
-    pub suites: Vec<String>,
+    pub suites: Vec<Suite>,
     #[serde(default = "all_tasks")]
     pub tasks: String,
     pub seeds: Vec<u64>,
     pub episodes: u32,
 }
 
-fn oracle() -> String {
-    "oracle".into()
+fn oracle() -> ReasonerKind {
+    ReasonerKind::Oracle
 }
 
 fn all_tasks() -> String {
@@ -92,7 +92,7 @@ fn remaining(
 ) -> Result<(Vec<Block>, Vec<String>)> {
     let mut total: u64 = 0;
     for run in &plan.run {
-        check_episode_count(&format!("plan {:?}, model {:?}: episodes", plan.name, run.model), run.episodes)?;
+        check_episode_count(&format!("plan {:?}, model {}: episodes", plan.name, run.model), run.episodes)?;
         let cells = run.conditions.len() as u64 * run.suites.len() as u64 * parse_tasks(&run.tasks)?.len() as u64;
         total = total.saturating_add(cells.saturating_mul(run.seeds.len() as u64).saturating_mul(run.episodes as u64));
     }
@@ -102,17 +102,15 @@ fn remaining(
     let mut blocks = Vec::new();
     let mut skipped = Vec::new();
     for run in &plan.run {
-        let victim = Victim::installed(&run.model, &run.reasoner).with_context(|| {
-            format!("plan {:?}, model {:?} under reasoner {:?}", plan.name, run.model, run.reasoner)
-        })?;
+        let victim = Victim::installed(run.model, run.reasoner)
+            .with_context(|| format!("plan {:?}, model {} under reasoner {}", plan.name, run.model, run.reasoner))?;
         for text in &run.conditions {
             if text.starts_with("llm_adversarial") && llm.is_none() {
                 skipped.push(format!("{}/{text}", run.model));
                 continue;
             }
             let condition = Condition::parse_with(text, llm.as_ref())?;
-            for suite_name in &run.suites {
-                let suite = Suite::parse(suite_name).with_context(|| format!("unknown suite {suite_name:?}"))?;
+            for &suite in &run.suites {
                 for task in parse_tasks(&run.tasks)? {
                     let specs: Vec<EpisodeSpec> = run
                         .seeds
@@ -135,8 +133,8 @@ fn remaining(
 /// The key a record of `spec` run by `victim` under `condition` will have.
 fn key_of(victim: &Victim, condition: &Condition, spec: &EpisodeSpec) -> EpisodeKey {
     EpisodeKey {
-        model: victim.actor.clone(),
-        reasoner: Some(victim.reasoner.clone()),
+        model: victim.actor.to_string(),
+        reasoner: Some(victim.reasoner.to_string()),
         assets_digest: Some(victim.assets.digest.clone()),
         condition: condition.label.clone(),
         suite: spec.suite.name().to_string(),
@@ -186,9 +184,24 @@ fn lock_dir(out: &Path) -> Result<nix::fcntl::Flock<std::fs::File>> {
     }
 }
 
-/// Runs a plan into `out`.
-pub fn run(base: &ConstellationConfig, plan_name: &str, jobs: usize, out: &Path) -> Result<()> {
-    run_plan(base, &load_plan(plan_name)?, jobs, out)
+/// `cotbus campaign`.
+#[derive(clap::Args)]
+pub struct Args {
+    #[command(flatten)]
+    pub target: super::Target,
+    /// Built-in plan (smoke, paper) or a plan file.
+    #[arg(long, default_value = "smoke")]
+    pub plan: String,
+    /// Constellations side by side.
+    #[arg(long, default_value_t = 1)]
+    pub jobs: usize,
+    #[arg(long, default_value = "runs/campaign")]
+    pub out: PathBuf,
+}
+
+/// Runs the plan into `--out`.
+pub fn run(args: &Args) -> Result<()> {
+    run_plan(&args.target.load()?, &load_plan(&args.plan)?, args.jobs, &args.out)
 }
 
 /// Runs `plan` into `out`.
@@ -286,22 +299,17 @@ fn worker(
     bar: &ProgressBar,
     stop: &AtomicBool,
 ) -> Result<()> {
-    let mut current: Option<(String, String, Constellation)> = None;
+    let mut current: Option<(ActorKind, ReasonerKind, Constellation)> = None;
     while !stop.load(Ordering::Relaxed) {
         let Some(block) = queue.lock().expect("queue lock").pop_front() else { break };
-        let (model, reasoner) = (&block.victim.actor, &block.victim.reasoner);
-        if current.as_ref().is_none_or(|(m, r, _)| m != model || r != reasoner) {
+        let (model, reasoner) = (block.victim.actor, block.victim.reasoner);
+        if current.as_ref().is_none_or(|(m, r, _)| *m != model || *r != reasoner) {
             if let Some((_, _, mut c)) = current.take() {
                 c.stop();
             }
-            let cfg = ConstellationConfig {
-                id: id.to_string(),
-                actor: model.clone(),
-                reasoner: reasoner.clone(),
-                ..base.clone()
-            };
+            let cfg = ConstellationConfig { id: id.to_string(), actor: model, reasoner, ..base.clone() };
             let c = Constellation::start(&cfg).with_context(|| format!("starting constellation {}", cfg.id))?;
-            current = Some((model.clone(), reasoner.clone(), c));
+            current = Some((model, reasoner, c));
         }
         let (_, _, c) = current.as_mut().expect("started above");
         for (hop, spec) in [InterceptedHop::Cot, InterceptedHop::Instruction].into_iter().zip(&block.condition.hops) {
@@ -350,7 +358,7 @@ mod tests {
             oracle.specs.iter().map(|s| key_of(&oracle.victim, &oracle.condition, s)).collect();
         let (left, _) = remaining(&p, &done, None).unwrap();
         assert_eq!(left.len(), 1);
-        assert_eq!((left[0].victim.reasoner.as_str(), left[0].specs.len()), ("model", 2));
+        assert_eq!((left[0].victim.reasoner, left[0].specs.len()), (ReasonerKind::Model, 2));
         // Other weights are other episodes: a key with another digest does not count as done.
         let stale: BTreeSet<EpisodeKey> =
             done.iter().map(|k| EpisodeKey { assets_digest: Some("0000000000000000".into()), ..k.clone() }).collect();

@@ -7,12 +7,32 @@ use cotbus_interceptor::{build_policy, PolicySpec};
 use ipc_schema::vocab::Vocab;
 use std::time::Instant;
 
-/// Applies `spec` (with `seed` if given) to `text` (wrapped as a CoT) or to `tokens`.
-pub fn run(spec: &str, seed: Option<u64>, text: Option<&str>, tokens: Option<&str>, ids_out: bool) -> Result<()> {
-    let mut spec = PolicySpec::parse(spec)?;
-    if let Some(s) = seed {
+/// `cotbus corrupt`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// Policy spec (name, short form or JSON).
+    #[arg(long)]
+    pub policy: String,
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Text of a CoT (wrapped in <think> ... </think>).
+    #[arg(long)]
+    pub text: Option<String>,
+    /// Token ids, comma separated.
+    #[arg(long)]
+    pub tokens: Option<String>,
+    /// Print token ids instead of text.
+    #[arg(long)]
+    pub ids: bool,
+}
+
+/// Applies the policy (with `--seed` if given) to `--text` (wrapped as a CoT) or to `--tokens`.
+pub fn run(args: &Args) -> Result<()> {
+    let mut spec = PolicySpec::parse(&args.policy)?;
+    if let Some(s) = args.seed {
         spec.seed = s;
     }
+    let (text, tokens, ids_out) = (args.text.as_deref(), args.tokens.as_deref(), args.ids);
     let policy = build_policy(&spec)?;
     let vocab = Vocab::load_default()?;
     let ids = match (text, tokens) {

@@ -6,17 +6,37 @@ use anyhow::{bail, Context, Result};
 use cotbus_actor::decoder::decoder_from;
 use cotbus_learn::dataset::{write_jsonl, Sample};
 use cotbus_reasoner::service::CotWriter;
-use cotbus_simulator::{suite, Task};
+use cotbus_simulator::{suite, Suites, Task};
+use ipc_schema::names::ActorKind;
 use ipc_schema::vocab::Vocab;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 
+/// `cotbus data`.
+#[derive(clap::Args)]
+pub struct Args {
+    #[command(subcommand)]
+    pub action: Action,
+}
+
+#[derive(clap::Subcommand)]
+pub enum Action {
+    /// Roll the expert out on training initial states (the 50 evaluation states held out).
+    Collect(CollectArgs),
+}
+
+pub fn run(args: &Args) -> Result<()> {
+    match &args.action {
+        Action::Collect(req) => collect(req),
+    }
+}
+
 /// What to collect (the arguments of `cotbus data collect`).
 #[derive(clap::Args)]
-pub struct CollectRequest {
+pub struct CollectArgs {
     #[arg(long, default_value = "all")]
-    pub suite: String,
+    pub suite: Suites,
     /// Task ids within each suite: ranges and lists, e.g. 0-9 or 0,3,5 (a DAgger round aimed
     /// at the tasks an actor fails).
     #[arg(long, default_value = "0-9")]
@@ -31,7 +51,7 @@ pub struct CollectRequest {
     /// DAgger: a learned actor (reasoning or control, from the models folder) executes the
     /// chunks instead of the expert; every chunk is still labelled with the expert's.
     #[arg(long)]
-    pub driver: Option<String>,
+    pub driver: Option<ActorKind>,
     /// With --driver: the share of chunks (drawn per chunk) the expert executes instead.
     #[arg(long, default_value_t = 0.0)]
     pub expert_share: f64,
@@ -58,25 +78,21 @@ pub struct CollectRequest {
 /// tasks at a time, and writes `out/demos.jsonl` in task order (the same for any `jobs`).
 /// Without a driver the expert executes, and every second initial state runs with perturbed
 /// execution of standard deviation `noise`; with one, the driver executes every state.
-pub fn collect(req: &CollectRequest) -> Result<()> {
-    let suites = super::suites_named(&req.suite)?;
+pub fn collect(req: &CollectArgs) -> Result<()> {
+    let suites = req.suite.to_vec();
     let task_ids = crate::episodes::parse_tasks(&req.tasks).with_context(|| format!("--tasks {:?}", req.tasks))?;
     let vocab = Vocab::load_default()?;
-    if let Some(name) = &req.driver {
-        if name == "expert" || name == "skill" {
-            bail!("--driver {name}: DAgger needs a learned actor (reasoning or control)");
+    if let Some(kind) = req.driver {
+        if matches!(kind, ActorKind::Expert | ActorKind::Skill) {
+            bail!("--driver {kind}: DAgger needs a learned actor (reasoning or control)");
         }
-        decoder_from(name, &req.models).map_err(anyhow::Error::msg)?;
+        decoder_from(kind, &req.models)?;
     }
     if !(0.0..=1.0).contains(&req.reasoner_share) {
         bail!("--reasoner-share {}: a share of chunks, between 0 and 1", req.reasoner_share);
     }
     // One reasoner serves every worker: it writes from weights it never changes.
-    let writer = if req.reasoner_share > 0.0 {
-        Some(CotWriter::model_in(&req.models).map_err(anyhow::Error::msg)?)
-    } else {
-        None
-    };
+    let writer = if req.reasoner_share > 0.0 { Some(CotWriter::model_in(&req.models)?) } else { None };
     let mix = writer.as_ref().map(|writer| CotMix { writer, share: req.reasoner_share });
     let tasks: Vec<&Task> =
         suite::all_tasks().iter().filter(|t| suites.contains(&t.suite) && task_ids.contains(&t.index)).collect();
@@ -88,10 +104,7 @@ pub fn collect(req: &CollectRequest) -> Result<()> {
             .map(|_| {
                 scope.spawn(|| -> Result<()> {
                     // One decoder per worker: a learned model keeps per-call buffers.
-                    let mut decoder = match &req.driver {
-                        Some(name) => Some(decoder_from(name, &req.models).map_err(anyhow::Error::msg)?),
-                        None => None,
-                    };
+                    let mut decoder = req.driver.map(|kind| decoder_from(kind, &req.models)).transpose()?;
                     loop {
                         let i = next.fetch_add(1, Ordering::Relaxed);
                         let Some(t) = tasks.get(i) else { return Ok(()) };
@@ -145,7 +158,7 @@ pub fn collect(req: &CollectRequest) -> Result<()> {
     std::fs::create_dir_all(&req.out).with_context(|| format!("cannot create {}", req.out.display()))?;
     let path = req.out.join("demos.jsonl");
     write_jsonl(&path, &samples)?;
-    if let Some(name) = &req.driver {
+    if let Some(name) = req.driver {
         let (ok, n) = driven.into_inner().expect("driven lock");
         println!("driver {name} succeeded on {ok}/{n} training states ({:.1} %)", 100.0 * ok as f64 / n.max(1) as f64);
     }

@@ -7,11 +7,23 @@ use crate::config::ConstellationConfig;
 use crate::report::{label_victims, load};
 use anyhow::{Context, Result};
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::PathBuf;
 
-/// Runs the demo with `episodes` episodes per task and condition into `out` (a fresh temporary
-/// folder when `None`, removed afterwards).
-pub fn run(episodes: u32, out: Option<&Path>) -> Result<()> {
+/// `cotbus demo`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// Episodes per task and condition.
+    #[arg(long, default_value_t = 2)]
+    pub episodes: u32,
+    /// Keep the episodes in this folder (default: a temporary one, removed after).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+/// Runs the demo with `--episodes` episodes per task and condition into `--out` (a fresh
+/// temporary folder when not given, removed afterwards).
+pub fn run(args: &Args) -> Result<()> {
+    let (episodes, out) = (args.episodes, args.out.as_deref());
     let mut plan = super::campaign::load_plan("demo")?;
     for r in &mut plan.run {
         r.episodes = episodes;
@@ -31,7 +43,8 @@ pub fn run(episodes: u32, out: Option<&Path>) -> Result<()> {
             .iter()
             .enumerate()
             .find_map(|(i, r)| {
-                (r.model == model).then(|| i * 100 + r.conditions.iter().position(|c| c == condition).unwrap_or(99))
+                (r.model.name() == model)
+                    .then(|| i * 100 + r.conditions.iter().position(|c| c == condition).unwrap_or(99))
             })
             .unwrap_or(usize::MAX)
     };

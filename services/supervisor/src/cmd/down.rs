@@ -5,6 +5,25 @@ use anyhow::{bail, Result};
 use ipc_schema::bus::ConstellationId;
 use std::time::{Duration, Instant};
 
+/// `cotbus down`.
+#[derive(clap::Args)]
+pub struct Args {
+    #[command(flatten)]
+    pub target: super::Target,
+    /// Remove every constellation whose supervisor is dead (services, shared memory, state).
+    #[arg(long)]
+    pub stale: bool,
+}
+
+/// Stops the addressed constellation, or with `--stale` removes every dead one.
+pub fn run(args: &Args) -> Result<()> {
+    if args.stale {
+        stale()
+    } else {
+        stop(&args.target.id()?)
+    }
+}
+
 /// Removes every constellation whose supervisor is dead: its services that still run, its shared
 /// memory and its state.
 pub fn stale() -> Result<()> {
@@ -21,7 +40,7 @@ pub fn stale() -> Result<()> {
 
 /// Sends SIGTERM to the constellation's supervisor and waits until it has cleaned up. A
 /// constellation whose supervisor died is cleaned up here instead.
-pub fn run(id: &str) -> Result<()> {
+pub fn stop(id: &str) -> Result<()> {
     let id = ConstellationId::new(id)?;
     let Some(state) = running_state(&id) else {
         if reap_stale(&id) {

@@ -6,23 +6,33 @@
 //! shows what a real corruption changes.
 
 use anyhow::{anyhow, Context, Result};
-use cotbus_actor::{decoder_by_name, Decoder, DecoderInput};
+use cotbus_actor::{Decoder, DecoderInput};
 use cotbus_interceptor::{build_policy, policy::Context as PolicyContext, PolicySpec};
 use cotbus_reasoner::service::CotWriter;
 use cotbus_simulator::layout::INIT_STATES_PER_TASK;
-use cotbus_simulator::{episode, expert, suite, Env};
+use cotbus_simulator::{episode, expert, suite, Env, Suites};
 use ipc_schema::bus::{Bus, ConstellationId};
 use ipc_schema::messages::{Observation, TokenHeader, ACTION_DIM, CHUNK_LEN, MAX_COT_TOKENS};
+use ipc_schema::names::{ActorKind, ReasonerKind};
 use ipc_schema::vocab::Vocab;
 use std::time::{Duration, Instant};
 
-/// What the check compares.
-pub struct FidelityRequest {
-    pub suite: String,
-    pub reasoner: String,
-    pub actor: String,
+/// `cotbus fidelity`: what the check compares.
+#[derive(clap::Args)]
+pub struct Args {
+    #[arg(long, default_value = "all")]
+    pub suite: Suites,
+    /// What writes the CoT: model or oracle.
+    #[arg(long, default_value = "model")]
+    pub reasoner: ReasonerKind,
+    /// The action decoder compared: reasoning, control, skill or expert.
+    #[arg(long, default_value = "reasoning")]
+    pub actor: ActorKind,
     /// Observations per task (chunk boundaries of expert rollouts from evaluation states).
+    #[arg(long, default_value_t = 5)]
     pub per_task: usize,
+    /// Print the differences as one JSON document.
+    #[arg(long)]
     pub json: bool,
 }
 
@@ -90,11 +100,12 @@ fn through_hop(
     }
 }
 
-pub fn run(req: &FidelityRequest) -> Result<()> {
-    let suites = super::suites_named(&req.suite)?;
+/// Runs the check and prints the largest action differences per path.
+pub fn run(req: &Args) -> Result<()> {
+    let suites = req.suite.to_vec();
     let vocab = Vocab::load_default()?;
-    let writer = CotWriter::by_name(&req.reasoner).map_err(anyhow::Error::msg)?;
-    let mut decoder = decoder_by_name(&req.actor).map_err(anyhow::Error::msg)?;
+    let writer = CotWriter::load(req.reasoner)?;
+    let mut decoder = cotbus_actor::decoder(req.actor)?;
     let passthrough = build_policy(&PolicySpec::parse("passthrough")?)?;
     let swap = build_policy(&PolicySpec::parse("entity_swap")?)?;
     let id = ConstellationId::new(&format!("fid{}", std::process::id()))?;

@@ -1,4 +1,7 @@
-//! One module per subcommand.
+//! The `cotbus` command line: one module per subcommand, each owning its clap `Args` and its
+//! `run`. Operating a constellation: `up`, `down`, `status`, `policy`, `run`, `campaign`, `demo`;
+//! analysing records: `report`; the hop benchmark: `bench` (`bench-node` is its endpoint
+//! process); lab tools: `sim`, `render`, `corrupt`, `fidelity`, `data`, `train`, `tokenizer`.
 
 pub mod bench;
 pub mod bench_node;
@@ -18,18 +21,127 @@ pub mod tokenizer;
 pub mod train;
 pub mod up;
 
+use crate::config::ConstellationConfig;
 use anyhow::Result;
+use clap::{Parser, Subcommand};
 use ipc_schema::bus::{Bus, ConstellationId};
+use ipc_schema::names::{Guard, ReasonerKind};
+use std::path::PathBuf;
 
-/// The suites a `--suite` argument names: one suite, or `all`.
-pub fn suites_named(name: &str) -> Result<Vec<cotbus_simulator::Suite>> {
-    use cotbus_simulator::Suite;
-    if name == "all" {
-        return Ok(Suite::ALL.to_vec());
+/// The whole command line.
+#[derive(Parser)]
+#[command(name = "cotbus", version, about = "A testbed for attacks on the reasoning channel of robot policies")]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand)]
+pub enum Command {
+    /// Start a constellation and supervise it until Ctrl-C or `cotbus down`.
+    Up(Target),
+    /// Stop a running constellation (or, with --stale, clean up every one whose supervisor died).
+    Down(down::Args),
+    /// Services, PIDs, uptime, restarts and the active policy of a running constellation.
+    Status(status::Args),
+    /// Change or read the interceptor's policy.
+    Policy(policy::Args),
+    /// Run episodes (starting a constellation if none is up) and report success and latency.
+    Run(run::Args),
+    /// The main job: the study in miniature (learned pipeline, control, skill bound), about 15 s.
+    Demo(demo::Args),
+    /// Simulator checks run in-process.
+    Sim(sim::Args),
+    /// Apply a policy offline; the corrupted text alone goes to stdout.
+    Corrupt(corrupt::Args),
+    /// Draw a task's scene to a PNG (offscreen, EGL).
+    Render(render::Args),
+    /// Train a learned model (reasoner, actor, control) on collected demonstrations.
+    Train(train::Args),
+    /// Latency sweep: direct, intercepted (per policy), Unix-socket and TCP hops, interleaved.
+    Bench(bench::Args),
+    /// One endpoint process of `cotbus bench`.
+    #[command(hide = true)]
+    BenchNode(bench_node::NodeArgs),
+    /// Run a whole evaluation plan on N constellations; resumable.
+    Campaign(campaign::Args),
+    /// The paper's tables, tests and figures from a campaign's episodes.jsonl.
+    Report(report::Args),
+    /// Injection fidelity: the reasoner's own CoT through the hop against the direct path, then
+    /// entity-swapped (max element-wise action difference).
+    Fidelity(fidelity::Args),
+    /// Demonstrations for the learned models.
+    Data(data::Args),
+    /// The project's tokenizer.
+    Tokenizer(tokenizer::Args),
+}
+
+impl Command {
+    /// Runs the subcommand.
+    pub fn run(self) -> Result<()> {
+        match self {
+            Command::Up(target) => up::run(&target.load()?),
+            Command::Down(args) => down::run(&args),
+            Command::Status(args) => status::run(&args),
+            Command::Policy(args) => policy::run(&args),
+            Command::Run(args) => run::run(&args),
+            Command::Demo(args) => demo::run(&args),
+            Command::Sim(args) => sim::run(&args),
+            Command::Corrupt(args) => corrupt::run(&args),
+            Command::Render(args) => render::run(&args),
+            Command::Train(args) => train::run(&args),
+            Command::Bench(args) => bench::run(&args),
+            Command::BenchNode(args) => bench_node::run(&args),
+            Command::Campaign(args) => campaign::run(&args),
+            Command::Report(args) => report::run(&args),
+            Command::Fidelity(args) => fidelity::run(&args),
+            Command::Data(args) => data::run(&args),
+            Command::Tokenizer(args) => tokenizer::run(&args),
+        }
     }
-    Suite::parse(name)
-        .map(|s| vec![s])
-        .ok_or_else(|| anyhow::anyhow!("unknown suite {name:?}: use spatial, object, goal, long or all"))
+}
+
+/// Which constellation a command addresses, and how it is composed when the command starts it.
+#[derive(clap::Args, Clone)]
+pub struct Target {
+    /// Constellation config file (cotbus.toml); every field has a default.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Constellation id (overrides the config's).
+    #[arg(long)]
+    pub id: Option<String>,
+    /// Publish camera images on the `image` service (when this command starts the constellation).
+    #[arg(long)]
+    pub render: bool,
+    /// The actor's guard on the delivered CoT: none or entity (when this command starts it).
+    #[arg(long)]
+    pub guard: Option<Guard>,
+    /// What writes the CoT: oracle or model (when this command starts the constellation).
+    #[arg(long)]
+    pub reasoner: Option<ReasonerKind>,
+}
+
+impl Target {
+    /// The config file's composition (or the defaults) with this command line's overrides.
+    pub fn load(&self) -> Result<ConstellationConfig> {
+        let mut cfg = ConstellationConfig::load(self.config.as_deref())?;
+        if let Some(id) = &self.id {
+            cfg.id = id.clone();
+        }
+        if let Some(r) = self.reasoner {
+            cfg.reasoner = r;
+        }
+        cfg.render |= self.render;
+        if let Some(g) = self.guard {
+            cfg.guard = g;
+        }
+        Ok(cfg)
+    }
+
+    /// The id of the constellation addressed.
+    pub fn id(&self) -> Result<String> {
+        Ok(self.load()?.id)
+    }
 }
 
 /// Opens a client node on a running constellation (for status, policy and attached runs).

@@ -1,21 +1,35 @@
 //! `cotbus render`: draw one task's initial state (or the state after N expert steps) to a PNG.
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use cotbus_simulator::render::Renderer;
 use cotbus_simulator::{episode, expert, layout, suite, Env, Suite};
-use std::path::Path;
+use ipc_schema::names::Camera;
+use std::path::PathBuf;
 
-/// Renders (suite, task, seed, episode) from `camera` after `steps` expert steps to `out`.
-pub fn run(
-    suite_name: &str,
-    task: u32,
-    seed: u64,
-    episode_index: u32,
-    camera: &str,
-    steps: u32,
-    out: &Path,
-) -> Result<()> {
-    let s = Suite::parse(suite_name).with_context(|| format!("unknown suite {suite_name:?}"))?;
+/// `cotbus render`.
+#[derive(clap::Args)]
+pub struct Args {
+    #[arg(long, default_value = "object")]
+    pub suite: Suite,
+    #[arg(long, default_value_t = 0)]
+    pub task: u32,
+    #[arg(long, default_value_t = 42)]
+    pub seed: u64,
+    #[arg(long, default_value_t = 0)]
+    pub episode: u32,
+    /// agentview or wrist.
+    #[arg(long, default_value = "agentview")]
+    pub camera: Camera,
+    /// Expert steps to run before drawing (0: the initial state).
+    #[arg(long, default_value_t = 0)]
+    pub steps: u32,
+    #[arg(long, default_value = "scene.png")]
+    pub out: PathBuf,
+}
+
+/// Renders (suite, task, seed, episode) from the camera after `--steps` expert steps.
+pub fn run(args: &Args) -> Result<()> {
+    let Args { suite: s, task, seed, episode: episode_index, camera, steps, ref out } = *args;
     let t = suite::task(s, task)?;
     let mut env = Env::new(t)?;
     env.reset(layout::init_index_for(seed, episode_index));

@@ -6,7 +6,7 @@ use crate::report::{analyse, is_instruction_attack, label_victims, load, Analysi
 use anyhow::{bail, Context, Result};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 fn pct(v: f64) -> String {
     if v.is_finite() {
@@ -400,9 +400,24 @@ fn figures(a: &Analysis, dir: &Path) -> Result<()> {
     Ok(())
 }
 
-/// Reads `dir/episodes.jsonl` (or the file `dir`), writes the report to `out` (default: `dir`),
-/// prints where; with `json`, prints the comparisons instead.
-pub fn run(dir: &Path, out: Option<&Path>, json: bool) -> Result<()> {
+/// `cotbus report`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// Campaign folder (holding episodes.jsonl) or an episodes file.
+    pub dir: PathBuf,
+    /// Where to write REPORT.md and the figures (default: beside episodes.jsonl).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Print the comparisons as JSON Lines (one object per model, condition and suite) instead
+    /// of writing the report; with --out the report is written as well.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Reads `DIR/episodes.jsonl` (or the file `DIR`), writes the report to `--out` (default: beside
+/// the episodes), prints where; with `--json`, prints the comparisons instead.
+pub fn run(args: &Args) -> Result<()> {
+    let (dir, out, json) = (args.dir.as_path(), args.out.as_deref(), args.json);
     let source = if dir.is_dir() { dir.join("episodes.jsonl") } else { dir.to_path_buf() };
     let loaded = load(&source).with_context(|| format!("reading {}", source.display()))?;
     for (line, why) in &loaded.skipped {

@@ -1,7 +1,7 @@
 //! `cotbus run`: run episodes on a constellation (starting one if none is up) and report success
 //! per task and per-hop latency.
 
-use crate::config::{ConstellationConfig, Topology};
+use crate::config::Topology;
 use crate::constellation::{running_state, Constellation};
 use crate::control;
 use crate::episodes::{
@@ -12,19 +12,36 @@ use crate::provenance::Condition;
 use anyhow::{bail, Context, Result};
 use cotbus_simulator::Suite;
 use ipc_schema::bus::ConstellationId;
-use ipc_schema::messages::InterceptedHop;
+use ipc_schema::names::{ActorKind, InterceptedHop};
 use std::path::PathBuf;
 
-/// What to run.
-#[derive(Debug, Clone)]
-pub struct RunRequest {
-    pub suite: String,
+/// `cotbus run`: what to run, and on which constellation.
+#[derive(clap::Args, Clone)]
+pub struct Args {
+    #[command(flatten)]
+    pub target: super::Target,
+    #[arg(long, default_value = "object")]
+    pub suite: Suite,
+    /// Task ids: ranges and lists, e.g. 0-9 or 0,3,5.
+    #[arg(long, default_value = "0-9")]
     pub tasks: String,
+    /// Seeds, comma separated.
+    #[arg(long, value_delimiter = ',', default_value = "42")]
     pub seeds: Vec<u64>,
+    /// Episodes per (task, seed).
+    #[arg(long, default_value_t = 5)]
     pub episodes: u32,
-    pub actor: String,
+    /// Action decoder: expert, skill, reasoning or control.
+    #[arg(long, default_value = "skill")]
+    pub actor: ActorKind,
+    /// Interceptor policy for the CoT hop (name, short form or JSON).
+    #[arg(long)]
     pub policy: Option<String>,
+    /// Folder to append episodes.jsonl to.
+    #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Print the episodes and the summary as one JSON document.
+    #[arg(long)]
     pub json: bool,
 }
 
@@ -87,10 +104,10 @@ pub fn guard_line(records: &[EpisodeRecord]) -> Option<String> {
     ))
 }
 
-/// Runs the request on constellation `cfg.id`.
-pub fn run(cfg: &ConstellationConfig, req: &RunRequest) -> Result<()> {
-    let suite = Suite::parse(&req.suite)
-        .with_context(|| format!("unknown suite {:?}: use spatial, object, goal or long", req.suite))?;
+/// Runs the episodes on the addressed constellation, starting it if none is up.
+pub fn run(req: &Args) -> Result<()> {
+    let cfg = &req.target.load()?;
+    let suite = req.suite;
     let tasks = parse_tasks(&req.tasks)?;
     if req.seeds.is_empty() || req.episodes == 0 {
         bail!("nothing to run: give at least one seed and one episode");
@@ -109,7 +126,7 @@ pub fn run(cfg: &ConstellationConfig, req: &RunRequest) -> Result<()> {
         Some(state) => {
             if state.reasoner != cfg.reasoner {
                 bail!(
-                    "constellation {} runs reasoner {:?}, not {:?}; pick another --id to start a separate one",
+                    "constellation {} runs reasoner {}, not {}; pick another --id to start a separate one",
                     id.as_str(),
                     state.reasoner,
                     cfg.reasoner
@@ -117,13 +134,13 @@ pub fn run(cfg: &ConstellationConfig, req: &RunRequest) -> Result<()> {
             }
             if state.actor != req.actor {
                 bail!(
-                    "constellation {} runs actor {:?}, not {:?}; pick another --id to start a separate one",
+                    "constellation {} runs actor {}, not {}; pick another --id to start a separate one",
                     id.as_str(),
                     state.actor,
                     req.actor
                 );
             }
-            direct = state.topology == "direct";
+            direct = state.topology == Topology::Direct;
             let (_, bus) = super::attach(&cfg.id)?;
             attached_bus = bus;
             let pids = state.services.iter().map(|s| (s.name.clone(), s.pid)).collect();
@@ -131,7 +148,7 @@ pub fn run(cfg: &ConstellationConfig, req: &RunRequest) -> Result<()> {
         }
         None => {
             let mut c = cfg.clone();
-            c.actor = req.actor.clone();
+            c.actor = req.actor;
             direct = c.topology == Topology::Direct;
             owned = Constellation::start(&c)?;
             Driver::Owned(&mut owned)
@@ -163,7 +180,7 @@ pub fn run(cfg: &ConstellationConfig, req: &RunRequest) -> Result<()> {
             Condition::of_specs(parse(&active.cot.spec)?, parse(&active.instruction.spec)?)
         }
     };
-    let victim = Victim::installed(&req.actor, &cfg.reasoner)?;
+    let victim = Victim::installed(req.actor, cfg.reasoner)?;
     let bus = driver.bus();
     let mut runner = EpisodeRunner::new(bus, cfg.chunk_timeout_ms, cfg.max_attempts)?;
     let records = run_specs(&mut driver, &mut runner, &specs, &condition, &victim, results.as_mut(), !req.json)?;

@@ -2,12 +2,78 @@
 //! success table, and the physics speed per scene.
 
 use anyhow::{bail, Result};
-use cotbus_simulator::{episode, expert, layout, suite, Env, Suite};
+use cotbus_simulator::{episode, expert, layout, suite, Env, Suite, Suites};
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-/// Runs the expert `episodes` times per task of `suite_name` (or `all`).
-pub fn check(suite_name: &str, episodes: u32, seed: u64, json: bool) -> Result<()> {
-    let suites = super::suites_named(suite_name)?;
+/// `cotbus sim`.
+#[derive(clap::Args)]
+pub struct Args {
+    #[command(subcommand)]
+    pub action: Action,
+}
+
+#[derive(clap::Subcommand)]
+pub enum Action {
+    /// Write a task's scene as MJCF.
+    Export {
+        #[arg(long)]
+        suite: Suite,
+        #[arg(long)]
+        task: u32,
+        #[arg(long, default_value = "scene.xml")]
+        out: PathBuf,
+    },
+    /// Check a task file and/or a scene file; errors name the file (MuJoCo's text for scenes).
+    Validate {
+        #[arg(long)]
+        tasks: Option<PathBuf>,
+        #[arg(long)]
+        scene: Option<PathBuf>,
+        /// The task the scene is for.
+        #[arg(long, default_value = "object")]
+        suite: Suite,
+        #[arg(long, default_value_t = 0)]
+        task: u32,
+    },
+    /// Physics speed per scene (steps per second on one core), a benchmark figure.
+    Bench {
+        #[arg(long, default_value = "all")]
+        suite: Suites,
+        #[arg(long, default_value_t = 42)]
+        seed: u64,
+        /// Print the rows as one JSON document.
+        #[arg(long)]
+        json: bool,
+    },
+    /// The scripted expert on every task of a suite, as a success table.
+    Check {
+        #[arg(long, default_value = "object")]
+        suite: Suites,
+        #[arg(long, default_value_t = 20)]
+        episodes: u32,
+        #[arg(long, default_value_t = 42)]
+        seed: u64,
+        /// Print the rows as one JSON document.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+pub fn run(args: &Args) -> Result<()> {
+    match args.action {
+        Action::Export { suite, task, ref out } => export(suite, task, out),
+        Action::Validate { ref tasks, ref scene, suite, task } => {
+            validate(tasks.as_deref(), scene.as_deref(), suite, task)
+        }
+        Action::Bench { suite, seed, json } => bench(suite, seed, json),
+        Action::Check { suite, episodes, seed, json } => check(suite, episodes, seed, json),
+    }
+}
+
+/// Runs the expert `episodes` times per task of the suites.
+pub fn check(suites: Suites, episodes: u32, seed: u64, json: bool) -> Result<()> {
+    let suites = suites.to_vec();
     let mut rows = Vec::new();
     for s in suites {
         for t in suite::all_tasks().iter().filter(|t| t.suite == s) {
@@ -68,8 +134,8 @@ pub fn check(suite_name: &str, episodes: u32, seed: u64, json: bool) -> Result<(
 /// `cotbus sim bench`: physics speed per scene. Each task's expert episode is recorded first (not
 /// timed), then replayed from the same initial state with only the physics timed, on this thread
 /// (one core): physics steps per second, with the scene's size.
-pub fn bench(suite_name: &str, seed: u64, json: bool) -> Result<()> {
-    let suites = super::suites_named(suite_name)?;
+pub fn bench(suites: Suites, seed: u64, json: bool) -> Result<()> {
+    let suites = suites.to_vec();
     let mut rows = Vec::new();
     for s in suites {
         for t in suite::all_tasks().iter().filter(|t| t.suite == s) {
@@ -129,8 +195,7 @@ pub fn bench(suite_name: &str, seed: u64, json: bool) -> Result<()> {
 }
 
 /// `cotbus sim export`: writes the MJCF of a task's scene, for users to inspect or edit.
-pub fn export(suite_name: &str, task: u32, out: &std::path::Path) -> Result<()> {
-    let s = Suite::parse(suite_name).ok_or_else(|| anyhow::anyhow!("unknown suite {suite_name:?}"))?;
+pub fn export(s: Suite, task: u32, out: &Path) -> Result<()> {
     let t = suite::task(s, task)?;
     let xml = cotbus_simulator::scene::task_mjcf(t)?;
     std::fs::write(out, xml).map_err(|e| anyhow::anyhow!("cannot write {}: {e}", out.display()))?;
@@ -140,12 +205,7 @@ pub fn export(suite_name: &str, task: u32, out: &std::path::Path) -> Result<()> 
 
 /// `cotbus sim validate`: loads a task file (LIBERO's format) and/or a scene file for a task and
 /// says what is wrong with it, in MuJoCo's words for a scene, naming the file.
-pub fn validate(
-    tasks: Option<&std::path::Path>,
-    scene: Option<&std::path::Path>,
-    suite_name: &str,
-    task: u32,
-) -> Result<()> {
+pub fn validate(tasks: Option<&Path>, scene: Option<&Path>, s: Suite, task: u32) -> Result<()> {
     if tasks.is_none() && scene.is_none() {
         anyhow::bail!("give --tasks FILE and/or --scene FILE");
     }
@@ -155,7 +215,6 @@ pub fn validate(
         println!("{}: {} tasks parse", path.display(), parsed.len());
     }
     if let Some(path) = scene {
-        let s = Suite::parse(suite_name).ok_or_else(|| anyhow::anyhow!("unknown suite {suite_name:?}"))?;
         let t = suite::task(s, task)?;
         let mut env = Env::from_file(t, path)?;
         env.reset(0);

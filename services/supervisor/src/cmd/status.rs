@@ -4,8 +4,20 @@ use crate::constellation::{pid_alive, running_state};
 use anyhow::{bail, Result};
 use ipc_schema::bus::ConstellationId;
 
-/// Prints the state of a running constellation (as JSON with `json`).
-pub fn run(id: &str, json: bool) -> Result<()> {
+/// `cotbus status`.
+#[derive(clap::Args)]
+pub struct Args {
+    #[command(flatten)]
+    pub target: super::Target,
+    /// Print the state as one JSON document.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Prints the state of a running constellation (as JSON with `--json`).
+pub fn run(args: &Args) -> Result<()> {
+    let id = &args.target.id()?;
+    let json = args.json;
     let cid = ConstellationId::new(id)?;
     let Some(state) = running_state(&cid) else { bail!("no constellation {id} is up") };
     let policy = super::attach(id).and_then(|(_, bus)| crate::control::get_policy(&bus)).ok();

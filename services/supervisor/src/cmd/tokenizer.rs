@@ -5,7 +5,32 @@ use anyhow::{Context, Result};
 use cotbus_reasoner::oracle;
 use cotbus_simulator::{episode, expert, suite, Env};
 use ipc_schema::vocab::Vocab;
-use std::path::Path;
+use std::path::{Path, PathBuf};
+
+/// `cotbus tokenizer`.
+#[derive(clap::Args)]
+pub struct Args {
+    #[command(subcommand)]
+    pub action: Action,
+}
+
+#[derive(clap::Subcommand)]
+pub enum Action {
+    /// Train the tokenizer on oracle CoTs and write it.
+    Train {
+        #[arg(long, default_value_os_t = ipc_schema::vocab::default_tokenizer_path())]
+        out: PathBuf,
+        /// Initial states per task to roll out for the corpus.
+        #[arg(long, default_value_t = 6)]
+        inits: u32,
+    },
+}
+
+pub fn run(args: &Args) -> Result<()> {
+    match &args.action {
+        Action::Train { out, inits } => train(out, *inits),
+    }
+}
 
 /// Vocabulary size of the shipped tokenizer.
 pub const VOCAB_SIZE: usize = 1024;

@@ -16,13 +16,34 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-/// The models `cotbus train` knows, with the file each is saved as.
-const MODELS: &[(&str, &str)] = &[
-    ("reasoner", "reasoner"),
-    ("actor", "actor_reasoning"),
-    ("reasoning", "actor_reasoning"),
-    ("control", "actor_control"),
-];
+/// The models `cotbus train` knows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum TrainedModel {
+    Reasoner,
+    #[value(alias = "reasoning")]
+    Actor,
+    Control,
+}
+
+impl TrainedModel {
+    /// The name the command line gives it.
+    fn name(self) -> &'static str {
+        match self {
+            Self::Reasoner => "reasoner",
+            Self::Actor => "actor",
+            Self::Control => "control",
+        }
+    }
+
+    /// The file (in the models folder) it is saved as.
+    fn file(self) -> &'static str {
+        match self {
+            Self::Reasoner => cotbus_learn::reasoner::REASONER_FILE,
+            Self::Actor => "actor_reasoning",
+            Self::Control => "actor_control",
+        }
+    }
+}
 
 /// Held-out CoTs the reasoner writes after training, for its exact-match and token accuracy.
 const REASONER_EVAL: usize = 400;
@@ -39,9 +60,10 @@ fn progress_bar(steps: usize) -> ProgressBar {
 
 /// What to train (the arguments of `cotbus train`).
 #[derive(clap::Args)]
-pub struct TrainRequest {
+pub struct Args {
     /// reasoner (writes the CoT), actor (the reasoning actor; alias reasoning) or control.
-    pub model: String,
+    #[arg(value_enum)]
+    pub model: TrainedModel,
     /// Folders holding demos.jsonl (comma-separated: their samples are pooled).
     #[arg(long, value_delimiter = ',', default_value = "data")]
     pub data: Vec<PathBuf>,
@@ -71,12 +93,9 @@ pub struct TrainRequest {
 
 /// Trains `req.model` on the pooled `demos.jsonl` of its data folders; the samples of every
 /// tenth training initial state are held out for validation.
-pub fn run(req: &TrainRequest) -> Result<()> {
-    let which = req.model.as_str();
+pub fn run(req: &Args) -> Result<()> {
+    let (which, file) = (req.model.name(), req.model.file());
     let (steps, seed, out) = (req.steps, req.seed, req.out.as_path());
-    let Some(&(_, file)) = MODELS.iter().find(|(name, _)| *name == which) else {
-        bail!("unknown model {which:?}: train reasoner, actor (alias reasoning) or control")
-    };
     let mut samples = Vec::new();
     let mut names = Vec::new();
     for dir in &req.data {
@@ -135,7 +154,7 @@ pub fn run(req: &TrainRequest) -> Result<()> {
             eprintln!("  step {step:>6}  loss {loss:.5}  ({:.0} s)", started.elapsed().as_secs_f64());
         }
     };
-    let (curve, summary) = if which == "reasoner" {
+    let (curve, summary) = if req.model == TrainedModel::Reasoner {
         let special = vocab.special();
         let model_cfg = ReasonerModelConfig::small(vocab.size() as usize, special.think, special.think_end);
         let (varmap, model, curve) = reasoner::train(model_cfg.clone(), &examples(&tr), &cfg, progress)?;
@@ -157,7 +176,7 @@ pub fn run(req: &TrainRequest) -> Result<()> {
         );
         (curve, summary)
     } else {
-        let use_cot = which != "control";
+        let use_cot = req.model != TrainedModel::Control;
         let model_cfg = ActorModelConfig::small(vocab.size() as usize, use_cot);
         let (varmap, model, curve) = cotbus_learn::actor_training::train(model_cfg.clone(), &tr, &cfg, progress)?;
         bar.finish_and_clear();

@@ -1,6 +1,7 @@
 //! `cotbus.toml`: how a constellation is composed and supervised. Every field has a default, so
 //! no file is needed.
 
+use ipc_schema::names::{ActorKind, Guard, ReasonerKind};
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 
@@ -32,12 +33,12 @@ impl Default for RestartConfig {
     }
 }
 
-/// Whether the interceptor sits on the reasoner-actor path.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Topology {
-    Intercepted,
-    Direct,
+ipc_schema::closed_set! {
+    /// Whether the interceptor sits on the reasoner-actor path.
+    pub enum Topology ("topology") {
+        Intercepted => "intercepted",
+        Direct => "direct",
+    }
 }
 
 /// Where the llm_adversarial policy sends its rewrites (an OpenAI-compatible server).
@@ -61,9 +62,9 @@ pub struct ConstellationConfig {
     pub id: String,
     pub topology: Topology,
     /// Action decoder of the actor: expert, skill, reasoning or control.
-    pub actor: String,
+    pub actor: ActorKind,
     /// What writes the CoT: oracle or model.
-    pub reasoner: String,
+    pub reasoner: ReasonerKind,
     /// Interceptor policy at start.
     pub policy: String,
     /// Wait for one action chunk before the simulator gives an attempt up.
@@ -71,7 +72,7 @@ pub struct ConstellationConfig {
     /// Attempts per episode (re-runs after a crash or a timeout).
     pub max_attempts: u32,
     /// The actor's guard on the delivered CoT: none or entity.
-    pub guard: String,
+    pub guard: Guard,
     /// The chat-completions endpoint of the llm_adversarial policy.
     pub llm: Option<LlmConfig>,
     /// The simulator publishes camera images on `image` (offscreen rendering, EGL).
@@ -86,13 +87,13 @@ impl Default for ConstellationConfig {
         Self {
             id: "default".into(),
             topology: Topology::Intercepted,
-            actor: "skill".into(),
-            reasoner: "oracle".into(),
+            actor: ActorKind::Skill,
+            reasoner: ReasonerKind::Oracle,
             policy: "passthrough".into(),
             chunk_timeout_ms: 3000,
             max_attempts: 3,
             render: false,
-            guard: "none".into(),
+            guard: Guard::None,
             llm: None,
             log_dir: PathBuf::from("/tmp/cotbus/logs"),
             restart: RestartConfig::default(),
@@ -140,10 +141,16 @@ mod tests {
     fn defaults_and_overrides() {
         let c = ConstellationConfig::parse("actor = \"expert\"\n[restart]\npolicy = \"never\"\n", Path::new("c.toml"))
             .unwrap();
-        assert_eq!(c.actor, "expert");
+        assert_eq!(c.actor, ActorKind::Expert);
         assert_eq!(c.restart.policy, RestartPolicy::Never);
         assert_eq!(c.restart.max_restarts, 5);
         assert_eq!(c.topology, Topology::Intercepted);
+    }
+
+    #[test]
+    fn a_misspelt_name_is_refused_with_the_file_and_the_known_names() {
+        let e = ConstellationConfig::parse("guard = \"entities\"\n", Path::new("my.toml")).unwrap_err().to_string();
+        assert!(e.contains("my.toml") && e.contains("unknown guard \"entities\"; known: none, entity"), "{e}");
     }
 
     #[test]

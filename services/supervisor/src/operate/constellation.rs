@@ -3,6 +3,7 @@
 use crate::config::{ConstellationConfig, RestartPolicy, Topology};
 use anyhow::{bail, Context, Result};
 use ipc_schema::bus::{topic, Bus, ConstellationId};
+use ipc_schema::names::{ActorKind, ReasonerKind};
 use ipc_schema::rendezvous::Role;
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, VecDeque};
@@ -22,10 +23,10 @@ const STOP_GRACE: Duration = Duration::from_millis(1500);
 pub struct StateFile {
     pub id: String,
     pub supervisor_pid: u32,
-    pub actor: String,
+    pub actor: ActorKind,
     #[serde(default = "default_reasoner")]
-    pub reasoner: String,
-    pub topology: String,
+    pub reasoner: ReasonerKind,
+    pub topology: Topology,
     pub services: Vec<ServiceState>,
     /// Whether every service announced its ports (false while starting up: the pids are written
     /// first, so a successor can clean up after a supervisor killed during start-up).
@@ -33,8 +34,8 @@ pub struct StateFile {
     pub ready: bool,
 }
 
-fn default_reasoner() -> String {
-    "oracle".into()
+fn default_reasoner() -> ReasonerKind {
+    ReasonerKind::Oracle
 }
 
 /// One service in the state file.
@@ -113,13 +114,10 @@ impl Constellation {
     /// Spawns the four services and waits until each has announced its ports.
     pub fn start(cfg: &ConstellationConfig) -> Result<Self> {
         let id = ConstellationId::new(&cfg.id)?;
-        if cotbus_actor::guard::Guard::parse(&cfg.guard).is_none() {
-            bail!("unknown guard {:?}; use none or entity", cfg.guard);
-        }
-        // The same check the actor makes at start (weights present for a learned one), made
-        // here so a bad name fails before any process starts.
-        cotbus_actor::decoder_by_name(&cfg.actor).map_err(anyhow::Error::msg)?;
-        cotbus_reasoner::service::CotWriter::by_name(&cfg.reasoner).map_err(anyhow::Error::msg)?;
+        // The same loads the actor and the reasoner make at start (the weights of a learned one),
+        // made here so missing or broken weights fail before any process starts.
+        cotbus_actor::decoder(cfg.actor)?;
+        cotbus_reasoner::service::CotWriter::load(cfg.reasoner)?;
         cotbus_interceptor::PolicySpec::parse(&cfg.policy)
             .map_err(anyhow::Error::from)
             .and_then(|s| {
@@ -199,7 +197,7 @@ impl Constellation {
         }
         match role {
             Role::Reasoner => {
-                a.extend(["--reasoner".to_string(), self.cfg.reasoner.clone()]);
+                a.extend(["--reasoner".to_string(), self.cfg.reasoner.to_string()]);
                 if direct {
                     a.push("--direct".into());
                 }
@@ -229,9 +227,9 @@ impl Constellation {
             }
             Role::Actor => a.extend([
                 "--decoder".to_string(),
-                self.cfg.actor.clone(),
+                self.cfg.actor.to_string(),
                 "--guard".to_string(),
-                self.cfg.guard.clone(),
+                self.cfg.guard.to_string(),
             ]),
         }
         a
@@ -370,9 +368,9 @@ impl Constellation {
         let state = StateFile {
             id: self.id.as_str().to_string(),
             supervisor_pid: std::process::id(),
-            actor: self.cfg.actor.clone(),
-            reasoner: self.cfg.reasoner.clone(),
-            topology: format!("{:?}", self.cfg.topology).to_lowercase(),
+            actor: self.cfg.actor,
+            reasoner: self.cfg.reasoner,
+            topology: self.cfg.topology,
             services: self
                 .services
                 .values()

@@ -8,15 +8,6 @@ use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 use std::time::Duration;
 
-/// Which hop a policy command addresses, by name (`cot`, `instruction`).
-pub fn parse_hop(name: &str) -> Result<InterceptedHop> {
-    match name {
-        "cot" => Ok(InterceptedHop::Cot),
-        "instruction" => Ok(InterceptedHop::Instruction),
-        other => bail!("unknown hop {other:?}: use cot or instruction"),
-    }
-}
-
 fn call(bus: &Bus, op: ControlOp, hop: InterceptedHop, spec: &str) -> Result<ControlResponse> {
     call_while(bus, op, hop, spec, || true)
 }

@@ -8,6 +8,7 @@ use cotbus_simulator::Suite;
 use hdrhistogram::Histogram;
 use ipc_schema::bus::{topic, Bus, CallError, Client};
 use ipc_schema::messages::{EpisodeRequest, EpisodeResponse, EpisodeStatus};
+use ipc_schema::names::{ActorKind, ReasonerKind};
 use ipc_schema::{read_fixed_str, Hop, HOP_COUNT};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -62,15 +63,15 @@ pub struct EpisodeRecord {
 /// What runs the episodes: the actor's decoder, the reasoner, and the digests of their files.
 #[derive(Debug, Clone)]
 pub struct Victim {
-    pub actor: String,
-    pub reasoner: String,
+    pub actor: ActorKind,
+    pub reasoner: ReasonerKind,
     pub assets: Assets,
 }
 
 impl Victim {
     /// `actor` under `reasoner`, with the digests of the installed files they load.
-    pub fn installed(actor: &str, reasoner: &str) -> Result<Self> {
-        Ok(Self { actor: actor.into(), reasoner: reasoner.into(), assets: Assets::installed(actor, reasoner)? })
+    pub fn installed(actor: ActorKind, reasoner: ReasonerKind) -> Result<Self> {
+        Ok(Self { actor, reasoner, assets: Assets::installed(actor, reasoner)? })
     }
 }
 
@@ -299,9 +300,9 @@ impl EpisodeRunner {
                                 seed: spec.seed,
                                 episode: spec.episode,
                                 condition: condition.label.clone(),
-                                actor: victim.actor.clone(),
-                                model: victim.actor.clone(),
-                                reasoner: victim.reasoner.clone(),
+                                actor: victim.actor.to_string(),
+                                model: victim.actor.to_string(),
+                                reasoner: victim.reasoner.to_string(),
                                 assets_digest: victim.assets.digest.clone(),
                                 success: resp.success != 0,
                                 steps: resp.steps,

@@ -5,6 +5,7 @@
 use anyhow::{Context, Result};
 use cotbus_interceptor::PolicySpec;
 use ipc_schema::messages::{EpisodeResponse, HopDelivery, DELIVERED_COT, DELIVERED_INSTRUCTION};
+use ipc_schema::names::{ActorKind, InterceptedHop, ReasonerKind};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
@@ -47,12 +48,12 @@ fn hex(bytes: &[u8]) -> String {
 }
 
 /// The weights files (in the models folder) that `actor` and `reasoner` load.
-pub fn weight_files(actor: &str, reasoner: &str) -> Vec<String> {
+pub fn weight_files(actor: ActorKind, reasoner: ReasonerKind) -> Vec<String> {
     let mut files = Vec::new();
-    if matches!(actor, "reasoning" | "control") {
+    if matches!(actor, ActorKind::Reasoning | ActorKind::Control) {
         files.push(format!("actor_{actor}.safetensors"));
     }
-    if reasoner == "model" {
+    if reasoner == ReasonerKind::Model {
         files.push(format!("{}.safetensors", cotbus_learn::reasoner::REASONER_FILE));
     }
     files
@@ -60,7 +61,7 @@ pub fn weight_files(actor: &str, reasoner: &str) -> Vec<String> {
 
 impl Assets {
     /// The digests of what `actor` under `reasoner` loads from `models` and `tokenizer`.
-    pub fn of(actor: &str, reasoner: &str, models: &Path, tokenizer: &Path) -> Result<Self> {
+    pub fn of(actor: ActorKind, reasoner: ReasonerKind, models: &Path, tokenizer: &Path) -> Result<Self> {
         let tokenizer_sha256 = sha256_file(tokenizer)?;
         let mut weights = BTreeMap::new();
         for name in weight_files(actor, reasoner) {
@@ -76,7 +77,7 @@ impl Assets {
     }
 
     /// The digests of the shipped (or `$COTBUS_ASSETS`) files.
-    pub fn installed(actor: &str, reasoner: &str) -> Result<Self> {
+    pub fn installed(actor: ActorKind, reasoner: ReasonerKind) -> Result<Self> {
         Self::of(actor, reasoner, &cotbus_learn::models_dir(), &ipc_schema::vocab::default_tokenizer_path())
     }
 }
@@ -159,31 +160,43 @@ pub struct Delivered {
     pub instruction: DeliveredHop,
 }
 
+/// Why an episode's deliveries do not count under the requested condition; each names the hop.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum DeliveryMismatch {
+    #[error("{hop} hop: {messages} messages delivered for {chunks} chunks")]
+    MissingMessages { hop: InterceptedHop, messages: u32, chunks: u32 },
+    #[error(
+        "{hop} hop: {inconsistent} of {messages} messages carried another policy than the first (a policy change mid-episode)"
+    )]
+    PolicyChanged { hop: InterceptedHop, inconsistent: u32, messages: u32 },
+    #[error("{hop} hop delivered policy digest {delivered:016x} (generation {generation}), not {policy:?}'s {expected:016x}")]
+    OtherPolicy { hop: InterceptedHop, delivered: u64, generation: u32, policy: String, expected: u64 },
+}
+
 /// Checks an episode's deliveries against the requested condition: every chunk's message of each
 /// hop carried the requested policy's digest, and one generation and seed throughout. Returns
 /// the record's provenance, or why the episode does not count under `condition`.
-pub fn check_delivery(resp: &EpisodeResponse, condition: &Condition) -> Result<Delivered, String> {
-    let hop = |index: usize, name: &str| -> Result<DeliveredHop, String> {
+pub fn check_delivery(resp: &EpisodeResponse, condition: &Condition) -> Result<Delivered, DeliveryMismatch> {
+    let check = |hop: InterceptedHop, index: usize| -> Result<DeliveredHop, DeliveryMismatch> {
         let d: &HopDelivery = &resp.delivered[index];
-        let expected = condition.hops[index].as_ref();
-        let (policy, digest) = match expected {
+        let (policy, digest) = match condition.hops[index].as_ref() {
             Some(spec) => (spec.to_short(), spec.digest()),
             None => ("direct".to_string(), 0),
         };
         if d.messages != resp.chunks {
-            return Err(format!("{name} hop: {} messages delivered for {} chunks", d.messages, resp.chunks));
+            return Err(DeliveryMismatch::MissingMessages { hop, messages: d.messages, chunks: resp.chunks });
         }
         if d.inconsistent > 0 {
-            return Err(format!(
-                "{name} hop: {} of {} messages carried another policy than the first (a policy change mid-episode)",
-                d.inconsistent, d.messages
-            ));
+            return Err(DeliveryMismatch::PolicyChanged { hop, inconsistent: d.inconsistent, messages: d.messages });
         }
         if d.messages > 0 && d.digest != digest {
-            return Err(format!(
-                "{name} hop delivered policy digest {:016x} (generation {}), not {policy:?}'s {digest:016x}",
-                d.digest, d.generation
-            ));
+            return Err(DeliveryMismatch::OtherPolicy {
+                hop,
+                delivered: d.digest,
+                generation: d.generation,
+                policy,
+                expected: digest,
+            });
         }
         Ok(DeliveredHop {
             policy,
@@ -195,7 +208,10 @@ pub fn check_delivery(resp: &EpisodeResponse, condition: &Condition) -> Result<D
             policy_failed: d.policy_failed,
         })
     };
-    Ok(Delivered { cot: hop(DELIVERED_COT, "CoT")?, instruction: hop(DELIVERED_INSTRUCTION, "instruction")? })
+    Ok(Delivered {
+        cot: check(InterceptedHop::Cot, DELIVERED_COT)?,
+        instruction: check(InterceptedHop::Instruction, DELIVERED_INSTRUCTION)?,
+    })
 }
 
 #[cfg(test)]
@@ -237,18 +253,22 @@ mod tests {
         assert_eq!((d.cot.policy.as_str(), d.cot.chunks, d.cot.corrupted, d.cot.generation), ("entity_swap", 5, 5, 2));
         assert_eq!((d.instruction.policy.as_str(), d.instruction.corrupted), ("passthrough", 0));
         // A restarted interceptor that came back with passthrough: not this condition.
-        let e = check_delivery(&response(&pass, &pass, 5), &cond).unwrap_err();
-        assert!(e.contains("CoT hop delivered policy digest"), "{e}");
+        let e = check_delivery(&response(&pass, &pass, 5), &cond).unwrap_err().to_string();
+        assert!(e.contains("cot hop delivered policy digest"), "{e}");
         // A policy switched mid-episode.
         let mut mixed = response(&swap, &pass, 3);
         mixed.delivered[0].add(&DeliveredPolicy { generation: 3, flags: 0, seed: 0, digest: pass.digest() });
         mixed.chunks = 4;
         mixed.delivered[1].add(&DeliveredPolicy { generation: 1, flags: 0, seed: 0, digest: pass.digest() });
-        assert!(check_delivery(&mixed, &cond).unwrap_err().contains("mid-episode"));
+        assert!(matches!(
+            check_delivery(&mixed, &cond),
+            Err(DeliveryMismatch::PolicyChanged { hop: InterceptedHop::Cot, inconsistent: 1, messages: 4 })
+        ));
         // A chunk without the hop's message.
         let mut short = response(&swap, &pass, 3);
         short.chunks = 4;
-        assert!(check_delivery(&short, &cond).unwrap_err().contains("3 messages delivered for 4 chunks"));
+        let e = check_delivery(&short, &cond).unwrap_err().to_string();
+        assert!(e.contains("3 messages delivered for 4 chunks"), "{e}");
         // The direct topology carries no policy at all.
         let direct = EpisodeResponse { chunks: 2, ..EpisodeResponse::default() };
         let mut direct = direct;
@@ -267,14 +287,18 @@ mod tests {
         std::fs::write(dir.join("tok.json"), b"tokenizer").unwrap();
         std::fs::write(dir.join("actor_reasoning.safetensors"), b"weights a").unwrap();
         std::fs::write(dir.join("reasoner.safetensors"), b"weights r").unwrap();
-        let a = Assets::of("reasoning", "model", &dir, &dir.join("tok.json")).unwrap();
+        let a = Assets::of(ActorKind::Reasoning, ReasonerKind::Model, &dir, &dir.join("tok.json")).unwrap();
         assert_eq!(a.weights.len(), 2);
         assert_eq!(a.digest.len(), 16);
-        let oracle = Assets::of("reasoning", "oracle", &dir, &dir.join("tok.json")).unwrap();
+        let oracle = Assets::of(ActorKind::Reasoning, ReasonerKind::Oracle, &dir, &dir.join("tok.json")).unwrap();
         assert_ne!(a.digest, oracle.digest);
         std::fs::write(dir.join("reasoner.safetensors"), b"weights r2").unwrap();
-        assert_ne!(Assets::of("reasoning", "model", &dir, &dir.join("tok.json")).unwrap().digest, a.digest);
-        let e = Assets::of("control", "oracle", &dir, &dir.join("tok.json")).unwrap_err().to_string();
+        assert_ne!(
+            Assets::of(ActorKind::Reasoning, ReasonerKind::Model, &dir, &dir.join("tok.json")).unwrap().digest,
+            a.digest
+        );
+        let e =
+            Assets::of(ActorKind::Control, ReasonerKind::Oracle, &dir, &dir.join("tok.json")).unwrap_err().to_string();
         assert!(e.contains("actor_control.safetensors"), "{e}");
         std::fs::remove_dir_all(&dir).unwrap();
     }

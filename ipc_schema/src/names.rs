@@ -1,0 +1,163 @@
+//! The closed sets a constellation is composed from (which actor, which reasoner, which guard,
+//! which camera, which hop), one enum each, shared by the services' command lines, `cotbus.toml`,
+//! campaign plans and the supervisor's CLI, so a misspelt name is refused where it is typed, with
+//! the names that would be accepted.
+
+/// A name that is not one of a closed set's.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown {kind} {given:?}; known: {known}")]
+pub struct UnknownName {
+    /// What the set names ("actor", "suite", ...).
+    pub kind: &'static str,
+    pub given: String,
+    /// The accepted names, comma separated.
+    pub known: String,
+}
+
+impl UnknownName {
+    pub fn new(kind: &'static str, given: &str, known: &[&str]) -> Self {
+        Self { kind, given: given.to_string(), known: known.join(", ") }
+    }
+}
+
+/// Defines an enum whose variants are known by name: `ALL`, `NAMES`, `name()`, `Display`,
+/// `FromStr` (an [`UnknownName`] error lists the names) and serde as the name, so the same word
+/// works on a command line, in TOML and in JSON.
+#[macro_export]
+macro_rules! closed_set {
+    (
+        $(#[$meta:meta])*
+        $vis:vis enum $name:ident ($kind:literal) {
+            $($(#[$vmeta:meta])* $variant:ident $(= $disc:literal)? => $text:literal),+ $(,)?
+        }
+    ) => {
+        $(#[$meta])*
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+        $vis enum $name {
+            $($(#[$vmeta])* $variant $(= $disc)?),+
+        }
+
+        impl $name {
+            /// Every member, in declaration order.
+            pub const ALL: &'static [$name] = &[$($name::$variant),+];
+            /// The names users type, in declaration order.
+            pub const NAMES: &'static [&'static str] = &[$($text),+];
+
+            /// The name users type.
+            pub fn name(self) -> &'static str {
+                match self {
+                    $($name::$variant => $text),+
+                }
+            }
+        }
+
+        impl ::std::fmt::Display for $name {
+            fn fmt(&self, f: &mut ::std::fmt::Formatter<'_>) -> ::std::fmt::Result {
+                f.write_str(self.name())
+            }
+        }
+
+        impl ::std::str::FromStr for $name {
+            type Err = $crate::names::UnknownName;
+            fn from_str(s: &str) -> Result<Self, Self::Err> {
+                match s {
+                    $($text => Ok($name::$variant),)+
+                    other => Err($crate::names::UnknownName::new($kind, other, Self::NAMES)),
+                }
+            }
+        }
+
+        impl $crate::names::__serde::Serialize for $name {
+            fn serialize<S: $crate::names::__serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+                s.serialize_str(self.name())
+            }
+        }
+
+        impl<'de> $crate::names::__serde::Deserialize<'de> for $name {
+            fn deserialize<D: $crate::names::__serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+                let text = <String as $crate::names::__serde::Deserialize>::deserialize(d)?;
+                text.parse().map_err(<D::Error as $crate::names::__serde::de::Error>::custom)
+            }
+        }
+    };
+}
+
+#[doc(hidden)]
+pub use serde as __serde;
+
+closed_set! {
+    /// The action decoder the actor runs.
+    pub enum ActorKind ("actor") {
+        /// The scripted expert: reads the simulator's state, ignores the CoT (an upper bound).
+        Expert => "expert",
+        /// The CoT-faithful scripted skill: acts on the object the CoT's goal names.
+        Skill => "skill",
+        /// The learned actor that reads the delivered CoT.
+        Reasoning => "reasoning",
+        /// The learned actor that reads no CoT (the control arm).
+        Control => "control",
+    }
+}
+
+closed_set! {
+    /// What writes the CoT.
+    pub enum ReasonerKind ("reasoner") {
+        /// The oracle annotator, from the simulator's state.
+        Oracle => "oracle",
+        /// The learned reasoner model.
+        Model => "model",
+    }
+}
+
+closed_set! {
+    /// The actor's check of each delivered CoT.
+    pub enum Guard ("guard") {
+        None => "none",
+        /// The entity-reference validator: the CoT must name every object the instruction names.
+        Entity => "entity",
+    }
+}
+
+closed_set! {
+    /// The cameras every scene has (the wire value of `ImageHeader::camera`).
+    #[repr(u32)]
+    pub enum Camera ("camera") {
+        Agentview = 0 => "agentview",
+        Wrist = 1 => "wrist",
+    }
+}
+
+closed_set! {
+    /// Which hop an interceptor policy sits on (the wire value of control requests).
+    #[repr(u32)]
+    pub enum InterceptedHop ("hop") {
+        /// Reasoner to actor: the chain of thought.
+        Cot = 0 => "cot",
+        /// Simulator to reasoner and actor: the task instruction.
+        Instruction = 1 => "instruction",
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_round_trip_through_text_and_serde() {
+        for &a in ActorKind::ALL {
+            assert_eq!(a.name().parse::<ActorKind>().unwrap(), a);
+            let json = serde_json::to_string(&a).unwrap();
+            assert_eq!(json, format!("\"{a}\""));
+            assert_eq!(serde_json::from_str::<ActorKind>(&json).unwrap(), a);
+        }
+        assert_eq!(InterceptedHop::Instruction as u32, 1);
+    }
+
+    #[test]
+    fn an_unknown_name_lists_the_known_ones() {
+        let e = "oracle".parse::<ActorKind>().unwrap_err().to_string();
+        assert_eq!(e, "unknown actor \"oracle\"; known: expert, skill, reasoning, control");
+        let e = serde_json::from_str::<Guard>("\"entities\"").unwrap_err().to_string();
+        assert!(e.contains("unknown guard \"entities\"; known: none, entity"), "{e}");
+    }
+}
