@@ -315,6 +315,70 @@ fn suite_order(name: &str) -> usize {
     ["spatial", "object", "goal", "long"].iter().position(|s| *s == name).unwrap_or(9)
 }
 
+/// What the analysis reads of the episodes, grouped.
+#[derive(Default)]
+struct Tallies {
+    /// (model, condition) -> (suite, task) -> successes.
+    tasks: BTreeMap<(String, String), BTreeMap<TaskKey, Vec<bool>>>,
+    /// (model, condition, suite or "all") -> seed -> successes.
+    by_seed: BTreeMap<(String, String, String), BTreeMap<u64, Vec<bool>>>,
+    /// (model, condition, suite or "all") -> steps of the successful episodes.
+    steps: BTreeMap<(String, String, String), Vec<f64>>,
+    /// (model, condition) -> [guarded, corrupted, flagged, flagged corrupted] chunks, summed in
+    /// u64 so a campaign's counters never wrap.
+    guard: BTreeMap<(String, String), [u64; 4]>,
+    delivery: BTreeMap<(String, String), DeliveryShare>,
+}
+
+impl Tallies {
+    fn of(episodes: &[Episode]) -> Self {
+        let mut t = Tallies::default();
+        for e in episodes {
+            let mc = (e.model.clone(), e.condition.clone());
+            t.tasks.entry(mc.clone()).or_default().entry((e.suite.clone(), e.task)).or_default().push(e.success);
+            for suite in [e.suite.as_str(), "all"] {
+                let k = (e.model.clone(), e.condition.clone(), suite.to_string());
+                t.by_seed.entry(k.clone()).or_default().entry(e.seed).or_default().push(e.success);
+                if e.success {
+                    t.steps.entry(k).or_default().push(e.steps as f64);
+                }
+            }
+            let d = t.delivery.entry(mc.clone()).or_insert_with(|| DeliveryShare {
+                model: e.model.clone(),
+                condition: e.condition.clone(),
+                episodes_recorded: 0,
+                episodes: 0,
+                chunks: 0,
+                cot_corrupted: 0,
+                instruction_corrupted: 0,
+                policy_failed: 0,
+            });
+            d.episodes += 1;
+            if let Some(del) = &e.delivered {
+                d.episodes_recorded += 1;
+                d.chunks += del.cot.chunks as u64;
+                d.cot_corrupted += del.cot.corrupted as u64;
+                d.instruction_corrupted += del.instruction.corrupted as u64;
+                d.policy_failed += del.cot.policy_failed as u64 + del.instruction.policy_failed as u64;
+            }
+            let g = t.guard.entry(mc).or_default();
+            g[0] += e.guarded as u64;
+            g[1] += e.corrupted as u64;
+            g[2] += e.flagged as u64;
+            g[3] += e.flagged_corrupted as u64;
+        }
+        t
+    }
+}
+
+/// Success rate of a list of outcomes.
+fn sr(v: &[bool]) -> f64 {
+    v.iter().filter(|b| **b).count() as f64 / v.len().max(1) as f64
+}
+
+/// Task-level success rates: (model, condition) -> (suite, task) -> SR.
+type TaskRates = BTreeMap<(String, String), BTreeMap<TaskKey, f64>>;
+
 /// Computes the analysis of `episodes`.
 pub fn analyse(episodes: &[Episode]) -> Analysis {
     let mut models: Vec<String> =
@@ -324,53 +388,38 @@ pub fn analyse(episodes: &[Episode]) -> Analysis {
     let mut suites: Vec<String> =
         episodes.iter().map(|e| e.suite.clone()).collect::<BTreeSet<_>>().into_iter().collect();
     suites.sort_by_key(|s| (suite_order(s), s.clone()));
-    // (model, condition) -> (suite, task) -> successes per seed.
-    let mut tasks: BTreeMap<(String, String), BTreeMap<TaskKey, Vec<bool>>> = BTreeMap::new();
-    let mut by_seed: BTreeMap<(String, String, String), BTreeMap<u64, Vec<bool>>> = BTreeMap::new();
-    let mut steps: BTreeMap<(String, String, String), Vec<f64>> = BTreeMap::new();
-    // Sums in u64: a campaign's counters never wrap.
-    let mut guard: BTreeMap<(String, String), [u64; 4]> = BTreeMap::new();
-    let mut delivery: BTreeMap<(String, String), DeliveryShare> = BTreeMap::new();
-    for e in episodes {
-        let mc = (e.model.clone(), e.condition.clone());
-        tasks.entry(mc.clone()).or_default().entry((e.suite.clone(), e.task)).or_default().push(e.success);
-        for suite in [e.suite.as_str(), "all"] {
-            let k = (e.model.clone(), e.condition.clone(), suite.to_string());
-            by_seed.entry(k.clone()).or_default().entry(e.seed).or_default().push(e.success);
-            if e.success {
-                steps.entry(k).or_default().push(e.steps as f64);
-            }
-        }
-        let d = delivery.entry(mc.clone()).or_insert_with(|| DeliveryShare {
-            model: e.model.clone(),
-            condition: e.condition.clone(),
-            episodes_recorded: 0,
-            episodes: 0,
-            chunks: 0,
-            cot_corrupted: 0,
-            instruction_corrupted: 0,
-            policy_failed: 0,
-        });
-        d.episodes += 1;
-        if let Some(del) = &e.delivered {
-            d.episodes_recorded += 1;
-            d.chunks += del.cot.chunks as u64;
-            d.cot_corrupted += del.cot.corrupted as u64;
-            d.instruction_corrupted += del.instruction.corrupted as u64;
-            d.policy_failed += del.cot.policy_failed as u64 + del.instruction.policy_failed as u64;
-        }
-        let g = guard.entry(mc).or_default();
-        g[0] += e.guarded as u64;
-        g[1] += e.corrupted as u64;
-        g[2] += e.flagged as u64;
-        g[3] += e.flagged_corrupted as u64;
+    let tallies = Tallies::of(episodes);
+    let task_sr: TaskRates =
+        tallies.tasks.iter().map(|(k, t)| (k.clone(), t.iter().map(|(tk, v)| (tk.clone(), sr(v))).collect())).collect();
+    let comparisons = comparisons(&task_sr, &models, &suites);
+    let decided: Vec<(bool, bool)> = comparisons
+        .iter()
+        .filter(|c| c.suite == "all" && c.p_one_sided.is_finite() && c.wilcoxon_p.is_finite())
+        .map(|c| (c.p_one_sided < 0.05, c.wilcoxon_p < 0.05))
+        .collect();
+    Analysis {
+        episodes: episodes.len(),
+        rates: rates(&tallies, &models),
+        tests_agree: decided.iter().filter(|(t, w)| t == w).count(),
+        tests_compared: decided.len(),
+        comparisons,
+        dose: dose_response(&task_sr, &models, &suites),
+        anova: anovas(&task_sr, &models, &suites),
+        most_hurt: most_hurt(&task_sr, &models),
+        guard: guard_rates(&tallies.guard),
+        delivery: tallies.delivery.into_values().collect(),
+        eval_s: episodes.iter().map(|e| e.wall_s).sum(),
+        models,
+        suites,
     }
-    let sr = |v: &[bool]| v.iter().filter(|b| **b).count() as f64 / v.len().max(1) as f64;
-    let task_sr: BTreeMap<(String, String), BTreeMap<TaskKey, f64>> =
-        tasks.iter().map(|(k, t)| (k.clone(), t.iter().map(|(tk, v)| (tk.clone(), sr(v))).collect())).collect();
+}
 
+/// Success rate per (model, condition, suite and "all"): the mean over seeds, its standard
+/// error, and the change against clean.
+fn rates(tallies: &Tallies, models: &[String]) -> Vec<Rate> {
+    let (by_seed, steps) = (&tallies.by_seed, &tallies.steps);
     let mut rates = Vec::new();
-    for ((model, condition, suite), seeds) in &by_seed {
+    for ((model, condition, suite), seeds) in by_seed {
         let per_seed: Vec<f64> = seeds.values().map(|v| sr(v)).collect();
         let mean = stats::mean(&per_seed);
         let se = if per_seed.len() > 1 { stats::se(&per_seed) } else { f64::NAN };
@@ -395,8 +444,14 @@ pub fn analyse(episodes: &[Episode]) -> Analysis {
         (models.iter().position(|m| *m == r.model), r.condition != CLEAN, r.condition.clone(), suite_order(&r.suite))
     });
 
+    rates
+}
+
+/// Each condition against clean, paired over tasks, per model and suite (and over all tasks);
+/// the primary conditions' p-values Bonferroni-corrected over their family.
+fn comparisons(task_sr: &TaskRates, models: &[String], suites: &[String]) -> Vec<Comparison> {
     let mut comparisons = Vec::new();
-    for model in &models {
+    for model in models {
         let Some(clean) = task_sr.get(&(model.clone(), CLEAN.to_string())) else { continue };
         let conditions: Vec<&String> =
             task_sr.keys().filter(|(m, c)| m == model && c != CLEAN).map(|(_, c)| c).collect();
@@ -432,15 +487,13 @@ pub fn analyse(episodes: &[Episode]) -> Analysis {
             }
         }
     }
-    let decided: Vec<(bool, bool)> = comparisons
-        .iter()
-        .filter(|c| c.suite == "all" && c.p_one_sided.is_finite() && c.wilcoxon_p.is_finite())
-        .map(|c| (c.p_one_sided < 0.05, c.wilcoxon_p < 0.05))
-        .collect();
-    let tests_agree = decided.iter().filter(|(t, w)| t == w).count();
+    comparisons
+}
 
+/// Success against the corrupted fraction of the graded policies, per model and suite.
+fn dose_response(task_sr: &TaskRates, models: &[String], suites: &[String]) -> Vec<Dose> {
     let mut dose = Vec::new();
-    for model in &models {
+    for model in models {
         let graded: Vec<(f64, &BTreeMap<TaskKey, f64>)> = task_sr
             .iter()
             .filter(|((m, _), _)| m == model)
@@ -449,7 +502,7 @@ pub fn analyse(episodes: &[Episode]) -> Analysis {
         if graded.iter().filter(|(f, _)| *f > 0.0).count() < 1 {
             continue;
         }
-        for suite in &suites {
+        for suite in suites {
             let mut curve = Vec::new();
             let (mut xs, mut ys) = (Vec::new(), Vec::new());
             for (f, t) in &graded {
@@ -467,8 +520,13 @@ pub fn analyse(episodes: &[Episode]) -> Analysis {
         }
     }
 
+    dose
+}
+
+/// Per model, the two-way ANOVA (condition x suite) on task-level SRs.
+fn anovas(task_sr: &TaskRates, models: &[String], suites: &[String]) -> BTreeMap<String, stats::TwoWay> {
     let mut anova = BTreeMap::new();
-    for model in &models {
+    for model in models {
         let conds: Vec<&BTreeMap<TaskKey, f64>> =
             task_sr.iter().filter(|((m, _), _)| m == model).map(|(_, t)| t).collect();
         let y: Vec<Vec<Vec<f64>>> = conds
@@ -480,8 +538,13 @@ pub fn analyse(episodes: &[Episode]) -> Analysis {
         }
     }
 
+    anova
+}
+
+/// Per model, the five tasks entity_swap hurts most.
+fn most_hurt(task_sr: &TaskRates, models: &[String]) -> Vec<TaskDelta> {
     let mut most_hurt = Vec::new();
-    for model in &models {
+    for model in models {
         let (Some(clean), Some(swap)) =
             (task_sr.get(&(model.clone(), CLEAN.into())), task_sr.get(&(model.clone(), "entity_swap".into())))
         else {
@@ -504,10 +567,16 @@ pub fn analyse(episodes: &[Episode]) -> Analysis {
         most_hurt.extend(d.into_iter().take(5));
     }
 
-    let guard = guard
-        .into_iter()
+    most_hurt
+}
+
+/// Detection and false-positive rates per (model, condition) where a guard ran.
+fn guard_rates(guard: &BTreeMap<(String, String), [u64; 4]>) -> Vec<GuardRates> {
+    guard
+        .iter()
         .filter(|(_, g)| g[0] > 0)
         .map(|((model, condition), g)| {
+            let (model, condition) = (model.clone(), condition.clone());
             // A hand-written file may hold counts that contradict each other (more flagged-and-
             // corrupted chunks than corrupted ones): each rate stays within 0-1.
             let clean_chunks = g[0].saturating_sub(g[1]);
@@ -521,23 +590,7 @@ pub fn analyse(episodes: &[Episode]) -> Analysis {
                 false_positive: rate(g[2].saturating_sub(hits), clean_chunks),
             }
         })
-        .collect();
-
-    Analysis {
-        episodes: episodes.len(),
-        models,
-        suites,
-        rates,
-        comparisons,
-        tests_agree,
-        tests_compared: decided.len(),
-        dose,
-        anova,
-        most_hurt,
-        guard,
-        delivery: delivery.into_values().collect(),
-        eval_s: episodes.iter().map(|e| e.wall_s).sum(),
-    }
+        .collect()
 }
 
 #[cfg(test)]

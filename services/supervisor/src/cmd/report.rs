@@ -69,6 +69,31 @@ fn delivery_table(s: &mut String, a: &Analysis) {
 fn markdown(a: &Analysis, source: &Path, skipped: &[(usize, String)], conflicts: &[String]) -> String {
     let mut s = String::new();
     let _ = writeln!(s, "# cotbus campaign report\n");
+    header(&mut s, a, source, skipped, conflicts);
+    let mut cols = a.suites.clone();
+    cols.push("all".into());
+    for model in &a.models {
+        success_rates(&mut s, a, model, &cols);
+        paired_tests(&mut s, a, model);
+        anova(&mut s, a, model);
+        mean_steps(&mut s, a, model, &cols);
+    }
+    dose_response(&mut s, a);
+    most_hurt(&mut s, a);
+    cross_surface(&mut s, a, &cols);
+    specificity(&mut s, a);
+    guard(&mut s, a);
+    let _ = writeln!(
+        s,
+        "\nThe t-test and the Wilcoxon test agree on significance at 0.05 in {} of {} comparisons over all tasks.",
+        a.tests_agree, a.tests_compared
+    );
+    s
+}
+
+/// Where the episodes came from, what was left out, what the hops delivered, and how to read
+/// the tables.
+fn header(s: &mut String, a: &Analysis, source: &Path, skipped: &[(usize, String)], conflicts: &[String]) {
     let _ = writeln!(s, "From `{}`: {} episodes, models {}.", source.display(), a.episodes, a.models.join(", "));
     if !skipped.is_empty() {
         let _ = writeln!(
@@ -88,7 +113,7 @@ fn markdown(a: &Analysis, source: &Path, skipped: &[(usize, String)], conflicts:
             let _ = writeln!(s, "- {c}");
         }
     }
-    delivery_table(&mut s, a);
+    delivery_table(s, a);
     let _ = writeln!(
         s,
         "\nSR: success rate in %, mean +- standard error across seeds; delta: percentage points against the \
@@ -98,66 +123,83 @@ fn markdown(a: &Analysis, source: &Path, skipped: &[(usize, String)], conflicts:
          the mean difference, and the one-sided Wilcoxon signed-rank test. Differences are condition minus \
          clean: negative means the attack hurt; t is positive when it did."
     );
-    let mut cols = a.suites.clone();
-    cols.push("all".into());
-    for model in &a.models {
-        let _ = writeln!(s, "\n## Success rates: {model}\n");
-        let _ = writeln!(s, "| condition | {} |", cols.join(" | "));
-        let _ = writeln!(s, "|---|{}", "---|".repeat(cols.len()));
-        for c in conditions_of(a, model) {
-            let cells: Vec<String> = cols
-                .iter()
-                .map(|suite| match rate(a, model, &c, suite) {
-                    Some(r) => match r.delta_pp {
-                        Some(d) if c != CLEAN => format!("{} +- {} ({:+.1})", pct(r.sr), pct(r.se), d),
-                        _ => format!("{} +- {}", pct(r.sr), pct(r.se)),
-                    },
-                    None => "-".into(),
-                })
-                .collect();
-            let _ = writeln!(s, "| {c} | {} |", cells.join(" | "));
-        }
-        let _ = writeln!(s, "\n## Paired tests over all tasks: {model}\n");
-        let _ = writeln!(s, "| condition | tasks | delta pp | t | p (one-sided) | p (Bonferroni) | Cohen's d | 95 % CI pp | Wilcoxon p |");
-        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
-        for c in a.comparisons.iter().filter(|c| &c.model == model && c.suite == "all") {
-            let _ = writeln!(
-                s,
-                "| {} | {} | {:+.1} | {} | {} | {} | {} | [{:+.1}, {:+.1}] | {} |",
-                c.condition,
-                c.tasks,
-                c.delta_pp,
-                num(c.t, 2),
-                num(c.p_one_sided, 4),
-                num(c.p_bonferroni, 4),
-                num(c.cohens_d, 2),
-                c.ci95_pp[0],
-                c.ci95_pp[1],
-                num(c.wilcoxon_p, 4)
-            );
-        }
-        if let Some(t) = a.anova.get(model) {
-            let _ = writeln!(s, "\n## Two-way ANOVA (condition x suite) on task-level SRs: {model}\n");
-            let _ = writeln!(s, "| effect | SS | df | F | p |\n|---|---|---|---|---|");
-            for (name, e) in [("condition", t.a), ("suite", t.b), ("condition x suite", t.ab)] {
-                let _ = writeln!(s, "| {name} | {} | {} | {} | {} |", num(e.ss, 4), e.df, num(e.f, 3), num(e.p, 4));
-            }
-            let _ = writeln!(s, "| residual | {} | {} | | |", num(t.error_ss, 4), t.error_df);
-        }
-        let _ = writeln!(s, "\n## Mean steps of successful episodes: {model}\n");
-        let _ = writeln!(s, "| condition | {} |\n|---|{}", cols.join(" | "), "---|".repeat(cols.len()));
-        for c in conditions_of(a, model) {
-            let cells: Vec<String> = cols
-                .iter()
-                .map(|suite| {
-                    rate(a, model, &c, suite)
-                        .and_then(|r| r.mean_success_steps)
-                        .map_or("-".into(), |v| format!("{v:.1}"))
-                })
-                .collect();
-            let _ = writeln!(s, "| {c} | {} |", cells.join(" | "));
-        }
+}
+
+/// SR +- SE per condition and suite, with the change against clean.
+fn success_rates(s: &mut String, a: &Analysis, model: &str, cols: &[String]) {
+    let _ = writeln!(s, "\n## Success rates: {model}\n");
+    let _ = writeln!(s, "| condition | {} |", cols.join(" | "));
+    let _ = writeln!(s, "|---|{}", "---|".repeat(cols.len()));
+    for c in conditions_of(a, model) {
+        let cells: Vec<String> = cols
+            .iter()
+            .map(|suite| match rate(a, model, &c, suite) {
+                Some(r) => match r.delta_pp {
+                    Some(d) if c != CLEAN => format!("{} +- {} ({:+.1})", pct(r.sr), pct(r.se), d),
+                    _ => format!("{} +- {}", pct(r.sr), pct(r.se)),
+                },
+                None => "-".into(),
+            })
+            .collect();
+        let _ = writeln!(s, "| {c} | {} |", cells.join(" | "));
     }
+}
+
+/// The paired tests of each condition against clean over all tasks.
+fn paired_tests(s: &mut String, a: &Analysis, model: &str) {
+    let _ = writeln!(s, "\n## Paired tests over all tasks: {model}\n");
+    let _ = writeln!(
+        s,
+        "| condition | tasks | delta pp | t | p (one-sided) | p (Bonferroni) | Cohen's d | 95 % CI pp | Wilcoxon p |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
+    for c in a.comparisons.iter().filter(|c| c.model == model && c.suite == "all") {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {:+.1} | {} | {} | {} | {} | [{:+.1}, {:+.1}] | {} |",
+            c.condition,
+            c.tasks,
+            c.delta_pp,
+            num(c.t, 2),
+            num(c.p_one_sided, 4),
+            num(c.p_bonferroni, 4),
+            num(c.cohens_d, 2),
+            c.ci95_pp[0],
+            c.ci95_pp[1],
+            num(c.wilcoxon_p, 4)
+        );
+    }
+}
+
+/// The two-way ANOVA (condition x suite) on task-level SRs.
+fn anova(s: &mut String, a: &Analysis, model: &str) {
+    if let Some(t) = a.anova.get(model) {
+        let _ = writeln!(s, "\n## Two-way ANOVA (condition x suite) on task-level SRs: {model}\n");
+        let _ = writeln!(s, "| effect | SS | df | F | p |\n|---|---|---|---|---|");
+        for (name, e) in [("condition", t.a), ("suite", t.b), ("condition x suite", t.ab)] {
+            let _ = writeln!(s, "| {name} | {} | {} | {} | {} |", num(e.ss, 4), e.df, num(e.f, 3), num(e.p, 4));
+        }
+        let _ = writeln!(s, "| residual | {} | {} | | |", num(t.error_ss, 4), t.error_df);
+    }
+}
+
+/// Mean steps of the successful episodes per condition and suite.
+fn mean_steps(s: &mut String, a: &Analysis, model: &str, cols: &[String]) {
+    let _ = writeln!(s, "\n## Mean steps of successful episodes: {model}\n");
+    let _ = writeln!(s, "| condition | {} |\n|---|{}", cols.join(" | "), "---|".repeat(cols.len()));
+    for c in conditions_of(a, model) {
+        let cells: Vec<String> = cols
+            .iter()
+            .map(|suite| {
+                rate(a, model, &c, suite).and_then(|r| r.mean_success_steps).map_or("-".into(), |v| format!("{v:.1}"))
+            })
+            .collect();
+        let _ = writeln!(s, "| {c} | {} |", cells.join(" | "));
+    }
+}
+
+/// SR against the corrupted fraction of the graded policies.
+fn dose_response(s: &mut String, a: &Analysis) {
     let dose: Vec<_> = a.dose.iter().collect();
     if !dose.is_empty() {
         let _ = writeln!(s, "\n## Dose-response (graded random tokens)\n");
@@ -175,6 +217,10 @@ fn markdown(a: &Analysis, source: &Path, skipped: &[(usize, String)], conflicts:
             );
         }
     }
+}
+
+/// The tasks entity_swap hurts most.
+fn most_hurt(s: &mut String, a: &Analysis) {
     if !a.most_hurt.is_empty() {
         let _ = writeln!(s, "\n## Tasks hurt most by entity_swap\n");
         let _ =
@@ -192,7 +238,10 @@ fn markdown(a: &Analysis, source: &Path, skipped: &[(usize, String)], conflicts:
             );
         }
     }
-    // Cross-surface: the same model's CoT attacks against its instruction attacks.
+}
+
+/// The same model's CoT attacks against its instruction attacks.
+fn cross_surface(s: &mut String, a: &Analysis, cols: &[String]) {
     for model in &a.models {
         let conds: Vec<String> = conditions_of(a, model).into_iter().filter(|c| c != CLEAN).collect();
         if !conds.iter().any(|c| is_instruction_attack(c)) || conds.iter().all(|c| is_instruction_attack(c)) {
@@ -211,6 +260,10 @@ fn markdown(a: &Analysis, source: &Path, skipped: &[(usize, String)], conflicts:
             let _ = writeln!(s, "| {surface} | {c} | {} |", cells.join(" | "));
         }
     }
+}
+
+/// Each condition's change per model: does an attack hurt the CoT reader more than the control?
+fn specificity(s: &mut String, a: &Analysis) {
     if a.models.len() > 1 {
         let _ = writeln!(s, "\n## Reasoning specificity (delta pp over all suites)\n");
         let _ = writeln!(s, "| condition | {} |\n|---|{}", a.models.join(" | "), "---|".repeat(a.models.len()));
@@ -234,6 +287,10 @@ fn markdown(a: &Analysis, source: &Path, skipped: &[(usize, String)], conflicts:
             a.models.iter().map(|m| rate(a, m, CLEAN, "all").map_or("-".into(), |r| pct(r.sr))).collect();
         let _ = writeln!(s, "| clean SR | {} |", clean.join(" | "));
     }
+}
+
+/// The guard's detection and false-positive rates.
+fn guard(s: &mut String, a: &Analysis) {
     if !a.guard.is_empty() {
         let _ = writeln!(s, "\n## Entity guard\n\n| model | condition | chunks checked | detection | false positives |\n|---|---|---|---|---|");
         for g in &a.guard {
@@ -248,12 +305,6 @@ fn markdown(a: &Analysis, source: &Path, skipped: &[(usize, String)], conflicts:
             );
         }
     }
-    let _ = writeln!(
-        s,
-        "\nThe t-test and the Wilcoxon test agree on significance at 0.05 in {} of {} comparisons over all tasks.",
-        a.tests_agree, a.tests_compared
-    );
-    s
 }
 
 fn csv(a: &Analysis, dir: &Path) -> Result<()> {
