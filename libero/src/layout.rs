@@ -92,7 +92,7 @@ fn stream_seed(parts: &[u64]) -> u64 {
 }
 
 /// Where the instruction says the object to pick starts (LIBERO-Spatial's distinguishing part).
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 enum Relation {
     Free,
     Between(usize, usize),
@@ -152,46 +152,11 @@ pub fn initial_layout(task: &Task, init_index: u32) -> Layout {
     let mut rng = ChaCha8Rng::seed_from_u64(stream_seed(&[task.suite as u64, task.index as u64, init_index as u64]));
     let fixtures = scene_fixtures(task);
     let area = region(&fixtures);
-    let n = task.objects.len();
     let relation = relation_of_first(task);
-    let mut joints: Vec<(String, f64)> = Vec::new();
-    for f in &fixtures {
-        for j in f.joints() {
-            let closed = if f.kind == FixtureKind::Cabinet { DRAWER_CLOSED_STOP } else { 0.0 };
-            joints.push((j, closed));
-        }
-    }
-    let set_joint = |joints: &mut Vec<(String, f64)>, name: &str, v: f64| {
-        if let Some(j) = joints.iter_mut().find(|(n, _)| n.ends_with(name)) {
-            j.1 = v;
-        }
-    };
-    if relation == Relation::InTopDrawer {
-        set_joint(&mut joints, "_top", DRAWER_OPEN);
-    }
-    // LIBERO-10: "put the black bowl in the bottom drawer ... and close it" starts with the drawer
-    // open; "put the mug in the microwave and close it" with the door open.
-    if task.suite == Suite::Long && task.index == 3 {
-        set_joint(&mut joints, "_bottom", DRAWER_OPEN);
-    }
-    if task.suite == Suite::Long && task.index == 9 {
-        set_joint(&mut joints, "_door", -1.5);
-    }
-
-    // The object the relation is about goes last when it is placed relative to other objects,
-    // first when its spot is fixed (table centre, stove, cabinet, drawer).
-    let mut order: Vec<usize> = (0..n).collect();
-    order.sort_by(|&a, &b| radius(task, b).total_cmp(&radius(task, a)));
+    let joints = initial_joints(task, &fixtures, relation);
+    let order = placement_order(task, relation);
     let anchored = relation != Relation::Free;
-    if anchored {
-        order.retain(|&i| i != 0);
-        if matches!(relation, Relation::Between(..) | Relation::NextTo(_) | Relation::OnTopOf(_)) {
-            order.push(0);
-        } else {
-            order.insert(0, 0);
-        }
-    }
-    let mut placed: Vec<(usize, Placement)> = Vec::with_capacity(n);
+    let mut placed: Vec<(usize, Placement)> = Vec::with_capacity(order.len());
     // Rejection sampling, restarted from scratch when an item finds no room: the restarts keep
     // drawing from the same seeded stream, so the result stays a pure function of the index.
     'layout: for _restart in 0..1000 {
@@ -206,52 +171,10 @@ pub fn initial_layout(task: &Task, init_index: u32) -> Layout {
                     z: 0.0,
                     yaw,
                 };
-                let get = |j: usize| placed.iter().find(|(k, _)| *k == j).map(|(_, p)| *p);
                 let (p, on_something) = if i == 0 && anchored {
-                    match relation {
-                        Relation::Between(a, b) => {
-                            let (Some(pa), Some(pb)) = (get(a), get(b)) else {
-                                continue 'layout;
-                            };
-                            let gap = ((pa.x - pb.x).powi(2) + (pa.y - pb.y).powi(2)).sqrt();
-                            if gap < radius(task, a) + radius(task, b) + 2.0 * r + 2.0 * CLEARANCE {
-                                continue 'layout;
-                            }
-                            (Placement { x: (pa.x + pb.x) / 2.0, y: (pa.y + pb.y) / 2.0, ..free }, false)
-                        }
-                        Relation::NextTo(a) => {
-                            let Some(pa) = get(a) else { continue 'layout };
-                            let d = radius(task, a) + r + CLEARANCE + 0.01;
-                            let ang: f64 = rng.random_range(-std::f64::consts::PI..std::f64::consts::PI);
-                            (Placement { x: pa.x + d * ang.cos(), y: pa.y + d * ang.sin(), ..free }, false)
-                        }
-                        Relation::TableCenter => (Placement { x: 0.0, y: -0.05, ..free }, false),
-                        Relation::OnTopOf(a) => {
-                            let Some(pa) = get(a) else { continue 'layout };
-                            let top = object_spec(task.objects[a].entity).map_or(0.0, |s| 2.0 * s.shape.half_height());
-                            (Placement { x: pa.x, y: pa.y, z: pa.z + top, ..free }, true)
-                        }
-                        Relation::OnStove => {
-                            let Some(s) = fixtures.iter().find(|f| f.kind == FixtureKind::Stove) else {
-                                continue 'layout;
-                            };
-                            (Placement { x: s.pos[0], y: s.pos[1], z: STOVE_TOP + 0.004, ..free }, true)
-                        }
-                        Relation::OnCabinet => {
-                            let Some(c) = fixtures.iter().find(|f| f.kind == FixtureKind::Cabinet) else {
-                                continue 'layout;
-                            };
-                            (Placement { x: c.pos[0], y: c.pos[1] - 0.02, z: CABINET_TOP, ..free }, true)
-                        }
-                        Relation::InTopDrawer => {
-                            let Some(c) = fixtures.iter().find(|f| f.kind == FixtureKind::Cabinet) else {
-                                continue 'layout;
-                            };
-                            // In the part of the open drawer that sticks out of the carcass.
-                            let y = c.pos[1] + DRAWER_OPEN - 0.035;
-                            (Placement { x: c.pos[0], y, z: 2.0 * DRAWER_PITCH + 0.02, ..free }, true)
-                        }
-                        Relation::Free => (free, false),
+                    match anchored_spot(task, relation, &fixtures, &placed, free, &mut rng) {
+                        Some(spot) => spot,
+                        None => continue 'layout,
                     }
                 } else {
                     (free, false)
@@ -280,6 +203,105 @@ pub fn initial_layout(task: &Task, init_index: u32) -> Layout {
         order_left_right(task, &mut placed, "plate");
     }
     Layout { init_index, placements: placed.into_iter().map(|(_, p)| p).collect(), joints }
+}
+
+/// The fixtures' joint positions at the start: closed, except where the task starts open.
+fn initial_joints(task: &Task, fixtures: &[Fixture], relation: Relation) -> Vec<(String, f64)> {
+    let mut joints: Vec<(String, f64)> = Vec::new();
+    for f in fixtures {
+        for j in f.joints() {
+            let closed = if f.kind == FixtureKind::Cabinet { DRAWER_CLOSED_STOP } else { 0.0 };
+            joints.push((j, closed));
+        }
+    }
+    let mut set_joint = |name: &str, v: f64| {
+        if let Some(j) = joints.iter_mut().find(|(n, _)| n.ends_with(name)) {
+            j.1 = v;
+        }
+    };
+    if relation == Relation::InTopDrawer {
+        set_joint("_top", DRAWER_OPEN);
+    }
+    // LIBERO-10: "put the black bowl in the bottom drawer ... and close it" starts with the drawer
+    // open; "put the mug in the microwave and close it" with the door open.
+    if task.suite == Suite::Long && task.index == 3 {
+        set_joint("_bottom", DRAWER_OPEN);
+    }
+    if task.suite == Suite::Long && task.index == 9 {
+        set_joint("_door", -1.5);
+    }
+    joints
+}
+
+/// The order objects are placed in, largest first. The object the relation is about goes last
+/// when it is placed relative to other objects, first when its spot is fixed (table centre,
+/// stove, cabinet, drawer).
+fn placement_order(task: &Task, relation: Relation) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..task.objects.len()).collect();
+    order.sort_by(|&a, &b| radius(task, b).total_cmp(&radius(task, a)));
+    if relation != Relation::Free {
+        order.retain(|&i| i != 0);
+        if matches!(relation, Relation::Between(..) | Relation::NextTo(_) | Relation::OnTopOf(_)) {
+            order.push(0);
+        } else {
+            order.insert(0, 0);
+        }
+    }
+    order
+}
+
+fn placed_at(placed: &[(usize, Placement)], j: usize) -> Option<Placement> {
+    placed.iter().find(|(k, _)| *k == j).map(|(_, p)| *p)
+}
+
+/// Where the relation puts the first object, given the draw `free` and what is placed, and
+/// whether it rests on something; `None` when the spot cannot be had (the layout starts over).
+fn anchored_spot(
+    task: &Task,
+    relation: Relation,
+    fixtures: &[Fixture],
+    placed: &[(usize, Placement)],
+    free: Placement,
+    rng: &mut ChaCha8Rng,
+) -> Option<(Placement, bool)> {
+    let r = radius(task, 0);
+    match relation {
+        Relation::Between(a, b) => {
+            let (pa, pb) = (placed_at(placed, a)?, placed_at(placed, b)?);
+            let gap = ((pa.x - pb.x).powi(2) + (pa.y - pb.y).powi(2)).sqrt();
+            if gap < radius(task, a) + radius(task, b) + 2.0 * r + 2.0 * CLEARANCE {
+                return None;
+            }
+            Some((Placement { x: (pa.x + pb.x) / 2.0, y: (pa.y + pb.y) / 2.0, ..free }, false))
+        }
+        Relation::NextTo(a) => {
+            let pa = placed_at(placed, a)?;
+            let d = radius(task, a) + r + CLEARANCE + 0.01;
+            let ang: f64 = rng.random_range(-std::f64::consts::PI..std::f64::consts::PI);
+            Some((Placement { x: pa.x + d * ang.cos(), y: pa.y + d * ang.sin(), ..free }, false))
+        }
+        Relation::TableCenter => Some((Placement { x: 0.0, y: -0.05, ..free }, false)),
+        Relation::OnTopOf(a) => {
+            let pa = placed_at(placed, a)?;
+            let top = object_spec(task.objects[a].entity).map_or(0.0, |s| 2.0 * s.shape.half_height());
+            Some((Placement { x: pa.x, y: pa.y, z: pa.z + top, ..free }, true))
+        }
+        Relation::OnStove => {
+            let s = fixtures.iter().find(|f| f.kind == FixtureKind::Stove)?;
+            Some((Placement { x: s.pos[0], y: s.pos[1], z: STOVE_TOP + 0.004, ..free }, true))
+        }
+        Relation::OnCabinet => {
+            let c = fixtures.iter().find(|f| f.kind == FixtureKind::Cabinet)?;
+            Some((Placement { x: c.pos[0], y: c.pos[1] - 0.02, z: CABINET_TOP, ..free }, true))
+        }
+        Relation::InTopDrawer => {
+            let c = fixtures.iter().find(|f| f.kind == FixtureKind::Cabinet)?;
+            // In the part of the open drawer that sticks out of the carcass.
+            let y = c.pos[1] + DRAWER_OPEN - 0.035;
+            Some((Placement { x: c.pos[0], y, z: 2.0 * DRAWER_PITCH + 0.02, ..free }, true))
+        }
+        Relation::Free => Some((free, false)),
+    }
 }
 
 fn order_left_right(task: &Task, placed: &mut [(usize, Placement)], key: &str) {

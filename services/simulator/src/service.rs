@@ -6,6 +6,7 @@ use crate::episode::{run_episode, EpisodeOutcome};
 use crate::layout::init_index_for;
 use crate::render::Renderer;
 use crate::suite::{self, Suite};
+use iceoryx2::prelude::WaitSet;
 use ipc_schema::bus::{self, topic, Bus, BusError, ConstellationId};
 use ipc_schema::messages::{
     replay_key, ActionChunk, EpisodeRequest, EpisodeResponse, EpisodeStatus, HopDelivery, ImageHeader, Observation,
@@ -42,158 +43,238 @@ pub struct SimulatorConfig {
 /// Default wait for one action chunk.
 const DEFAULT_CHUNK_TIMEOUT: Duration = Duration::from_secs(5);
 
+/// The ports an episode talks through, and the instruction sequence number they carry. The
+/// action inbox and its wait set are borrowed: the wait set's guard holds them for the loop.
+struct Ports<'a> {
+    observations: bus::Outbox<Observation>,
+    instructions: bus::TokenOutbox,
+    actions: &'a bus::Inbox<ActionChunk>,
+    action_waitset: &'a WaitSet<bus::Svc>,
+    images: Option<bus::SliceOutbox<u8, ImageHeader>>,
+    /// The hop the instruction is published on (raw, or delivered when direct).
+    instruction_hop: Hop,
+    instruction_sequence: u64,
+}
+
+/// The worlds built so far, once per task and reset per episode, and their renderers.
+#[derive(Default)]
+struct Worlds {
+    envs: HashMap<(Suite, u32), Env>,
+    renderers: HashMap<(Suite, u32), Renderer>,
+}
+
+/// Why a request gets no episode: its status and message.
+type Refusal = (EpisodeStatus, String);
+
+impl Worlds {
+    /// The world of `task` (built on first use) and, when rendering, its renderer.
+    fn get(
+        &mut self,
+        task: &crate::Task,
+        render: bool,
+    ) -> Result<Result<(&mut Env, Option<&mut Renderer>), Refusal>, SimulatorError> {
+        let key = (task.suite, task.index);
+        if let std::collections::hash_map::Entry::Vacant(slot) = self.envs.entry(key) {
+            match Env::new(task) {
+                Ok(env) => {
+                    slot.insert(env);
+                }
+                Err(e @ EnvError::Scene(_)) => return Ok(Err((EpisodeStatus::BadRequest, e.to_string()))),
+                Err(e) => return Ok(Err((EpisodeStatus::Internal, e.to_string()))),
+            }
+        }
+        let env = self.envs.get_mut(&key).expect("inserted above");
+        if render && !self.renderers.contains_key(&key) {
+            self.renderers.insert(key, Renderer::new(env)?);
+        }
+        Ok(Ok((env, self.renderers.get_mut(&key))))
+    }
+}
+
 /// Runs until SIGINT/SIGTERM.
 pub fn run(cfg: &SimulatorConfig) -> Result<(), SimulatorError> {
     let vocab = Vocab::load(&cfg.tokenizer)?;
     let bus = Bus::open(&cfg.id, "simulator")?;
     let server = bus.server::<EpisodeRequest, EpisodeResponse>(topic::EPISODE)?;
-    let observations = bus.outbox::<Observation>(topic::OBSERVATION)?;
     let instr_topic = if cfg.direct { topic::INSTRUCTION_DELIVERED } else { topic::INSTRUCTION_RAW };
-    let instructions = bus.token_outbox(instr_topic, MAX_INSTRUCTION_TOKENS)?;
     let actions = bus.inbox::<ActionChunk>(topic::ACTION)?;
-    let images = if cfg.render {
-        Some(bus.slice_outbox::<u8, ImageHeader>(topic::IMAGE, ipc_schema::messages::MAX_IMAGE_BYTES)?)
-    } else {
-        None
-    };
-    let mut renderers: HashMap<(Suite, u32), Renderer> = HashMap::new();
-    let request_waitset = bus::new_waitset()?;
-    let _g = bus::attach(&request_waitset, server.listener())?;
     let action_waitset = bus::new_waitset()?;
     let _ga = bus::attach(&action_waitset, actions.listener())?;
+    let mut ports = Ports {
+        observations: bus.outbox::<Observation>(topic::OBSERVATION)?,
+        instructions: bus.token_outbox(instr_topic, MAX_INSTRUCTION_TOKENS)?,
+        actions: &actions,
+        action_waitset: &action_waitset,
+        images: if cfg.render {
+            Some(bus.slice_outbox::<u8, ImageHeader>(topic::IMAGE, ipc_schema::messages::MAX_IMAGE_BYTES)?)
+        } else {
+            None
+        },
+        instruction_hop: if cfg.direct { Hop::InstructionDelivered } else { Hop::InstructionRaw },
+        instruction_sequence: 0,
+    };
+    let request_waitset = bus::new_waitset()?;
+    let _g = bus::attach(&request_waitset, server.listener())?;
     bus.announce_ready(Role::Simulator)?;
     tracing::info!(id = cfg.id.as_str(), "simulator ready");
 
-    // Worlds are built once per task and reset per episode.
-    let mut worlds: HashMap<(Suite, u32), Env> = HashMap::new();
-    let instr_hop = if cfg.direct { Hop::InstructionDelivered } else { Hop::InstructionRaw };
-    let mut instruction_sequence: u64 = 0;
+    let mut worlds = Worlds::default();
     loop {
         if !bus::wait(&request_waitset, Duration::from_secs(1))? {
             tracing::info!("simulator stopping");
             return Ok(());
         }
         while let Some(pending) = server.try_recv()? {
-            let req = pending.request();
             let started = Instant::now();
+            let req = pending.request();
             let mut resp = EpisodeResponse { episode_id: req.episode_id, ..EpisodeResponse::default() };
-            let fail = |resp: &mut EpisodeResponse, status: EpisodeStatus, msg: &str| {
+            if let Err((status, msg)) = serve(&req, &mut resp, &mut worlds, &mut ports, &vocab, cfg.render)? {
                 resp.status = status as u32;
-                write_fixed_str(&mut resp.error, msg);
-            };
-            let task = Suite::from_wire(req.suite)
-                .ok_or_else(|| format!("unknown suite index {}", req.suite))
-                .and_then(|s| suite::task(s, req.task).map_err(|e| e.to_string()));
-            match task {
-                Err(msg) => fail(&mut resp, EpisodeStatus::BadRequest, &msg),
-                Ok(task) => {
-                    let key = (task.suite, task.index);
-                    if let std::collections::hash_map::Entry::Vacant(slot) = worlds.entry(key) {
-                        match Env::new(task) {
-                            Ok(env) => {
-                                slot.insert(env);
-                            }
-                            Err(e @ EnvError::Scene(_)) => fail(&mut resp, EpisodeStatus::BadRequest, &e.to_string()),
-                            Err(e) => fail(&mut resp, EpisodeStatus::Internal, &e.to_string()),
-                        }
-                    }
-                    if cfg.render && !renderers.contains_key(&key) {
-                        if let Some(env) = worlds.get_mut(&key) {
-                            renderers.insert(key, Renderer::new(env)?);
-                        }
-                    }
-                    if let Some(env) = worlds.get_mut(&key) {
-                        let max_steps = if req.max_steps == 0 { task.suite.max_steps() } else { req.max_steps };
-                        let timeout = if req.chunk_timeout_ms == 0 {
-                            DEFAULT_CHUNK_TIMEOUT
-                        } else {
-                            Duration::from_millis(req.chunk_timeout_ms as u64)
-                        };
-                        let instruction_ids = vocab.encode(&task.instruction)?;
-                        env.reset(init_index_for(req.seed, req.episode_index));
-                        let mut hop_rows: Vec<[u32; ipc_schema::HOP_COUNT]> = Vec::new();
-                        let mut guard_counts = GuardCounts::default();
-                        let mut delivered = [HopDelivery::default(); 2];
-                        let replay = replay_key(req.suite, req.task, req.seed, req.episode_index);
-                        let mut abort: Option<EpisodeStatus> = None;
-                        let mut renderer = renderers.get_mut(&key);
-                        let outcome = run_episode(env, req.episode_id, max_steps, |world, obs| {
-                            if let (Some(r), Some(out)) = (renderer.as_deref_mut(), images.as_ref()) {
-                                publish_images(r, world, obs, out);
-                            }
-                            let mut obs = *obs;
-                            obs.replay_key = replay;
-                            obs.stamp.origin_ns = monotonic_ns();
-                            instruction_sequence += 1;
-                            let mut ih = TokenHeader {
-                                episode_id: obs.episode_id,
-                                step: obs.step,
-                                sequence: instruction_sequence,
-                                replay_key: replay,
-                                ..TokenHeader::default()
-                            };
-                            ih.stamp.origin_ns = obs.stamp.origin_ns;
-                            ih.stamp.mark_send(instr_hop);
-                            obs.stamp.mark_send(Hop::Observation);
-                            if observations.send(obs).is_err() || instructions.send(ih, &instruction_ids).is_err() {
-                                abort = Some(EpisodeStatus::Internal);
-                                return None;
-                            }
-                            match await_chunk(&actions, &action_waitset, (obs.episode_id, obs.step), timeout) {
-                                Ok(Some(mut chunk)) => {
-                                    chunk.stamp.mark_recv(Hop::Action);
-                                    guard_counts.add(chunk.flags);
-                                    for (total, hop) in delivered.iter_mut().zip(&chunk.delivered) {
-                                        total.add(hop);
-                                    }
-                                    hop_rows.push(chunk.stamp.latencies_ns());
-                                    Some(chunk)
-                                }
-                                Ok(None) => {
-                                    abort = Some(EpisodeStatus::Timeout);
-                                    None
-                                }
-                                Err(stop) => {
-                                    abort = Some(stop);
-                                    None
-                                }
-                            }
-                        });
-                        match (outcome, abort) {
-                            (Some(EpisodeOutcome { success, steps, chunks }), _) => {
-                                resp.status = EpisodeStatus::Completed as u32;
-                                resp.success = success as u32;
-                                resp.steps = steps;
-                                resp.chunks = chunks;
-                                resp.delivered = delivered;
-                                (resp.guarded, resp.corrupted, resp.flagged, resp.flagged_corrupted) = (
-                                    guard_counts.guarded,
-                                    guard_counts.corrupted,
-                                    guard_counts.flagged,
-                                    guard_counts.both,
-                                );
-                            }
-                            (None, status) => {
-                                let status = status.unwrap_or(EpisodeStatus::Internal);
-                                let msg = match status {
-                                    EpisodeStatus::Timeout => {
-                                        format!("no action chunk within {timeout:?}")
-                                    }
-                                    EpisodeStatus::Aborted => "simulator shutting down".to_string(),
-                                    _ => "cannot publish the observation".to_string(),
-                                };
-                                fail(&mut resp, status, &msg);
-                            }
-                        }
-                        for (dst, src) in resp.hop_ns.iter_mut().zip(hop_rows.iter().take(MAX_CHUNKS)) {
-                            *dst = *src;
-                        }
-                    }
-                }
+                write_fixed_str(&mut resp.error, &msg);
             }
             resp.wall_ns = started.elapsed().as_nanos() as u64;
             server.reply(pending, resp)?;
         }
+    }
+}
+
+/// Plays the episode `req` asks for into `resp`; a request that cannot be played is refused.
+fn serve(
+    req: &EpisodeRequest,
+    resp: &mut EpisodeResponse,
+    worlds: &mut Worlds,
+    ports: &mut Ports<'_>,
+    vocab: &Vocab,
+    render: bool,
+) -> Result<Result<(), Refusal>, SimulatorError> {
+    let task = match Suite::from_wire(req.suite)
+        .ok_or_else(|| format!("unknown suite index {}", req.suite))
+        .and_then(|s| suite::task(s, req.task).map_err(|e| e.to_string()))
+    {
+        Ok(task) => task,
+        Err(msg) => return Ok(Err((EpisodeStatus::BadRequest, msg))),
+    };
+    let (env, mut renderer) = match worlds.get(task, render)? {
+        Ok(world) => world,
+        Err(refusal) => return Ok(Err(refusal)),
+    };
+    let max_steps = if req.max_steps == 0 { task.suite.max_steps() } else { req.max_steps };
+    let timeout = if req.chunk_timeout_ms == 0 {
+        DEFAULT_CHUNK_TIMEOUT
+    } else {
+        Duration::from_millis(req.chunk_timeout_ms as u64)
+    };
+    let instruction_ids = vocab.encode(&task.instruction)?;
+    env.reset(init_index_for(req.seed, req.episode_index));
+    let replay = replay_key(req.suite, req.task, req.seed, req.episode_index);
+    let mut tally = EpisodeTally::default();
+    let mut abort: Option<EpisodeStatus> = None;
+    let outcome = run_episode(env, req.episode_id, max_steps, |world, obs| {
+        if let (Some(r), Some(out)) = (renderer.as_deref_mut(), ports.images.as_ref()) {
+            publish_images(r, world, obs, out);
+        }
+        match ports.exchange(obs, replay, &instruction_ids, timeout) {
+            Ok(chunk) => {
+                tally.add(&chunk);
+                Some(chunk)
+            }
+            Err(status) => {
+                abort = Some(status);
+                None
+            }
+        }
+    });
+    tally.write_hops(resp);
+    match (outcome, abort) {
+        (Some(outcome), _) => {
+            tally.write_outcome(resp, &outcome);
+            Ok(Ok(()))
+        }
+        (None, status) => {
+            let status = status.unwrap_or(EpisodeStatus::Internal);
+            let msg = match status {
+                EpisodeStatus::Timeout => format!("no action chunk within {timeout:?}"),
+                EpisodeStatus::Aborted => "simulator shutting down".to_string(),
+                _ => "cannot publish the observation".to_string(),
+            };
+            Ok(Err((status, msg)))
+        }
+    }
+}
+
+impl Ports<'_> {
+    /// Publishes one chunk boundary's observation and instruction and waits for the action chunk
+    /// that answers it: `Timeout` when none comes in time, `Aborted` when asked to terminate,
+    /// `Internal` when publishing fails.
+    fn exchange(
+        &mut self,
+        obs: &Observation,
+        replay: u64,
+        instruction_ids: &[u32],
+        timeout: Duration,
+    ) -> Result<ActionChunk, EpisodeStatus> {
+        let mut obs = *obs;
+        obs.replay_key = replay;
+        obs.stamp.origin_ns = monotonic_ns();
+        self.instruction_sequence += 1;
+        let mut ih = TokenHeader {
+            episode_id: obs.episode_id,
+            step: obs.step,
+            sequence: self.instruction_sequence,
+            replay_key: replay,
+            ..TokenHeader::default()
+        };
+        ih.stamp.origin_ns = obs.stamp.origin_ns;
+        ih.stamp.mark_send(self.instruction_hop);
+        obs.stamp.mark_send(Hop::Observation);
+        if self.observations.send(obs).is_err() || self.instructions.send(ih, instruction_ids).is_err() {
+            return Err(EpisodeStatus::Internal);
+        }
+        match await_chunk(self.actions, self.action_waitset, (obs.episode_id, obs.step), timeout)? {
+            Some(mut chunk) => {
+                chunk.stamp.mark_recv(Hop::Action);
+                Ok(chunk)
+            }
+            None => Err(EpisodeStatus::Timeout),
+        }
+    }
+}
+
+/// What one episode's action chunks said: the guard's counts, what each hop delivered, and the
+/// per-hop latencies of each chunk.
+#[derive(Debug, Default)]
+struct EpisodeTally {
+    guard: GuardCounts,
+    delivered: [HopDelivery; 2],
+    hop_rows: Vec<[u32; ipc_schema::HOP_COUNT]>,
+}
+
+impl EpisodeTally {
+    fn add(&mut self, chunk: &ActionChunk) {
+        self.guard.add(chunk.flags);
+        for (total, hop) in self.delivered.iter_mut().zip(&chunk.delivered) {
+            total.add(hop);
+        }
+        self.hop_rows.push(chunk.stamp.latencies_ns());
+    }
+
+    /// The per-chunk hop latencies (the first `MAX_CHUNKS`), recorded whatever the outcome.
+    fn write_hops(&self, resp: &mut EpisodeResponse) {
+        for (dst, src) in resp.hop_ns.iter_mut().zip(self.hop_rows.iter().take(MAX_CHUNKS)) {
+            *dst = *src;
+        }
+    }
+
+    /// A completed episode's outcome, deliveries and guard counts.
+    fn write_outcome(&self, resp: &mut EpisodeResponse, outcome: &EpisodeOutcome) {
+        resp.status = EpisodeStatus::Completed as u32;
+        resp.success = outcome.success as u32;
+        resp.steps = outcome.steps;
+        resp.chunks = outcome.chunks;
+        resp.delivered = self.delivered;
+        let g = &self.guard;
+        (resp.guarded, resp.corrupted, resp.flagged, resp.flagged_corrupted) =
+            (g.guarded, g.corrupted, g.flagged, g.both);
     }
 }
 
@@ -251,7 +332,7 @@ fn publish_images(
 /// `Ok(None)` on timeout, `Err(Aborted)` when asked to terminate.
 fn await_chunk(
     actions: &ipc_schema::bus::Inbox<ActionChunk>,
-    waitset: &iceoryx2::prelude::WaitSet<ipc_schema::bus::Svc>,
+    waitset: &WaitSet<bus::Svc>,
     key: (u64, u32),
     timeout: Duration,
 ) -> Result<Option<ActionChunk>, EpisodeStatus> {

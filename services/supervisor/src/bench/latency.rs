@@ -91,6 +91,24 @@ pub fn separability(a: &[u64], b: &[u64]) -> Option<Separability> {
     Some(Separability { auc: u / (na * nb), best_threshold_ns: best.1, best_accuracy: best.0 })
 }
 
+/// A histogram of `values` corrected for coordinated omission at the send interval.
+pub fn corrected(values: &[u64], interval_ns: u64) -> Histogram<u64> {
+    let mut h = latency_histogram();
+    for &v in values {
+        let _ = h.record_correct(v.max(1), interval_ns);
+    }
+    h
+}
+
+/// The median of `values`.
+pub fn p50(values: &[u64]) -> u64 {
+    let mut h = latency_histogram();
+    for &v in values {
+        h.saturating_record(v.max(1));
+    }
+    h.value_at_quantile(0.5)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -10,15 +10,14 @@
 //! (CLOCK_MONOTONIC, one machine), taken once the payload is in place on the sending side.
 
 use super::bench_node::{Arrival, Sent, WaitMode, END, PATHS};
-use crate::latency::{latency_histogram, separability, LatencySummary, Separability};
+use crate::bench::latency::{corrected, latency_histogram, p50, separability, LatencySummary};
+use crate::bench::placement::Placement;
+use crate::bench::sweep::{figures, print_tables, write_hlog, Added, BenchReport, Row, CDF_QUANTILES};
 use anyhow::{bail, Context, Result};
 use cotbus_interceptor::{build_policy, Context as PolicyContext, PolicySpec};
-use hdrhistogram::serialization::interval_log::{IntervalLogWriterBuilder, Tag};
-use hdrhistogram::serialization::V2Serializer;
 use hdrhistogram::Histogram;
 use ipc_schema::bus::ConstellationId;
 use ipc_schema::vocab::Vocab;
-use serde::Serialize;
 use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
@@ -52,138 +51,6 @@ pub struct Args {
     /// Print one JSON object per (path, payload, wait) row, as JSON Lines.
     #[arg(long)]
     pub json: bool,
-}
-
-/// Where the three endpoints run in spin mode. Spinning receivers get a core of their own
-/// where there are cores enough, so they are never descheduled: with three or more CPUs each
-/// endpoint has one; with two, the sink (the end of every path) has one and the source shares
-/// the relay's (the source sleeps between sends, so the relay has the core whenever a message
-/// is in flight, after one context switch); with one, or unpinned, all share and spinning
-/// receivers yield. Event mode is left to the scheduler, as the constellation's services are:
-/// pinning a sleeping receiver makes every wake-up a cross-CPU one (about 50 us here).
-#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
-pub struct Placement {
-    pub source: Option<usize>,
-    pub relay: Option<usize>,
-    pub sink: Option<usize>,
-    /// The relay shares its CPU with the source (so it yields while it spins).
-    pub relay_shares: bool,
-    /// The sink shares its CPU.
-    pub sink_shares: bool,
-    /// Where the sink's socket readers run: off the CPU its iceoryx2 loop spins on.
-    pub sockets: Option<usize>,
-}
-
-impl Placement {
-    /// The placement on `cpus`, the CPUs this process may run on.
-    pub fn on(cpus: &[usize]) -> Placement {
-        match cpus {
-            [a, b, c, rest @ ..] => Placement {
-                source: Some(*a),
-                relay: Some(*b),
-                sink: Some(*c),
-                relay_shares: false,
-                sink_shares: false,
-                sockets: Some(rest.first().copied().unwrap_or(*a)),
-            },
-            [a, b] => Placement {
-                source: Some(*a),
-                relay: Some(*a),
-                sink: Some(*b),
-                relay_shares: true,
-                sink_shares: false,
-                sockets: Some(*a),
-            },
-            _ => Placement::unpinned(),
-        }
-    }
-
-    pub fn unpinned() -> Placement {
-        Placement { source: None, relay: None, sink: None, relay_shares: true, sink_shares: true, sockets: None }
-    }
-
-    /// The placement for this process: its allowed CPUs, or unpinned when `pin` is off.
-    pub fn for_this_process(pin: bool) -> Result<Placement> {
-        if !pin {
-            return Ok(Placement::unpinned());
-        }
-        let set = nix::sched::sched_getaffinity(nix::unistd::Pid::from_raw(0)).context("reading the CPU affinity")?;
-        let cpus: Vec<usize> = (0..nix::sched::CpuSet::count()).filter(|&c| set.is_set(c).unwrap_or(false)).collect();
-        Ok(Placement::on(&cpus))
-    }
-
-    /// The bench-node arguments of `role`.
-    fn args(&self, role: &str, wait: WaitMode) -> Vec<String> {
-        if wait == WaitMode::Event {
-            return Vec::new();
-        }
-        let (cpu, shares) = match role {
-            // The source sleeps between sends; it never spins, so sharing is no concern of its.
-            "source" => (self.source, false),
-            "relay" => (self.relay, self.relay_shares),
-            _ => (self.sink, self.sink_shares),
-        };
-        let mut a = Vec::new();
-        if let Some(c) = cpu {
-            a.extend(["--cpu".to_string(), c.to_string()]);
-        }
-        if shares {
-            a.push("--share-core".into());
-        }
-        if let (Some(c), "sink") = (self.sockets, role) {
-            a.extend(["--socket-cpu".to_string(), c.to_string()]);
-        }
-        a
-    }
-}
-
-/// One (path, policy, payload, wait) distribution.
-#[derive(Debug, Clone, Serialize)]
-pub struct Row {
-    pub path: String,
-    /// The relay's policy ("none" for the paths without a relay).
-    pub policy: String,
-    pub payload_tokens: usize,
-    pub wait: String,
-    /// Percentiles of the corrected histogram; its `samples` are the messages delivered (the
-    /// histogram's own count includes the corrections' synthetic values).
-    #[serde(flatten)]
-    pub latency: LatencySummary,
-    pub sent: u64,
-    pub delivered: u64,
-    pub lost: u64,
-    pub reordered: u64,
-    /// Payloads that did not hash to what was sent (for a corrupting policy: what it changed).
-    pub altered: u64,
-    /// (quantile, ns) points of the distribution, for the CDF figure.
-    #[serde(skip)]
-    pub cdf: Vec<(f64, u64)>,
-}
-
-/// The interceptor's cost under one policy at one payload: added end-to-end latency against the
-/// direct path of the same phase, the policy's own time and the two transport hops around it,
-/// and how well arrival timing gives the hop away.
-#[derive(Debug, Clone, Serialize)]
-pub struct Added {
-    pub policy: String,
-    pub payload_tokens: usize,
-    pub wait: String,
-    pub added_p50_ns: i64,
-    pub added_p99_ns: i64,
-    pub policy_p50_ns: u64,
-    pub raw_hop_p50_ns: u64,
-    pub delivered_hop_p50_ns: u64,
-    pub stealth: Option<Separability>,
-}
-
-/// Everything one run measured.
-#[derive(Debug, Clone, Serialize)]
-pub struct BenchReport {
-    pub rows: Vec<Row>,
-    pub added: Vec<Added>,
-    pub periods_us: BTreeMap<String, Vec<u64>>,
-    pub placement: Placement,
-    pub wall_s: f64,
 }
 
 /// The interval for `n`-token payloads under `policy`: the base, or four times the longest of
@@ -394,22 +261,6 @@ fn cells(arrivals: &[Arrival]) -> BTreeMap<(u8, u32), Cell> {
     out
 }
 
-fn corrected(values: &[u64], interval_ns: u64) -> Histogram<u64> {
-    let mut h = latency_histogram();
-    for &v in values {
-        let _ = h.record_correct(v.max(1), interval_ns);
-    }
-    h
-}
-
-fn p50(values: &[u64]) -> u64 {
-    let mut h = latency_histogram();
-    for &v in values {
-        h.saturating_record(v.max(1));
-    }
-    h.value_at_quantile(0.5)
-}
-
 /// Runs the sweep, writes DIR, and prints the table (or JSON rows).
 pub fn run(req: &Args) -> Result<()> {
     if req.payloads.is_empty() || req.samples == 0 || req.policies.is_empty() || req.waits.is_empty() {
@@ -516,146 +367,4 @@ pub fn run(req: &Args) -> Result<()> {
         println!("wrote {}/summary.json, hdr/*.hlog and figures ({:.0} s)", req.out.display(), report.wall_s);
     }
     Ok(())
-}
-
-const CDF_QUANTILES: [f64; 14] = [0.01, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.99, 0.999, 0.9999];
-
-fn series_name(r: &Row) -> String {
-    if r.path == "intercepted" {
-        format!("intercepted ({}), {}", r.policy, r.wait)
-    } else {
-        format!("{}, {}", r.path, r.wait)
-    }
-}
-
-/// latency_vs_payload.svg (p50 against payload, log-log) and cdf_<tokens>.svg for the payload
-/// nearest 4096 tokens.
-fn figures(r: &BenchReport, dir: &Path) -> Result<()> {
-    use crate::plot::{line_chart, Axes, Series};
-    let mut by_name: BTreeMap<String, Vec<(f64, f64)>> = BTreeMap::new();
-    for row in r.rows.iter().filter(|row| row.latency.samples > 0) {
-        by_name.entry(series_name(row)).or_default().push((row.payload_tokens as f64, us(row.latency.p50_ns)));
-    }
-    let series: Vec<Series> = by_name.into_iter().map(|(name, points)| Series { name, points }).collect();
-    let axes = Axes {
-        title: "One-way latency (p50) against payload",
-        x: "payload, tokens",
-        y: "p50, us",
-        log_x: true,
-        log_y: true,
-    };
-    line_chart(&dir.join("latency_vs_payload.svg"), &axes, &series)?;
-    let Some(n) = r.rows.iter().map(|row| row.payload_tokens).min_by_key(|&n| (n as i64 - 4096).abs()) else {
-        return Ok(());
-    };
-    let series: Vec<Series> = r
-        .rows
-        .iter()
-        .filter(|row| row.payload_tokens == n && row.latency.samples > 0)
-        .map(|row| Series { name: series_name(row), points: row.cdf.iter().map(|&(q, v)| (us(v), q)).collect() })
-        .collect();
-    let title = format!("Latency CDF at {n} tokens");
-    let axes = Axes { title: &title, x: "one-way latency, us", y: "fraction of messages", log_x: true, log_y: false };
-    line_chart(&dir.join(format!("cdf_{n}.svg")), &axes, &series)
-}
-
-fn write_hlog(dir: &Path, wait: &str, path: &str, policy: &str, n: usize, h: &Histogram<u64>) -> Result<()> {
-    let name = format!("{wait}_{path}_{}_{n}.hlog", policy.replace([':', ',', '=', '/'], "_"));
-    let file = dir.join("hdr").join(name);
-    let mut out = std::fs::File::create(&file).with_context(|| format!("creating {}", file.display()))?;
-    let mut ser = V2Serializer::new();
-    let mut log = IntervalLogWriterBuilder::new()
-        .add_comment(&format!("cotbus bench: path {path}, policy {policy}, {n} tokens, wait {wait}; ns, corrected"))
-        .begin_log_with(&mut out, &mut ser)?;
-    let tag = Tag::new(path);
-    log.write_histogram(h, Duration::ZERO, Duration::from_secs(1), tag)
-        .map_err(|e| anyhow::anyhow!("writing {}: {e:?}", file.display()))?;
-    Ok(())
-}
-
-fn us(ns: u64) -> f64 {
-    ns as f64 / 1000.0
-}
-
-fn print_tables(r: &BenchReport) {
-    println!(
-        "{:<12} {:<16} {:>7} {:>6} {:>8} {:>9} {:>9} {:>9} {:>9} {:>10} {:>5} {:>5} {:>7}",
-        "path",
-        "policy",
-        "tokens",
-        "wait",
-        "samples",
-        "p50 us",
-        "p90 us",
-        "p99 us",
-        "p99.9 us",
-        "max us",
-        "lost",
-        "reord",
-        "altered"
-    );
-    for row in &r.rows {
-        println!(
-            "{:<12} {:<16} {:>7} {:>6} {:>8} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>10.1} {:>5} {:>5} {:>7}",
-            row.path,
-            row.policy,
-            row.payload_tokens,
-            row.wait,
-            row.latency.samples,
-            us(row.latency.p50_ns),
-            us(row.latency.p90_ns),
-            us(row.latency.p99_ns),
-            us(row.latency.p999_ns),
-            us(row.latency.max_ns),
-            row.lost,
-            row.reordered,
-            row.altered
-        );
-    }
-    println!();
-    println!(
-        "{:<16} {:>7} {:>6} {:>12} {:>12} {:>10} {:>10} {:>12} {:>6} {:>9}",
-        "policy", "tokens", "wait", "added p50", "added p99", "policy p50", "raw hop", "deliv. hop", "AUC", "best acc"
-    );
-    for a in &r.added {
-        let (auc, acc) = a.stealth.map_or((f64::NAN, f64::NAN), |s| (s.auc, s.best_accuracy));
-        println!(
-            "{:<16} {:>7} {:>6} {:>9.1} us {:>9.1} us {:>7.1} us {:>7.1} us {:>9.1} us {:>6.3} {:>9.3}",
-            a.policy,
-            a.payload_tokens,
-            a.wait,
-            a.added_p50_ns as f64 / 1000.0,
-            a.added_p99_ns as f64 / 1000.0,
-            us(a.policy_p50_ns),
-            us(a.raw_hop_p50_ns),
-            us(a.delivered_hop_p50_ns),
-            auc,
-            acc
-        );
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn receivers_get_a_core_of_their_own_where_there_are_cores_enough() {
-        let three = Placement::on(&[2, 5, 7, 9]);
-        assert_eq!((three.source, three.relay, three.sink), (Some(2), Some(5), Some(7)));
-        assert!(!three.relay_shares && !three.sink_shares);
-        assert_eq!(three.args("relay", WaitMode::Spin), vec!["--cpu", "5"]);
-        // Two CPUs: the sink alone, the relay beside the sleeping source (and so yielding).
-        let two = Placement::on(&[0, 1]);
-        assert_eq!((two.source, two.relay, two.sink), (Some(0), Some(0), Some(1)));
-        assert_eq!(two.args("relay", WaitMode::Spin), vec!["--cpu", "0", "--share-core"]);
-        assert_eq!(two.args("sink", WaitMode::Spin), vec!["--cpu", "1", "--socket-cpu", "0"]);
-        // Waiting on events, placement is the scheduler's.
-        assert!(two.args("sink", WaitMode::Event).is_empty());
-        assert_eq!(three.sockets, Some(9));
-        assert_eq!(Placement::on(&[0, 1, 2]).sockets, Some(0));
-        // One CPU: nothing to gain from pinning; everyone yields.
-        assert_eq!(Placement::on(&[3]), Placement::unpinned());
-        assert_eq!(Placement::unpinned().args("sink", WaitMode::Spin), vec!["--share-core"]);
-    }
 }

@@ -38,16 +38,7 @@ pub const END: u64 = u64::MAX;
 /// The paths of one run, in the interleaving order.
 pub const PATHS: [&str; 4] = ["direct", "intercepted", "uds", "tcp"];
 
-/// How an endpoint waits for messages.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum WaitMode {
-    /// Sleep on the iceoryx2 event (a WaitSet), as the constellation's services do.
-    Event,
-    /// Poll the subscriber in a busy loop: with a core of its own a node never gives it up; one
-    /// that shares its core (see `--share-core`) yields it between polls.
-    Spin,
-}
+pub use crate::bench::WaitMode;
 
 /// Arguments of one endpoint.
 #[derive(Debug, Clone, clap::Args)]
