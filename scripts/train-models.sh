@@ -10,7 +10,7 @@
 #     reads the reasoner's CoT and must act right where it differs); the next actor is the
 #     previous one fine-tuned on the demonstrations and every DAgger round so far. (A first
 #     round's actor trained from scratch instead, for 8000 steps, on 60 states a task, took
-#     5.7 h in all and scored 72.5 % on the check; docs/dev/progress.md.)
+#     5.7 h in all and scored 72.5 % on the check; docs/dev/log.md.)
 #  5. Polish: the last round's actor fine-tuned once more on the same data; the last actor ships.
 #     SCHEDULE orders steps 4 and 5, a word a stage, each fine-tuning the latest actor:
 #     "dagger" on a new round it drives, "polish" on the data so far; "dagger:SUITE" or
@@ -26,7 +26,7 @@
 #     moving average of its weights (3000 steps left it at 1.5 % clean, 9000 at 62.2 %).
 # Steps and data sizes are the defaults below; override them with the variables. The actors read
 # the part slots (drawer handles) from their first step. The weights shipped before 2026-12-18
-# came another way (a lineage whose expert changed under it; docs/dev/progress.md).
+# came another way (a lineage whose expert changed under it; docs/dev/log.md).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
