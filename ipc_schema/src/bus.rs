@@ -49,6 +49,8 @@ pub type Iceoryx2Error = Box<dyn std::error::Error + Send + Sync + 'static>;
 pub enum BusError {
     #[error("invalid constellation id {0:?}: use 1-24 characters from a-z, 0-9 and '-'")]
     InvalidId(String),
+    #[error("constellation id {0:?} is reserved (the names of the runtime directory's folders); pick another")]
+    ReservedId(String),
     #[error("cannot create the iceoryx2 node {node}: {source}")]
     Node {
         node: String,
@@ -101,21 +103,27 @@ fn err_wait(e: impl std::error::Error + Send + Sync + 'static) -> BusError {
     BusError::Wait(Box::new(e))
 }
 
+/// Ids no constellation may have: the runtime directory's own folders.
+pub const RESERVED_IDS: &[&str] = &["state", "logs", "keys"];
+
 /// The name of one constellation; everything it creates in shared memory is keyed by it.
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub struct ConstellationId(String);
 
 impl ConstellationId {
-    /// Validates an id: 1-24 characters of `a-z`, `0-9`, `-` (it becomes part of file names).
+    /// Validates an id: 1-24 characters of `a-z`, `0-9`, `-` (it becomes part of file names, so
+    /// no separators and no dots), not one of the [`RESERVED_IDS`].
     pub fn new(id: &str) -> Result<Self, BusError> {
         let ok = !id.is_empty()
             && id.len() <= 24
             && id.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-');
-        if ok {
-            Ok(Self(id.to_string()))
-        } else {
-            Err(BusError::InvalidId(id.to_string()))
+        if !ok {
+            return Err(BusError::InvalidId(id.to_string()));
         }
+        if RESERVED_IDS.contains(&id) {
+            return Err(BusError::ReservedId(id.to_string()));
+        }
+        Ok(Self(id.to_string()))
     }
 
     /// The id as text.

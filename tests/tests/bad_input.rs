@@ -69,7 +69,7 @@ fn an_attached_run_notices_its_constellation_is_gone_and_down_stale_cleans_up() 
     let _w = Watchdog::arm("attached run", Duration::from_secs(120));
     let id = unique_id("attached");
     let mut up = cotbus().args(["up", "--id", id.as_str()]).stdout(Stdio::null()).spawn().unwrap();
-    let state = PathBuf::from(format!("/tmp/cotbus/{}/state.json", id.as_str()));
+    let state = cotbus_supervisor::runtime::state_path(id.as_str()).join("state.json");
     // Up once its state names four services that run.
     let services = loop {
         assert!(up.try_wait().unwrap().is_none(), "cotbus up exited");

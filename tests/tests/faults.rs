@@ -108,7 +108,8 @@ fn report_json(out: &Path) -> String {
 /// The state files of the constellations `supervisor` runs: (id, service name -> pid, restarts).
 fn constellations_of(supervisor: u32) -> Vec<(String, BTreeMap<String, u32>, u32)> {
     let mut found = Vec::new();
-    for entry in std::fs::read_dir("/tmp/cotbus").into_iter().flatten().flatten() {
+    let states = cotbus_supervisor::runtime::root().join("state");
+    for entry in std::fs::read_dir(states).into_iter().flatten().flatten() {
         let Ok(text) = std::fs::read_to_string(entry.path().join("state.json")) else { continue };
         let Ok(state) = serde_json::from_str::<serde_json::Value>(&text) else { continue };
         if state["supervisor_pid"].as_u64() == Some(supervisor as u64) {
@@ -162,7 +163,7 @@ fn assert_nothing_left(ids: &[String]) {
             .filter(|n| n.starts_with(&prefix))
             .collect();
         assert!(left.is_empty(), "constellation {id} left {left:?} in /dev/shm");
-        assert!(!Path::new(&format!("/tmp/cotbus/{id}")).exists(), "constellation {id} left its state folder");
+        assert!(!cotbus_supervisor::runtime::state_path(id).exists(), "constellation {id} left its state folder");
         assert!(!Path::new(&format!("/tmp/iceoryx2/cotbus-{id}")).exists(), "constellation {id} left iceoryx2 files");
     }
 }

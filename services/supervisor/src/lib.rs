@@ -19,4 +19,4 @@ pub mod operate;
 pub use analyse::{plot, report, stats};
 pub use bench::latency;
 pub use lab::collect;
-pub use operate::{config, constellation, control, episodes, provenance};
+pub use operate::{config, constellation, control, episodes, provenance, runtime};

@@ -1,6 +1,6 @@
 //! `cotbus down`: stop a constellation started by `cotbus up`.
 
-use crate::constellation::{pid_alive, reap_stale, running_state, stale_ids};
+use crate::constellation::{reap_stale, running_state, stale_ids};
 use anyhow::{bail, Result};
 use ipc_schema::bus::ConstellationId;
 use std::time::{Duration, Instant};
@@ -49,11 +49,18 @@ pub fn stop(id: &str) -> Result<()> {
         }
         bail!("no constellation {} is up", id.as_str())
     };
-    nix::sys::signal::kill(nix::unistd::Pid::from_raw(state.supervisor_pid as i32), nix::sys::signal::Signal::SIGTERM)?;
+    let Some(supervisor) = state.signallable_supervisor() else {
+        bail!(
+            "constellation {} is supervised by pid {}, which is not a `cotbus` process; stop it from there",
+            id.as_str(),
+            state.supervisor_pid
+        )
+    };
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(supervisor as i32), nix::sys::signal::Signal::SIGTERM)?;
     let deadline = Instant::now() + Duration::from_secs(15);
-    while pid_alive(state.supervisor_pid) {
+    while state.supervisor_runs() {
         if Instant::now() > deadline {
-            bail!("supervisor {} did not stop within 15 s", state.supervisor_pid);
+            bail!("supervisor {supervisor} did not stop within 15 s");
         }
         std::thread::sleep(Duration::from_millis(50));
     }

@@ -77,8 +77,9 @@ pub struct ConstellationConfig {
     pub llm: Option<LlmConfig>,
     /// The simulator publishes camera images on `image` (offscreen rendering, EGL).
     pub render: bool,
-    /// Where each service writes its log (`<log_dir>/<id>/<service>.log`).
-    pub log_dir: PathBuf,
+    /// Where each service writes its log (`<log_dir>/<id>/<service>.log`); by default the
+    /// private runtime directory's `logs/` (see `runtime`).
+    pub log_dir: Option<PathBuf>,
     pub restart: RestartConfig,
 }
 
@@ -95,7 +96,7 @@ impl Default for ConstellationConfig {
             render: false,
             guard: Guard::None,
             llm: None,
-            log_dir: PathBuf::from("/tmp/cotbus/logs"),
+            log_dir: None,
             restart: RestartConfig::default(),
         }
     }

@@ -1,6 +1,7 @@
 //! Starting, watching, restarting and stopping the four service processes of one constellation.
 
 use crate::config::{ConstellationConfig, RestartPolicy, Topology};
+use crate::runtime::ProcessIdentity;
 use anyhow::{bail, Context, Result};
 use ipc_schema::bus::{topic, Bus, ConstellationId};
 use ipc_schema::names::{ActorKind, ReasonerKind};
@@ -27,6 +28,10 @@ pub struct StateFile {
     #[serde(default = "default_reasoner")]
     pub reasoner: ReasonerKind,
     pub topology: Topology,
+    /// The supervisor as it ran when it wrote this: nothing is signalled on the strength of a
+    /// pid alone (the kernel reuses pids; a file may be planted).
+    #[serde(default)]
+    pub supervisor: Option<ProcessIdentity>,
     pub services: Vec<ServiceState>,
     /// Whether every service announced its ports (false while starting up: the pids are written
     /// first, so a successor can clean up after a supervisor killed during start-up).
@@ -46,18 +51,49 @@ pub struct ServiceState {
     pub started_unix: u64,
     pub restarts: u32,
     pub log: PathBuf,
+    /// The service's process (its start time, and the binary it was started as).
+    #[serde(default)]
+    pub identity: Option<ProcessIdentity>,
 }
 
-/// Folder of a constellation's state file.
+/// Folder of a constellation's state file (in the private runtime directory).
 pub fn state_dir(id: &ConstellationId) -> PathBuf {
-    PathBuf::from(format!("/tmp/cotbus/{}", id.as_str()))
+    crate::runtime::state_path(id.as_str())
 }
 
-/// Reads the state file of a constellation that is up: its supervisor alive, its services ready.
-pub fn running_state(id: &ConstellationId) -> Option<StateFile> {
+fn read_state(id: &ConstellationId) -> Option<StateFile> {
     let text = std::fs::read_to_string(state_dir(id).join("state.json")).ok()?;
-    let state: StateFile = serde_json::from_str(&text).ok()?;
-    (state.ready && pid_alive(state.supervisor_pid)).then_some(state)
+    serde_json::from_str(&text).ok()
+}
+
+impl StateFile {
+    /// Whether the supervisor that wrote this still runs: the same process, not a pid reused.
+    pub fn supervisor_runs(&self) -> bool {
+        self.supervisor.as_ref().is_some_and(|p| p.pid == self.supervisor_pid && p.is_running())
+    }
+
+    /// The supervisor's pid, when it runs and is the `cotbus` binary: the only process `cotbus
+    /// down` signals.
+    pub fn signallable_supervisor(&self) -> Option<u32> {
+        let p = self.supervisor.as_ref()?;
+        (self.supervisor_runs() && p.exe.file_name().is_some_and(|n| n == "cotbus")).then_some(p.pid)
+    }
+}
+
+impl ServiceState {
+    /// The service's pid, when the process recorded runs and is the cotbus service binary of
+    /// this entry: the only processes a clean-up signals.
+    pub fn signallable(&self) -> Option<u32> {
+        let p = self.identity.as_ref()?;
+        let binary = p.exe.file_name().is_some_and(|n| n == self.name.as_str());
+        let service = Role::ALL.iter().any(|r| r.binary() == self.name);
+        (binary && service && p.pid == self.pid && p.is_running()).then_some(p.pid)
+    }
+}
+
+/// Reads the state file of a constellation that is up: its supervisor running, its services ready.
+pub fn running_state(id: &ConstellationId) -> Option<StateFile> {
+    read_state(id).filter(|state| state.ready && state.supervisor_runs())
 }
 
 /// Whether a process exists.
@@ -78,6 +114,7 @@ struct Service {
     /// When the restarts inside the intensity window happened.
     recent_restarts: VecDeque<Instant>,
     log: PathBuf,
+    identity: Option<ProcessIdentity>,
 }
 
 /// A running constellation owned by this process.
@@ -138,8 +175,8 @@ impl Constellation {
         // any still run, then its shared memory and state.
         reap_stale(&id);
         let cot_policy = cotbus_interceptor::PolicySpec::parse(&cfg.policy)?.to_short();
-        let log_dir = cfg.log_dir.join(id.as_str());
-        std::fs::create_dir_all(&log_dir).with_context(|| format!("cannot create log folder {}", log_dir.display()))?;
+        let log_dir = crate::runtime::log_dir(id.as_str(), cfg.log_dir.as_deref())?;
+        crate::runtime::state_dir(id.as_str())?;
         let bus = Bus::open(&id, "supervisor")?;
         let lifecycle = bus.listener(topic::LIFECYCLE)?;
         let mut c = Constellation {
@@ -238,11 +275,7 @@ impl Constellation {
     fn spawn(&self, role: Role, restarts: u32) -> Result<Service> {
         let bin = self.bin_dir.join(role.binary());
         let log = self.log_dir.join(format!("{}.log", role.name()));
-        let out = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&log)
-            .with_context(|| format!("cannot open log {}", log.display()))?;
+        let out = crate::runtime::open_append(&log).context("opening a service log")?;
         let err = out.try_clone()?;
         let mut cmd = Command::new(&bin);
         cmd.args(self.args(role)).stdin(Stdio::null()).stdout(out).stderr(err);
@@ -262,7 +295,11 @@ impl Constellation {
         }
         let child = cmd.spawn().with_context(|| format!("cannot start {}", bin.display()))?;
         tracing::info!(service = role.name(), pid = child.id(), "started");
-        Ok(Service { role, child, started_unix: unix_now(), restarts, recent_restarts: VecDeque::new(), log })
+        // The child may not have exec'd yet: its start time is already its own, its executable
+        // is the binary it was started as.
+        let identity = ProcessIdentity::of(child.id())
+            .map(|p| ProcessIdentity { exe: bin.canonicalize().unwrap_or_else(|_| bin.clone()), ..p });
+        Ok(Service { role, child, started_unix: unix_now(), restarts, recent_restarts: VecDeque::new(), log, identity })
     }
 
     /// Waits until every role in `roles` announced itself on the lifecycle event.
@@ -371,6 +408,7 @@ impl Constellation {
             actor: self.cfg.actor,
             reasoner: self.cfg.reasoner,
             topology: self.cfg.topology,
+            supervisor: ProcessIdentity::of(std::process::id()),
             services: self
                 .services
                 .values()
@@ -380,15 +418,13 @@ impl Constellation {
                     started_unix: s.started_unix,
                     restarts: s.restarts,
                     log: s.log.clone(),
+                    identity: s.identity.clone(),
                 })
                 .collect(),
             ready,
         };
-        let dir = state_dir(&self.id);
-        std::fs::create_dir_all(&dir)?;
-        let tmp = dir.join("state.json.tmp");
-        std::fs::write(&tmp, serde_json::to_vec_pretty(&state)?)?;
-        std::fs::rename(&tmp, dir.join("state.json"))?;
+        let dir = crate::runtime::state_dir(self.id.as_str())?;
+        crate::runtime::write_atomically(&dir, "state.json", &serde_json::to_vec_pretty(&state)?)?;
         Ok(())
     }
 
@@ -426,7 +462,7 @@ impl Constellation {
         let removed = self.id.remove_leftovers();
         tracing::info!(id = self.id.as_str(), removed, "constellation stopped");
         let _ = std::fs::remove_dir_all(state_dir(&self.id));
-        let _ = std::fs::remove_dir("/tmp/cotbus");
+        crate::runtime::remove_empty_folders();
     }
 
     /// The policies the interceptor was last started with or set to.
@@ -484,58 +520,41 @@ impl Drop for Constellation {
 }
 
 /// Removes what a constellation whose supervisor is dead left behind: SIGKILLs its services that
-/// still run (only processes that are cotbus service binaries, so a stale or planted state file
-/// cannot make this signal an unrelated process), then its shared memory, iceoryx2 bookkeeping
-/// and state folder. Does nothing while the supervisor lives. Returns whether anything was
-/// found.
+/// still run (only a process whose start time and executable are the ones recorded at its start,
+/// so a stale or planted state file cannot make this signal an unrelated process), then its
+/// shared memory, iceoryx2 bookkeeping and state folder. Does nothing while the supervisor runs.
+/// Returns whether anything was found.
 pub fn reap_stale(id: &ConstellationId) -> bool {
     let dir = state_dir(id);
-    let state: Option<StateFile> =
-        std::fs::read_to_string(dir.join("state.json")).ok().and_then(|t| serde_json::from_str(&t).ok());
+    let state = read_state(id);
     if let Some(state) = &state {
-        if pid_alive(state.supervisor_pid) {
+        if state.supervisor_runs() {
             return false;
         }
-        for service in &state.services {
-            if is_cotbus_process(service.pid, &service.name) {
-                let pid = nix::unistd::Pid::from_raw(service.pid as i32);
-                let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGKILL);
-                let deadline = Instant::now() + Duration::from_secs(2);
-                while pid_alive(service.pid)
-                    && is_cotbus_process(service.pid, &service.name)
-                    && Instant::now() < deadline
-                {
-                    std::thread::sleep(Duration::from_millis(10));
-                }
+        for service in state.services.iter().filter(|s| s.signallable().is_some()) {
+            let pid = nix::unistd::Pid::from_raw(service.pid as i32);
+            let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGKILL);
+            let deadline = Instant::now() + Duration::from_secs(2);
+            while service.signallable().is_some() && Instant::now() < deadline {
+                std::thread::sleep(Duration::from_millis(10));
             }
         }
     }
     let found = state.is_some() || !id.shm_files().is_empty();
     id.remove_leftovers();
-    let _ = std::fs::remove_dir_all(&dir);
-    let _ = std::fs::remove_dir("/tmp/cotbus");
+    if crate::runtime::check_private(&dir).is_ok() {
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+    crate::runtime::remove_empty_folders();
     found
 }
 
-/// Whether `pid` runs the binary `name` (by its executable's file name): a recorded pid may have
-/// been reused by another program since.
-fn is_cotbus_process(pid: u32, name: &str) -> bool {
-    std::fs::read_link(format!("/proc/{pid}/exe"))
-        .ok()
-        .and_then(|p| p.file_name().map(|n| n.to_string_lossy().trim_end_matches(" (deleted)").to_string()))
-        .is_some_and(|n| n == name)
-}
-
-/// Constellation ids with a state folder whose supervisor is dead (for `cotbus down --stale`).
+/// Constellation ids with a state folder whose supervisor is gone (for `cotbus down --stale`).
 pub fn stale_ids() -> Vec<ConstellationId> {
-    let Ok(entries) = std::fs::read_dir("/tmp/cotbus") else { return Vec::new() };
-    entries
-        .flatten()
-        .filter_map(|e| ConstellationId::new(&e.file_name().to_string_lossy()).ok())
-        .filter(|id| {
-            let text = std::fs::read_to_string(state_dir(id).join("state.json")).ok();
-            text.and_then(|t| serde_json::from_str::<StateFile>(&t).ok()).is_some_and(|s| !pid_alive(s.supervisor_pid))
-        })
+    crate::runtime::state_ids()
+        .iter()
+        .filter_map(|name| ConstellationId::new(name).ok())
+        .filter(|id| read_state(id).is_none_or(|s| !s.supervisor_runs()))
         .collect()
 }
 

@@ -5,7 +5,6 @@ use ipc_schema::bus::{topic, Bus, ConstellationId};
 use ipc_schema::messages::{ControlOp, ControlRequest, ControlResponse, InterceptedHop, CONTROL_TEXT_LEN};
 use ipc_schema::{read_fixed_str, write_fixed_str, SCHEMA_VERSION};
 use serde::{Deserialize, Serialize};
-use std::path::PathBuf;
 use std::time::Duration;
 
 fn call(bus: &Bus, op: ControlOp, hop: InterceptedHop, spec: &str) -> Result<ControlResponse> {
@@ -76,25 +75,17 @@ impl Policies {
         }
     }
 
-    fn path(id: &ConstellationId) -> PathBuf {
-        crate::constellation::state_dir(id).join("policies.json")
-    }
-
     /// The desired policies of constellation `id`, if recorded.
     pub fn load(id: &ConstellationId) -> Option<Self> {
-        let text = std::fs::read_to_string(Self::path(id)).ok()?;
+        let text = std::fs::read_to_string(crate::runtime::state_path(id.as_str()).join("policies.json")).ok()?;
         serde_json::from_str(&text).ok()
     }
 
-    /// Records these as the desired policies of `id` (atomically: written aside, then renamed).
+    /// Records these as the desired policies of `id` (atomically: written aside, then renamed,
+    /// in the constellation's private state folder).
     pub fn store(&self, id: &ConstellationId) -> Result<()> {
-        let path = Self::path(id);
-        let dir = path.parent().context("state folder")?;
-        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-        let tmp = path.with_extension(format!("json.{}", std::process::id()));
-        std::fs::write(&tmp, serde_json::to_vec_pretty(self)?)
-            .with_context(|| format!("cannot write {}", tmp.display()))?;
-        std::fs::rename(&tmp, &path).with_context(|| format!("cannot write {}", path.display()))?;
+        let dir = crate::runtime::state_dir(id.as_str())?;
+        crate::runtime::write_atomically(&dir, "policies.json", &serde_json::to_vec_pretty(self)?)?;
         Ok(())
     }
 

@@ -7,3 +7,4 @@ pub mod constellation;
 pub mod control;
 pub mod episodes;
 pub mod provenance;
+pub mod runtime;
