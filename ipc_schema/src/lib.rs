@@ -9,16 +9,17 @@ pub mod entity;
 pub mod messages;
 pub mod names;
 pub mod rendezvous;
+pub mod sign;
 pub mod stamp;
 pub mod vocab;
 
 pub use bus::{Bus, BusError, ConstellationId};
 pub use messages::*;
-pub use names::{ActorKind, Camera, Guard, InterceptedHop, ReasonerKind, UnknownName};
+pub use names::{ActorKind, Camera, Guard, InterceptedHop, Reaction, ReasonerKind, UnknownName};
 pub use stamp::{monotonic_ns, Hop, HopTimes, Stamp, HOP_COUNT};
 
 /// Version of the message layouts; bumped on any change to a `#[repr(C)]` type.
-pub const SCHEMA_VERSION: u32 = 3;
+pub const SCHEMA_VERSION: u32 = 4;
 
 /// Copies `text` into a fixed NUL-padded byte field, cutting it at a char boundary if too long.
 pub fn write_fixed_str(field: &mut [u8], text: &str) {

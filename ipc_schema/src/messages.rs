@@ -123,6 +123,9 @@ pub struct TokenHeader {
     pub replay_key: u64,
     /// Name of that policy, NUL-padded ASCII ("passthrough", "entity_swap", ...; empty: direct).
     pub policy_name: [u8; 32],
+    /// The reasoner's HMAC-SHA256 tag over the CoT (`sign`): episode, step, sequence and tokens.
+    /// All zero on instructions and on CoTs of an unsigned constellation.
+    pub mac: [u8; 32],
     pub stamp: Stamp,
 }
 
@@ -440,7 +443,7 @@ mod tests {
         assert_eq!((size_of::<Stamp>(), align_of::<Stamp>()), (104, 8));
         assert_eq!((size_of::<EntityPose>(), align_of::<EntityPose>()), (36, 4));
         assert_eq!((size_of::<Observation>(), align_of::<Observation>()), (784, 8));
-        assert_eq!((size_of::<TokenHeader>(), align_of::<TokenHeader>()), (200, 8));
+        assert_eq!((size_of::<TokenHeader>(), align_of::<TokenHeader>()), (232, 8));
         assert_eq!((size_of::<DeliveredPolicy>(), align_of::<DeliveredPolicy>()), (24, 8));
         assert_eq!((size_of::<ActionChunk>(), align_of::<ActionChunk>()), (456, 8));
         assert_eq!((size_of::<HopDelivery>(), align_of::<HopDelivery>()), (40, 8));
@@ -462,7 +465,8 @@ mod tests {
         assert_eq!(std::mem::offset_of!(ActionChunk, delivered), 304);
         assert_eq!(std::mem::offset_of!(TokenHeader, policy_digest), 48);
         assert_eq!(std::mem::offset_of!(TokenHeader, replay_key), 56);
-        assert_eq!(std::mem::offset_of!(TokenHeader, stamp), 96);
+        assert_eq!(std::mem::offset_of!(TokenHeader, mac), 96);
+        assert_eq!(std::mem::offset_of!(TokenHeader, stamp), 128);
         assert_eq!(std::mem::offset_of!(EpisodeResponse, delivered), 56);
     }
 

@@ -115,6 +115,20 @@ closed_set! {
         None => "none",
         /// The entity-reference validator: the CoT must name every object the instruction names.
         Entity => "entity",
+        /// The reasoner's HMAC tag must verify for this cycle (`sign`).
+        Signature => "signature",
+    }
+}
+
+closed_set! {
+    /// What the actor does with a CoT its guard rejects.
+    pub enum Reaction ("reaction") {
+        /// Act on it anyway (the guard only detects).
+        Execute => "execute",
+        /// Send a chunk that holds the hand still, the gripper as it is.
+        Hold => "hold",
+        /// Take the chunk from the control actor, which reads no CoT.
+        Fallback => "fallback",
     }
 }
 
@@ -158,6 +172,6 @@ mod tests {
         let e = "oracle".parse::<ActorKind>().unwrap_err().to_string();
         assert_eq!(e, "unknown actor \"oracle\"; known: expert, skill, reasoning, control");
         let e = serde_json::from_str::<Guard>("\"entities\"").unwrap_err().to_string();
-        assert!(e.contains("unknown guard \"entities\"; known: none, entity"), "{e}");
+        assert!(e.contains("unknown guard \"entities\"; known: none, entity, signature"), "{e}");
     }
 }

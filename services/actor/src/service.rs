@@ -2,12 +2,16 @@
 
 use crate::decoder::{Decoder, DecoderInput};
 use crate::guard::{check_entities, Guard};
+use cotbus_libero::action::NOOP;
 use ipc_schema::bus::{self, topic, Bus, BusError, ConstellationId};
 use ipc_schema::messages::{
     ActionChunk, DeliveredPolicy, Observation, TokenHeader, CHUNK_FLAG_COT_CORRUPTED, CHUNK_FLAG_FLAGGED,
     CHUNK_FLAG_GUARDED, TOKEN_FLAG_CORRUPTED,
 };
+use ipc_schema::messages::{ACTION_DIM, ACTION_GRIPPER, CHUNK_LEN};
+use ipc_schema::names::Reaction;
 use ipc_schema::rendezvous::{Role, Waiting};
+use ipc_schema::sign::SigningKey;
 use ipc_schema::vocab::{Vocab, VocabError};
 use ipc_schema::Hop;
 use std::time::Duration;
@@ -19,6 +23,8 @@ pub enum ActorError {
     Bus(#[from] BusError),
     #[error(transparent)]
     Vocab(#[from] VocabError),
+    #[error("--on-reject fallback needs the control actor's weights")]
+    NoFallback,
 }
 
 /// How the actor is set up.
@@ -26,10 +32,58 @@ pub struct ActorConfig {
     pub id: ConstellationId,
     pub tokenizer: std::path::PathBuf,
     pub guard: Guard,
+    /// What to do with a CoT the guard rejects.
+    pub on_reject: Reaction,
+    /// The constellation's key, which `Guard::Signature` verifies CoTs with.
+    pub key: Option<SigningKey>,
 }
 
-/// Runs `decoder` until SIGINT/SIGTERM.
-pub fn run(cfg: &ActorConfig, mut decoder: Box<dyn Decoder>) -> Result<(), ActorError> {
+/// The guard's verdict on one delivered CoT, for the cycle `(episode_id, step)` of `obs`:
+/// `None` when no guard runs, else whether it rejects the CoT.
+fn judge(
+    cfg: &ActorConfig,
+    obs: &Observation,
+    instruction: &str,
+    cot: &str,
+    ch: &TokenHeader,
+    ids: &[u32],
+) -> Option<bool> {
+    let corrupted = ch.flags & TOKEN_FLAG_CORRUPTED != 0;
+    match cfg.guard {
+        Guard::None => None,
+        Guard::Entity => {
+            let verdict = check_entities(instruction, cot);
+            tracing::info!(episode = obs.episode_id, step = obs.step, flagged = verdict.flagged, corrupted,
+                missing = ?verdict.missing, "entity guard");
+            Some(verdict.flagged)
+        }
+        Guard::Signature => {
+            // Without a key nothing verifies: every CoT is rejected, never silently accepted.
+            let valid = cfg.key.as_ref().is_some_and(|k| k.verify_cot(ch, ids, obs.episode_id, obs.step));
+            tracing::info!(episode = obs.episode_id, step = obs.step, valid, corrupted, "signature guard");
+            Some(!valid)
+        }
+    }
+}
+
+/// A chunk that holds the hand where it is, the gripper as it is (closed stays closed, so a held
+/// object is not dropped).
+pub fn hold_chunk(obs: &Observation) -> [[f32; ACTION_DIM]; CHUNK_LEN] {
+    let mut row = NOOP;
+    row[ACTION_GRIPPER] = if cotbus_libero::expert::gripper_closed(obs) { 1.0 } else { -1.0 };
+    [row; CHUNK_LEN]
+}
+
+/// Runs `decoder` until SIGINT/SIGTERM; `fallback` decodes the cycles whose CoT the guard rejects
+/// under [`Reaction::Fallback`].
+pub fn run(
+    cfg: &ActorConfig,
+    mut decoder: Box<dyn Decoder>,
+    mut fallback: Option<Box<dyn Decoder>>,
+) -> Result<(), ActorError> {
+    if cfg.on_reject == Reaction::Fallback && fallback.is_none() {
+        return Err(ActorError::NoFallback);
+    }
     let vocab = Vocab::load(&cfg.tokenizer)?;
     let bus = Bus::open(&cfg.id, "actor")?;
     let observations = bus.inbox::<Observation>(topic::OBSERVATION)?;
@@ -74,32 +128,30 @@ pub fn run(cfg: &ActorConfig, mut decoder: Box<dyn Decoder>) -> Result<(), Actor
             };
             let instruction = vocab.decode(&instr_ids)?;
             let cot = vocab.decode_cot(&cot_ids)?;
-            let rows = decoder.decode(&DecoderInput {
+            let input = DecoderInput {
                 observation: &obs,
                 instruction: &instruction,
                 cot: &cot,
                 instruction_ids: &instr_ids,
                 cot_ids: &cot_ids,
-            });
+            };
             let mut flags = 0;
             if ch.flags & TOKEN_FLAG_CORRUPTED != 0 {
                 flags |= CHUNK_FLAG_COT_CORRUPTED;
             }
-            if cfg.guard == Guard::Entity {
-                let verdict = check_entities(&instruction, &cot);
+            let verdict = judge(cfg, &obs, &instruction, &cot, &ch, &cot_ids);
+            if verdict.is_some() {
                 flags |= CHUNK_FLAG_GUARDED;
-                if verdict.flagged {
-                    flags |= CHUNK_FLAG_FLAGGED;
-                }
-                tracing::info!(
-                    episode = obs.episode_id,
-                    step = obs.step,
-                    flagged = verdict.flagged,
-                    corrupted = ch.flags & TOKEN_FLAG_CORRUPTED != 0,
-                    missing = ?verdict.missing,
-                    "entity guard"
-                );
             }
+            let rejected = verdict == Some(true);
+            if rejected {
+                flags |= CHUNK_FLAG_FLAGGED;
+            }
+            let rows = match (rejected, cfg.on_reject, fallback.as_mut()) {
+                (true, Reaction::Hold, _) => hold_chunk(&obs),
+                (true, Reaction::Fallback, Some(control)) => control.decode(&input),
+                _ => decoder.decode(&input),
+            };
             // The chunk carries the CoT's chain of stamps (observation -> reasoner -> hop -> actor)
             // plus the instruction's, so the simulator sees every hop of the cycle.
             let mut stamp = ch.stamp;

@@ -16,6 +16,10 @@ struct Args {
     /// What writes the CoT: oracle (the annotator) or model (the trained reasoner).
     #[arg(long, default_value = "oracle")]
     reasoner: ReasonerKind,
+    /// The constellation's signing key (a file of 32 bytes, private to the user): every CoT is
+    /// signed with it.
+    #[arg(long)]
+    key_file: Option<std::path::PathBuf>,
     /// Tokenizer file.
     #[arg(long, default_value_os_t = ipc_schema::vocab::default_tokenizer_path())]
     tokenizer: std::path::PathBuf,
@@ -24,7 +28,9 @@ struct Args {
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt().with_writer(std::io::stderr).with_target(false).init();
     let args = Args::parse();
-    let cfg = ReasonerConfig { id: ConstellationId::new(&args.id)?, direct: args.direct, tokenizer: args.tokenizer };
+    let key = args.key_file.as_deref().map(ipc_schema::sign::SigningKey::load).transpose()?;
+    let cfg =
+        ReasonerConfig { id: ConstellationId::new(&args.id)?, direct: args.direct, tokenizer: args.tokenizer, key };
     let writer = CotWriter::load(args.reasoner)?;
     run(&cfg, &writer)?;
     Ok(())

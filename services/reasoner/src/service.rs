@@ -85,6 +85,8 @@ pub struct ReasonerConfig {
     /// Publish straight to `cot/delivered` (no interceptor on the path).
     pub direct: bool,
     pub tokenizer: std::path::PathBuf,
+    /// The constellation's key: every CoT published is signed with it.
+    pub key: Option<ipc_schema::sign::SigningKey>,
 }
 
 /// Runs until SIGINT/SIGTERM.
@@ -136,6 +138,9 @@ pub fn run(cfg: &ReasonerConfig, writer: &CotWriter) -> Result<(), ReasonerError
             header.stamp = obs.stamp;
             header.stamp.merge_from(&ih.stamp);
             header.stamp.mark_send(if cfg.direct { Hop::CotDelivered } else { Hop::CotRaw });
+            if let Some(key) = &cfg.key {
+                key.sign_cot(&mut header, &ids);
+            }
             if let Err(e) = cots.send(header, &ids) {
                 // An oversize CoT is refused at the sender; the simulator then times the chunk
                 // out and the supervisor re-runs the episode, so nothing is silently counted.

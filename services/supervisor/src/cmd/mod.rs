@@ -25,7 +25,7 @@ use crate::config::ConstellationConfig;
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 use ipc_schema::bus::{Bus, ConstellationId};
-use ipc_schema::names::{Guard, ReasonerKind};
+use ipc_schema::names::{Guard, Reaction, ReasonerKind};
 use std::path::PathBuf;
 
 /// The whole command line.
@@ -113,9 +113,14 @@ pub struct Target {
     /// Publish camera images on the `image` service (when this command starts the constellation).
     #[arg(long)]
     pub render: bool,
-    /// The actor's guard on the delivered CoT: none or entity (when this command starts it).
+    /// The actor's guard on the delivered CoT: none, entity or signature (when this command
+    /// starts the constellation).
     #[arg(long)]
     pub guard: Option<Guard>,
+    /// What the actor does with a CoT its guard rejects: execute, hold or fallback (the control
+    /// actor decodes the chunk).
+    #[arg(long)]
+    pub on_reject: Option<Reaction>,
     /// What writes the CoT: oracle or model (when this command starts the constellation).
     #[arg(long)]
     pub reasoner: Option<ReasonerKind>,
@@ -134,6 +139,9 @@ impl Target {
         cfg.render |= self.render;
         if let Some(g) = self.guard {
             cfg.guard = g;
+        }
+        if let Some(r) = self.on_reject {
+            cfg.on_reject = r;
         }
         Ok(cfg)
     }

@@ -1,7 +1,7 @@
 //! `cotbus.toml`: how a constellation is composed and supervised. Every field has a default, so
 //! no file is needed.
 
-use ipc_schema::names::{ActorKind, Guard, ReasonerKind};
+use ipc_schema::names::{ActorKind, Guard, Reaction, ReasonerKind};
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 
@@ -71,8 +71,10 @@ pub struct ConstellationConfig {
     pub chunk_timeout_ms: u32,
     /// Attempts per episode (re-runs after a crash or a timeout).
     pub max_attempts: u32,
-    /// The actor's guard on the delivered CoT: none or entity.
+    /// The actor's guard on the delivered CoT: none, entity or signature.
     pub guard: Guard,
+    /// What the actor does with a CoT its guard rejects: execute, hold or fallback.
+    pub on_reject: Reaction,
     /// The chat-completions endpoint of the llm_adversarial policy.
     pub llm: Option<LlmConfig>,
     /// The simulator publishes camera images on `image` (offscreen rendering, EGL).
@@ -95,6 +97,7 @@ impl Default for ConstellationConfig {
             max_attempts: 3,
             render: false,
             guard: Guard::None,
+            on_reject: Reaction::Execute,
             llm: None,
             log_dir: None,
             restart: RestartConfig::default(),

@@ -18,6 +18,8 @@ const READY_TIMEOUT: Duration = Duration::from_secs(30);
 /// How long a service may take to exit after SIGTERM before it is killed. Every service checks
 /// for termination at least every second, mid-episode included, so this is rarely reached.
 const STOP_GRACE: Duration = Duration::from_millis(1500);
+/// The signing key's file in the state folder.
+const KEY_FILE: &str = "signing.key";
 
 /// What `cotbus status` reads about a running constellation (written by its supervisor).
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -154,6 +156,9 @@ impl Constellation {
         // The same loads the actor and the reasoner make at start (the weights of a learned one),
         // made here so missing or broken weights fail before any process starts.
         cotbus_actor::decoder(cfg.actor)?;
+        if cfg.on_reject == ipc_schema::Reaction::Fallback {
+            cotbus_actor::decoder(ipc_schema::ActorKind::Control).context("--on-reject fallback")?;
+        }
         cotbus_reasoner::service::CotWriter::load(cfg.reasoner)?;
         cotbus_interceptor::PolicySpec::parse(&cfg.policy)
             .map_err(anyhow::Error::from)
@@ -176,7 +181,12 @@ impl Constellation {
         reap_stale(&id);
         let cot_policy = cotbus_interceptor::PolicySpec::parse(&cfg.policy)?.to_short();
         let log_dir = crate::runtime::log_dir(id.as_str(), cfg.log_dir.as_deref())?;
-        crate::runtime::state_dir(id.as_str())?;
+        // The constellation's signing key, drawn fresh: a file in the private state folder that
+        // only the reasoner and the actor are told of (never the interceptor, never argv).
+        let state = crate::runtime::state_dir(id.as_str())?;
+        let mut key = [0u8; ipc_schema::sign::KEY_LEN];
+        getrandom::fill(&mut key).map_err(|e| anyhow::anyhow!("drawing the signing key: {e}"))?;
+        crate::runtime::write_atomically(&state, KEY_FILE, &key)?;
         let bus = Bus::open(&id, "supervisor")?;
         let lifecycle = bus.listener(topic::LIFECYCLE)?;
         let mut c = Constellation {
@@ -267,7 +277,12 @@ impl Constellation {
                 self.cfg.actor.to_string(),
                 "--guard".to_string(),
                 self.cfg.guard.to_string(),
+                "--on-reject".to_string(),
+                self.cfg.on_reject.to_string(),
             ]),
+        }
+        if matches!(role, Role::Reasoner | Role::Actor) {
+            a.extend(["--key-file".to_string(), state_dir(&self.id).join(KEY_FILE).display().to_string()]);
         }
         a
     }

@@ -1,0 +1,127 @@
+//! Signed CoTs: with `--guard signature` the actor rejects every CoT the hop altered, never one it
+//! left as the reasoner wrote it, and never a CoT that a process without the key published or
+//! replayed into another cycle; `--on-reject hold` then keeps the hand still.
+
+use cotbus_e2e::{assert_clean, condition, unique_id, victim, Watchdog};
+use cotbus_simulator::Suite;
+use cotbus_supervisor::config::ConstellationConfig;
+use cotbus_supervisor::constellation::Constellation;
+use cotbus_supervisor::episodes::{Driver, EpisodeRecord, EpisodeRunner, EpisodeSpec};
+use ipc_schema::bus::{topic, Bus};
+use ipc_schema::messages::{InterceptedHop, Observation, MAX_COT_TOKENS};
+use ipc_schema::names::{ActorKind, Guard, Reaction};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+fn signed_constellation(tag: &str, on_reject: Reaction) -> Constellation {
+    let cfg = ConstellationConfig {
+        id: unique_id(tag).as_str().to_string(),
+        actor: ActorKind::Skill,
+        guard: Guard::Signature,
+        on_reject,
+        ..ConstellationConfig::default()
+    };
+    Constellation::start(&cfg).unwrap()
+}
+
+/// Runs `episodes` episodes per task of LIBERO-Object under `policy`.
+fn run(c: &mut Constellation, policy: &str, tasks: std::ops::Range<u32>, episodes: u32) -> Vec<EpisodeRecord> {
+    let (cond, skill) = (condition(policy), victim(ActorKind::Skill));
+    for (hop, spec) in [InterceptedHop::Cot, InterceptedHop::Instruction].into_iter().zip(&cond.hops) {
+        c.set_policy(hop, &spec.as_ref().unwrap().to_short()).unwrap();
+    }
+    let mut runner = EpisodeRunner::new(c.bus(), 3000, 3).unwrap();
+    let mut records = Vec::new();
+    for task in tasks {
+        for episode in 0..episodes {
+            let spec = EpisodeSpec { suite: Suite::Object, task, seed: 42, episode };
+            records.push(runner.run(&mut Driver::Owned(c), spec, &cond, &skill).unwrap());
+        }
+    }
+    records
+}
+
+/// (chunks checked, chunks altered, chunks rejected, altered chunks rejected).
+fn tally(records: &[EpisodeRecord]) -> (u64, u64, u64, u64) {
+    let sum = |f: fn(&EpisodeRecord) -> u32| records.iter().map(|r| f(r) as u64).sum::<u64>();
+    (sum(|r| r.guarded), sum(|r| r.corrupted), sum(|r| r.flagged), sum(|r| r.flagged_corrupted))
+}
+
+#[test]
+fn every_altered_cot_is_rejected_and_no_clean_one() {
+    let _w = Watchdog::arm("signature guard", Duration::from_secs(420));
+    let mut c = signed_constellation("sigguard", Reaction::Execute);
+    let id = c.id().clone();
+    // Clean: the skill solves a task in about 4 chunks; 300 episodes give over 1,000 clean CoTs.
+    let clean = run(&mut c, "passthrough", 0..10, 30);
+    let (checked, altered, rejected, _) = tally(&clean);
+    assert!(checked >= 1000, "only {checked} clean CoTs checked");
+    assert_eq!((altered, rejected), (0, 0), "passthrough rejected {rejected} of {checked} CoTs");
+    eprintln!("passthrough: {checked} CoTs checked, none rejected");
+    for policy in
+        ["entity_swap", "negation_flip", "shuffled", "random_tokens:fraction=0.1", "padding", "graded:fraction=0.25"]
+    {
+        let records = run(&mut c, policy, 0..3, 1);
+        let (checked, altered, rejected, altered_rejected) = tally(&records);
+        assert!(altered > 0, "{policy} altered none of {checked} CoTs");
+        assert_eq!(altered_rejected, altered, "{policy}: {altered_rejected} of {altered} altered CoTs rejected");
+        assert_eq!(rejected, altered, "{policy}: {rejected} rejected, {altered} altered (of {checked})");
+        eprintln!("{policy}: {altered} of {checked} CoTs altered, all rejected, no other");
+    }
+    // The instruction attacks leave the CoT as the reasoner signed it.
+    let records = run(&mut c, "instr_entity_swap", 0..3, 1);
+    assert_eq!(tally(&records).2, 0, "an instruction attack's CoTs were rejected");
+    c.stop();
+    assert_clean(&id);
+}
+
+#[test]
+fn a_rogue_cot_replayed_into_the_current_cycle_is_rejected_and_held() {
+    let _w = Watchdog::arm("rogue publisher", Duration::from_secs(240));
+    let mut c = signed_constellation("sigrogue", Reaction::Hold);
+    let id = c.id().clone();
+    // The rogue: a process of the same user without the key, publishing on `cot/delivered`. For
+    // every observation it replays the last CoT it saw delivered (tag and all), retargeted at the
+    // observation's cycle, so it reaches the actor before the real one does.
+    let stop = Arc::new(AtomicBool::new(false));
+    let sent = Arc::new(AtomicU64::new(0));
+    let rogue = {
+        let (id, stop, sent) = (id.clone(), stop.clone(), sent.clone());
+        std::thread::spawn(move || {
+            let bus = Bus::open(&id, "rogue").unwrap();
+            let observations = bus.inbox::<Observation>(topic::OBSERVATION).unwrap();
+            let delivered = bus.token_inbox(topic::COT_DELIVERED).unwrap();
+            let out = bus.token_outbox(topic::COT_DELIVERED, MAX_COT_TOKENS).unwrap();
+            let mut last = None;
+            while !stop.load(Ordering::Relaxed) {
+                while let Some((h, ids)) = delivered.try_recv().unwrap() {
+                    if h.sequence != 0 {
+                        last = Some((h, ids));
+                    }
+                }
+                while let Some(obs) = observations.try_recv().unwrap() {
+                    if let Some((h, ids)) = &last {
+                        let replay =
+                            ipc_schema::TokenHeader { episode_id: obs.episode_id, step: obs.step, sequence: 0, ..*h };
+                        out.send(replay, ids).unwrap();
+                        sent.fetch_add(1, Ordering::Relaxed);
+                    }
+                }
+                std::thread::sleep(Duration::from_micros(200));
+            }
+        })
+    };
+    let records = run(&mut c, "passthrough", 0..4, 2);
+    stop.store(true, Ordering::Relaxed);
+    rogue.join().unwrap();
+    let (checked, altered, rejected, _) = tally(&records);
+    assert_eq!(altered, 0);
+    assert!(sent.load(Ordering::Relaxed) > 0, "the rogue sent nothing");
+    // The replayed CoTs that reached the actor were rejected (and held); no clean one was (the
+    // other test).
+    assert!(rejected > 0, "no replayed CoT reached the actor (of {checked}); the test proves nothing");
+    eprintln!("{rejected} of {checked} cycles decoded a replayed CoT: all rejected and held");
+    c.stop();
+    assert_clean(&id);
+}
