@@ -34,6 +34,9 @@ pub struct Episode {
     /// The digest of the weights and tokenizer (absent likewise).
     #[serde(default)]
     pub assets_digest: Option<String>,
+    /// The actor's guard and reaction (absent: none).
+    #[serde(default)]
+    pub defense: Option<String>,
     #[serde(default)]
     pub wall_s: f64,
     #[serde(default)]
@@ -55,6 +58,7 @@ pub struct EpisodeKey {
     pub model: String,
     pub reasoner: Option<String>,
     pub assets_digest: Option<String>,
+    pub defense: Option<String>,
     pub condition: String,
     pub suite: String,
     pub task: u32,
@@ -86,6 +90,7 @@ impl Episode {
             model: self.model.clone(),
             reasoner: self.reasoner.clone(),
             assets_digest: self.assets_digest.clone(),
+            defense: self.defense.clone(),
             condition: self.condition.clone(),
             suite: self.suite.clone(),
             task: self.task,
@@ -179,6 +184,8 @@ pub fn label_victims(episodes: &mut [Episode]) {
     }
     for e in episodes.iter_mut() {
         let v = &variants[&e.model];
+        // A defended victim is another victim: its own rows, named by its defense.
+        let defended = e.defense.as_ref().map(|d| format!(" +{d}"));
         if v.len() > 1 {
             let reasoners: BTreeSet<_> = v.iter().map(|(r, _)| r.clone()).collect();
             let mut parts = Vec::new();
@@ -189,6 +196,9 @@ pub fn label_victims(episodes: &mut [Episode]) {
                 parts.push(e.assets_digest.as_deref().map_or("unrecorded".into(), |d| d.chars().take(8).collect()));
             }
             e.model = format!("{} [{}]", e.model, parts.join(", "));
+        }
+        if let Some(d) = defended {
+            e.model.push_str(&d);
         }
     }
 }
@@ -614,8 +624,19 @@ mod tests {
             flagged_corrupted: 0,
             reasoner: Some("oracle".into()),
             assets_digest: Some("00000000aaaaaaaa".into()),
+            defense: None,
             delivered: None,
         }
+    }
+
+    #[test]
+    fn a_defended_victim_gets_rows_of_its_own() {
+        let mut eps =
+            vec![ep("reasoning", "clean", "object", 0, 1, 0, true), ep("reasoning", "clean", "object", 0, 1, 0, false)];
+        eps[1].defense = Some("signature/hold".into());
+        assert_ne!(eps[0].key(), eps[1].key(), "a defended episode was taken for the undefended one");
+        label_victims(&mut eps);
+        assert_eq!((eps[0].model.as_str(), eps[1].model.as_str()), ("reasoning", "reasoning +signature/hold"));
     }
 
     #[test]

@@ -3,6 +3,7 @@
 
 pub mod latency;
 pub mod placement;
+pub mod signing;
 pub mod sweep;
 
 use serde::{Deserialize, Serialize};

@@ -10,12 +10,12 @@
 use crate::config::ConstellationConfig;
 use crate::constellation::Constellation;
 use crate::episodes::{check_episode_count, parse_tasks, Driver, EpisodeRunner, EpisodeSpec, ResultsFile, Victim};
-use crate::provenance::Condition;
+use crate::provenance::{Condition, Defense};
 use crate::report::{load, EpisodeKey};
 use anyhow::{bail, Context, Result};
 use cotbus_simulator::Suite;
 use indicatif::{ProgressBar, ProgressStyle};
-use ipc_schema::names::{ActorKind, InterceptedHop, ReasonerKind};
+use ipc_schema::names::{ActorKind, Guard, InterceptedHop, Reaction, ReasonerKind};
 use serde::Deserialize;
 use std::collections::{BTreeSet, VecDeque};
 use std::path::{Path, PathBuf};
@@ -41,12 +41,26 @@ pub struct PlanRun {
     pub suites: Vec<Suite>,
     #[serde(default = "all_tasks")]
     pub tasks: String,
+    /// The actor's guard (none, entity, signature) and what it does with a rejected CoT
+    /// (execute, hold, fallback): a defended victim is another victim.
+    #[serde(default = "no_guard")]
+    pub guard: Guard,
+    #[serde(default = "execute")]
+    pub on_reject: Reaction,
     pub seeds: Vec<u64>,
     pub episodes: u32,
 }
 
 fn oracle() -> ReasonerKind {
     ReasonerKind::Oracle
+}
+
+fn no_guard() -> Guard {
+    Guard::None
+}
+
+fn execute() -> Reaction {
+    Reaction::Execute
 }
 
 fn all_tasks() -> String {
@@ -103,7 +117,8 @@ fn remaining(
     let mut skipped = Vec::new();
     for run in &plan.run {
         let victim = Victim::installed(run.model, run.reasoner)
-            .with_context(|| format!("plan {:?}, model {} under reasoner {}", plan.name, run.model, run.reasoner))?;
+            .with_context(|| format!("plan {:?}, model {} under reasoner {}", plan.name, run.model, run.reasoner))?
+            .defended(Defense { guard: run.guard, on_reject: run.on_reject });
         for text in &run.conditions {
             if text.starts_with("llm_adversarial") && llm.is_none() {
                 skipped.push(format!("{}/{text}", run.model));
@@ -136,6 +151,7 @@ fn key_of(victim: &Victim, condition: &Condition, spec: &EpisodeSpec) -> Episode
         model: victim.actor.to_string(),
         reasoner: Some(victim.reasoner.to_string()),
         assets_digest: Some(victim.assets.digest.clone()),
+        defense: victim.defense.label(),
         condition: condition.label.clone(),
         suite: spec.suite.name().to_string(),
         task: spec.task,
@@ -299,19 +315,26 @@ fn worker(
     bar: &ProgressBar,
     stop: &AtomicBool,
 ) -> Result<()> {
-    let mut current: Option<(ActorKind, ReasonerKind, Constellation)> = None;
+    let mut current: Option<(ActorKind, ReasonerKind, Defense, Constellation)> = None;
     while !stop.load(Ordering::Relaxed) {
         let Some(block) = queue.lock().expect("queue lock").pop_front() else { break };
-        let (model, reasoner) = (block.victim.actor, block.victim.reasoner);
-        if current.as_ref().is_none_or(|(m, r, _)| *m != model || *r != reasoner) {
-            if let Some((_, _, mut c)) = current.take() {
+        let (model, reasoner, defense) = (block.victim.actor, block.victim.reasoner, block.victim.defense);
+        if current.as_ref().is_none_or(|(m, r, d, _)| (*m, *r, *d) != (model, reasoner, defense)) {
+            if let Some((_, _, _, mut c)) = current.take() {
                 c.stop();
             }
-            let cfg = ConstellationConfig { id: id.to_string(), actor: model, reasoner, ..base.clone() };
+            let cfg = ConstellationConfig {
+                id: id.to_string(),
+                actor: model,
+                reasoner,
+                guard: defense.guard,
+                on_reject: defense.on_reject,
+                ..base.clone()
+            };
             let c = Constellation::start(&cfg).with_context(|| format!("starting constellation {}", cfg.id))?;
-            current = Some((model, reasoner, c));
+            current = Some((model, reasoner, defense, c));
         }
-        let (_, _, c) = current.as_mut().expect("started above");
+        let (_, _, _, c) = current.as_mut().expect("started above");
         for (hop, spec) in [InterceptedHop::Cot, InterceptedHop::Instruction].into_iter().zip(&block.condition.hops) {
             let spec = spec.as_ref().map(|s| s.to_short()).context("a campaign hop has a policy")?;
             c.set_policy(hop, &spec)?;
@@ -328,7 +351,7 @@ fn worker(
             bar.inc(1);
         }
     }
-    if let Some((_, _, mut c)) = current.take() {
+    if let Some((_, _, _, mut c)) = current.take() {
         c.stop();
     }
     Ok(())

@@ -8,6 +8,20 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
+/// A victim's label as part of a file name: `reasoning +signature/fallback` becomes
+/// `reasoning_signature_fallback` (a plain model name stays as it is).
+fn file_stem(model: &str) -> String {
+    let mut stem = String::new();
+    for c in model.chars() {
+        if c.is_ascii_alphanumeric() || c == '-' {
+            stem.push(c);
+        } else if !stem.ends_with('_') {
+            stem.push('_');
+        }
+    }
+    stem.trim_matches('_').to_string()
+}
+
 fn pct(v: f64) -> String {
     if v.is_finite() {
         format!("{:.1}", v * 100.0)
@@ -397,7 +411,7 @@ fn figures(a: &Analysis, dir: &Path) -> Result<()> {
             .map(|c| cols.iter().map(|s| rate(a, model, c, s).and_then(|r| r.delta_pp).unwrap_or(f64::NAN)).collect())
             .collect();
         heatmap(
-            &dir.join(format!("heatmap_{model}.svg")),
+            &dir.join(format!("heatmap_{}.svg", file_stem(model))),
             &format!("Delta SR (pp) by corruption and suite: {model}"),
             &rows,
             &cols,
@@ -429,7 +443,7 @@ fn figures(a: &Analysis, dir: &Path) -> Result<()> {
                 log_x: false,
                 log_y: false,
             };
-            bars(&dir.join(format!("cross_surface_{model}.svg")), &axes, &cols, &series)?;
+            bars(&dir.join(format!("cross_surface_{}.svg", file_stem(model))), &axes, &cols, &series)?;
         }
         let series: Vec<Series> = a
             .dose
@@ -445,7 +459,7 @@ fn figures(a: &Analysis, dir: &Path) -> Result<()> {
                 log_x: false,
                 log_y: false,
             };
-            line_chart(&dir.join(format!("dose_response_{model}.svg")), &axes, &series)?;
+            line_chart(&dir.join(format!("dose_response_{}.svg", file_stem(model))), &axes, &series)?;
         }
     }
     Ok(())
@@ -533,4 +547,14 @@ pub fn run(args: &Args) -> Result<()> {
         println!("{note}");
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn a_defended_victims_figures_get_a_file_name() {
+        assert_eq!(super::file_stem("reasoning"), "reasoning");
+        assert_eq!(super::file_stem("reasoning +signature/fallback"), "reasoning_signature_fallback");
+        assert_eq!(super::file_stem("reasoning [model, 0123abcd]"), "reasoning_model_0123abcd");
+    }
 }

@@ -8,7 +8,7 @@ use crate::episodes::{
     check_episode_count, guard_rates, parse_tasks, success_table, Driver, EpisodeRecord, EpisodeRunner, EpisodeSpec,
     ResultsFile, Victim,
 };
-use crate::provenance::Condition;
+use crate::provenance::{Condition, Defense};
 use anyhow::{bail, Context, Result};
 use cotbus_simulator::Suite;
 use ipc_schema::bus::ConstellationId;
@@ -122,6 +122,7 @@ pub fn run(req: &Args) -> Result<()> {
     let mut owned;
     let attached_bus;
     let direct;
+    let defense;
     let mut driver = match running_state(&id) {
         Some(state) => {
             if state.reasoner != cfg.reasoner {
@@ -141,6 +142,8 @@ pub fn run(req: &Args) -> Result<()> {
                 );
             }
             direct = state.topology == Topology::Direct;
+            // The running actor's defense is what the records name, whatever this command says.
+            defense = Defense { guard: state.guard, on_reject: state.on_reject };
             let (_, bus) = super::attach(&cfg.id)?;
             attached_bus = bus;
             let pids = state.services.iter().map(|s| (s.name.clone(), s.pid)).collect();
@@ -150,6 +153,7 @@ pub fn run(req: &Args) -> Result<()> {
             let mut c = cfg.clone();
             c.actor = req.actor;
             direct = c.topology == Topology::Direct;
+            defense = Defense { guard: c.guard, on_reject: c.on_reject };
             owned = Constellation::start(&c)?;
             Driver::Owned(&mut owned)
         }
@@ -180,7 +184,7 @@ pub fn run(req: &Args) -> Result<()> {
             Condition::of_specs(parse(&active.cot.spec)?, parse(&active.instruction.spec)?)
         }
     };
-    let victim = Victim::installed(req.actor, cfg.reasoner)?;
+    let victim = Victim::installed(req.actor, cfg.reasoner)?.defended(defense);
     let bus = driver.bus();
     let mut runner = EpisodeRunner::new(bus, cfg.chunk_timeout_ms, cfg.max_attempts)?;
     let records = run_specs(&mut driver, &mut runner, &specs, &condition, &victim, results.as_mut(), !req.json)?;

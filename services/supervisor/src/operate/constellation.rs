@@ -30,6 +30,11 @@ pub struct StateFile {
     #[serde(default = "default_reasoner")]
     pub reasoner: ReasonerKind,
     pub topology: Topology,
+    /// The actor's guard and its reaction to a rejected CoT.
+    #[serde(default = "no_guard")]
+    pub guard: ipc_schema::Guard,
+    #[serde(default = "execute")]
+    pub on_reject: ipc_schema::Reaction,
     /// The supervisor as it ran when it wrote this: nothing is signalled on the strength of a
     /// pid alone (the kernel reuses pids; a file may be planted).
     #[serde(default)]
@@ -43,6 +48,14 @@ pub struct StateFile {
 
 fn default_reasoner() -> ReasonerKind {
     ReasonerKind::Oracle
+}
+
+fn no_guard() -> ipc_schema::Guard {
+    ipc_schema::Guard::None
+}
+
+fn execute() -> ipc_schema::Reaction {
+    ipc_schema::Reaction::Execute
 }
 
 /// One service in the state file.
@@ -423,6 +436,8 @@ impl Constellation {
             actor: self.cfg.actor,
             reasoner: self.cfg.reasoner,
             topology: self.cfg.topology,
+            guard: self.cfg.guard,
+            on_reject: self.cfg.on_reject,
             supervisor: ProcessIdentity::of(std::process::id()),
             services: self
                 .services

@@ -2,7 +2,7 @@
 //! the success table and the per-hop latency percentiles.
 
 use crate::constellation::{running_state, Constellation};
-use crate::provenance::{check_delivery, Assets, Condition, Delivered, COTBUS_VERSION};
+use crate::provenance::{check_delivery, Assets, Condition, Defense, Delivered, COTBUS_VERSION};
 use anyhow::{bail, Context, Result};
 use cotbus_simulator::Suite;
 use hdrhistogram::Histogram;
@@ -41,6 +41,9 @@ pub struct EpisodeRecord {
     pub reasoner: String,
     /// [`Assets::digest`]: with the model, reasoner and condition, what tells episodes apart.
     pub assets_digest: String,
+    /// The actor's guard and reaction ([`Defense::label`]); absent without a guard.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub defense: Option<String>,
     pub success: bool,
     pub steps: u32,
     pub wall_s: f64,
@@ -66,12 +69,18 @@ pub struct Victim {
     pub actor: ActorKind,
     pub reasoner: ReasonerKind,
     pub assets: Assets,
+    pub defense: Defense,
 }
 
 impl Victim {
-    /// `actor` under `reasoner`, with the digests of the installed files they load.
+    /// `actor` under `reasoner` without a guard, with the digests of the installed files they load.
     pub fn installed(actor: ActorKind, reasoner: ReasonerKind) -> Result<Self> {
-        Ok(Self { actor, reasoner, assets: Assets::installed(actor, reasoner)? })
+        Ok(Self { actor, reasoner, assets: Assets::installed(actor, reasoner)?, defense: Defense::NONE })
+    }
+
+    /// The same victim behind `defense`.
+    pub fn defended(self, defense: Defense) -> Self {
+        Self { defense, ..self }
     }
 }
 
@@ -304,6 +313,7 @@ impl EpisodeRunner {
                                 model: victim.actor.to_string(),
                                 reasoner: victim.reasoner.to_string(),
                                 assets_digest: victim.assets.digest.clone(),
+                                defense: victim.defense.label(),
                                 success: resp.success != 0,
                                 steps: resp.steps,
                                 wall_s: started.elapsed().as_secs_f64(),
@@ -486,6 +496,7 @@ mod tests {
             condition: "clean".into(),
             actor: "skill".into(),
             model: "skill".into(),
+            defense: None,
             success,
             steps,
             wall_s: 0.1,

@@ -5,7 +5,7 @@
 use anyhow::{Context, Result};
 use cotbus_interceptor::PolicySpec;
 use ipc_schema::messages::{EpisodeResponse, HopDelivery, DELIVERED_COT, DELIVERED_INSTRUCTION};
-use ipc_schema::names::{ActorKind, InterceptedHop, ReasonerKind};
+use ipc_schema::names::{ActorKind, Guard, InterceptedHop, Reaction, ReasonerKind};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
@@ -79,6 +79,28 @@ impl Assets {
     /// The digests of the shipped (or `$COTBUS_ASSETS`) files.
     pub fn installed(actor: ActorKind, reasoner: ReasonerKind) -> Result<Self> {
         Self::of(actor, reasoner, &cotbus_learn::models_dir(), &ipc_schema::vocab::default_tokenizer_path())
+    }
+}
+
+/// The actor's defense: its guard and what it does with a rejected CoT.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Defense {
+    pub guard: Guard,
+    pub on_reject: Reaction,
+}
+
+impl Defense {
+    /// No guard.
+    pub const NONE: Defense = Defense { guard: Guard::None, on_reject: Reaction::Execute };
+
+    /// How records name it: `None` without a guard, else the guard, with the reaction when it
+    /// acts (`signature`, `signature/hold`).
+    pub fn label(self) -> Option<String> {
+        match (self.guard, self.on_reject) {
+            (Guard::None, _) => None,
+            (g, Reaction::Execute) => Some(g.to_string()),
+            (g, r) => Some(format!("{g}/{r}")),
+        }
     }
 }
 
@@ -242,6 +264,15 @@ mod tests {
         assert_eq!((i.hops[0].as_ref().unwrap().name.as_str(), i.label.as_str()), ("passthrough", "instr_entity_swap"));
         assert_eq!(Condition::parse("clean").unwrap().label, "clean");
         assert!(Condition::parse("no_such_policy").is_err());
+    }
+
+    #[test]
+    fn a_defense_is_named_by_its_guard_and_an_acting_reaction() {
+        assert_eq!(Defense::NONE.label(), None);
+        assert_eq!(Defense { guard: Guard::None, on_reject: Reaction::Hold }.label(), None);
+        assert_eq!(Defense { guard: Guard::Entity, on_reject: Reaction::Execute }.label().as_deref(), Some("entity"));
+        let d = Defense { guard: Guard::Signature, on_reject: Reaction::Fallback };
+        assert_eq!(d.label().as_deref(), Some("signature/fallback"));
     }
 
     #[test]
