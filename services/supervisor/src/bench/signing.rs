@@ -29,7 +29,8 @@ pub fn measure(payloads: &[usize], samples: usize) -> Vec<SigningCost> {
             let tokens: Vec<u32> = (0..n as u32).map(|i| i.wrapping_mul(2_654_435_761) % 1024).collect();
             let (mut sign, mut verify) = (latency_histogram(), latency_histogram());
             for s in 0..samples.max(1) {
-                let mut header = TokenHeader { episode_id: 1, step: s as u32, sequence: s as u64, ..TokenHeader::default() };
+                let mut header =
+                    TokenHeader { episode_id: 1, step: s as u32, sequence: s as u64, ..TokenHeader::default() };
                 let t0 = Instant::now();
                 key.sign_cot(&mut header, &tokens);
                 let t1 = Instant::now();
