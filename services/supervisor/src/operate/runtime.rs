@@ -1,6 +1,7 @@
 //! Where a constellation keeps its files: a private per-user runtime directory.
 //!
-//! The root is `$XDG_RUNTIME_DIR/cotbus` where the session has one, else `/tmp/cotbus-<uid>`.
+//! The root is `$XDG_RUNTIME_DIR/cotbus` where the session has a private one, else
+//! `/tmp/cotbus-<uid>`.
 //! Every directory on the way is created 0700 and checked on every start: a directory of this
 //! user, not a symlink, with no access for group or others; anything else is refused by name.
 //! Under the root, `state/<id>/` holds a constellation's state and desired policies and
@@ -29,11 +30,13 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> RuntimeError + '_ {
     move |source| RuntimeError::Io { path: path.to_path_buf(), source }
 }
 
-/// The runtime root (not created; see [`private_dir`]).
+/// The runtime root (not created; see [`private_dir`]): under `$XDG_RUNTIME_DIR` when it names
+/// a private directory of this user, else `/tmp/cotbus-<uid>` (a session without a runtime
+/// directory, or with one that is missing or shared, still gets a private folder).
 pub fn root() -> PathBuf {
-    match std::env::var_os("XDG_RUNTIME_DIR").filter(|d| !d.is_empty()) {
-        Some(dir) => PathBuf::from(dir).join("cotbus"),
-        None => PathBuf::from(format!("/tmp/cotbus-{}", nix::unistd::geteuid())),
+    match std::env::var_os("XDG_RUNTIME_DIR").filter(|d| !d.is_empty()).map(PathBuf::from) {
+        Some(dir) if check_private(&dir).is_ok() => dir.join("cotbus"),
+        _ => PathBuf::from(format!("/tmp/cotbus-{}", nix::unistd::geteuid())),
     }
 }
 
@@ -71,12 +74,6 @@ pub fn check_private(path: &Path) -> Result<(), RuntimeError> {
 /// The private folder `root/<kind>/<id>`, created and checked on the way.
 fn folder(kind: &str, id: &str) -> Result<PathBuf, RuntimeError> {
     let root = root();
-    if let Some(parent) = root.parent() {
-        // $XDG_RUNTIME_DIR is the session's own; /tmp is shared, and only our folder in it matters.
-        if std::env::var_os("XDG_RUNTIME_DIR").is_some_and(|d| !d.is_empty()) {
-            check_private(parent)?;
-        }
-    }
     private_dir(&root)?;
     let kind_dir = root.join(kind);
     private_dir(&kind_dir)?;
