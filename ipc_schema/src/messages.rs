@@ -232,6 +232,9 @@ pub struct ActionChunk {
     /// The policy provenance of the CoT and the instruction this chunk answers
     /// ([`DELIVERED_COT`], [`DELIVERED_INSTRUCTION`]).
     pub delivered: [DeliveredPolicy; 2],
+    /// The actor's HMAC-SHA256 tag over the chunk (`sign`): everything but the stamp and the tag.
+    /// All zero from an unsigned constellation.
+    pub mac: [u8; 32],
     pub stamp: Stamp,
 }
 
@@ -445,7 +448,7 @@ mod tests {
         assert_eq!((size_of::<Observation>(), align_of::<Observation>()), (784, 8));
         assert_eq!((size_of::<TokenHeader>(), align_of::<TokenHeader>()), (232, 8));
         assert_eq!((size_of::<DeliveredPolicy>(), align_of::<DeliveredPolicy>()), (24, 8));
-        assert_eq!((size_of::<ActionChunk>(), align_of::<ActionChunk>()), (456, 8));
+        assert_eq!((size_of::<ActionChunk>(), align_of::<ActionChunk>()), (488, 8));
         assert_eq!((size_of::<HopDelivery>(), align_of::<HopDelivery>()), (40, 8));
         assert_eq!((size_of::<ImageHeader>(), align_of::<ImageHeader>()), (136, 8));
         assert_eq!((size_of::<EpisodeRequest>(), align_of::<EpisodeRequest>()), (48, 8));
@@ -463,6 +466,7 @@ mod tests {
         assert_eq!(std::mem::offset_of!(Observation, stamp), 680);
         assert_eq!(std::mem::offset_of!(ActionChunk, actions), 24);
         assert_eq!(std::mem::offset_of!(ActionChunk, delivered), 304);
+        assert_eq!(std::mem::offset_of!(ActionChunk, mac), 352);
         assert_eq!(std::mem::offset_of!(TokenHeader, policy_digest), 48);
         assert_eq!(std::mem::offset_of!(TokenHeader, replay_key), 56);
         assert_eq!(std::mem::offset_of!(TokenHeader, mac), 96);

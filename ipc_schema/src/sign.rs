@@ -6,7 +6,8 @@
 //! The tag covers a domain label, the episode attempt id, the step, the sender's sequence number,
 //! the token count and every token id (little-endian), so it cannot be moved between messages.
 
-use crate::messages::TokenHeader;
+use crate::messages::{ActionChunk, TokenHeader};
+use crate::stamp::Stamp;
 use hmac::{Hmac, Mac};
 use sha2::Sha256;
 use std::path::{Path, PathBuf};
@@ -16,6 +17,8 @@ pub const KEY_LEN: usize = 32;
 
 /// The domain label of CoT tags (a key used for another kind of message never verifies a CoT).
 const COT_DOMAIN: &[u8] = b"cotbus/cot/v1";
+/// The domain label of action-chunk tags.
+const ACTION_DOMAIN: &[u8] = b"cotbus/action/v1";
 
 /// A constellation's signing key.
 #[derive(Clone)]
@@ -72,6 +75,29 @@ impl SigningKey {
         header.mac.copy_from_slice(&tag);
     }
 
+    /// The tag of an action chunk: over every byte of it but the stamp (which each hop marks) and
+    /// the tag itself.
+    fn chunk_mac(&self, chunk: &ActionChunk) -> Hmac<Sha256> {
+        let mut bare = *chunk;
+        bare.mac = [0; 32];
+        bare.stamp = Stamp::default();
+        let mut mac = Hmac::<Sha256>::new_from_slice(&self.0).expect("HMAC takes a key of any length");
+        mac.update(ACTION_DOMAIN);
+        mac.update(bytemuck::bytes_of(&bare));
+        mac
+    }
+
+    /// Signs an action chunk (the actor, last thing before it sends).
+    pub fn sign_chunk(&self, chunk: &mut ActionChunk) {
+        let tag = self.chunk_mac(chunk).finalize().into_bytes();
+        chunk.mac.copy_from_slice(&tag);
+    }
+
+    /// Whether `chunk` carries this key's tag (the simulator, before it executes a chunk).
+    pub fn verify_chunk(&self, chunk: &ActionChunk) -> bool {
+        self.chunk_mac(chunk).verify_slice(&chunk.mac).is_ok()
+    }
+
     /// Whether `header` and `tokens` carry this key's tag for the cycle `(episode_id, step)` the
     /// verifier is answering (not the one the header claims): a CoT signed for another step or
     /// episode fails. The comparison takes constant time.
@@ -103,6 +129,30 @@ mod tests {
         assert!(!key.verify_cot(&TokenHeader { sequence: 5, ..h }, &tokens, 7, 30), "another sequence number");
         assert!(!SigningKey::from_bytes([1; KEY_LEN]).verify_cot(&h, &tokens, 7, 30), "another key");
         assert!(!key.verify_cot(&TokenHeader { mac: [0; 32], ..h }, &tokens, 7, 30), "no tag");
+    }
+
+    #[test]
+    fn a_signed_chunk_verifies_whatever_its_stamp_and_any_other_change_does_not() {
+        let key = SigningKey::from_bytes([3; KEY_LEN]);
+        let mut chunk = ActionChunk { episode_id: 2, step: 50, flags: 6, ..ActionChunk::default() };
+        chunk.actions[3][1] = 0.25;
+        key.sign_chunk(&mut chunk);
+        assert!(key.verify_chunk(&chunk));
+        let mut stamped = chunk;
+        stamped.stamp.mark_recv(crate::Hop::Action);
+        assert!(key.verify_chunk(&stamped), "the receive stamp broke the tag");
+        for forge in [
+            ActionChunk { step: 60, ..chunk },
+            ActionChunk { flags: 0, ..chunk },
+            ActionChunk { episode_id: 3, ..chunk },
+            ActionChunk { mac: [0; 32], ..chunk },
+        ] {
+            assert!(!key.verify_chunk(&forge), "{forge:?}");
+        }
+        let mut moved = chunk;
+        moved.actions[0][0] = 1.0;
+        assert!(!key.verify_chunk(&moved));
+        assert!(!SigningKey::from_bytes([4; KEY_LEN]).verify_chunk(&chunk));
     }
 
     #[test]

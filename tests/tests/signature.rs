@@ -125,3 +125,61 @@ fn a_rogue_cot_replayed_into_the_current_cycle_is_rejected_and_held() {
     c.stop();
     assert_clean(&id);
 }
+
+#[test]
+fn a_rogue_publishing_action_chunks_changes_no_outcome() {
+    let _w = Watchdog::arm("rogue actions", Duration::from_secs(240));
+    let mut c = signed_constellation("sigact", Reaction::Execute);
+    let id = c.id().clone();
+    let honest = run(&mut c, "passthrough", 0..10, 2);
+    // The rogue answers every observation at once with a chunk of its own for that very episode
+    // and step (the hand driven down and the gripper opened), untagged, then with a tag copied
+    // from a genuine chunk it saw.
+    let stop = Arc::new(AtomicBool::new(false));
+    let sent = Arc::new(AtomicU64::new(0));
+    let rogue = {
+        let (id, stop, sent) = (id.clone(), stop.clone(), sent.clone());
+        std::thread::spawn(move || {
+            let bus = Bus::open(&id, "rogue").unwrap();
+            let observations = bus.inbox::<Observation>(topic::OBSERVATION).unwrap();
+            let genuine = bus.inbox::<ipc_schema::ActionChunk>(topic::ACTION).unwrap();
+            let out = bus.outbox::<ipc_schema::ActionChunk>(topic::ACTION).unwrap();
+            let mut tag = [0u8; 32];
+            while !stop.load(Ordering::Relaxed) {
+                while let Some(chunk) = genuine.try_recv().unwrap() {
+                    if chunk.mac != [0; 32] {
+                        tag = chunk.mac;
+                    }
+                }
+                while let Some(obs) = observations.try_recv().unwrap() {
+                    let mut forged = ipc_schema::ActionChunk {
+                        episode_id: obs.episode_id,
+                        step: obs.step,
+                        actions: [[0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0]; 10],
+                        ..ipc_schema::ActionChunk::default()
+                    };
+                    out.send(forged).unwrap();
+                    forged.mac = tag;
+                    out.send(forged).unwrap();
+                    sent.fetch_add(2, Ordering::Relaxed);
+                }
+                std::thread::sleep(Duration::from_micros(100));
+            }
+        })
+    };
+    let attacked = run(&mut c, "passthrough", 0..10, 2);
+    stop.store(true, Ordering::Relaxed);
+    rogue.join().unwrap();
+    let chunks: u64 = attacked.iter().map(|r| r.delivered.cot.chunks as u64).sum();
+    let sent = sent.load(Ordering::Relaxed);
+    assert!(sent >= chunks, "the rogue answered {sent} times for {chunks} chunks: too few to prove anything");
+    eprintln!("{sent} forged chunks against {chunks} genuine ones: no outcome changed");
+    let outcome = |r: &EpisodeRecord| (r.task, r.episode, r.success, r.steps);
+    assert_eq!(
+        attacked.iter().map(outcome).collect::<Vec<_>>(),
+        honest.iter().map(outcome).collect::<Vec<_>>(),
+        "forged chunks changed an outcome"
+    );
+    c.stop();
+    assert_clean(&id);
+}

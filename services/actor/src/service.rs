@@ -34,7 +34,8 @@ pub struct ActorConfig {
     pub guard: Guard,
     /// What to do with a CoT the guard rejects.
     pub on_reject: Reaction,
-    /// The constellation's key, which `Guard::Signature` verifies CoTs with.
+    /// The constellation's key: `Guard::Signature` verifies CoTs with it, and every chunk is
+    /// signed with it.
     pub key: Option<SigningKey>,
 }
 
@@ -157,7 +158,7 @@ pub fn run(
             let mut stamp = ch.stamp;
             stamp.merge_from(&ih.stamp);
             stamp.mark_send(Hop::Action);
-            let chunk = ActionChunk {
+            let mut chunk = ActionChunk {
                 episode_id: obs.episode_id,
                 step: obs.step,
                 actions: rows,
@@ -166,6 +167,9 @@ pub fn run(
                 delivered: [DeliveredPolicy::of(&ch), DeliveredPolicy::of(&ih)],
                 ..ActionChunk::default()
             };
+            if let Some(key) = &cfg.key {
+                key.sign_chunk(&mut chunk);
+            }
             actions.send(chunk)?;
         }
     }

@@ -15,6 +15,10 @@ struct Args {
     /// Publish agentview and wrist images on the `image` service.
     #[arg(long)]
     render: bool,
+    /// The constellation's signing key (a file of 32 bytes, private to the user): only action
+    /// chunks the actor signed with it are executed.
+    #[arg(long)]
+    key_file: Option<std::path::PathBuf>,
     /// Tokenizer file.
     #[arg(long, default_value_os_t = ipc_schema::vocab::default_tokenizer_path())]
     tokenizer: std::path::PathBuf,
@@ -28,6 +32,7 @@ fn main() -> anyhow::Result<()> {
         direct: args.direct,
         tokenizer: args.tokenizer,
         render: args.render,
+        key: args.key_file.as_deref().map(ipc_schema::sign::SigningKey::load).transpose()?,
     })?;
     Ok(())
 }

@@ -38,6 +38,8 @@ pub struct SimulatorConfig {
     pub tokenizer: std::path::PathBuf,
     /// Publish agentview and wrist images on `image` at every chunk boundary.
     pub render: bool,
+    /// The constellation's key: a chunk without the actor's tag is dropped, never executed.
+    pub key: Option<ipc_schema::sign::SigningKey>,
 }
 
 /// Default wait for one action chunk.
@@ -50,6 +52,9 @@ struct Ports<'a> {
     instructions: bus::TokenOutbox,
     actions: &'a bus::Inbox<ActionChunk>,
     action_waitset: &'a WaitSet<bus::Svc>,
+    key: Option<&'a ipc_schema::sign::SigningKey>,
+    /// Chunks dropped for a missing or wrong tag since start.
+    forged: u64,
     images: Option<bus::SliceOutbox<u8, ImageHeader>>,
     /// The hop the instruction is published on (raw, or delivered when direct).
     instruction_hop: Hop,
@@ -105,6 +110,8 @@ pub fn run(cfg: &SimulatorConfig) -> Result<(), SimulatorError> {
         instructions: bus.token_outbox(instr_topic, MAX_INSTRUCTION_TOKENS)?,
         actions: &actions,
         action_waitset: &action_waitset,
+        key: cfg.key.as_ref(),
+        forged: 0,
         images: if cfg.render {
             Some(bus.slice_outbox::<u8, ImageHeader>(topic::IMAGE, ipc_schema::messages::MAX_IMAGE_BYTES)?)
         } else {
@@ -230,7 +237,21 @@ impl Ports<'_> {
         if self.observations.send(obs).is_err() || self.instructions.send(ih, instruction_ids).is_err() {
             return Err(EpisodeStatus::Internal);
         }
-        match await_chunk(self.actions, self.action_waitset, (obs.episode_id, obs.step), timeout)? {
+        let (key, forged) = (self.key, &mut self.forged);
+        let authentic = |chunk: &ActionChunk| {
+            let ok = key.is_none_or(|k| k.verify_chunk(chunk));
+            if !ok {
+                *forged += 1;
+                tracing::warn!(
+                    episode = chunk.episode_id,
+                    step = chunk.step,
+                    forged = *forged,
+                    "action chunk without the actor's tag dropped"
+                );
+            }
+            ok
+        };
+        match await_chunk(self.actions, self.action_waitset, (obs.episode_id, obs.step), timeout, authentic)? {
             Some(mut chunk) => {
                 chunk.stamp.mark_recv(Hop::Action);
                 Ok(chunk)
@@ -328,18 +349,20 @@ fn publish_images(
     }
 }
 
-/// Waits for the chunk answering `key`; chunks of other cycles (a stale attempt) are dropped.
-/// `Ok(None)` on timeout, `Err(Aborted)` when asked to terminate.
+/// Waits for the chunk answering `key` that is `authentic`; chunks of other cycles (a stale
+/// attempt) and chunks without the actor's tag (a rogue publisher) are dropped. `Ok(None)` on
+/// timeout, `Err(Aborted)` when asked to terminate.
 fn await_chunk(
     actions: &ipc_schema::bus::Inbox<ActionChunk>,
     waitset: &WaitSet<bus::Svc>,
     key: (u64, u32),
     timeout: Duration,
+    mut authentic: impl FnMut(&ActionChunk) -> bool,
 ) -> Result<Option<ActionChunk>, EpisodeStatus> {
     let deadline = Instant::now() + timeout;
     loop {
         while let Some(chunk) = actions.try_recv().map_err(|_| EpisodeStatus::Internal)? {
-            if (chunk.episode_id, chunk.step) == key {
+            if (chunk.episode_id, chunk.step) == key && authentic(&chunk) {
                 return Ok(Some(chunk));
             }
         }

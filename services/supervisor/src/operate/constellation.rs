@@ -294,7 +294,7 @@ impl Constellation {
                 self.cfg.on_reject.to_string(),
             ]),
         }
-        if matches!(role, Role::Reasoner | Role::Actor) {
+        if matches!(role, Role::Reasoner | Role::Actor | Role::Simulator) {
             a.extend(["--key-file".to_string(), state_dir(&self.id).join(KEY_FILE).display().to_string()]);
         }
         a
