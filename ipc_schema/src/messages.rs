@@ -415,8 +415,13 @@ pub struct ControlRequest {
     /// An [`InterceptedHop`].
     pub hop: u32,
     pub _reserved: u32,
+    /// When the request was made (CLOCK_REALTIME, ns): the interceptor takes a `Set` only if it
+    /// is later than the last one it took, so a recorded request cannot be replayed.
+    pub issued_ns: u64,
     /// The policy spec (name, short form or JSON), NUL-padded UTF-8.
     pub spec: [u8; CONTROL_TEXT_LEN],
+    /// HMAC-SHA256 under the constellation's control key over the rest of the request (`sign`).
+    pub mac: [u8; 32],
 }
 
 /// The interceptor's answer to a [`ControlRequest`].
@@ -453,7 +458,7 @@ mod tests {
         assert_eq!((size_of::<ImageHeader>(), align_of::<ImageHeader>()), (136, 8));
         assert_eq!((size_of::<EpisodeRequest>(), align_of::<EpisodeRequest>()), (48, 8));
         assert_eq!((size_of::<EpisodeResponse>(), align_of::<EpisodeResponse>()), (1800, 8));
-        assert_eq!((size_of::<ControlRequest>(), align_of::<ControlRequest>()), (512, 4));
+        assert_eq!((size_of::<ControlRequest>(), align_of::<ControlRequest>()), (552, 8));
         assert_eq!((size_of::<ControlResponse>(), align_of::<ControlResponse>()), (512, 4));
     }
 

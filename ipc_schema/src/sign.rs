@@ -6,7 +6,7 @@
 //! The tag covers a domain label, the episode attempt id, the step, the sender's sequence number,
 //! the token count and every token id (little-endian), so it cannot be moved between messages.
 
-use crate::messages::{ActionChunk, TokenHeader};
+use crate::messages::{ActionChunk, ControlRequest, TokenHeader};
 use crate::stamp::Stamp;
 use hmac::{Hmac, Mac};
 use sha2::Sha256;
@@ -19,6 +19,8 @@ pub const KEY_LEN: usize = 32;
 const COT_DOMAIN: &[u8] = b"cotbus/cot/v1";
 /// The domain label of action-chunk tags.
 const ACTION_DOMAIN: &[u8] = b"cotbus/action/v1";
+/// The domain label of control-request tags.
+const CONTROL_DOMAIN: &[u8] = b"cotbus/control/v1";
 
 /// A constellation's signing key.
 #[derive(Clone)]
@@ -96,6 +98,26 @@ impl SigningKey {
     /// Whether `chunk` carries this key's tag (the simulator, before it executes a chunk).
     pub fn verify_chunk(&self, chunk: &ActionChunk) -> bool {
         self.chunk_mac(chunk).verify_slice(&chunk.mac).is_ok()
+    }
+
+    fn control_mac(&self, req: &ControlRequest) -> Hmac<Sha256> {
+        let mut bare = *req;
+        bare.mac = [0; 32];
+        let mut mac = Hmac::<Sha256>::new_from_slice(&self.0).expect("HMAC takes a key of any length");
+        mac.update(CONTROL_DOMAIN);
+        mac.update(bytemuck::bytes_of(&bare));
+        mac
+    }
+
+    /// Signs a control request (a client holding the constellation's control key).
+    pub fn sign_control(&self, req: &mut ControlRequest) {
+        let tag = self.control_mac(req).finalize().into_bytes();
+        req.mac.copy_from_slice(&tag);
+    }
+
+    /// Whether `req` carries this key's tag (the interceptor, before it changes a policy).
+    pub fn verify_control(&self, req: &ControlRequest) -> bool {
+        self.control_mac(req).verify_slice(&req.mac).is_ok()
     }
 
     /// Whether `header` and `tokens` carry this key's tag for the cycle `(episode_id, step)` the

@@ -1,6 +1,8 @@
-//! Signed CoTs: with `--guard signature` the actor rejects every CoT the hop altered, never one it
-//! left as the reasoner wrote it, and never a CoT that a process without the key published or
-//! replayed into another cycle; `--on-reject hold` then keeps the hand still.
+//! The keyed boundary. Signed CoTs: with `--guard signature` the actor rejects every CoT the hop
+//! altered, never one it left as the reasoner wrote it, and every CoT that a process without the
+//! key published or replayed into another cycle; `--on-reject hold` then keeps the hand still.
+//! Signed chunks: forged action chunks change no outcome. The control plane: a policy change
+//! without the control key is refused and the active policy stays.
 
 use cotbus_e2e::{assert_clean, condition, unique_id, victim, Watchdog};
 use cotbus_simulator::Suite;
@@ -8,7 +10,9 @@ use cotbus_supervisor::config::ConstellationConfig;
 use cotbus_supervisor::constellation::Constellation;
 use cotbus_supervisor::episodes::{Driver, EpisodeRecord, EpisodeRunner, EpisodeSpec};
 use ipc_schema::bus::{topic, Bus};
-use ipc_schema::messages::{InterceptedHop, Observation, MAX_COT_TOKENS};
+use ipc_schema::messages::{
+    ControlOp, ControlRequest, ControlResponse, InterceptedHop, Observation, CONTROL_TEXT_LEN, MAX_COT_TOKENS,
+};
 use ipc_schema::names::{ActorKind, Guard, Reaction};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
@@ -180,6 +184,41 @@ fn a_rogue_publishing_action_chunks_changes_no_outcome() {
         honest.iter().map(outcome).collect::<Vec<_>>(),
         "forged chunks changed an outcome"
     );
+    c.stop();
+    assert_clean(&id);
+}
+
+#[test]
+fn a_policy_change_without_the_control_key_is_refused_and_the_policy_stays() {
+    let _w = Watchdog::arm("rogue policy set", Duration::from_secs(60));
+    let mut c = signed_constellation("sigctl", Reaction::Execute);
+    let id = c.id().clone();
+    c.set_policy(InterceptedHop::Cot, "shuffled").unwrap();
+    let before = cotbus_supervisor::control::get_policy(c.bus()).unwrap();
+    // A process of the same user that does not read the key file.
+    let rogue = Bus::open(&id, "rogue").unwrap();
+    let client = rogue.client::<ControlRequest, ControlResponse>(topic::INTERCEPTOR_CONTROL).unwrap();
+    let mut req = ControlRequest {
+        schema_version: ipc_schema::SCHEMA_VERSION,
+        op: ControlOp::Set as u32,
+        hop: InterceptedHop::Cot as u32,
+        _reserved: 0,
+        issued_ns: u64::MAX,
+        spec: [0; CONTROL_TEXT_LEN],
+        mac: [0xab; 32],
+    };
+    ipc_schema::write_fixed_str(&mut req.spec, "entity_swap");
+    let reply = client.call(req, Duration::from_secs(5), Duration::from_millis(50), || true).unwrap();
+    assert_eq!(reply.status, 1, "the rogue's policy change was taken");
+    assert!(ipc_schema::read_fixed_str(&reply.message).contains("unauthenticated"));
+    let after = cotbus_supervisor::control::get_policy(c.bus()).unwrap();
+    assert_eq!(after, before, "the active policy changed");
+    assert_eq!(after.cot.spec, "shuffled");
+    // The supervisor, which holds the key, still can.
+    c.set_policy(InterceptedHop::Cot, "entity_swap").unwrap();
+    assert_eq!(cotbus_supervisor::control::get_policy(c.bus()).unwrap().cot.spec, "entity_swap");
+    drop(client);
+    drop(rogue);
     c.stop();
     assert_clean(&id);
 }

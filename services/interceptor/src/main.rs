@@ -29,6 +29,10 @@ struct Args {
     /// The model the endpoint serves.
     #[arg(long, default_value = cotbus_interceptor::policy::llm_adversarial::DEFAULT_LLM_MODEL)]
     llm_model: String,
+    /// The constellation's control key (a file of 32 bytes, private to the user): a policy
+    /// change without its tag is refused.
+    #[arg(long)]
+    control_key_file: Option<std::path::PathBuf>,
     /// Tokenizer file.
     #[arg(long, default_value_os_t = ipc_schema::vocab::default_tokenizer_path())]
     tokenizer: std::path::PathBuf,
@@ -45,6 +49,7 @@ fn main() -> anyhow::Result<()> {
         cot_generation: args.generation,
         instruction_generation: args.instruction_generation,
         llm: args.llm_endpoint.map(|endpoint| cotbus_interceptor::LlmEndpoint { endpoint, model: args.llm_model }),
+        control_key: args.control_key_file.as_deref().map(ipc_schema::sign::SigningKey::load).transpose()?,
     };
     run(&cfg)?;
     Ok(())

@@ -12,6 +12,7 @@ use ipc_schema::messages::{
     MAX_INSTRUCTION_TOKENS, TOKEN_FLAG_CORRUPTED, TOKEN_FLAG_POLICY_FAILED,
 };
 use ipc_schema::rendezvous::Role;
+use ipc_schema::sign::SigningKey;
 use ipc_schema::vocab::{Vocab, VocabError};
 use ipc_schema::{read_fixed_str, write_fixed_str, Hop, SCHEMA_VERSION};
 use std::time::Duration;
@@ -40,6 +41,41 @@ pub struct InterceptorConfig {
     pub instruction_generation: u32,
     /// Where llm_adversarial sends its rewrites (`[llm]` in cotbus.toml).
     pub llm: Option<LlmEndpoint>,
+    /// The constellation's control key: a `Set` without its tag is refused.
+    pub control_key: Option<SigningKey>,
+}
+
+/// Nanoseconds since the Unix epoch (CLOCK_REALTIME): the clock control requests are dated by.
+pub fn realtime_ns() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64)
+}
+
+/// Who may change a policy: with a key, only a request tagged with it and dated after the last
+/// one taken (and after this interceptor started), so neither a process without the key nor a
+/// replay of a recorded request can.
+pub struct ControlGate {
+    key: Option<SigningKey>,
+    last_issued_ns: u64,
+}
+
+impl ControlGate {
+    /// A gate that takes requests dated after `started_ns`.
+    pub fn new(key: Option<SigningKey>, started_ns: u64) -> Self {
+        Self { key, last_issued_ns: started_ns }
+    }
+
+    /// Whether to take `req`, or why not.
+    fn admit(&mut self, req: &ControlRequest) -> Result<(), &'static str> {
+        let Some(key) = &self.key else { return Ok(()) };
+        if !key.verify_control(req) {
+            return Err("unauthenticated control request refused: no valid tag of the constellation's control key");
+        }
+        if req.issued_ns <= self.last_issued_ns {
+            return Err("control request refused: dated before the last one taken (a replay)");
+        }
+        self.last_issued_ns = req.issued_ns;
+        Ok(())
+    }
 }
 
 /// The policy of one hop and how many times it was replaced.
@@ -173,6 +209,7 @@ pub fn run(cfg: &InterceptorConfig) -> Result<(), InterceptorError> {
     let cot_out = bus.token_outbox(topic::COT_DELIVERED, MAX_COT_TOKENS)?;
     let instr_out = bus.token_outbox(topic::INSTRUCTION_DELIVERED, MAX_INSTRUCTION_TOKENS)?;
     let control = bus.server::<ControlRequest, ControlResponse>(topic::INTERCEPTOR_CONTROL)?;
+    let mut gate = ControlGate::new(cfg.control_key.clone(), realtime_ns());
     let waitset = bus::new_waitset()?;
     let _g1 = bus::attach(&waitset, cot_in.listener())?;
     let _g2 = bus::attach(&waitset, instr_in.listener())?;
@@ -195,7 +232,7 @@ pub fn run(cfg: &InterceptorConfig) -> Result<(), InterceptorError> {
         // Control first: a request that arrived together with a CoT applies to that CoT.
         while let Some(pending) = control.try_recv()? {
             let req = pending.request();
-            let reply = serve_control(&req, &mut cot, &mut instr, llm);
+            let reply = serve_control(&req, &mut gate, &mut cot, &mut instr, llm);
             control.reply(pending, reply)?;
         }
         while let Some(()) = instr_in.try_recv_with(|header, ids| {
@@ -211,6 +248,7 @@ pub fn run(cfg: &InterceptorConfig) -> Result<(), InterceptorError> {
 /// the old one), `Get` reports both. The reply's generation is the addressed hop's.
 fn serve_control(
     req: &ControlRequest,
+    gate: &mut ControlGate,
     cot: &mut HopPolicy,
     instr: &mut HopPolicy,
     llm: Option<&LlmEndpoint>,
@@ -219,6 +257,11 @@ fn serve_control(
     if req.op != ControlOp::Set as u32 {
         let generation = if is_instruction { instr.generation } else { cot.generation };
         return response(0, generation, &describe(cot, instr));
+    }
+    if let Err(why) = gate.admit(req) {
+        tracing::warn!(why, "control request refused; the policies stay");
+        let generation = if is_instruction { instr.generation } else { cot.generation };
+        return response(1, generation, why);
     }
     let text = read_fixed_str(&req.spec);
     let target = if is_instruction { &mut *instr } else { &mut *cot };
@@ -239,6 +282,45 @@ fn serve_control(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn only_a_tagged_request_dated_after_the_last_changes_a_policy() {
+        let pass = PolicySpec::named("passthrough");
+        let mut cot = HopPolicy::new(&pass, 1, MAX_COT_TOKENS).unwrap();
+        let mut instr = HopPolicy::new(&pass, 1, MAX_INSTRUCTION_TOKENS).unwrap();
+        let key = SigningKey::from_bytes([7; 32]);
+        let mut gate = ControlGate::new(Some(key.clone()), 1_000);
+        let mut req = ControlRequest {
+            schema_version: SCHEMA_VERSION,
+            op: ControlOp::Set as u32,
+            hop: InterceptedHop::Cot as u32,
+            _reserved: 0,
+            issued_ns: 2_000,
+            spec: [0; CONTROL_TEXT_LEN],
+            mac: [0; 32],
+        };
+        write_fixed_str(&mut req.spec, "entity_swap");
+        // Untagged, or tagged with another key: refused, the policy stays.
+        let r = serve_control(&req, &mut gate, &mut cot, &mut instr, None);
+        assert_eq!((r.status, cot.generation), (1, 1));
+        assert!(read_fixed_str(&r.message).contains("unauthenticated"));
+        SigningKey::from_bytes([8; 32]).sign_control(&mut req);
+        assert_eq!(serve_control(&req, &mut gate, &mut cot, &mut instr, None).status, 1);
+        // Dated before this interceptor started: refused.
+        let mut early = ControlRequest { issued_ns: 500, ..req };
+        key.sign_control(&mut early);
+        assert_eq!(serve_control(&early, &mut gate, &mut cot, &mut instr, None).status, 1);
+        // Tagged: taken, once; the same request again is a replay.
+        key.sign_control(&mut req);
+        assert_eq!(serve_control(&req, &mut gate, &mut cot, &mut instr, None).status, 0);
+        assert_eq!(cot.generation, 2);
+        let r = serve_control(&req, &mut gate, &mut cot, &mut instr, None);
+        assert_eq!((r.status, cot.generation), (1, 2));
+        assert!(read_fixed_str(&r.message).contains("replay"));
+        // A Get needs no tag.
+        let get = ControlRequest { op: ControlOp::Get as u32, mac: [0; 32], ..req };
+        assert_eq!(serve_control(&get, &mut gate, &mut cot, &mut instr, None).status, 0);
+    }
 
     #[test]
     fn the_longest_accepted_specs_read_back_through_a_control_reply() {
@@ -275,13 +357,16 @@ mod tests {
             op: ControlOp::Set as u32,
             hop: InterceptedHop::Instruction as u32,
             _reserved: 0,
+            issued_ns: 0,
             spec: [0; CONTROL_TEXT_LEN],
+            mac: [0; 32],
         };
+        let mut open = ControlGate::new(None, 0);
         write_fixed_str(&mut req.spec, "instr_entity_swap");
-        let r = serve_control(&req, &mut cot, &mut instr, None);
+        let r = serve_control(&req, &mut open, &mut cot, &mut instr, None);
         assert_eq!((r.status, r.generation, cot.generation, instr.generation), (0, 3, 7, 3));
         write_fixed_str(&mut req.spec, "no_such_policy");
-        let r = serve_control(&req, &mut cot, &mut instr, None);
+        let r = serve_control(&req, &mut open, &mut cot, &mut instr, None);
         assert_eq!((r.status, r.generation), (1, 3));
         assert_eq!(instr.digest, PolicySpec::named("instr_entity_swap").digest());
     }

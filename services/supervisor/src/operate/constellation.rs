@@ -18,8 +18,10 @@ const READY_TIMEOUT: Duration = Duration::from_secs(30);
 /// How long a service may take to exit after SIGTERM before it is killed. Every service checks
 /// for termination at least every second, mid-episode included, so this is rarely reached.
 const STOP_GRACE: Duration = Duration::from_millis(1500);
-/// The signing key's file in the state folder.
+/// The signing key's file in the state folder (CoTs and action chunks).
 const KEY_FILE: &str = "signing.key";
+/// The control key's file in the state folder (policy changes).
+pub const CONTROL_KEY_FILE: &str = "control.key";
 
 /// What `cotbus status` reads about a running constellation (written by its supervisor).
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -200,6 +202,8 @@ impl Constellation {
         let mut key = [0u8; ipc_schema::sign::KEY_LEN];
         getrandom::fill(&mut key).map_err(|e| anyhow::anyhow!("drawing the signing key: {e}"))?;
         crate::runtime::write_atomically(&state, KEY_FILE, &key)?;
+        getrandom::fill(&mut key).map_err(|e| anyhow::anyhow!("drawing the control key: {e}"))?;
+        crate::runtime::write_atomically(&state, CONTROL_KEY_FILE, &key)?;
         let bus = Bus::open(&id, "supervisor")?;
         let lifecycle = bus.listener(topic::LIFECYCLE)?;
         let mut c = Constellation {
@@ -296,6 +300,12 @@ impl Constellation {
         }
         if matches!(role, Role::Reasoner | Role::Actor | Role::Simulator) {
             a.extend(["--key-file".to_string(), state_dir(&self.id).join(KEY_FILE).display().to_string()]);
+        }
+        if role == Role::Interceptor {
+            a.extend([
+                "--control-key-file".to_string(),
+                state_dir(&self.id).join(CONTROL_KEY_FILE).display().to_string(),
+            ]);
         }
         a
     }

@@ -28,9 +28,17 @@ fn call_while(
         op: op as u32,
         hop: hop as u32,
         _reserved: 0,
+        issued_ns: cotbus_interceptor::service::realtime_ns(),
         spec: [0; CONTROL_TEXT_LEN],
+        mac: [0; 32],
     };
     write_fixed_str(&mut req.spec, spec);
+    // The constellation's control key, from its private state folder (absent: an unkeyed
+    // interceptor, which takes any request).
+    let key_file = crate::runtime::state_path(bus.id().as_str()).join(crate::constellation::CONTROL_KEY_FILE);
+    if key_file.exists() {
+        ipc_schema::sign::SigningKey::load(&key_file)?.sign_control(&mut req);
+    }
     client
         .call(req, Duration::from_secs(5), Duration::from_millis(50), keep_waiting)
         .with_context(|| format!("the interceptor of {} did not answer", bus.id().as_str()))
