@@ -6,7 +6,7 @@
 //! touching any other. Each publish-subscribe or request-response service is paired with an event
 //! service of the same name, so receivers sleep on a WaitSet instead of polling.
 
-use crate::messages::TokenHeader;
+use crate::messages::{TokenHeader, Versioned};
 use core::fmt::Debug;
 use core::time::Duration;
 use iceoryx2::active_request::ActiveRequest;
@@ -322,7 +322,7 @@ impl Bus {
             .map_err(|e| err_service(&full, e))?;
         let subscriber =
             service.subscriber_builder().buffer_size(SUBSCRIBER_BUFFER).create().map_err(|e| err_port(&full, e))?;
-        Ok(Inbox { subscriber, listener: self.listener(topic)?, service: full })
+        Ok(Inbox { subscriber, listener: self.listener(topic)?, service: full, dropped: VersionGate::default() })
     }
 
     fn slice_service<T: SliceElement, H: SliceHeader>(
@@ -366,7 +366,7 @@ impl Bus {
         let (full, service) = self.slice_service::<T, H>(topic)?;
         let subscriber =
             service.subscriber_builder().buffer_size(self.slice_buffer).create().map_err(|e| err_port(&full, e))?;
-        Ok(SliceInbox { subscriber, listener: self.listener(topic)?, service: full })
+        Ok(SliceInbox { subscriber, listener: self.listener(topic)?, service: full, dropped: VersionGate::default() })
     }
 
     /// A publisher of token-id slices (CoT, instruction) of at most `max_tokens` ids.
@@ -419,6 +419,7 @@ impl Bus {
             listener: self.listener(topic)?,
             reply_notifier: self.notifier(&reply_topic)?,
             service: full,
+            dropped: VersionGate::default(),
         })
     }
 
@@ -463,21 +464,58 @@ pub struct Inbox<T: Debug + Copy + ZeroCopySend + 'static> {
     subscriber: Subscriber<Svc, T, ()>,
     listener: Listener<Svc>,
     service: String,
+    dropped: VersionGate,
 }
 
-impl<T: Debug + Copy + ZeroCopySend + 'static> Inbox<T> {
+/// Counts (and logs) the messages a receiver drops for another schema version.
+#[derive(Default)]
+struct VersionGate(std::cell::Cell<u64>);
+
+impl VersionGate {
+    /// Whether a message of `version` may be read; one of another is counted and logged.
+    fn admit(&self, service: &str, version: u32) -> bool {
+        if version == crate::SCHEMA_VERSION {
+            return true;
+        }
+        self.0.set(self.0.get() + 1);
+        tracing::warn!(
+            service,
+            version,
+            expected = crate::SCHEMA_VERSION,
+            dropped = self.0.get(),
+            "message of another schema version dropped"
+        );
+        false
+    }
+
+    fn count(&self) -> u64 {
+        self.0.get()
+    }
+}
+
+impl<T: Debug + Copy + ZeroCopySend + Versioned + 'static> Inbox<T> {
     /// The listener woken on every send.
     pub fn listener(&self) -> &Listener<Svc> {
         &self.listener
     }
 
-    /// The next waiting message, copied out, if any. Pending wake-ups are consumed as well.
+    /// The next waiting message of this schema version, copied out, if any (one of another
+    /// version is dropped, logged and counted in [`Inbox::dropped`]). Pending wake-ups are
+    /// consumed as well.
     pub fn try_recv(&self) -> Result<Option<T>, BusError> {
         let _ = self.listener.try_wait(|_| {});
-        match self.subscriber.receive().map_err(|e| err_recv(&self.service, e))? {
-            Some(sample) => Ok(Some(*sample.payload())),
-            None => Ok(None),
+        while let Some(sample) = self.subscriber.receive().map_err(|e| err_recv(&self.service, e))? {
+            let message = *sample.payload();
+            if self.dropped.admit(&self.service, message.schema_version()) {
+                return Ok(Some(message));
+            }
         }
+        Ok(None)
+    }
+
+    /// Messages dropped for another schema version since this inbox opened.
+    pub fn dropped(&self) -> u64 {
+        self.dropped.count()
     }
 
     /// The full service name.
@@ -492,7 +530,7 @@ impl SliceElement for u32 {}
 impl SliceElement for u8 {}
 
 /// A fixed header beside a slice payload, which records the slice's length.
-pub trait SliceHeader: Debug + Copy + Default + ZeroCopySend + 'static {
+pub trait SliceHeader: Debug + Copy + Default + ZeroCopySend + Versioned + 'static {
     /// Records the payload length (elements).
     fn set_len(&mut self, len: usize);
 }
@@ -550,6 +588,7 @@ pub struct SliceInbox<T: SliceElement, H: SliceHeader> {
     subscriber: Subscriber<Svc, [T], H>,
     listener: Listener<Svc>,
     service: String,
+    dropped: VersionGate,
 }
 
 impl<T: SliceElement, H: SliceHeader> SliceInbox<T, H> {
@@ -563,13 +602,21 @@ impl<T: SliceElement, H: SliceHeader> SliceInbox<T, H> {
         self.try_recv_with(|h, data| (*h, data.to_vec()))
     }
 
-    /// The next waiting message, read in place in shared memory by `read` (zero-copy), if any.
+    /// The next waiting message of this schema version, read in place in shared memory by
+    /// `read` (zero-copy), if any; one of another version is dropped, logged and counted.
     pub fn try_recv_with<R>(&self, read: impl FnOnce(&H, &[T]) -> R) -> Result<Option<R>, BusError> {
         let _ = self.listener.try_wait(|_| {});
-        match self.subscriber.receive().map_err(|e| err_recv(&self.service, e))? {
-            Some(sample) => Ok(Some(read(sample.user_header(), sample.payload()))),
-            None => Ok(None),
+        while let Some(sample) = self.subscriber.receive().map_err(|e| err_recv(&self.service, e))? {
+            if self.dropped.admit(&self.service, sample.user_header().schema_version()) {
+                return Ok(Some(read(sample.user_header(), sample.payload())));
+            }
         }
+        Ok(None)
+    }
+
+    /// Messages dropped for another schema version since this inbox opened.
+    pub fn dropped(&self) -> u64 {
+        self.dropped.count()
     }
 }
 
@@ -579,6 +626,7 @@ pub struct Server<Req: Debug + Copy + ZeroCopySend + 'static, Resp: Debug + Copy
     listener: Listener<Svc>,
     reply_notifier: Notifier<Svc>,
     service: String,
+    dropped: VersionGate,
 }
 
 /// A request being served; answer it with [`Server::reply`].
@@ -599,13 +647,19 @@ impl<Req: Debug + Copy + ZeroCopySend + 'static, Resp: Debug + Copy + ZeroCopySe
         &self.listener
     }
 
-    /// The next waiting request, if any.
-    pub fn try_recv(&self) -> Result<Option<Pending<Req, Resp>>, BusError> {
+    /// The next waiting request of this schema version, if any; one of another version is
+    /// dropped unanswered (its caller times out), logged and counted.
+    pub fn try_recv(&self) -> Result<Option<Pending<Req, Resp>>, BusError>
+    where
+        Req: Versioned,
+    {
         let _ = self.listener.try_wait(|_| {});
-        match self.server.receive().map_err(|e| err_recv(&self.service, e))? {
-            Some(active) => Ok(Some(Pending { active })),
-            None => Ok(None),
+        while let Some(active) = self.server.receive().map_err(|e| err_recv(&self.service, e))? {
+            if self.dropped.admit(&self.service, active.payload().schema_version()) {
+                return Ok(Some(Pending { active }));
+            }
         }
+        Ok(None)
     }
 
     /// Answers a request and wakes the caller.

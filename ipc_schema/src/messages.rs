@@ -439,6 +439,32 @@ pub struct ControlResponse {
     pub message: [u8; CONTROL_TEXT_LEN],
 }
 
+/// A message that says which schema version wrote it; a receiver drops one of another version.
+pub trait Versioned {
+    fn schema_version(&self) -> u32;
+}
+
+macro_rules! versioned {
+    ($($t:ty),+) => {
+        $(impl Versioned for $t {
+            fn schema_version(&self) -> u32 {
+                self.schema_version
+            }
+        })+
+    };
+}
+
+versioned!(
+    Observation,
+    TokenHeader,
+    ImageHeader,
+    ActionChunk,
+    EpisodeRequest,
+    EpisodeResponse,
+    ControlRequest,
+    ControlResponse
+);
+
 #[cfg(test)]
 mod tests {
     use super::*;
