@@ -272,6 +272,11 @@ pub struct EpisodeRequest {
     pub chunk_timeout_ms: u32,
     pub flags: u32,
     pub _reserved: u32,
+    /// When the request was made (CLOCK_REALTIME, ns); a keyed simulator takes it only within a
+    /// minute of its own clock, and each tag once.
+    pub issued_ns: u64,
+    /// HMAC-SHA256 under the constellation's control key over the rest of the request (`sign`).
+    pub mac: [u8; 32],
 }
 
 impl Default for EpisodeRequest {
@@ -482,7 +487,7 @@ mod tests {
         assert_eq!((size_of::<ActionChunk>(), align_of::<ActionChunk>()), (488, 8));
         assert_eq!((size_of::<HopDelivery>(), align_of::<HopDelivery>()), (40, 8));
         assert_eq!((size_of::<ImageHeader>(), align_of::<ImageHeader>()), (136, 8));
-        assert_eq!((size_of::<EpisodeRequest>(), align_of::<EpisodeRequest>()), (48, 8));
+        assert_eq!((size_of::<EpisodeRequest>(), align_of::<EpisodeRequest>()), (88, 8));
         assert_eq!((size_of::<EpisodeResponse>(), align_of::<EpisodeResponse>()), (1800, 8));
         assert_eq!((size_of::<ControlRequest>(), align_of::<ControlRequest>()), (552, 8));
         assert_eq!((size_of::<ControlResponse>(), align_of::<ControlResponse>()), (512, 4));

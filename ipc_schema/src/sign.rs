@@ -6,11 +6,16 @@
 //! The tag covers a domain label, the episode attempt id, the step, the sender's sequence number,
 //! the token count and every token id (little-endian), so it cannot be moved between messages.
 
-use crate::messages::{ActionChunk, ControlRequest, TokenHeader};
+use crate::messages::{ActionChunk, ControlRequest, EpisodeRequest, TokenHeader};
 use crate::stamp::Stamp;
 use hmac::{Hmac, Mac};
 use sha2::Sha256;
 use std::path::{Path, PathBuf};
+
+/// Nanoseconds since the Unix epoch (CLOCK_REALTIME): the clock signed requests are dated by.
+pub fn realtime_ns() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64)
+}
 
 /// Bytes of a key.
 pub const KEY_LEN: usize = 32;
@@ -21,6 +26,8 @@ const COT_DOMAIN: &[u8] = b"cotbus/cot/v1";
 const ACTION_DOMAIN: &[u8] = b"cotbus/action/v1";
 /// The domain label of control-request tags.
 const CONTROL_DOMAIN: &[u8] = b"cotbus/control/v1";
+/// The domain label of episode-request tags.
+const EPISODE_DOMAIN: &[u8] = b"cotbus/episode/v1";
 
 /// A constellation's signing key.
 #[derive(Clone)]
@@ -118,6 +125,26 @@ impl SigningKey {
     /// Whether `req` carries this key's tag (the interceptor, before it changes a policy).
     pub fn verify_control(&self, req: &ControlRequest) -> bool {
         self.control_mac(req).verify_slice(&req.mac).is_ok()
+    }
+
+    fn episode_mac(&self, req: &EpisodeRequest) -> Hmac<Sha256> {
+        let mut bare = *req;
+        bare.mac = [0; 32];
+        let mut mac = Hmac::<Sha256>::new_from_slice(&self.0).expect("HMAC takes a key of any length");
+        mac.update(EPISODE_DOMAIN);
+        mac.update(bytemuck::bytes_of(&bare));
+        mac
+    }
+
+    /// Signs an episode request (the supervisor's runner).
+    pub fn sign_episode(&self, req: &mut EpisodeRequest) {
+        let tag = self.episode_mac(req).finalize().into_bytes();
+        req.mac.copy_from_slice(&tag);
+    }
+
+    /// Whether `req` carries this key's tag (the simulator, before it plays an episode).
+    pub fn verify_episode(&self, req: &EpisodeRequest) -> bool {
+        self.episode_mac(req).verify_slice(&req.mac).is_ok()
     }
 
     /// Whether `header` and `tokens` carry this key's tag for the cycle `(episode_id, step)` the

@@ -166,7 +166,8 @@ fn bad_input_gets_a_clear_error_and_the_constellation_keeps_running() {
     // An unknown task or suite is refused by the simulator with a message naming it.
     let client = c.bus().client::<EpisodeRequest, EpisodeResponse>(topic::EPISODE).unwrap();
     for (suite, task, expected) in [(1, 12, "no task 12"), (9, 0, "unknown suite index 9")] {
-        let req = EpisodeRequest { suite, task, episode_id: 77 + task as u64, ..EpisodeRequest::default() };
+        let mut req = EpisodeRequest { suite, task, episode_id: 77 + task as u64, ..EpisodeRequest::default() };
+        cotbus_supervisor::episodes::sign_request(c.id(), &mut req).unwrap();
         let resp = client.call(req, Duration::from_secs(10), Duration::from_millis(100), || true).unwrap();
         assert_eq!(EpisodeStatus::from_wire(resp.status), EpisodeStatus::BadRequest);
         let msg = read_fixed_str(&resp.error);
@@ -272,7 +273,7 @@ fn a_policy_change_falls_between_two_cots_with_nothing_lost_duplicated_or_reorde
     // would refuse to record them. They are driven through the episode service itself.
     let client = c.bus().client::<EpisodeRequest, EpisodeResponse>(topic::EPISODE).unwrap();
     for (attempt, task) in [6, 8, 1].into_iter().enumerate() {
-        let req = EpisodeRequest {
+        let mut req = EpisodeRequest {
             suite: Suite::Object as u32,
             task,
             seed: 42,
@@ -280,6 +281,7 @@ fn a_policy_change_falls_between_two_cots_with_nothing_lost_duplicated_or_reorde
             chunk_timeout_ms: cfg.chunk_timeout_ms,
             ..EpisodeRequest::default()
         };
+        cotbus_supervisor::episodes::sign_request(c.id(), &mut req).unwrap();
         let resp = client.call(req, Duration::from_secs(60), Duration::from_millis(100), || true).unwrap();
         assert_eq!(EpisodeStatus::from_wire(resp.status), EpisodeStatus::Completed);
         assert_eq!(resp.success, 1, "task {task}");

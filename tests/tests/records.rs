@@ -100,8 +100,9 @@ fn sigterm_stops_the_simulator_mid_episode_within_a_second() {
     let simulator = c.pids()["cotbus-simulator"];
     let signaller = cotbus_e2e::signal_after_chunks(&id, simulator, 5, nix::sys::signal::Signal::SIGTERM);
     let client = c.bus().client::<EpisodeRequest, EpisodeResponse>(topic::EPISODE).unwrap();
-    let req =
+    let mut req =
         EpisodeRequest { suite: 1, task: 0, seed: 42, episode_id: 9, chunk_timeout_ms: 3000, ..Default::default() };
+    cotbus_supervisor::episodes::sign_request(&id, &mut req).unwrap();
     let resp = client.call(req, Duration::from_secs(30), Duration::from_millis(50), || true).unwrap();
     // The attempt is given up as aborted (never completed), then the process exits.
     assert_eq!(EpisodeStatus::from_wire(resp.status), EpisodeStatus::Aborted);

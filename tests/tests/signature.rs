@@ -11,7 +11,8 @@ use cotbus_supervisor::constellation::Constellation;
 use cotbus_supervisor::episodes::{Driver, EpisodeRecord, EpisodeRunner, EpisodeSpec};
 use ipc_schema::bus::{topic, Bus};
 use ipc_schema::messages::{
-    ControlOp, ControlRequest, ControlResponse, InterceptedHop, Observation, CONTROL_TEXT_LEN, MAX_COT_TOKENS,
+    ControlOp, ControlRequest, ControlResponse, EpisodeRequest, EpisodeResponse, EpisodeStatus, InterceptedHop,
+    Observation, CONTROL_TEXT_LEN, MAX_COT_TOKENS,
 };
 use ipc_schema::names::{ActorKind, Guard, Reaction};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -220,5 +221,30 @@ fn a_policy_change_without_the_control_key_is_refused_and_the_policy_stays() {
     drop(client);
     drop(rogue);
     c.stop();
+    assert_clean(&id);
+}
+
+#[test]
+fn an_episode_request_without_the_control_key_is_refused() {
+    let _w = Watchdog::arm("rogue episode request", Duration::from_secs(60));
+    let c = signed_constellation("sigepi", Reaction::Execute);
+    let id = c.id().clone();
+    let rogue = Bus::open(&id, "rogue").unwrap();
+    let client = rogue.client::<EpisodeRequest, EpisodeResponse>(topic::EPISODE).unwrap();
+    let mut req =
+        EpisodeRequest { suite: 1, task: 0, seed: 42, episode_id: 77, chunk_timeout_ms: 3000, ..Default::default() };
+    req.issued_ns = ipc_schema::sign::realtime_ns();
+    let call = |req| client.call(req, Duration::from_secs(30), Duration::from_millis(50), || true).unwrap();
+    let refused = call(req);
+    assert_eq!(EpisodeStatus::from_wire(refused.status), EpisodeStatus::BadRequest);
+    assert!(ipc_schema::read_fixed_str(&refused.error).contains("unauthenticated"), "{refused:?}");
+    // Tagged by the supervisor's helper: played; the very same request again is a replay.
+    cotbus_supervisor::episodes::sign_request(&id, &mut req).unwrap();
+    assert_eq!(EpisodeStatus::from_wire(call(req).status), EpisodeStatus::Completed);
+    let replayed = call(req);
+    assert!(ipc_schema::read_fixed_str(&replayed.error).contains("replay"), "{replayed:?}");
+    drop(client);
+    drop(rogue);
+    drop(c);
     assert_clean(&id);
 }

@@ -45,10 +45,7 @@ pub struct InterceptorConfig {
     pub control_key: Option<SigningKey>,
 }
 
-/// Nanoseconds since the Unix epoch (CLOCK_REALTIME): the clock control requests are dated by.
-pub fn realtime_ns() -> u64 {
-    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64)
-}
+use ipc_schema::sign::realtime_ns;
 
 /// Who may change a policy: with a key, only a request tagged with it and dated after the last
 /// one taken (and after this interceptor started), so neither a process without the key nor a

@@ -19,6 +19,10 @@ struct Args {
     /// chunks the actor signed with it are executed.
     #[arg(long)]
     key_file: Option<std::path::PathBuf>,
+    /// The constellation's control key (a file of 32 bytes, private to the user): an episode
+    /// request without its tag is refused.
+    #[arg(long)]
+    control_key_file: Option<std::path::PathBuf>,
     /// Tokenizer file.
     #[arg(long, default_value_os_t = ipc_schema::vocab::default_tokenizer_path())]
     tokenizer: std::path::PathBuf,
@@ -33,6 +37,7 @@ fn main() -> anyhow::Result<()> {
         tokenizer: args.tokenizer,
         render: args.render,
         key: args.key_file.as_deref().map(ipc_schema::sign::SigningKey::load).transpose()?,
+        control_key: args.control_key_file.as_deref().map(ipc_schema::sign::SigningKey::load).transpose()?,
     })?;
     Ok(())
 }

@@ -40,6 +40,41 @@ pub struct SimulatorConfig {
     pub render: bool,
     /// The constellation's key: a chunk without the actor's tag is dropped, never executed.
     pub key: Option<ipc_schema::sign::SigningKey>,
+    /// The constellation's control key: an episode request without its tag is refused.
+    pub control_key: Option<ipc_schema::sign::SigningKey>,
+}
+
+/// Which episode requests the simulator plays: with a key, only those tagged with it, dated
+/// within a minute of this clock, each tag once (a recorded request cannot be replayed).
+struct RequestGate<'a> {
+    key: Option<&'a ipc_schema::sign::SigningKey>,
+    /// The tags taken within the last minute, with their dates.
+    recent: std::collections::VecDeque<(u64, [u8; 32])>,
+}
+
+/// How far a request's date may be from the simulator's clock.
+const REQUEST_WINDOW_NS: u64 = 60_000_000_000;
+
+impl RequestGate<'_> {
+    fn admit(&mut self, req: &EpisodeRequest) -> Result<(), Refusal> {
+        let Some(key) = self.key else { return Ok(()) };
+        let refuse = |why: &str| Err((EpisodeStatus::BadRequest, why.to_string()));
+        if !key.verify_episode(req) {
+            return refuse("unauthenticated episode request refused: no valid tag of the constellation's control key");
+        }
+        let now = ipc_schema::sign::realtime_ns();
+        if now.abs_diff(req.issued_ns) > REQUEST_WINDOW_NS {
+            return refuse("episode request refused: dated more than a minute from now");
+        }
+        while self.recent.front().is_some_and(|(t, _)| now.saturating_sub(*t) > REQUEST_WINDOW_NS) {
+            self.recent.pop_front();
+        }
+        if self.recent.iter().any(|(_, mac)| *mac == req.mac) {
+            return refuse("episode request refused: a replay of one already taken");
+        }
+        self.recent.push_back((req.issued_ns, req.mac));
+        Ok(())
+    }
 }
 
 /// Default wait for one action chunk.
@@ -126,6 +161,7 @@ pub fn run(cfg: &SimulatorConfig) -> Result<(), SimulatorError> {
     tracing::info!(id = cfg.id.as_str(), "simulator ready");
 
     let mut worlds = Worlds::default();
+    let mut gate = RequestGate { key: cfg.control_key.as_ref(), recent: Default::default() };
     loop {
         if !bus::wait(&request_waitset, Duration::from_secs(1))? {
             tracing::info!("simulator stopping");
@@ -135,7 +171,14 @@ pub fn run(cfg: &SimulatorConfig) -> Result<(), SimulatorError> {
             let started = Instant::now();
             let req = pending.request();
             let mut resp = EpisodeResponse { episode_id: req.episode_id, ..EpisodeResponse::default() };
-            if let Err((status, msg)) = serve(&req, &mut resp, &mut worlds, &mut ports, &vocab, cfg.render)? {
+            let served = match gate.admit(&req) {
+                Ok(()) => serve(&req, &mut resp, &mut worlds, &mut ports, &vocab, cfg.render)?,
+                Err(refusal) => {
+                    tracing::warn!(why = %refusal.1, "episode request refused");
+                    Err(refusal)
+                }
+            };
+            if let Err((status, msg)) = served {
                 resp.status = status as u32;
                 write_fixed_str(&mut resp.error, &msg);
             }

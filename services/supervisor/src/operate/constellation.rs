@@ -301,7 +301,7 @@ impl Constellation {
         if matches!(role, Role::Reasoner | Role::Actor | Role::Simulator) {
             a.extend(["--key-file".to_string(), state_dir(&self.id).join(KEY_FILE).display().to_string()]);
         }
-        if role == Role::Interceptor {
+        if matches!(role, Role::Interceptor | Role::Simulator) {
             a.extend([
                 "--control-key-file".to_string(),
                 state_dir(&self.id).join(CONTROL_KEY_FILE).display().to_string(),
@@ -415,7 +415,7 @@ impl Constellation {
             let backoff = Duration::from_millis(self.cfg.restart.backoff_ms.saturating_mul(1 << recent.len().min(6)));
             tracing::warn!(service = role.name(), %status, restarts, ?backoff, "service exited; restarting");
             std::thread::sleep(backoff);
-            if role == Role::Interceptor {
+            if matches!(role, Role::Interceptor | Role::Simulator) {
                 // The interceptor comes back with the desired policies (whoever set them last),
                 // each at the next generation: a generation never repeats, so no message of the
                 // crashed process can pass for one of the new.

@@ -28,7 +28,7 @@ fn call_while(
         op: op as u32,
         hop: hop as u32,
         _reserved: 0,
-        issued_ns: cotbus_interceptor::service::realtime_ns(),
+        issued_ns: ipc_schema::sign::realtime_ns(),
         spec: [0; CONTROL_TEXT_LEN],
         mac: [0; 32],
     };

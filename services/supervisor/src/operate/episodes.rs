@@ -84,6 +84,17 @@ impl Victim {
     }
 }
 
+/// Dates `req` and tags it with constellation `id`'s control key, read from its private state
+/// folder (a constellation without one takes untagged requests).
+pub fn sign_request(id: &ipc_schema::bus::ConstellationId, req: &mut EpisodeRequest) -> Result<()> {
+    req.issued_ns = ipc_schema::sign::realtime_ns();
+    let key_file = crate::runtime::state_path(id.as_str()).join(crate::constellation::CONTROL_KEY_FILE);
+    if key_file.exists() {
+        ipc_schema::sign::SigningKey::load(&key_file)?.sign_episode(req);
+    }
+    Ok(())
+}
+
 /// Detection rate (flagged among corrupted chunks) and false-positive rate (flagged among clean
 /// chunks) over `records`, when a guard ran.
 pub fn guard_rates(records: &[EpisodeRecord]) -> Option<(f64, u64, f64, u64)> {
@@ -262,7 +273,7 @@ impl EpisodeRunner {
         let started = Instant::now();
         for attempt in 1..=self.max_attempts {
             self.next_attempt += 1;
-            let req = EpisodeRequest {
+            let mut req = EpisodeRequest {
                 suite: spec.suite as u32,
                 task: spec.task,
                 episode_index: spec.episode,
@@ -271,6 +282,7 @@ impl EpisodeRunner {
                 chunk_timeout_ms: self.chunk_timeout_ms,
                 ..EpisodeRequest::default()
             };
+            sign_request(driver.bus().id(), &mut req)?;
             let max_chunks = spec.suite.max_steps() as u64 / 10 + 2;
             let timeout = Duration::from_millis(self.chunk_timeout_ms as u64 * max_chunks + 10_000);
             let mut crashed = false;
