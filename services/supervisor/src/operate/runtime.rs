@@ -1,6 +1,6 @@
 //! Where a constellation keeps its files: a private per-user runtime directory.
 //!
-//! The root is `$XDG_RUNTIME_DIR/cotbus` where the session has a private one, else
+//! The root is `$XDG_RUNTIME_DIR/cotbus` where the user has a private one, else
 //! `/tmp/cotbus-<uid>`.
 //! Every directory on the way is created 0700 and checked on every start: a directory of this
 //! user, not a symlink, with no access for group or others; anything else is refused by name.
@@ -31,7 +31,7 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> RuntimeError + '_ {
 }
 
 /// The runtime root (not created; see [`private_dir`]): under `$XDG_RUNTIME_DIR` when it names
-/// a private directory of this user, else `/tmp/cotbus-<uid>` (a session without a runtime
+/// a private directory of this user, else `/tmp/cotbus-<uid>` (a login without a runtime
 /// directory, or with one that is missing or shared, still gets a private folder).
 pub fn root() -> PathBuf {
     match std::env::var_os("XDG_RUNTIME_DIR").filter(|d| !d.is_empty()).map(PathBuf::from) {
