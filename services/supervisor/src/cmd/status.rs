@@ -28,8 +28,8 @@ pub fn run(args: &Args) -> Result<()> {
         return Ok(());
     }
     println!(
-        "constellation {} (supervisor pid {}, actor {}, topology {})",
-        state.id, state.supervisor_pid, state.actor, state.topology
+        "constellation {} (supervisor pid {}, actor {}, reasoner {}, guard {}, on reject {}, topology {})",
+        state.id, state.supervisor_pid, state.actor, state.reasoner, state.guard, state.on_reject, state.topology
     );
     println!("{:<20} {:>8} {:>8} {:>9} {:>7}", "service", "pid", "alive", "uptime s", "restarts");
     for s in &state.services {
