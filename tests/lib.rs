@@ -50,7 +50,7 @@ impl Drop for Watchdog {
     }
 }
 
-/// Asserts that `id` left no file in /dev/shm and no folder under /tmp/iceoryx2.
+/// Asserts that `id` left no file in /dev/shm and no iceoryx2 folder (`/tmp/iceoryx2-cotbus-<id>`).
 pub fn assert_clean(id: &ConstellationId) {
     assert_eq!(id.shm_files(), Vec::<String>::new(), "shared memory left behind by {}", id.as_str());
     assert!(!id.root_dir().exists(), "{} left behind", id.root_dir().display());

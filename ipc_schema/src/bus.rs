@@ -1,7 +1,7 @@
 //! Opening the services of one constellation over iceoryx2.
 //!
 //! Every service of constellation `ID` is named `cotbus/ID/<topic>` and every file iceoryx2 creates
-//! for it carries the prefix `iox2_cb_ID_` (in /dev/shm) and lives under `/tmp/iceoryx2/cotbus-ID`,
+//! for it carries the prefix `iox2_cb_ID_` (in /dev/shm) and lives under `/tmp/iceoryx2-cotbus-ID`,
 //! so constellations never cross and [`ConstellationId::remove_leftovers`] can clean one up without
 //! touching any other. Each publish-subscribe or request-response service is paired with an event
 //! service of the same name, so receivers sleep on a WaitSet instead of polling.
@@ -138,7 +138,9 @@ impl ConstellationId {
 
     /// Folder of this constellation's iceoryx2 bookkeeping.
     pub fn root_dir(&self) -> PathBuf {
-        PathBuf::from(format!("/tmp/iceoryx2/cotbus-{}", self.0))
+        // A folder of its own directly under /tmp, with no shared parent: removing a shared
+        // parent when it looked empty raced with another constellation creating its folder in it.
+        PathBuf::from(format!("/tmp/iceoryx2-cotbus-{}", self.0))
     }
 
     /// The iceoryx2 configuration of this constellation (built in code: no config file is needed).
@@ -174,8 +176,6 @@ impl ConstellationId {
             }
         }
         let _ = std::fs::remove_dir_all(self.root_dir());
-        // Drop the shared parent too when this was its last constellation (fails harmlessly otherwise).
-        let _ = std::fs::remove_dir("/tmp/iceoryx2");
         removed
     }
 

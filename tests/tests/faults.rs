@@ -164,7 +164,8 @@ fn assert_nothing_left(ids: &[String]) {
             .collect();
         assert!(left.is_empty(), "constellation {id} left {left:?} in /dev/shm");
         assert!(!cotbus_supervisor::runtime::state_path(id).exists(), "constellation {id} left its state folder");
-        assert!(!Path::new(&format!("/tmp/iceoryx2/cotbus-{id}")).exists(), "constellation {id} left iceoryx2 files");
+        let root = ipc_schema::bus::ConstellationId::new(id).unwrap().root_dir();
+        assert!(!root.exists(), "constellation {id} left iceoryx2 files in {}", root.display());
     }
 }
 
