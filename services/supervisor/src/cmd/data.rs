@@ -13,21 +13,15 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 
-/// `cotbus data`.
-#[derive(clap::Args)]
-pub struct Args {
-    #[command(subcommand)]
-    pub action: Action,
-}
-
+/// `cotbus data`'s subcommands.
 #[derive(clap::Subcommand)]
 pub enum Action {
     /// Roll the expert out on training initial states (the 50 evaluation states held out).
     Collect(CollectArgs),
 }
 
-pub fn run(args: &Args) -> Result<()> {
-    match &args.action {
+pub fn run(action: &Action) -> Result<()> {
+    match action {
         Action::Collect(req) => collect(req),
     }
 }

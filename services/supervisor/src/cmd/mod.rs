@@ -45,13 +45,15 @@ pub enum Command {
     /// Services, PIDs, uptime, restarts and the active policy of a running constellation.
     Status(status::Args),
     /// Change or read the interceptor's policy.
-    Policy(policy::Args),
+    #[command(subcommand)]
+    Policy(policy::Action),
     /// Run episodes (starting a constellation if none is up) and report success and latency.
     Run(run::Args),
     /// The main job: the study in miniature (learned pipeline, control, skill bound), about 15 s.
     Demo(demo::Args),
     /// Simulator checks run in-process.
-    Sim(sim::Args),
+    #[command(subcommand)]
+    Sim(sim::Action),
     /// Apply a policy offline; the corrupted text alone goes to stdout.
     Corrupt(corrupt::Args),
     /// Draw a task's scene to a PNG (offscreen, EGL).
@@ -71,9 +73,11 @@ pub enum Command {
     /// entity-swapped (max element-wise action difference).
     Fidelity(fidelity::Args),
     /// Demonstrations for the learned models.
-    Data(data::Args),
+    #[command(subcommand)]
+    Data(data::Action),
     /// The project's tokenizer.
-    Tokenizer(tokenizer::Args),
+    #[command(subcommand)]
+    Tokenizer(tokenizer::Action),
 }
 
 impl Command {

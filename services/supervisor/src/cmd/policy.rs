@@ -4,13 +4,7 @@ use crate::control;
 use anyhow::Result;
 use ipc_schema::names::InterceptedHop;
 
-/// `cotbus policy`.
-#[derive(clap::Args)]
-pub struct Args {
-    #[command(subcommand)]
-    pub action: Action,
-}
-
+/// `cotbus policy`'s subcommands.
 #[derive(clap::Subcommand)]
 pub enum Action {
     /// Replace the active policy; a malformed spec is refused and the old policy stays.
@@ -35,8 +29,8 @@ pub enum Action {
     },
 }
 
-pub fn run(args: &Args) -> Result<()> {
-    match &args.action {
+pub fn run(action: &Action) -> Result<()> {
+    match action {
         Action::Set { spec, hop, target } => set(&target.id()?, spec, *hop),
         Action::Get(target) => get(&target.id()?),
         Action::List => {

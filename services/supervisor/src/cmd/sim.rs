@@ -6,13 +6,7 @@ use cotbus_simulator::{episode, expert, layout, suite, Env, Suite, Suites};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-/// `cotbus sim`.
-#[derive(clap::Args)]
-pub struct Args {
-    #[command(subcommand)]
-    pub action: Action,
-}
-
+/// `cotbus sim`'s subcommands.
 #[derive(clap::Subcommand)]
 pub enum Action {
     /// Write a task's scene as MJCF.
@@ -60,8 +54,8 @@ pub enum Action {
     },
 }
 
-pub fn run(args: &Args) -> Result<()> {
-    match args.action {
+pub fn run(action: &Action) -> Result<()> {
+    match *action {
         Action::Export { suite, task, ref out } => export(suite, task, out),
         Action::Validate { ref tasks, ref scene, suite, task } => {
             validate(tasks.as_deref(), scene.as_deref(), suite, task)

@@ -7,13 +7,7 @@ use cotbus_simulator::{episode, expert, suite, Env};
 use ipc_schema::vocab::Vocab;
 use std::path::{Path, PathBuf};
 
-/// `cotbus tokenizer`.
-#[derive(clap::Args)]
-pub struct Args {
-    #[command(subcommand)]
-    pub action: Action,
-}
-
+/// `cotbus tokenizer`'s subcommands.
 #[derive(clap::Subcommand)]
 pub enum Action {
     /// Train the tokenizer on oracle CoTs and write it.
@@ -26,8 +20,8 @@ pub enum Action {
     },
 }
 
-pub fn run(args: &Args) -> Result<()> {
-    match &args.action {
+pub fn run(action: &Action) -> Result<()> {
+    match action {
         Action::Train { out, inits } => train(out, *inits),
     }
 }

@@ -20,8 +20,18 @@ const READY_TIMEOUT: Duration = Duration::from_secs(30);
 const STOP_GRACE: Duration = Duration::from_millis(1500);
 /// The signing key's file in the state folder (CoTs and action chunks).
 const KEY_FILE: &str = "signing.key";
-/// The control key's file in the state folder (policy changes).
-pub const CONTROL_KEY_FILE: &str = "control.key";
+/// The control key's file in the state folder (policy changes, episode requests).
+const CONTROL_KEY_FILE: &str = "control.key";
+
+/// Constellation `id`'s control key, read from its private state folder; `None` for one that has
+/// none (an unkeyed interceptor and simulator take untagged requests).
+pub fn control_key(id: &ConstellationId) -> Result<Option<ipc_schema::sign::SigningKey>> {
+    let file = state_dir(id).join(CONTROL_KEY_FILE);
+    if !file.exists() {
+        return Ok(None);
+    }
+    Ok(Some(ipc_schema::sign::SigningKey::load(&file)?))
+}
 
 /// What `cotbus status` reads about a running constellation (written by its supervisor).
 #[derive(Debug, Clone, Serialize, Deserialize)]

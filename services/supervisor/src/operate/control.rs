@@ -33,11 +33,8 @@ fn call_while(
         mac: [0; 32],
     };
     write_fixed_str(&mut req.spec, spec);
-    // The constellation's control key, from its private state folder (absent: an unkeyed
-    // interceptor, which takes any request).
-    let key_file = crate::runtime::state_path(bus.id().as_str()).join(crate::constellation::CONTROL_KEY_FILE);
-    if key_file.exists() {
-        ipc_schema::sign::SigningKey::load(&key_file)?.sign_control(&mut req);
+    if let Some(key) = crate::constellation::control_key(bus.id())? {
+        key.sign_control(&mut req);
     }
     client
         .call(req, Duration::from_secs(5), Duration::from_millis(50), keep_waiting)

@@ -84,15 +84,18 @@ impl Victim {
     }
 }
 
-/// Dates `req` and tags it with constellation `id`'s control key, read from its private state
-/// folder (a constellation without one takes untagged requests).
+/// Dates `req` and tags it with constellation `id`'s control key (for a client that sends its own
+/// requests; [`EpisodeRunner`] reads the key once).
 pub fn sign_request(id: &ipc_schema::bus::ConstellationId, req: &mut EpisodeRequest) -> Result<()> {
-    req.issued_ns = ipc_schema::sign::realtime_ns();
-    let key_file = crate::runtime::state_path(id.as_str()).join(crate::constellation::CONTROL_KEY_FILE);
-    if key_file.exists() {
-        ipc_schema::sign::SigningKey::load(&key_file)?.sign_episode(req);
-    }
+    date_and_sign(crate::constellation::control_key(id)?.as_ref(), req);
     Ok(())
+}
+
+fn date_and_sign(key: Option<&ipc_schema::sign::SigningKey>, req: &mut EpisodeRequest) {
+    req.issued_ns = ipc_schema::sign::realtime_ns();
+    if let Some(key) = key {
+        key.sign_episode(req);
+    }
 }
 
 /// Detection rate (flagged among corrupted chunks) and false-positive rate (flagged among clean
@@ -238,6 +241,8 @@ impl Driver<'_> {
 /// Runs episodes one after another.
 pub struct EpisodeRunner {
     client: Client<EpisodeRequest, EpisodeResponse>,
+    /// The constellation's control key, read once: every request is tagged with it.
+    control_key: Option<ipc_schema::sign::SigningKey>,
     next_attempt: u64,
     pub chunk_timeout_ms: u32,
     pub max_attempts: u32,
@@ -251,6 +256,7 @@ impl EpisodeRunner {
     pub fn new(bus: &Bus, chunk_timeout_ms: u32, max_attempts: u32) -> Result<Self> {
         Ok(Self {
             client: bus.client(topic::EPISODE)?,
+            control_key: crate::constellation::control_key(bus.id())?,
             // Attempt ids are unique across runner processes: this pid in the high bits.
             next_attempt: (std::process::id() as u64) << 32,
             chunk_timeout_ms,
@@ -282,7 +288,7 @@ impl EpisodeRunner {
                 chunk_timeout_ms: self.chunk_timeout_ms,
                 ..EpisodeRequest::default()
             };
-            sign_request(driver.bus().id(), &mut req)?;
+            date_and_sign(self.control_key.as_ref(), &mut req);
             let max_chunks = spec.suite.max_steps() as u64 / 10 + 2;
             let timeout = Duration::from_millis(self.chunk_timeout_ms as u64 * max_chunks + 10_000);
             let mut crashed = false;
