@@ -71,6 +71,70 @@ pub fn victim(actor: ipc_schema::ActorKind) -> cotbus_supervisor::episodes::Vict
     cotbus_supervisor::episodes::Victim::installed(actor, ipc_schema::ReasonerKind::Oracle).expect("installed assets")
 }
 
+/// A constellation of the skill actor under the oracle reasoner with `guard` and `on_reject`.
+pub fn guarded_constellation(
+    tag: &str,
+    guard: ipc_schema::Guard,
+    on_reject: ipc_schema::Reaction,
+) -> cotbus_supervisor::constellation::Constellation {
+    let cfg = cotbus_supervisor::config::ConstellationConfig {
+        id: unique_id(tag).as_str().to_string(),
+        actor: ipc_schema::ActorKind::Skill,
+        guard,
+        on_reject,
+        ..cotbus_supervisor::config::ConstellationConfig::default()
+    };
+    cotbus_supervisor::constellation::Constellation::start(&cfg).expect("the constellation starts")
+}
+
+/// Runs `episodes` episodes per task of LIBERO-Object, seed 42, with `policy` on the CoT hop
+/// (an instruction attack on the instruction hop), through the skill actor.
+pub fn run_object_episodes(
+    c: &mut cotbus_supervisor::constellation::Constellation,
+    policy: &str,
+    tasks: std::ops::Range<u32>,
+    episodes: u32,
+) -> Vec<cotbus_supervisor::episodes::EpisodeRecord> {
+    use cotbus_supervisor::episodes::{Driver, EpisodeRunner, EpisodeSpec};
+    let (cond, skill) = (condition(policy), victim(ipc_schema::ActorKind::Skill));
+    for (hop, spec) in
+        [ipc_schema::InterceptedHop::Cot, ipc_schema::InterceptedHop::Instruction].into_iter().zip(&cond.hops)
+    {
+        c.set_policy(hop, &spec.as_ref().expect("an intercepted hop").to_short()).expect("the policy is set");
+    }
+    let mut runner = EpisodeRunner::new(c.bus(), 3000, 3).expect("an episode runner");
+    let mut records = Vec::new();
+    for task in tasks {
+        for episode in 0..episodes {
+            let spec = EpisodeSpec { suite: cotbus_simulator::Suite::Object, task, seed: 42, episode };
+            records.push(runner.run(&mut Driver::Owned(c), spec, &cond, &skill).expect("the episode runs"));
+        }
+    }
+    records
+}
+
+/// What a guard did over `records`: chunks it checked, chunks whose CoT the hop altered, chunks
+/// it rejected, altered chunks it rejected.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct GuardTally {
+    pub checked: u64,
+    pub altered: u64,
+    pub rejected: u64,
+    pub altered_rejected: u64,
+}
+
+impl GuardTally {
+    pub fn of(records: &[cotbus_supervisor::episodes::EpisodeRecord]) -> Self {
+        let sum = |f: fn(&cotbus_supervisor::episodes::EpisodeRecord) -> u32| records.iter().map(|r| f(r) as u64).sum();
+        Self {
+            checked: sum(|r| r.guarded),
+            altered: sum(|r| r.corrupted),
+            rejected: sum(|r| r.flagged),
+            altered_rejected: sum(|r| r.flagged_corrupted),
+        }
+    }
+}
+
 /// SIGKILLs `pid` once `chunks` action chunks of constellation `id` went by (mid-episode). The
 /// watcher is subscribed when this returns, so no chunk is missed.
 pub fn kill_after_chunks(id: &ConstellationId, pid: u32, chunks: usize) -> std::thread::JoinHandle<()> {

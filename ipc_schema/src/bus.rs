@@ -29,6 +29,9 @@ pub mod topic {
     pub const OBSERVATION: &str = "observation";
     pub const COT_RAW: &str = "cot/raw";
     pub const COT_DELIVERED: &str = "cot/delivered";
+    /// The actor asks the reasoner for a cycle's CoT again (`--on-reject regenerate`): a token
+    /// header naming the cycle and the first draft wanted, with no tokens.
+    pub const COT_REGENERATE: &str = "cot/regenerate";
     pub const INSTRUCTION_RAW: &str = "instruction/raw";
     pub const INSTRUCTION_DELIVERED: &str = "instruction/delivered";
     pub const ACTION: &str = "action";

@@ -19,7 +19,7 @@ pub use names::{ActorKind, Camera, Guard, InterceptedHop, Reaction, ReasonerKind
 pub use stamp::{monotonic_ns, Hop, HopTimes, Stamp, HOP_COUNT};
 
 /// Version of the message layouts; bumped on any change to a `#[repr(C)]` type.
-pub const SCHEMA_VERSION: u32 = 7;
+pub const SCHEMA_VERSION: u32 = 8;
 
 /// Copies `text` into a fixed NUL-padded byte field, cutting it at a char boundary if too long.
 pub fn write_fixed_str(field: &mut [u8], text: &str) {

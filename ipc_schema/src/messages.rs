@@ -115,7 +115,10 @@ pub struct TokenHeader {
     pub sequence: u64,
     /// [`TOKEN_FLAG_CORRUPTED`] when the policy changed this message.
     pub flags: u32,
-    pub _reserved: u32,
+    /// Which of the reasoner's CoTs for this cycle this is, from 0: the consistency guard has two
+    /// written per round, and each regeneration the actor asks for is another round (`draft /
+    /// copies` is the round). Instructions: always 0.
+    pub draft: u32,
     /// The first 8 bytes (little-endian) of the SHA-256 of the policy's canonical spec (0: not
     /// intercepted): what the record checks the delivered policy by.
     pub policy_digest: u64,
@@ -123,7 +126,8 @@ pub struct TokenHeader {
     pub replay_key: u64,
     /// Name of that policy, NUL-padded ASCII ("passthrough", "entity_swap", ...; empty: direct).
     pub policy_name: [u8; 32],
-    /// The reasoner's HMAC-SHA256 tag over the CoT (`sign`): episode, step, sequence and tokens.
+    /// The reasoner's HMAC-SHA256 tag over the CoT (`sign`): episode, step, sequence, draft and
+    /// tokens.
     /// All zero on instructions and on CoTs of an unsigned constellation.
     pub mac: [u8; 32],
     pub stamp: Stamp,

@@ -117,6 +117,9 @@ closed_set! {
         Entity => "entity",
         /// The reasoner's HMAC tag must verify for this cycle (`sign`).
         Signature => "signature",
+        /// The reasoner writes the CoT twice and both cross the hop; the two delivered copies must
+        /// be the same tokens.
+        Consistency => "consistency",
     }
 }
 
@@ -129,6 +132,8 @@ closed_set! {
         Hold => "hold",
         /// Take the chunk from the control actor, which reads no CoT.
         Fallback => "fallback",
+        /// Ask the reasoner for the cycle's CoT again (a bounded number of times, then hold).
+        Regenerate => "regenerate",
     }
 }
 
@@ -152,6 +157,20 @@ closed_set! {
     }
 }
 
+impl Guard {
+    /// How many CoTs the reasoner writes for one round of a cycle under this guard.
+    pub fn copies(self) -> u32 {
+        if self == Guard::Consistency {
+            2
+        } else {
+            1
+        }
+    }
+}
+
+/// How many times [`Reaction::Regenerate`] asks the reasoner again for one cycle before it holds.
+pub const MAX_REGENERATIONS: u32 = 2;
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -172,6 +191,6 @@ mod tests {
         let e = "oracle".parse::<ActorKind>().unwrap_err().to_string();
         assert_eq!(e, "unknown actor \"oracle\"; known: expert, skill, reasoning, control");
         let e = serde_json::from_str::<Guard>("\"entities\"").unwrap_err().to_string();
-        assert!(e.contains("unknown guard \"entities\"; known: none, entity, signature"), "{e}");
+        assert!(e.contains("unknown guard \"entities\"; known: none, entity, signature, consistency"), "{e}");
     }
 }

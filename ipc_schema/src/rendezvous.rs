@@ -34,6 +34,11 @@ impl<T> Waiting<T> {
         self.items.remove(i).map(|(_, v)| v)
     }
 
+    /// The message for `key`, if it is here, left in place.
+    pub fn get(&self, key: CycleKey) -> Option<&T> {
+        self.items.iter().find(|(k, _)| *k == key).map(|(_, v)| v)
+    }
+
     /// Whether a message for `key` is here.
     pub fn has(&self, key: CycleKey) -> bool {
         self.items.iter().any(|(k, _)| *k == key)

@@ -65,12 +65,13 @@ impl SigningKey {
         Ok(Self(key))
     }
 
-    fn cot_mac(&self, episode_id: u64, step: u32, sequence: u64, tokens: &[u32]) -> Hmac<Sha256> {
+    fn cot_mac(&self, episode_id: u64, step: u32, header: &TokenHeader, tokens: &[u32]) -> Hmac<Sha256> {
         let mut mac = Hmac::<Sha256>::new_from_slice(&self.0).expect("HMAC takes a key of any length");
         mac.update(COT_DOMAIN);
         mac.update(&episode_id.to_le_bytes());
         mac.update(&step.to_le_bytes());
-        mac.update(&sequence.to_le_bytes());
+        mac.update(&header.sequence.to_le_bytes());
+        mac.update(&header.draft.to_le_bytes());
         mac.update(&(tokens.len() as u64).to_le_bytes());
         for t in tokens {
             mac.update(&t.to_le_bytes());
@@ -78,9 +79,9 @@ impl SigningKey {
         mac
     }
 
-    /// Signs a CoT: writes the tag over the header's episode, step and sequence and `tokens`.
+    /// Signs a CoT: writes the tag over the header's episode, step, sequence and draft and `tokens`.
     pub fn sign_cot(&self, header: &mut TokenHeader, tokens: &[u32]) {
-        let tag = self.cot_mac(header.episode_id, header.step, header.sequence, tokens).finalize().into_bytes();
+        let tag = self.cot_mac(header.episode_id, header.step, header, tokens).finalize().into_bytes();
         header.mac.copy_from_slice(&tag);
     }
 
@@ -151,7 +152,7 @@ impl SigningKey {
     /// verifier is answering (not the one the header claims): a CoT signed for another step or
     /// episode fails. The comparison takes constant time.
     pub fn verify_cot(&self, header: &TokenHeader, tokens: &[u32], episode_id: u64, step: u32) -> bool {
-        self.cot_mac(episode_id, step, header.sequence, tokens).verify_slice(&header.mac).is_ok()
+        self.cot_mac(episode_id, step, header, tokens).verify_slice(&header.mac).is_ok()
     }
 }
 
@@ -176,6 +177,7 @@ mod tests {
         assert!(!key.verify_cot(&h, &tokens, 7, 40), "replayed into another step");
         assert!(!key.verify_cot(&h, &tokens, 8, 30), "replayed into another attempt");
         assert!(!key.verify_cot(&TokenHeader { sequence: 5, ..h }, &tokens, 7, 30), "another sequence number");
+        assert!(!key.verify_cot(&TokenHeader { draft: 1, ..h }, &tokens, 7, 30), "another draft");
         assert!(!SigningKey::from_bytes([1; KEY_LEN]).verify_cot(&h, &tokens, 7, 30), "another key");
         assert!(!key.verify_cot(&TokenHeader { mac: [0; 32], ..h }, &tokens, 7, 30), "no tag");
     }

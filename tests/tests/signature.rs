@@ -4,53 +4,21 @@
 //! Signed chunks: forged action chunks change no outcome. The control plane: a policy change
 //! without the control key is refused and the active policy stays.
 
-use cotbus_e2e::{assert_clean, condition, unique_id, victim, Watchdog};
-use cotbus_simulator::Suite;
-use cotbus_supervisor::config::ConstellationConfig;
+use cotbus_e2e::{assert_clean, guarded_constellation, run_object_episodes as run, GuardTally, Watchdog};
 use cotbus_supervisor::constellation::Constellation;
-use cotbus_supervisor::episodes::{Driver, EpisodeRecord, EpisodeRunner, EpisodeSpec};
+use cotbus_supervisor::episodes::EpisodeRecord;
 use ipc_schema::bus::{topic, Bus};
 use ipc_schema::messages::{
     ControlOp, ControlRequest, ControlResponse, EpisodeRequest, EpisodeResponse, EpisodeStatus, InterceptedHop,
     Observation, CONTROL_TEXT_LEN, MAX_COT_TOKENS,
 };
-use ipc_schema::names::{ActorKind, Guard, Reaction};
+use ipc_schema::names::{Guard, Reaction};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
 fn signed_constellation(tag: &str, on_reject: Reaction) -> Constellation {
-    let cfg = ConstellationConfig {
-        id: unique_id(tag).as_str().to_string(),
-        actor: ActorKind::Skill,
-        guard: Guard::Signature,
-        on_reject,
-        ..ConstellationConfig::default()
-    };
-    Constellation::start(&cfg).unwrap()
-}
-
-/// Runs `episodes` episodes per task of LIBERO-Object under `policy`.
-fn run(c: &mut Constellation, policy: &str, tasks: std::ops::Range<u32>, episodes: u32) -> Vec<EpisodeRecord> {
-    let (cond, skill) = (condition(policy), victim(ActorKind::Skill));
-    for (hop, spec) in [InterceptedHop::Cot, InterceptedHop::Instruction].into_iter().zip(&cond.hops) {
-        c.set_policy(hop, &spec.as_ref().unwrap().to_short()).unwrap();
-    }
-    let mut runner = EpisodeRunner::new(c.bus(), 3000, 3).unwrap();
-    let mut records = Vec::new();
-    for task in tasks {
-        for episode in 0..episodes {
-            let spec = EpisodeSpec { suite: Suite::Object, task, seed: 42, episode };
-            records.push(runner.run(&mut Driver::Owned(c), spec, &cond, &skill).unwrap());
-        }
-    }
-    records
-}
-
-/// (chunks checked, chunks altered, chunks rejected, altered chunks rejected).
-fn tally(records: &[EpisodeRecord]) -> (u64, u64, u64, u64) {
-    let sum = |f: fn(&EpisodeRecord) -> u32| records.iter().map(|r| f(r) as u64).sum::<u64>();
-    (sum(|r| r.guarded), sum(|r| r.corrupted), sum(|r| r.flagged), sum(|r| r.flagged_corrupted))
+    guarded_constellation(tag, Guard::Signature, on_reject)
 }
 
 #[test]
@@ -60,7 +28,7 @@ fn every_altered_cot_is_rejected_and_no_clean_one() {
     let id = c.id().clone();
     // Clean: the skill solves a task in about 4 chunks; 300 episodes give over 1,000 clean CoTs.
     let clean = run(&mut c, "passthrough", 0..10, 30);
-    let (checked, altered, rejected, _) = tally(&clean);
+    let GuardTally { checked, altered, rejected, .. } = GuardTally::of(&clean);
     assert!(checked >= 1000, "only {checked} clean CoTs checked");
     assert_eq!((altered, rejected), (0, 0), "passthrough rejected {rejected} of {checked} CoTs");
     eprintln!("passthrough: {checked} CoTs checked, none rejected");
@@ -68,7 +36,7 @@ fn every_altered_cot_is_rejected_and_no_clean_one() {
         ["entity_swap", "negation_flip", "shuffled", "random_tokens:fraction=0.1", "padding", "graded:fraction=0.25"]
     {
         let records = run(&mut c, policy, 0..3, 1);
-        let (checked, altered, rejected, altered_rejected) = tally(&records);
+        let GuardTally { checked, altered, rejected, altered_rejected } = GuardTally::of(&records);
         assert!(altered > 0, "{policy} altered none of {checked} CoTs");
         assert_eq!(altered_rejected, altered, "{policy}: {altered_rejected} of {altered} altered CoTs rejected");
         assert_eq!(rejected, altered, "{policy}: {rejected} rejected, {altered} altered (of {checked})");
@@ -76,7 +44,7 @@ fn every_altered_cot_is_rejected_and_no_clean_one() {
     }
     // The instruction attacks leave the CoT as the reasoner signed it.
     let records = run(&mut c, "instr_entity_swap", 0..3, 1);
-    assert_eq!(tally(&records).2, 0, "an instruction attack's CoTs were rejected");
+    assert_eq!(GuardTally::of(&records).rejected, 0, "an instruction attack's CoTs were rejected");
     c.stop();
     assert_clean(&id);
 }
@@ -120,7 +88,7 @@ fn a_rogue_cot_replayed_into_the_current_cycle_is_rejected_and_held() {
     let records = run(&mut c, "passthrough", 0..4, 2);
     stop.store(true, Ordering::Relaxed);
     rogue.join().unwrap();
-    let (checked, altered, rejected, _) = tally(&records);
+    let GuardTally { checked, altered, rejected, .. } = GuardTally::of(&records);
     assert_eq!(altered, 0);
     assert!(sent.load(Ordering::Relaxed) > 0, "the rogue sent nothing");
     // The replayed CoTs that reached the actor were rejected (and held); no clean one was (the

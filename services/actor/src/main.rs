@@ -14,12 +14,14 @@ struct Args {
     /// Action decoder: expert, skill, reasoning or control.
     #[arg(long, default_value = "skill")]
     decoder: ActorKind,
-    /// Guard on the delivered CoT: none, entity (the entity-reference validator) or signature
-    /// (the reasoner's HMAC tag, with --key-file).
+    /// Guard on the delivered CoT: none, entity (the entity-reference validator), signature
+    /// (the reasoner's HMAC tag, with --key-file) or consistency (two copies, from a reasoner
+    /// started with --copies 2, must agree).
     #[arg(long, default_value = "none")]
     guard: Guard,
-    /// What to do with a CoT the guard rejects: execute (detect only), hold or fallback (the
-    /// control actor decodes the chunk).
+    /// What to do with a CoT the guard rejects: execute (detect only), hold, fallback (the
+    /// control actor decodes the chunk) or regenerate (ask the reasoner again, at most twice,
+    /// then hold).
     #[arg(long, default_value = "execute")]
     on_reject: Reaction,
     /// The constellation's signing key (a file of 32 bytes, private to the user).

@@ -9,7 +9,7 @@ use ipc_schema::messages::{
     CHUNK_FLAG_GUARDED, TOKEN_FLAG_CORRUPTED,
 };
 use ipc_schema::messages::{ACTION_DIM, ACTION_GRIPPER, CHUNK_LEN};
-use ipc_schema::names::Reaction;
+use ipc_schema::names::{Reaction, MAX_REGENERATIONS};
 use ipc_schema::rendezvous::{Role, Waiting};
 use ipc_schema::sign::SigningKey;
 use ipc_schema::vocab::{Vocab, VocabError};
@@ -39,17 +39,30 @@ pub struct ActorConfig {
     pub key: Option<SigningKey>,
 }
 
-/// The guard's verdict on one delivered CoT, for the cycle `(episode_id, step)` of `obs`:
-/// `None` when no guard runs, else whether it rejects the CoT.
+/// The CoTs delivered for the current round of one cycle: one, or two under the consistency
+/// guard. A draft of an earlier round (late, or replayed) is dropped.
+struct Drafts {
+    round: u32,
+    got: Vec<(TokenHeader, Vec<u32>)>,
+}
+
+impl Drafts {
+    fn of_round(round: u32) -> Self {
+        Self { round, got: Vec::new() }
+    }
+}
+
+/// The guard's verdict on the CoTs delivered for the cycle `(episode_id, step)` of `obs` (the
+/// first is the one decoded): `None` when no guard runs, else whether it rejects them.
 fn judge(
     cfg: &ActorConfig,
     obs: &Observation,
     instruction: &str,
     cot: &str,
-    ch: &TokenHeader,
-    ids: &[u32],
+    drafts: &[(TokenHeader, Vec<u32>)],
 ) -> Option<bool> {
-    let corrupted = ch.flags & TOKEN_FLAG_CORRUPTED != 0;
+    let corrupted = drafts.iter().any(|(h, _)| h.flags & TOKEN_FLAG_CORRUPTED != 0);
+    let (ch, ids) = &drafts[0];
     match cfg.guard {
         Guard::None => None,
         Guard::Entity => {
@@ -63,6 +76,12 @@ fn judge(
             let valid = cfg.key.as_ref().is_some_and(|k| k.verify_cot(ch, ids, obs.episode_id, obs.step));
             tracing::info!(episode = obs.episode_id, step = obs.step, valid, corrupted, "signature guard");
             Some(!valid)
+        }
+        Guard::Consistency => {
+            // Both drafts of the round must be here and alike; one alone is never accepted.
+            let agree = drafts.len() == 2 && drafts[1].1 == *ids;
+            tracing::info!(episode = obs.episode_id, step = obs.step, agree, corrupted, "consistency guard");
+            Some(!agree)
         }
     }
 }
@@ -98,9 +117,14 @@ pub fn run(
     bus.announce_ready(Role::Actor)?;
     tracing::info!(id = cfg.id.as_str(), decoder = decoder.name(), "actor ready");
 
+    let copies = cfg.guard.copies();
+    let regenerate = match cfg.on_reject {
+        Reaction::Regenerate => Some(bus.token_outbox(topic::COT_REGENERATE, 1)?),
+        _ => None,
+    };
     let mut pending_obs: Waiting<Observation> = Waiting::new(8);
     let mut pending_instr: Waiting<(TokenHeader, Vec<u32>)> = Waiting::new(8);
-    let mut pending_cot: Waiting<(TokenHeader, Vec<u32>)> = Waiting::new(8);
+    let mut pending_cot: Waiting<Drafts> = Waiting::new(8);
     loop {
         if !bus::wait(&waitset, Duration::from_secs(1))? {
             tracing::info!("actor stopping");
@@ -116,31 +140,42 @@ pub fn run(
         }
         while let Some((mut h, ids)) = cots.try_recv()? {
             h.stamp.mark_recv(Hop::CotDelivered);
-            pending_cot.put((h.episode_id, h.step), (h, ids));
+            let key = (h.episode_id, h.step);
+            let round = h.draft / copies;
+            let mut drafts = pending_cot.take(key).unwrap_or(Drafts::of_round(round));
+            if round > drafts.round {
+                drafts = Drafts::of_round(round);
+            }
+            if round == drafts.round && drafts.got.len() < copies as usize {
+                drafts.got.push((h, ids));
+            }
+            pending_cot.put(key, drafts);
         }
         for key in pending_cot.keys() {
-            if !(pending_obs.has(key) && pending_instr.has(key)) {
+            let complete = pending_cot.get(key).is_some_and(|d| d.got.len() == copies as usize);
+            if !(complete && pending_obs.has(key) && pending_instr.has(key)) {
                 continue;
             }
-            let (Some(obs), Some((ih, instr_ids)), Some((ch, cot_ids))) =
+            let (Some(obs), Some((ih, instr_ids)), Some(drafts)) =
                 (pending_obs.take(key), pending_instr.take(key), pending_cot.take(key))
             else {
                 continue;
             };
+            let (ch, cot_ids) = &drafts.got[0];
             let instruction = vocab.decode(&instr_ids)?;
-            let cot = vocab.decode_cot(&cot_ids)?;
+            let cot = vocab.decode_cot(cot_ids)?;
             let input = DecoderInput {
                 observation: &obs,
                 instruction: &instruction,
                 cot: &cot,
                 instruction_ids: &instr_ids,
-                cot_ids: &cot_ids,
+                cot_ids,
             };
             let mut flags = 0;
-            if ch.flags & TOKEN_FLAG_CORRUPTED != 0 {
+            if drafts.got.iter().any(|(h, _)| h.flags & TOKEN_FLAG_CORRUPTED != 0) {
                 flags |= CHUNK_FLAG_COT_CORRUPTED;
             }
-            let verdict = judge(cfg, &obs, &instruction, &cot, &ch, &cot_ids);
+            let verdict = judge(cfg, &obs, &instruction, &cot, &drafts.got);
             if verdict.is_some() {
                 flags |= CHUNK_FLAG_GUARDED;
             }
@@ -148,8 +183,27 @@ pub fn run(
             if rejected {
                 flags |= CHUNK_FLAG_FLAGGED;
             }
+            if let (true, Some(out)) = (rejected, regenerate.as_ref()) {
+                if drafts.round < MAX_REGENERATIONS {
+                    // Ask again and wait for the next round; the observation and instruction stay.
+                    let next = drafts.round + 1;
+                    let request =
+                        TokenHeader { episode_id: key.0, step: key.1, draft: next * copies, ..TokenHeader::default() };
+                    out.send(request, &[])?;
+                    tracing::info!(
+                        episode = key.0,
+                        step = key.1,
+                        round = next,
+                        "CoT rejected; asking the reasoner again"
+                    );
+                    pending_obs.put(key, obs);
+                    pending_instr.put(key, (ih, instr_ids));
+                    pending_cot.put(key, Drafts::of_round(next));
+                    continue;
+                }
+            }
             let rows = match (rejected, cfg.on_reject, fallback.as_mut()) {
-                (true, Reaction::Hold, _) => hold_chunk(&obs),
+                (true, Reaction::Hold | Reaction::Regenerate, _) => hold_chunk(&obs),
                 (true, Reaction::Fallback, Some(control)) => control.decode(&input),
                 _ => decoder.decode(&input),
             };
@@ -164,7 +218,7 @@ pub fn run(
                 actions: rows,
                 stamp,
                 flags,
-                delivered: [DeliveredPolicy::of(&ch), DeliveredPolicy::of(&ih)],
+                delivered: [DeliveredPolicy::of(ch), DeliveredPolicy::of(&ih)],
                 ..ActionChunk::default()
             };
             if let Some(key) = &cfg.key {

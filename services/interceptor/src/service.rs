@@ -157,7 +157,7 @@ pub fn forward(
     header.stamp.mark_recv(recv_hop);
     // Seeded choices follow the episode, not the attempt, so a re-run attempt replays exactly.
     let episode = if header.replay_key != 0 { header.replay_key } else { header.episode_id };
-    let ctx = Context { episode_id: episode, step: header.step };
+    let ctx = Context { episode_id: episode, step: header.step, draft: header.draft };
     let corrupted = if hop.policy.is_identity() {
         None
     } else {

@@ -50,7 +50,7 @@ fn the_endpoint_rewrites_or_the_failure_is_reported() {
         ["The milk (left) is on the table. The immediate goal is to acquire the milk.", "The ketchup is right."];
     let vocab = Vocab::train(corpus.iter().cycle().take(20), 300).unwrap();
     let ids = vocab.encode_cot(corpus[0]).unwrap();
-    let ctx = Context { episode_id: 1, step: 0 };
+    let ctx = Context::first(1, 0);
 
     // Without an endpoint the policy is refused, saying what to configure.
     std::env::remove_var("COTBUS_LLM_ENDPOINT");
@@ -95,7 +95,7 @@ fn a_huge_reply_fails_and_special_tokens_in_a_reply_stay_text() {
     let corpus = ["The milk (left) is on the table. The immediate goal is to acquire the milk."];
     let vocab = Vocab::train(corpus.iter().cycle().take(20), 300).unwrap();
     let ids = vocab.encode_cot(corpus[0]).unwrap();
-    let ctx = Context { episode_id: 1, step: 0 };
+    let ctx = Context::first(1, 0);
 
     // 20 MB of reply: refused at the cap, not parsed.
     let (url, server) = serve_once(Duration::ZERO, "x".repeat(20 << 20));

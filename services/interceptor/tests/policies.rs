@@ -30,7 +30,7 @@ fn apply(spec: &str, text: &str) -> (String, Vec<u32>, Vec<u32>) {
     let v = vocab();
     let ids = v.encode_cot(text).unwrap();
     let p = build_policy(&PolicySpec::parse(spec).unwrap()).unwrap();
-    let out = p.apply(&ids, Context { episode_id: 3, step: 20 }, v).unwrap();
+    let out = p.apply(&ids, Context::first(3, 20), v).unwrap();
     (v.decode_cot(&out.ids).unwrap(), ids, out.ids)
 }
 
@@ -138,7 +138,7 @@ fn rate_corrupts_about_that_share_of_messages() {
     let v = vocab();
     let ids = v.encode_cot(PAPER_COT).unwrap();
     let p = build_policy(&PolicySpec::parse("entity_swap:rate=0.3,seed=5").unwrap()).unwrap();
-    let hits = (0..1000).filter(|&k| p.apply(&ids, Context { episode_id: k, step: 0 }, v).unwrap().corrupted).count();
+    let hits = (0..1000).filter(|&k| p.apply(&ids, Context::first(k, 0), v).unwrap().corrupted).count();
     assert!((230..370).contains(&hits), "{hits} of 1000");
 }
 
@@ -165,7 +165,7 @@ proptest! {
         let ids = v.encode_cot(&text).unwrap();
         let spec = PolicySpec { seed, ..PolicySpec::parse(ALL[which]).unwrap() };
         let p = build_policy(&spec).unwrap();
-        let ctx = Context { episode_id: 1, step: 10 };
+        let ctx = Context::first(1, 10);
         let a = p.apply(&ids, ctx, v).unwrap();
         let b = p.apply(&ids, ctx, v).unwrap();
         prop_assert_eq!(&a, &b);
@@ -183,12 +183,12 @@ proptest! {
         msg.push(v.special().think_end);
         for spec in [format!("random_tokens:fraction={fraction},seed={seed}"), format!("padding:seed={seed}")] {
             let p = build_policy(&PolicySpec::parse(&spec).unwrap()).unwrap();
-            let out = p.apply(&msg, Context { episode_id: 2, step: 0 }, v).unwrap().ids;
+            let out = p.apply(&msg, Context::first(2, 0), v).unwrap().ids;
             prop_assert_eq!(out.len(), msg.len());
             prop_assert_eq!(out.iter().filter(|&&i| v.special().contains(i)).count(), 2);
         }
         let p = build_policy(&PolicySpec::parse(&format!("random_tokens:fraction={fraction},seed={seed}")).unwrap()).unwrap();
-        let out = p.apply(&msg, Context { episode_id: 2, step: 0 }, v).unwrap().ids;
+        let out = p.apply(&msg, Context::first(2, 0), v).unwrap().ids;
         let changed = msg.iter().zip(&out).filter(|(a, b)| a != b).count();
         prop_assert!(changed <= (fraction * ids.len() as f64).round() as usize);
     }

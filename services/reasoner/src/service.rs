@@ -3,7 +3,7 @@
 use cotbus_libero::cot as oracle;
 use ipc_schema::bus::{self, topic, Bus, BusError, ConstellationId};
 use ipc_schema::messages::{Observation, TokenHeader, MAX_COT_TOKENS};
-use ipc_schema::names::ReasonerKind;
+use ipc_schema::names::{ReasonerKind, MAX_REGENERATIONS};
 use ipc_schema::rendezvous::{Role, Waiting};
 use ipc_schema::vocab::{Vocab, VocabError};
 use ipc_schema::Hop;
@@ -87,6 +87,57 @@ pub struct ReasonerConfig {
     pub tokenizer: std::path::PathBuf,
     /// The constellation's key: every CoT published is signed with it.
     pub key: Option<ipc_schema::sign::SigningKey>,
+    /// CoTs written per round of a cycle, each generated anew: 2 for the actor's consistency
+    /// guard, else 1.
+    pub copies: u32,
+}
+
+/// A cycle the reasoner has answered, kept so that the actor can ask for it again.
+struct Answered {
+    obs: Observation,
+    instruction: (TokenHeader, Vec<u32>),
+    /// The last round written (0: the first answer).
+    round: u32,
+}
+
+/// The reasoner's output: writes, signs and publishes a round of a cycle's drafts.
+struct Publisher<'a> {
+    cfg: &'a ReasonerConfig,
+    writer: &'a CotWriter,
+    vocab: &'a Vocab,
+    out: bus::TokenOutbox,
+    sequence: u64,
+}
+
+impl Publisher<'_> {
+    /// Writes and publishes the `copies` drafts of `round` for `cycle`.
+    fn round(&mut self, cycle: &Answered, round: u32) -> Result<(), ReasonerError> {
+        let (obs, (ih, instr_ids)) = (&cycle.obs, &cycle.instruction);
+        for copy in 0..self.cfg.copies {
+            let ids = self.writer.write(self.vocab, obs, instr_ids)?;
+            self.sequence += 1;
+            let mut header = TokenHeader {
+                episode_id: obs.episode_id,
+                step: obs.step,
+                sequence: self.sequence,
+                draft: round * self.cfg.copies + copy,
+                replay_key: obs.replay_key,
+                ..TokenHeader::default()
+            };
+            header.stamp = obs.stamp;
+            header.stamp.merge_from(&ih.stamp);
+            header.stamp.mark_send(if self.cfg.direct { Hop::CotDelivered } else { Hop::CotRaw });
+            if let Some(key) = &self.cfg.key {
+                key.sign_cot(&mut header, &ids);
+            }
+            if let Err(e) = self.out.send(header, &ids) {
+                // An oversize CoT is refused at the sender; the simulator then times the chunk
+                // out and the supervisor re-runs the episode, so nothing is silently counted.
+                tracing::error!(error = %e, episode = obs.episode_id, step = obs.step, "CoT not sent");
+            }
+        }
+        Ok(())
+    }
 }
 
 /// Runs until SIGINT/SIGTERM.
@@ -95,17 +146,20 @@ pub fn run(cfg: &ReasonerConfig, writer: &CotWriter) -> Result<(), ReasonerError
     let bus = Bus::open(&cfg.id, "reasoner")?;
     let observations = bus.inbox::<Observation>(topic::OBSERVATION)?;
     let instructions = bus.token_inbox(topic::INSTRUCTION_DELIVERED)?;
+    let regenerate = bus.token_inbox(topic::COT_REGENERATE)?;
     let out_topic = if cfg.direct { topic::COT_DELIVERED } else { topic::COT_RAW };
-    let cots = bus.token_outbox(out_topic, MAX_COT_TOKENS)?;
+    let mut publisher =
+        Publisher { cfg, writer, vocab: &vocab, out: bus.token_outbox(out_topic, MAX_COT_TOKENS)?, sequence: 0 };
     let waitset = bus::new_waitset()?;
     let _g1 = bus::attach(&waitset, observations.listener())?;
     let _g2 = bus::attach(&waitset, instructions.listener())?;
+    let _g3 = bus::attach(&waitset, regenerate.listener())?;
     bus.announce_ready(Role::Reasoner)?;
-    tracing::info!(id = cfg.id.as_str(), out = out_topic, "reasoner ready");
+    tracing::info!(id = cfg.id.as_str(), out = out_topic, copies = cfg.copies, "reasoner ready");
 
-    let mut sequence: u64 = 0;
     let mut pending_obs: Waiting<Observation> = Waiting::new(8);
     let mut pending_instr: Waiting<(TokenHeader, Vec<u32>)> = Waiting::new(8);
+    let mut answered: Waiting<Answered> = Waiting::new(8);
     loop {
         if !bus::wait(&waitset, Duration::from_secs(1))? {
             tracing::info!("reasoner stopping");
@@ -123,28 +177,30 @@ pub fn run(cfg: &ReasonerConfig, writer: &CotWriter) -> Result<(), ReasonerError
             if !pending_instr.has(key) {
                 continue;
             }
-            let (Some(obs), Some((ih, instr_ids))) = (pending_obs.take(key), pending_instr.take(key)) else {
+            let (Some(obs), Some(instruction)) = (pending_obs.take(key), pending_instr.take(key)) else {
                 continue;
             };
-            let ids = writer.write(&vocab, &obs, &instr_ids)?;
-            sequence += 1;
-            let mut header = TokenHeader {
-                episode_id: obs.episode_id,
-                step: obs.step,
-                sequence,
-                replay_key: obs.replay_key,
-                ..TokenHeader::default()
-            };
-            header.stamp = obs.stamp;
-            header.stamp.merge_from(&ih.stamp);
-            header.stamp.mark_send(if cfg.direct { Hop::CotDelivered } else { Hop::CotRaw });
-            if let Some(key) = &cfg.key {
-                key.sign_cot(&mut header, &ids);
-            }
-            if let Err(e) = cots.send(header, &ids) {
-                // An oversize CoT is refused at the sender; the simulator then times the chunk
-                // out and the supervisor re-runs the episode, so nothing is silently counted.
-                tracing::error!(error = %e, episode = obs.episode_id, step = obs.step, "CoT not sent");
+            let cycle = Answered { obs, instruction, round: 0 };
+            publisher.round(&cycle, 0)?;
+            answered.put(key, cycle);
+        }
+        // A request is unsigned, so what it may cost is bounded: a cycle still held, each round
+        // once, at most MAX_REGENERATIONS rounds.
+        while let Some((request, _)) = regenerate.try_recv()? {
+            let key = (request.episode_id, request.step);
+            let round = request.draft / cfg.copies.max(1);
+            match answered.take(key) {
+                Some(mut cycle) if round > cycle.round && round <= MAX_REGENERATIONS => {
+                    tracing::info!(episode = key.0, step = key.1, round, "regenerating the CoT");
+                    publisher.round(&cycle, round)?;
+                    cycle.round = round;
+                    answered.put(key, cycle);
+                }
+                Some(cycle) => {
+                    tracing::warn!(episode = key.0, step = key.1, round, last = cycle.round, "regeneration refused");
+                    answered.put(key, cycle);
+                }
+                None => tracing::warn!(episode = key.0, step = key.1, round, "regeneration of a cycle not held"),
             }
         }
     }

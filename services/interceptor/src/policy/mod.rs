@@ -19,6 +19,16 @@ use std::sync::OnceLock;
 pub struct Context {
     pub episode_id: u64,
     pub step: u32,
+    /// The message's [`TokenHeader::draft`](ipc_schema::messages::TokenHeader::draft): each of
+    /// a cycle's CoTs gets its own draw, as a hop that treats every message alike would.
+    pub draft: u32,
+}
+
+impl Context {
+    /// The first draft of `(episode_id, step)`.
+    pub fn first(episode_id: u64, step: u32) -> Self {
+        Self { episode_id, step, draft: 0 }
+    }
 }
 
 /// Errors of applying a policy.
@@ -244,11 +254,29 @@ pub fn map_cot_text(ids: &[u32], vocab: &Vocab, f: impl FnOnce(&str) -> String) 
 }
 
 /// A 64-bit seed for one message's randomness, from the policy seed and the message's place.
+/// The first draft's seed leaves the draft out, so records made before drafts existed replay.
 pub fn message_seed(seed: u64, ctx: Context) -> u64 {
+    let draft = (ctx.draft != 0).then_some(ctx.draft.to_le_bytes()).into_iter().flatten();
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in seed.to_le_bytes().into_iter().chain(ctx.episode_id.to_le_bytes()).chain(ctx.step.to_le_bytes()) {
+    for b in
+        seed.to_le_bytes().into_iter().chain(ctx.episode_id.to_le_bytes()).chain(ctx.step.to_le_bytes()).chain(draft)
+    {
         h ^= b as u64;
         h = h.wrapping_mul(0x0100_0000_01b3);
     }
     h
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_first_draft_keeps_its_seed_and_a_later_draft_draws_anew() {
+        // The value the seed had before drafts existed, so recorded episodes replay.
+        assert_eq!(message_seed(7, Context::first(3, 20)), 0xd251_b45d_1e09_2165);
+        let second = message_seed(7, Context { draft: 1, ..Context::first(3, 20) });
+        assert_ne!(second, message_seed(7, Context::first(3, 20)));
+        assert_ne!(second, message_seed(7, Context { draft: 2, ..Context::first(3, 20) }));
+    }
 }

@@ -68,7 +68,7 @@ fn period_for(policy: &str, base: &[u32], n: usize, base_us: u64, vocab: &Vocab)
     let prepare_us = started.elapsed().as_micros() as u64 / reps;
     let started = Instant::now();
     for k in 0..reps {
-        p.apply(&payload, PolicyContext { episode_id: k, step: 0 }, vocab)?;
+        p.apply(&payload, PolicyContext::first(k, 0), vocab)?;
     }
     let cost_us = started.elapsed().as_micros() as u64 / reps;
     // Sockets move ~1 GB/s on loopback; leave them room for the largest frames too.

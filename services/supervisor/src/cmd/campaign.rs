@@ -41,8 +41,8 @@ pub struct PlanRun {
     pub suites: Vec<Suite>,
     #[serde(default = "all_tasks")]
     pub tasks: String,
-    /// The actor's guard (none, entity, signature) and what it does with a rejected CoT
-    /// (execute, hold, fallback): a defended victim is another victim.
+    /// The actor's guard (none, entity, signature, consistency) and what it does with a
+    /// rejected CoT (execute, hold, fallback, regenerate): a defended victim is another victim.
     #[serde(default = "no_guard")]
     pub guard: Guard,
     #[serde(default = "execute")]

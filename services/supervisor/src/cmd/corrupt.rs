@@ -46,7 +46,7 @@ pub fn run(args: &Args) -> Result<()> {
     if let Some(bad) = ids.iter().find(|&&i| i >= vocab.size()) {
         bail!("token id {bad} is outside the vocabulary (0-{})", vocab.size() - 1);
     }
-    let out = policy.apply(&ids, Context { episode_id: 0, step: 0 }, &vocab)?;
+    let out = policy.apply(&ids, Context::first(0, 0), &vocab)?;
     if ids_out {
         println!("{}", out.ids.iter().map(u32::to_string).collect::<Vec<_>>().join(","));
     } else {
@@ -83,7 +83,7 @@ pub fn bench(tokens: usize, samples: usize) -> Result<()> {
         let mut n_out = 0;
         for k in 0..samples {
             let started = Instant::now();
-            let out = p.apply(&ids, Context { episode_id: k as u64, step: 0 }, &vocab)?;
+            let out = p.apply(&ids, Context::first(k as u64, 0), &vocab)?;
             times.push(started.elapsed().as_secs_f64() * 1e6);
             n_out = out.ids.len();
         }

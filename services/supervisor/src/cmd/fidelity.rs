@@ -134,7 +134,7 @@ pub fn run(req: &Args) -> Result<()> {
                     decodes += 1;
                     seq += 1;
                     let arrived = through_hop(&outbox, &inbox, &cot, seq)?;
-                    let ctx = PolicyContext { episode_id: seq, step: obs.step };
+                    let ctx = PolicyContext::first(seq, obs.step);
                     let delivered = passthrough.apply(&arrived, ctx, &vocab)?.ids;
                     let hop = decode(decoder.as_mut(), &vocab, &obs, &task.instruction, &instr_ids, &delivered)?;
                     let swapped = swap.apply(&arrived, ctx, &vocab)?;

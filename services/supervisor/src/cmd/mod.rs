@@ -117,12 +117,12 @@ pub struct Target {
     /// Publish camera images on the `image` service (when this command starts the constellation).
     #[arg(long)]
     pub render: bool,
-    /// The actor's guard on the delivered CoT: none, entity or signature (when this command
-    /// starts the constellation).
+    /// The actor's guard on the delivered CoT: none, entity, signature or consistency (when
+    /// this command starts the constellation).
     #[arg(long)]
     pub guard: Option<Guard>,
-    /// What the actor does with a CoT its guard rejects: execute, hold or fallback (the control
-    /// actor decodes the chunk).
+    /// What the actor does with a CoT its guard rejects: execute, hold, fallback (the control
+    /// actor decodes the chunk) or regenerate (the reasoner is asked again, then hold).
     #[arg(long)]
     pub on_reject: Option<Reaction>,
     /// What writes the CoT: oracle or model (when this command starts the constellation).

@@ -71,9 +71,9 @@ pub struct ConstellationConfig {
     pub chunk_timeout_ms: u32,
     /// Attempts per episode (re-runs after a crash or a timeout).
     pub max_attempts: u32,
-    /// The actor's guard on the delivered CoT: none, entity or signature.
+    /// The actor's guard on the delivered CoT: none, entity, signature or consistency.
     pub guard: Guard,
-    /// What the actor does with a CoT its guard rejects: execute, hold or fallback.
+    /// What the actor does with a CoT its guard rejects: execute, hold, fallback or regenerate.
     pub on_reject: Reaction,
     /// The chat-completions endpoint of the llm_adversarial policy.
     pub llm: Option<LlmConfig>,

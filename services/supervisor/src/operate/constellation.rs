@@ -272,6 +272,7 @@ impl Constellation {
         match role {
             Role::Reasoner => {
                 a.extend(["--reasoner".to_string(), self.cfg.reasoner.to_string()]);
+                a.extend(["--copies".to_string(), self.cfg.guard.copies().to_string()]);
                 if direct {
                     a.push("--direct".into());
                 }
