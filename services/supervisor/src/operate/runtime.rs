@@ -72,14 +72,27 @@ pub fn check_private(path: &Path) -> Result<(), RuntimeError> {
 }
 
 /// The private folder `root/<kind>/<id>`, created and checked on the way.
+///
+/// Another constellation stopping at the same moment may remove `root` or `root/<kind>` while
+/// they are still empty ([`remove_empty_folders`]), between our creating a level and the next:
+/// a level that vanished under us is created again, a few times, before that is an error.
 fn folder(kind: &str, id: &str) -> Result<PathBuf, RuntimeError> {
-    let root = root();
-    private_dir(&root)?;
+    folder_in(&root(), kind, id)
+}
+
+fn folder_in(root: &Path, kind: &str, id: &str) -> Result<PathBuf, RuntimeError> {
     let kind_dir = root.join(kind);
-    private_dir(&kind_dir)?;
     let dir = kind_dir.join(id);
-    private_dir(&dir)?;
-    Ok(dir)
+    let mut attempts = 0;
+    loop {
+        let made = private_dir(root).and_then(|()| private_dir(&kind_dir)).and_then(|()| private_dir(&dir));
+        match made {
+            Err(RuntimeError::Io { source, .. }) if source.kind() == std::io::ErrorKind::NotFound && attempts < 8 => {
+                attempts += 1;
+            }
+            other => return other.map(|()| dir),
+        }
+    }
 }
 
 /// The state folder of constellation `id` (created, checked).
@@ -191,6 +204,29 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("cotbus-runtime-{tag}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         dir
+    }
+
+    #[test]
+    fn a_folder_is_made_while_another_constellation_sweeps_the_empty_parents() {
+        let root = scratch("sweep");
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let sweeper = {
+            let (root, stop) = (root.clone(), stop.clone());
+            std::thread::spawn(move || {
+                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    let _ = std::fs::remove_dir(root.join("logs"));
+                    let _ = std::fs::remove_dir(&root);
+                }
+            })
+        };
+        for n in 0..300 {
+            let dir = folder_in(&root, "logs", &format!("c{n}")).unwrap();
+            assert!(dir.is_dir());
+            std::fs::remove_dir(&dir).unwrap();
+        }
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        sweeper.join().unwrap();
+        let _ = std::fs::remove_dir_all(&root);
     }
 
     #[test]
