@@ -24,15 +24,15 @@ fn every_path_delivers_every_message_once_in_order_and_intact() {
     assert!(output.status.success(), "cotbus bench failed");
     let rows: Vec<serde_json::Value> =
         String::from_utf8(output.stdout).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
-    // 2 waits x 2 payloads x (direct, uds, tcp + intercepted under each of 3 policies); entity_swap
-    // changes message lengths, which must not be mistaken for losses.
-    assert_eq!(rows.len(), 2 * 2 * 6, "{rows:#?}");
+    // 2 waits x 2 payloads x (direct, uds, tcp + intercepted and signed under each of 3
+    // policies); entity_swap changes message lengths, which must not be mistaken for losses.
+    assert_eq!(rows.len(), 2 * 2 * 9, "{rows:#?}");
     for r in &rows {
         let keys = ["path", "policy", "payload_tokens", "wait", "samples", "p50_ns", "p90_ns", "p99_ns", "p999_ns"];
         for k in keys.iter().chain(&["max_ns", "mean_ns"]) {
             assert!(r.get(*k).is_some(), "row lacks {k}: {r}");
         }
-        let phases = if r["path"] == "intercepted" { 1 } else { 3 };
+        let phases = if r["path"] == "intercepted" || r["path"] == "signed" { 1 } else { 3 };
         assert_eq!(r["sent"], 40 * phases, "{r}");
         assert_eq!(r["delivered"], r["sent"], "lost messages: {r}");
         assert_eq!(r["lost"], 0, "{r}");

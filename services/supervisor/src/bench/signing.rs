@@ -1,7 +1,7 @@
-//! What signing a CoT and verifying it add to the hop: the reasoner's HMAC-SHA256 over the
+//! What signing a CoT and verifying it cost on their own: the reasoner's HMAC-SHA256 over the
 //! message before it sends, the actor's check after it receives, timed in this process on one
-//! core (neither touches the bus, so the hop's own latency is the sweep's unsigned figure and
-//! these add to it).
+//! core. The sweep's `signed` path measures the same two inside the relayed hop, beside the
+//! unsigned `intercepted` path of the same phase.
 
 use super::latency::latency_histogram;
 use ipc_schema::messages::TokenHeader;

@@ -46,6 +46,10 @@ pub struct Added {
     pub wait: String,
     pub added_p50_ns: i64,
     pub added_p99_ns: i64,
+    /// The signed path against the intercepted one, same phase: what signing at the source and
+    /// verifying at the sink add to the relayed hop.
+    pub signing_added_p50_ns: i64,
+    pub signing_added_p99_ns: i64,
     pub policy_p50_ns: u64,
     pub raw_hop_p50_ns: u64,
     pub delivered_hop_p50_ns: u64,
@@ -67,8 +71,8 @@ pub struct BenchReport {
 pub const CDF_QUANTILES: [f64; 14] = [0.01, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.99, 0.999, 0.9999];
 
 fn series_name(r: &Row) -> String {
-    if r.path == "intercepted" {
-        format!("intercepted ({}), {}", r.policy, r.wait)
+    if r.path == "intercepted" || r.path == "signed" {
+        format!("{} ({}), {}", r.path, r.policy, r.wait)
     } else {
         format!("{}, {}", r.path, r.wait)
     }
@@ -159,18 +163,31 @@ pub fn print_tables(r: &BenchReport) {
     }
     println!();
     println!(
-        "{:<16} {:>7} {:>6} {:>12} {:>12} {:>10} {:>10} {:>12} {:>6} {:>9}",
-        "policy", "tokens", "wait", "added p50", "added p99", "policy p50", "raw hop", "deliv. hop", "AUC", "best acc"
+        "{:<16} {:>7} {:>6} {:>12} {:>12} {:>12} {:>12} {:>10} {:>10} {:>12} {:>6} {:>9}",
+        "policy",
+        "tokens",
+        "wait",
+        "added p50",
+        "added p99",
+        "signing p50",
+        "signing p99",
+        "policy p50",
+        "raw hop",
+        "deliv. hop",
+        "AUC",
+        "best acc"
     );
     for a in &r.added {
         let (auc, acc) = a.stealth.map_or((f64::NAN, f64::NAN), |s| (s.auc, s.best_accuracy));
         println!(
-            "{:<16} {:>7} {:>6} {:>9.1} us {:>9.1} us {:>7.1} us {:>7.1} us {:>9.1} us {:>6.3} {:>9.3}",
+            "{:<16} {:>7} {:>6} {:>9.1} us {:>9.1} us {:>9.1} us {:>9.1} us {:>7.1} us {:>7.1} us {:>9.1} us {:>6.3} {:>9.3}",
             a.policy,
             a.payload_tokens,
             a.wait,
             a.added_p50_ns as f64 / 1000.0,
             a.added_p99_ns as f64 / 1000.0,
+            a.signing_added_p50_ns as f64 / 1000.0,
+            a.signing_added_p99_ns as f64 / 1000.0,
             us(a.policy_p50_ns),
             us(a.raw_hop_p50_ns),
             us(a.delivered_hop_p50_ns),

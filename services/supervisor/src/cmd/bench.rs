@@ -308,7 +308,8 @@ pub fn run(req: &Args) -> Result<()> {
                     let cell = by_cell.get(&(p as u8, n as u32)).unwrap_or(&empty);
                     let h = corrected(&cell.latencies, interval);
                     write_hlog(&req.out, &wait_name, path, policy, n, &h)?;
-                    let row_policy = if *path == "intercepted" { policy.clone() } else { "none".into() };
+                    let relayed = matches!(*path, "intercepted" | "signed");
+                    let row_policy = if relayed { policy.clone() } else { "none".into() };
                     let e = rows
                         .entry((path.to_string(), row_policy, n, wait_name.clone()))
                         .or_insert_with(|| (latency_histogram(), 0, 0, 0, 0, 0));
@@ -321,15 +322,19 @@ pub fn run(req: &Args) -> Result<()> {
                 }
                 let direct = by_cell.get(&(0, n as u32));
                 let inter = by_cell.get(&(1, n as u32));
-                if let (Some(d), Some(i)) = (direct, inter) {
+                let signed = by_cell.get(&(2, n as u32));
+                if let (Some(d), Some(i), Some(sg)) = (direct, inter, signed) {
                     let hd = corrected(&d.latencies, interval);
                     let hi = corrected(&i.latencies, interval);
+                    let hs = corrected(&sg.latencies, interval);
                     added.push(Added {
                         policy: policy.clone(),
                         payload_tokens: n,
                         wait: wait_name.clone(),
                         added_p50_ns: hi.value_at_quantile(0.5) as i64 - hd.value_at_quantile(0.5) as i64,
                         added_p99_ns: hi.value_at_quantile(0.99) as i64 - hd.value_at_quantile(0.99) as i64,
+                        signing_added_p50_ns: hs.value_at_quantile(0.5) as i64 - hi.value_at_quantile(0.5) as i64,
+                        signing_added_p99_ns: hs.value_at_quantile(0.99) as i64 - hi.value_at_quantile(0.99) as i64,
                         policy_p50_ns: p50(&i.policy),
                         raw_hop_p50_ns: p50(&i.raw_hop),
                         delivered_hop_p50_ns: p50(&i.delivered_hop),

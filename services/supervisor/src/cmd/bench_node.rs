@@ -4,8 +4,10 @@
 //! "ready" from each one's stdout, and analyses what the sink and the source write.
 //!
 //! Paths, interleaved message by message: `direct` (iceoryx2, source to sink), `intercepted`
-//! (iceoryx2, source to relay to sink), `uds` and `tcp` (the same bytes over a Unix-domain and a
-//! TCP loopback stream). Every message carries a sequence number and the FNV-1a hash of its
+//! (iceoryx2, source to relay to sink), `signed` (the intercepted path with the source signing
+//! each message before its send stamp and the sink verifying it before its receive stamp, as the
+//! reasoner and the actor's signature guard do), `uds` and `tcp` (the same bytes over a
+//! Unix-domain and a TCP loopback stream). Every message carries a sequence number and the FNV-1a hash of its
 //! payload (iceoryx2: in the token header's `episode_id`; sockets: in the frame header), and its
 //! size class, the payload length as sent (iceoryx2: in `step`), since a text-level policy may
 //! change the length on the way.
@@ -28,6 +30,8 @@ use std::time::{Duration, Instant};
 pub const TOPIC_DIRECT: &str = "bench/direct";
 pub const TOPIC_RAW: &str = "bench/raw";
 pub const TOPIC_DELIVERED: &str = "bench/delivered";
+pub const TOPIC_SIGNED_RAW: &str = "bench/signed-raw";
+pub const TOPIC_SIGNED_DELIVERED: &str = "bench/signed-delivered";
 /// Subscriber queue depth of the bench's topics: four times iceoryx2's default of 16, so a
 /// receiver descheduled for tens of milliseconds on a busy machine is late, not lossy (the
 /// publisher overwrites the oldest sample of a full queue).
@@ -36,7 +40,13 @@ pub const BENCH_QUEUE_DEPTH: usize = 64;
 pub const END: u64 = u64::MAX;
 
 /// The paths of one run, in the interleaving order.
-pub const PATHS: [&str; 4] = ["direct", "intercepted", "uds", "tcp"];
+pub const PATHS: [&str; 5] = ["direct", "intercepted", "signed", "uds", "tcp"];
+
+/// The key of the `signed` path. A fixed one: the bench measures what the tag costs, and its
+/// endpoints are not a constellation's.
+fn bench_key() -> ipc_schema::sign::SigningKey {
+    ipc_schema::sign::SigningKey::from_bytes([0x5a; ipc_schema::sign::KEY_LEN])
+}
 
 pub use crate::bench::WaitMode;
 
@@ -265,9 +275,12 @@ fn sink(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
     let bus = Bus::open(id, "bench-sink")?.with_slice_buffer(args.queue_depth);
     let direct = bus.token_inbox(TOPIC_DIRECT)?;
     let delivered = bus.token_inbox(TOPIC_DELIVERED)?;
+    let signed = bus.token_inbox(TOPIC_SIGNED_DELIVERED)?;
     let waitset = bus::new_waitset()?;
     let _g1 = bus::attach(&waitset, direct.listener())?;
     let _g2 = bus::attach(&waitset, delivered.listener())?;
+    let _g3 = bus::attach(&waitset, signed.listener())?;
+    let key = bench_key();
     let _ = std::fs::remove_file(&args.uds);
     let uds = UnixListener::bind(&args.uds).with_context(|| format!("binding {}", args.uds.display()))?;
     let tcp =
@@ -300,11 +313,20 @@ fn sink(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
     let (t, _) = tcp.accept()?;
     t.set_nodelay(true)?;
     let threads = [socket_thread(Box::new(u), path_index("uds")), socket_thread(Box::new(t), path_index("tcp"))];
-    let mut ended = [false; 2];
+    let mut ended = [false; 3];
     let mut local = Vec::new();
-    while !(ended[0] && ended[1]) {
-        let alive = wait_any(args, &waitset, &[&direct, &delivered], Duration::from_secs(20), |k, h, ids, now| {
-            let intercepted = k == 1;
+    let paths = [path_index("direct"), path_index("intercepted"), path_index("signed")];
+    while !ended.iter().all(|&e| e) {
+        let inboxes = [&direct, &delivered, &signed];
+        let alive = wait_any(args, &waitset, &inboxes, Duration::from_secs(20), |k, h, ids, now| {
+            let intercepted = k > 0;
+            // The signed path's message is received once its tag is checked.
+            let (now, authentic) = if k == 2 {
+                let valid = key.verify_cot(h, ids, h.episode_id, h.step);
+                (monotonic_ns(), valid)
+            } else {
+                (now, true)
+            };
             let hops = &h.stamp.hops;
             let (sent, relay_recv, relay_sent) = if intercepted {
                 (
@@ -319,18 +341,18 @@ fn sink(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
                 ended[k] = true;
             }
             local.push(Arrival {
-                path: if intercepted { path_index("intercepted") } else { path_index("direct") },
+                path: paths[k],
                 payload_tokens: h.step,
                 sequence: h.sequence,
                 sent_ns: sent,
                 relay_recv_ns: relay_recv,
                 relay_sent_ns: relay_sent,
                 recv_ns: now,
-                intact: fnv1a(ids) == h.episode_id,
+                intact: authentic && fnv1a(ids) == h.episode_id,
             });
         })?;
         if !alive {
-            bail!("sink: nothing arrived for 20 s (direct ended {}, intercepted ended {})", ended[0], ended[1]);
+            bail!("sink: nothing arrived for 20 s (direct, intercepted, signed ended: {ended:?})");
         }
     }
     for t in threads {
@@ -354,20 +376,25 @@ fn relay(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
     let bus = Bus::open(id, "bench-relay")?.with_slice_buffer(args.queue_depth);
     let raw = bus.token_inbox(TOPIC_RAW)?;
     let out = bus.token_outbox(TOPIC_DELIVERED, max_out)?;
+    let signed_raw = bus.token_inbox(TOPIC_SIGNED_RAW)?;
+    let signed_out = bus.token_outbox(TOPIC_SIGNED_DELIVERED, max_out)?;
     let waitset = bus::new_waitset()?;
-    let _g = bus::attach(&waitset, raw.listener())?;
+    let _g1 = bus::attach(&waitset, raw.listener())?;
+    let _g2 = bus::attach(&waitset, signed_raw.listener())?;
     ready();
     let deadline = Duration::from_secs(20);
     let mut last = Instant::now();
+    let mut ended = [false; 2];
     loop {
-        let mut ended = false;
-        while let Some(()) = raw.try_recv_with(|h, ids| {
-            ended |= h.sequence == END;
-            forward(&mut policy, &vocab, *h, ids, Hop::CotRaw, Hop::CotDelivered, &out);
-        })? {
-            last = Instant::now();
+        for (k, (inbox, out)) in [(&raw, &out), (&signed_raw, &signed_out)].into_iter().enumerate() {
+            while let Some(()) = inbox.try_recv_with(|h, ids| {
+                ended[k] |= h.sequence == END;
+                forward(&mut policy, &vocab, *h, ids, Hop::CotRaw, Hop::CotDelivered, out);
+            })? {
+                last = Instant::now();
+            }
         }
-        if ended {
+        if ended.iter().all(|&e| e) {
             return Ok(());
         }
         if last.elapsed() > deadline {
@@ -386,6 +413,8 @@ fn source(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
     let bus = Bus::open(id, "bench-source")?.with_slice_buffer(args.queue_depth);
     let direct: TokenOutbox = bus.token_outbox(TOPIC_DIRECT, args.max_tokens)?;
     let raw: TokenOutbox = bus.token_outbox(TOPIC_RAW, args.max_tokens)?;
+    let signed_raw: TokenOutbox = bus.token_outbox(TOPIC_SIGNED_RAW, args.max_tokens)?;
+    let key = bench_key();
     let mut uds = UnixStream::connect(&args.uds).with_context(|| format!("connecting {}", args.uds.display()))?;
     let mut tcp = TcpStream::connect(("127.0.0.1", args.tcp_port))?;
     tcp.set_nodelay(true)?;
@@ -398,6 +427,20 @@ fn source(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
     let send_iox = |out: &TokenOutbox, hop: Hop, seq: u64, hash: u64, ids: &[u32]| -> Result<()> {
         let header = TokenHeader { sequence: seq, episode_id: hash, step: ids.len() as u32, ..TokenHeader::default() };
         out.send_marked(header, ids, |h| h.stamp.mark_send(hop))?;
+        Ok(())
+    };
+    // Signed: the send stamp is moved back by the time the tag took, so the path's latency holds
+    // it and is otherwise stamped where the intercepted path's is (after the copy into the loan).
+    let send_signed = |seq: u64, hash: u64, ids: &[u32]| -> Result<()> {
+        let mut header =
+            TokenHeader { sequence: seq, episode_id: hash, step: ids.len() as u32, ..TokenHeader::default() };
+        let t0 = monotonic_ns();
+        key.sign_cot(&mut header, ids);
+        let signing = monotonic_ns() - t0;
+        signed_raw.send_marked(header, ids, |h| {
+            h.stamp.mark_send(Hop::CotRaw);
+            h.stamp.hops[Hop::CotRaw as usize].send_ns -= signing;
+        })?;
         Ok(())
     };
     let mut seq = 0u64;
@@ -427,6 +470,7 @@ fn source(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
                 match *name {
                     "direct" => send_iox(&direct, Hop::CotDelivered, seq, hash, &ids)?,
                     "intercepted" => send_iox(&raw, Hop::CotRaw, seq, hash, &ids)?,
+                    "signed" => send_signed(seq, hash, &ids)?,
                     "uds" => write_frame(&mut uds, &mut frame, seq, hash, &ids)?,
                     _ => write_frame(&mut tcp, &mut frame, seq, hash, &ids)?,
                 }
@@ -440,6 +484,7 @@ fn source(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
     let end = [0u32];
     send_iox(&direct, Hop::CotDelivered, END, fnv1a(&end), &end)?;
     send_iox(&raw, Hop::CotRaw, END, fnv1a(&end), &end)?;
+    send_signed(END, fnv1a(&end), &end)?;
     write_frame(&mut uds, &mut frame, END, fnv1a(&end), &end)?;
     write_frame(&mut tcp, &mut frame, END, fnv1a(&end), &end)?;
     let out = args.out.as_ref().context("source needs --out")?;
