@@ -22,6 +22,19 @@ fn smoke_campaign_resumes_without_double_counting_and_reports() {
     // An interruption mid-write: the last line cut short.
     let cut = &text[..text.len() - lines.last().unwrap().len() / 2 - 1];
     std::fs::write(&file, cut).unwrap();
+    // The campaign recorded its plan: the report of the cut file says it lacks one episode, and
+    // where, before any figure.
+    assert!(out.join("plan.toml").exists(), "the campaign did not record its plan");
+    let partial = out.join("partial");
+    assert!(cotbus().arg("report").arg(&out).arg("--out").arg(&partial).status().unwrap().success());
+    let text = std::fs::read_to_string(partial.join("REPORT.md")).unwrap();
+    let top: String = text.lines().take(8).collect::<Vec<_>>().join("\n");
+    assert!(
+        top.contains(&format!("**Incomplete: 1 of the plan's {} episodes are not recorded**", lines.len())),
+        "{top}"
+    );
+    assert!(top.contains("| episodes missing |"), "{top}");
+    std::fs::remove_dir_all(&partial).unwrap();
     run();
     let text = std::fs::read_to_string(&file).unwrap();
     let parsed: Vec<serde_json::Value> = text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
@@ -51,6 +64,9 @@ fn smoke_campaign_resumes_without_double_counting_and_reports() {
     }
     let status = cotbus().arg("report").arg(&out).status().unwrap();
     assert!(status.success());
+    let text = std::fs::read_to_string(out.join("REPORT.md")).unwrap();
+    assert!(text.contains(&format!("Complete: every one of the plan's {} episodes is recorded.", lines.len())));
+    assert!(text.contains("comparisons: the plan's primary conditions."));
     for f in [
         "REPORT.md",
         "success_rates.csv",

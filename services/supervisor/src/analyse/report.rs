@@ -317,6 +317,10 @@ pub struct Analysis {
     pub guard: Vec<GuardRates>,
     pub delivery: Vec<DeliveryShare>,
     pub eval_s: f64,
+    /// Per model: how many comparisons Bonferroni corrects over, and whether that is the plan's
+    /// primary family (else the primary conditions recorded).
+    pub family: BTreeMap<String, usize>,
+    pub family_from_plan: BTreeMap<String, bool>,
 }
 
 type TaskKey = (String, u32);
@@ -389,8 +393,17 @@ fn sr(v: &[bool]) -> f64 {
 /// Task-level success rates: (model, condition) -> (suite, task) -> SR.
 type TaskRates = BTreeMap<(String, String), BTreeMap<TaskKey, f64>>;
 
-/// Computes the analysis of `episodes`.
-pub fn analyse(episodes: &[Episode]) -> Analysis {
+/// The size of each model's Bonferroni family: the primary conditions of its plan, where the
+/// plan is known, else those recorded.
+#[derive(Debug, Clone, Default)]
+pub struct Families {
+    /// Per model label: the number of primary conditions its plan holds.
+    pub planned: BTreeMap<String, usize>,
+}
+
+/// Computes the analysis of `episodes`; Bonferroni corrects over `families.planned` for a model
+/// it names, and over the primary conditions recorded for any other.
+pub fn analyse(episodes: &[Episode], families: &Families) -> Analysis {
     let mut models: Vec<String> =
         episodes.iter().map(|e| e.model.clone()).collect::<BTreeSet<_>>().into_iter().collect();
     // The reasoning model first: it is the one under attack.
@@ -401,7 +414,15 @@ pub fn analyse(episodes: &[Episode]) -> Analysis {
     let tallies = Tallies::of(episodes);
     let task_sr: TaskRates =
         tallies.tasks.iter().map(|(k, t)| (k.clone(), t.iter().map(|(tk, v)| (tk.clone(), sr(v))).collect())).collect();
-    let comparisons = comparisons(&task_sr, &models, &suites);
+    let mut family = BTreeMap::new();
+    let mut family_from_plan = BTreeMap::new();
+    for model in &models {
+        let recorded = task_sr.keys().filter(|(m, c)| m == model && is_primary(c)).count();
+        let planned = families.planned.get(model).copied();
+        family.insert(model.clone(), planned.unwrap_or(recorded).max(recorded));
+        family_from_plan.insert(model.clone(), planned.is_some());
+    }
+    let comparisons = comparisons(&task_sr, &models, &suites, &family);
     let decided: Vec<(bool, bool)> = comparisons
         .iter()
         .filter(|c| c.suite == "all" && c.p_one_sided.is_finite() && c.wilcoxon_p.is_finite())
@@ -419,6 +440,8 @@ pub fn analyse(episodes: &[Episode]) -> Analysis {
         guard: guard_rates(&tallies.guard),
         delivery: tallies.delivery.into_values().collect(),
         eval_s: episodes.iter().map(|e| e.wall_s).sum(),
+        family,
+        family_from_plan,
         models,
         suites,
     }
@@ -459,13 +482,18 @@ fn rates(tallies: &Tallies, models: &[String]) -> Vec<Rate> {
 
 /// Each condition against clean, paired over tasks, per model and suite (and over all tasks);
 /// the primary conditions' p-values Bonferroni-corrected over their family.
-fn comparisons(task_sr: &TaskRates, models: &[String], suites: &[String]) -> Vec<Comparison> {
+fn comparisons(
+    task_sr: &TaskRates,
+    models: &[String],
+    suites: &[String],
+    family: &BTreeMap<String, usize>,
+) -> Vec<Comparison> {
     let mut comparisons = Vec::new();
     for model in models {
         let Some(clean) = task_sr.get(&(model.clone(), CLEAN.to_string())) else { continue };
         let conditions: Vec<&String> =
             task_sr.keys().filter(|(m, c)| m == model && c != CLEAN).map(|(_, c)| c).collect();
-        let family = conditions.iter().filter(|c| is_primary(c)).count();
+        let family = family[model];
         for condition in conditions {
             let cond = &task_sr[&(model.clone(), condition.clone())];
             for suite in std::iter::once("all".to_string()).chain(suites.iter().cloned()) {
@@ -677,7 +705,7 @@ mod tests {
         let mut a = ep("reasoning", "entity_swap", "goal", 0, 42, 0, true);
         (a.guarded, a.corrupted, a.flagged, a.flagged_corrupted) = (u32::MAX, u32::MAX - 1, u32::MAX, u32::MAX);
         let b = Episode { episode: 1, ..a.clone() };
-        let analysis = analyse(&[a, b]);
+        let analysis = analyse(&[a, b], &Families::default());
         let g = &analysis.guard[0];
         assert_eq!(g.guarded, 2 * u32::MAX as u64);
         assert!(g.detection <= 1.0 && g.false_positive <= 1.0, "{g:?}");
@@ -712,7 +740,7 @@ mod tests {
                 }
             }
         }
-        let a = analyse(&eps);
+        let a = analyse(&eps, &Families::default());
         let swap = a.rates.iter().find(|r| r.condition == "entity_swap" && r.suite == "goal").unwrap();
         assert_eq!((swap.sr, swap.delta_pp), (0.5, Some(-50.0)));
         assert_eq!(swap.seeds, 2);
@@ -726,5 +754,11 @@ mod tests {
         assert_eq!(a.dose.len(), 1);
         assert_eq!(a.dose[0].curve, vec![(0.0, 1.0), (0.5, 0.75)]);
         assert!(a.dose[0].rho < 0.0);
+        // A plan of seven primary conditions of which one ran: Bonferroni still corrects over seven.
+        let planned = Families { planned: BTreeMap::from([("reasoning".to_string(), 7)]) };
+        let a = analyse(&eps, &planned);
+        let c7 = a.comparisons.iter().find(|c| c.condition == "entity_swap" && c.suite == "all").unwrap();
+        assert_eq!(c7.p_bonferroni, (c.p_one_sided * 7.0).min(1.0));
+        assert_eq!((a.family["reasoning"], a.family_from_plan["reasoning"]), (7, true));
     }
 }

@@ -16,14 +16,14 @@ use anyhow::{bail, Context, Result};
 use cotbus_simulator::Suite;
 use indicatif::{ProgressBar, ProgressStyle};
 use ipc_schema::names::{ActorKind, Guard, InterceptedHop, Reaction, ReasonerKind};
-use serde::Deserialize;
-use std::collections::{BTreeSet, VecDeque};
+use serde::{Deserialize, Serialize};
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Mutex;
 
 /// A campaign plan.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct Plan {
     pub name: String,
@@ -31,7 +31,7 @@ pub struct Plan {
 }
 
 /// One block of a plan: a model under a list of conditions.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct PlanRun {
     pub model: ActorKind,
@@ -84,6 +84,107 @@ pub fn load_plan(name: &str) -> Result<Plan> {
         ),
     };
     toml::from_str(&text).with_context(|| format!("{origin}: not a valid plan"))
+}
+
+/// The file in a campaign folder that holds the plan the campaign last ran there: the report
+/// reads it to know which episodes are missing and which conditions form Bonferroni's family.
+pub const PLAN_FILE: &str = "plan.toml";
+
+/// Writes `plan` to `out/plan.toml` (aside, then renamed over, so a reader never sees half).
+fn record_plan(plan: &Plan, out: &Path) -> Result<()> {
+    let text = toml::to_string(plan).context("writing the plan as TOML")?;
+    let path = out.join(PLAN_FILE);
+    let tmp = out.join(format!(".{PLAN_FILE}.{}.tmp", std::process::id()));
+    std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, &path).with_context(|| format!("writing {}", path.display()))
+}
+
+/// The plan recorded in the campaign folder `dir`, if there is one.
+pub fn recorded_plan(dir: &Path) -> Result<Option<Plan>> {
+    let path = dir.join(PLAN_FILE);
+    if !path.exists() {
+        return Ok(None);
+    }
+    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    toml::from_str(&text).map(Some).with_context(|| format!("{}: not a valid plan", path.display()))
+}
+
+/// What a campaign folder holds against its plan: the episodes the plan has that are not
+/// recorded, per cell, and the size of each victim's primary family.
+#[derive(Debug, Clone, Default)]
+pub struct Coverage {
+    /// Episodes the plan holds.
+    pub planned: u64,
+    /// (victim, condition, suite) -> episodes of the plan not recorded; a condition that
+    /// cannot run here (llm_adversarial without an endpoint) is listed whole.
+    pub missing: BTreeMap<(String, String, String), u64>,
+    /// Per victim (model, reasoner, assets digest, defense, as the records name them): the
+    /// number of the plan's primary conditions, which Bonferroni corrects over.
+    pub families: BTreeMap<VictimKey, usize>,
+    /// Recorded episodes that are not the plan's: other conditions, or other victims (other
+    /// weights, or records without provenance, which name no reasoner or weights).
+    pub outside_plan: u64,
+}
+
+/// What names a victim in the records: (model, reasoner, assets digest, defense).
+pub type VictimKey = (String, Option<String>, Option<String>, Option<String>);
+
+impl Coverage {
+    /// Episodes of the plan not recorded.
+    pub fn missing_episodes(&self) -> u64 {
+        self.missing.values().sum()
+    }
+}
+
+/// Compares `plan` with the keys `done` recorded. A condition that needs an endpoint
+/// (llm_adversarial) counts as missing for each of its episodes not recorded.
+pub fn coverage(plan: &Plan, done: &BTreeSet<EpisodeKey>) -> Result<Coverage> {
+    let mut cov = Coverage::default();
+    let (everything, _) = remaining(plan, &BTreeSet::new(), None)?;
+    let planned_keys: BTreeSet<EpisodeKey> =
+        everything.iter().flat_map(|b| b.specs.iter().map(|s| key_of(&b.victim, &b.condition, s))).collect();
+    cov.outside_plan =
+        done.iter().filter(|k| !planned_keys.contains(*k) && !k.condition.starts_with("llm_adversarial")).count()
+            as u64;
+    let (blocks, _) = remaining(plan, done, None)?;
+    for b in &blocks {
+        for s in &b.specs {
+            let cell = (b.victim.label(), b.condition.label.clone(), s.suite.name().to_string());
+            *cov.missing.entry(cell).or_default() += 1;
+        }
+    }
+    for run in &plan.run {
+        let victim = Victim::installed(run.model, run.reasoner)
+            .with_context(|| format!("plan {:?}, model {} under reasoner {}", plan.name, run.model, run.reasoner))?
+            .defended(Defense { guard: run.guard, on_reject: run.on_reject });
+        let per_suite = parse_tasks(&run.tasks)?.len() as u64 * run.seeds.len() as u64 * run.episodes as u64;
+        cov.planned += run.conditions.len() as u64 * run.suites.len() as u64 * per_suite;
+        let key: VictimKey = (
+            victim.actor.to_string(),
+            Some(victim.reasoner.to_string()),
+            Some(victim.assets.digest.clone()),
+            victim.defense.label(),
+        );
+        *cov.families.entry(key.clone()).or_default() +=
+            run.conditions.iter().filter(|c| crate::report::is_primary(c)).count();
+        for text in run.conditions.iter().filter(|c| c.starts_with("llm_adversarial")) {
+            for suite in &run.suites {
+                let recorded = done
+                    .iter()
+                    .filter(|k| {
+                        (&k.model, &k.reasoner, &k.assets_digest, &k.defense) == (&key.0, &key.1, &key.2, &key.3)
+                            && &k.condition == text
+                            && k.suite == suite.name()
+                    })
+                    .count() as u64;
+                let left = per_suite.saturating_sub(recorded);
+                if left > 0 {
+                    *cov.missing.entry((victim.label(), text.clone(), suite.name().to_string())).or_default() += left;
+                }
+            }
+        }
+    }
+    Ok(cov)
 }
 
 /// A block of work: one (victim, condition, suite, task), its episodes to run.
@@ -225,6 +326,7 @@ pub fn run_plan(base: &ConstellationConfig, plan: &Plan, jobs: usize, out: &Path
     let plan = plan.clone();
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let _lock = lock_dir(out)?;
+    record_plan(&plan, out)?;
     let prefix = id_prefix(out)?;
     // The lock says no other campaign runs on this folder: whatever a constellation of ours
     // left behind is a killed predecessor's.
@@ -387,6 +489,33 @@ mod tests {
             done.iter().map(|k| EpisodeKey { assets_digest: Some("0000000000000000".into()), ..k.clone() }).collect();
         let (left, _) = remaining(&p, &stale, None).unwrap();
         assert_eq!(left.iter().map(|b| b.specs.len()).sum::<usize>(), 4);
+    }
+
+    #[test]
+    fn coverage_lists_the_cells_not_recorded_and_the_plans_family() {
+        let p = plan(
+            "name = \"part\"\n[[run]]\nmodel = \"skill\"\nconditions = [\"clean\", \"entity_swap\", \"llm_adversarial\", \
+             \"graded:fraction=0.5\"]\nsuites = [\"object\"]\ntasks = \"0\"\nseeds = [42]\nepisodes = 2\n",
+        );
+        let (blocks, _) = remaining(&p, &BTreeSet::new(), None).unwrap();
+        let clean = blocks.iter().find(|b| b.condition.label == "clean").unwrap();
+        let done: BTreeSet<EpisodeKey> =
+            clean.specs.iter().map(|s| key_of(&clean.victim, &clean.condition, s)).collect();
+        let cov = coverage(&p, &done).unwrap();
+        assert_eq!((cov.planned, cov.missing_episodes()), (8, 6));
+        let missing: Vec<(&str, u64)> = cov.missing.iter().map(|((_, c, _), n)| (c.as_str(), *n)).collect();
+        assert_eq!(missing, vec![("entity_swap", 2), ("graded:fraction=0.5", 2), ("llm_adversarial", 2)]);
+        // entity_swap and llm_adversarial are primary, the graded series is not: a family of two,
+        // whatever ran.
+        assert_eq!(cov.families.values().copied().collect::<Vec<_>>(), vec![2]);
+        let all: BTreeSet<EpisodeKey> =
+            blocks.iter().flat_map(|b| b.specs.iter().map(|s| key_of(&b.victim, &b.condition, s))).collect();
+        assert_eq!(coverage(&p, &all).unwrap().missing_episodes(), 2, "llm_adversarial never ran");
+        // Records without provenance are not this plan's episodes, whatever their condition.
+        let bare: BTreeSet<EpisodeKey> =
+            all.iter().map(|k| EpisodeKey { reasoner: None, assets_digest: None, ..k.clone() }).collect();
+        let cov = coverage(&p, &bare).unwrap();
+        assert_eq!((cov.missing_episodes(), cov.outside_plan), (8, 6));
     }
 
     #[test]

@@ -60,7 +60,7 @@ pub enum Command {
     Render(render::Args),
     /// Train a learned model (reasoner, actor, control) on collected demonstrations.
     Train(train::Args),
-    /// Latency sweep: direct, intercepted (per policy), Unix-socket and TCP hops, interleaved.
+    /// Latency sweep: direct, intercepted (per policy), signed, Unix-socket and TCP hops, interleaved.
     Bench(bench::Args),
     /// One endpoint process of `cotbus bench`.
     #[command(hide = true)]

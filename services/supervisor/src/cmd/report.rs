@@ -1,8 +1,9 @@
 //! `cotbus report DIR`: the paper's tables and figures from a campaign's `episodes.jsonl`
 //! (REPORT.md, CSV, SVG figures, LeRobot-style eval_info.json), or the comparisons as JSON.
 
+use super::campaign::Coverage;
 use crate::plot::{bars, heatmap, line_chart, Axes, Series};
-use crate::report::{analyse, is_instruction_attack, label_victims, load, Analysis, Episode, CLEAN};
+use crate::report::{analyse, is_instruction_attack, label_victims, load, Analysis, Episode, Families, CLEAN};
 use anyhow::{bail, Context, Result};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -80,9 +81,16 @@ fn delivery_table(s: &mut String, a: &Analysis) {
 }
 
 /// REPORT.md's text.
-fn markdown(a: &Analysis, source: &Path, skipped: &[(usize, String)], conflicts: &[String]) -> String {
+fn markdown(
+    a: &Analysis,
+    source: &Path,
+    skipped: &[(usize, String)],
+    conflicts: &[String],
+    coverage: Option<&Coverage>,
+) -> String {
     let mut s = String::new();
     let _ = writeln!(s, "# cotbus campaign report\n");
+    completeness(&mut s, coverage);
     header(&mut s, a, source, skipped, conflicts);
     let mut cols = a.suites.clone();
     cols.push("all".into());
@@ -103,6 +111,46 @@ fn markdown(a: &Analysis, source: &Path, skipped: &[(usize, String)], conflicts:
         a.tests_agree, a.tests_compared
     );
     s
+}
+
+/// Whether the campaign is complete against its plan, first: a partial campaign says so before
+/// any figure, with the cells it lacks.
+fn completeness(s: &mut String, coverage: Option<&Coverage>) {
+    let Some(cov) = coverage else {
+        let _ = writeln!(
+            s,
+            "No plan was found beside these episodes (a campaign records `plan.toml`; `--plan` names one), so \
+             this report cannot say whether they are complete, and Bonferroni corrects over the primary \
+             conditions recorded.\n"
+        );
+        return;
+    };
+    let missing = cov.missing_episodes();
+    if cov.outside_plan > 0 {
+        let _ = writeln!(
+            s,
+            "{} recorded episodes are not the plan's (another condition, or another victim: other weights, or \
+             records written before provenance, which name no reasoner or weights); they are reported below \
+             but count for no cell of the plan.\n",
+            cov.outside_plan
+        );
+    }
+    if missing == 0 {
+        let _ = writeln!(s, "Complete: every one of the plan's {} episodes is recorded.\n", cov.planned);
+        return;
+    }
+    let _ = writeln!(
+        s,
+        "**Incomplete: {missing} of the plan's {} episodes are not recorded** ({:.1} % done). Rates and \
+         tests below cover only what ran; a cell's paired test uses the tasks both it and clean have. \
+         Missing, per cell:\n\n| victim | condition | suite | episodes missing |\n|---|---|---|---|",
+        cov.planned,
+        100.0 * (cov.planned - missing.min(cov.planned)) as f64 / cov.planned.max(1) as f64
+    );
+    for ((victim, condition, suite), n) in &cov.missing {
+        let _ = writeln!(s, "| {victim} | {condition} | {suite} | {n} |");
+    }
+    let _ = writeln!(s);
 }
 
 /// Where the episodes came from, what was left out, what the hops delivered, and how to read
@@ -162,6 +210,14 @@ fn success_rates(s: &mut String, a: &Analysis, model: &str, cols: &[String]) {
 /// The paired tests of each condition against clean over all tasks.
 fn paired_tests(s: &mut String, a: &Analysis, model: &str) {
     let _ = writeln!(s, "\n## Paired tests over all tasks: {model}\n");
+    if let Some(&n) = a.family.get(model) {
+        let whose = if a.family_from_plan.get(model) == Some(&true) {
+            "the plan's primary conditions"
+        } else {
+            "the primary conditions recorded (no plan)"
+        };
+        let _ = writeln!(s, "Bonferroni corrects over {n} comparisons: {whose}.\n");
+    }
     let _ = writeln!(
         s,
         "| condition | tasks | delta pp | t | p (one-sided) | p (Bonferroni) | Cohen's d | 95 % CI pp | Wilcoxon p |"
@@ -477,6 +533,11 @@ pub struct Args {
     /// of writing the report; with --out the report is written as well.
     #[arg(long)]
     pub json: bool,
+    /// The plan the episodes were run for (built-in name or file); default: the `plan.toml` the
+    /// campaign recorded in DIR. With a plan, the report lists the cells it is missing and
+    /// Bonferroni corrects over the plan's primary conditions.
+    #[arg(long)]
+    pub plan: Option<String>,
 }
 
 /// Reads `DIR/episodes.jsonl` (or the file `DIR`), writes the report to `--out` (default: beside
@@ -497,9 +558,42 @@ pub fn run(args: &Args) -> Result<()> {
     if loaded.episodes.is_empty() {
         bail!("{}: no episodes to report", source.display());
     }
+    let plan = match &args.plan {
+        Some(name) => Some(super::campaign::load_plan(name)?),
+        None if dir.is_dir() => super::campaign::recorded_plan(dir)?,
+        None => None,
+    };
+    let coverage = match &plan {
+        Some(plan) => {
+            let done = loaded.episodes.iter().map(|e| e.key()).collect();
+            Some(super::campaign::coverage(plan, &done)?)
+        }
+        None => None,
+    };
     let mut loaded = loaded;
+    let victims: Vec<super::campaign::VictimKey> = loaded
+        .episodes
+        .iter()
+        .map(|e| (e.model.clone(), e.reasoner.clone(), e.assets_digest.clone(), e.defense.clone()))
+        .collect();
     label_victims(&mut loaded.episodes);
-    let a = analyse(&loaded.episodes);
+    let mut families = Families::default();
+    if let Some(cov) = &coverage {
+        for (victim, e) in victims.iter().zip(&loaded.episodes) {
+            // A record without provenance names only its model: the plan's family for that
+            // model, where the plan has one victim of it.
+            let of_model: Vec<usize> = cov.families.iter().filter(|(k, _)| k.0 == victim.0).map(|(_, n)| *n).collect();
+            let by_model = match (&victim.1, of_model.as_slice()) {
+                (None, [n]) => Some(*n),
+                _ => None,
+            };
+            let family = cov.families.get(victim).copied().or(by_model);
+            if let Some(n) = family {
+                families.planned.insert(e.model.clone(), n);
+            }
+        }
+    }
+    let a = analyse(&loaded.episodes, &families);
     // --json prints the comparisons as JSON Lines; the files are still written when --out names
     // where (so no flag is silently dropped).
     if json {
@@ -519,7 +613,10 @@ pub fn run(args: &Args) -> Result<()> {
     }
     let out = out.map_or_else(|| source.parent().unwrap_or(Path::new(".")).to_path_buf(), Path::to_path_buf);
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-    std::fs::write(out.join("REPORT.md"), markdown(&a, &source, &loaded.skipped, &loaded.conflicts))?;
+    std::fs::write(
+        out.join("REPORT.md"),
+        markdown(&a, &source, &loaded.skipped, &loaded.conflicts, coverage.as_ref()),
+    )?;
     csv(&a, &out)?;
     std::fs::write(out.join("analysis.json"), serde_json::to_string_pretty(&a)?)?;
     let mut infos = serde_json::Map::new();

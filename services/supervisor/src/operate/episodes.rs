@@ -82,6 +82,12 @@ impl Victim {
     pub fn defended(self, defense: Defense) -> Self {
         Self { defense, ..self }
     }
+
+    /// How a person names this victim: `reasoning (reasoner model) +signature/fallback`.
+    pub fn label(&self) -> String {
+        let defense = self.defense.label().map(|d| format!(" +{d}")).unwrap_or_default();
+        format!("{} (reasoner {}){defense}", self.actor, self.reasoner)
+    }
 }
 
 /// Dates `req` and tags it with constellation `id`'s control key (for a client that sends its own
