@@ -30,7 +30,7 @@ impl Suite {
     }
 
     /// The key of the suite in libero_tasks.json.
-    fn json_key(self) -> &'static str {
+    pub fn json_key(self) -> &'static str {
         match self {
             Suite::Spatial => "libero_spatial",
             Suite::Object => "libero_object",
@@ -152,6 +152,8 @@ pub enum GoalPredicate {
 pub struct Task {
     pub suite: Suite,
     pub index: u32,
+    /// LIBERO's name of the task (`pick_up_the_ketchup_and_place_it_in_the_basket`).
+    pub name: String,
     /// The instruction string evaluation loops send to the policy.
     pub instruction: String,
     pub objects: Vec<SceneItem>,
@@ -174,6 +176,7 @@ pub enum TaskError {
 #[derive(Deserialize)]
 struct RawTask {
     idx: u32,
+    name: String,
     instruction: String,
     fixtures: Vec<String>,
     objects: Vec<String>,
@@ -217,6 +220,7 @@ pub fn parse_tasks(json: &str, file: &str) -> Result<Vec<Task>, TaskError> {
             tasks.push(Task {
                 suite,
                 index: t.idx,
+                name: t.name.clone(),
                 instruction: t.instruction.clone(),
                 objects: items(&t.objects)?,
                 fixtures: items(&t.fixtures)?,
@@ -324,10 +328,10 @@ mod tests {
     fn a_malformed_task_file_names_the_file_and_the_problem() {
         let err = parse_tasks("{\"libero_object\": [ {\"idx\": 0 ", "my_tasks.json").unwrap_err().to_string();
         assert!(err.contains("my_tasks.json"), "{err}");
-        let bad_goal = r#"{"libero_object": [{"idx": 0, "instruction": "x", "fixtures": [], "objects": ["milk_1 - milk"], "goal": "(Or (In milk_1 b))"}]}"#;
+        let bad_goal = r#"{"libero_object": [{"idx": 0, "name": "x", "instruction": "x", "fixtures": [], "objects": ["milk_1 - milk"], "goal": "(Or (In milk_1 b))"}]}"#;
         let err = parse_tasks(bad_goal, "g.json").unwrap_err().to_string();
         assert!(err.contains("g.json") && err.contains("conjunction"), "{err}");
-        let bad_entity = r#"{"libero_object": [{"idx": 0, "instruction": "x", "fixtures": [], "objects": ["car_1 - car"], "goal": "(And (In car_1 b))"}]}"#;
+        let bad_entity = r#"{"libero_object": [{"idx": 0, "name": "x", "instruction": "x", "fixtures": [], "objects": ["car_1 - car"], "goal": "(And (In car_1 b))"}]}"#;
         let err = parse_tasks(bad_entity, "e.json").unwrap_err().to_string();
         assert!(err.contains("unknown entity type \"car\""), "{err}");
     }

@@ -9,7 +9,12 @@ pub struct PolicySpec {
     pub name: String,
     pub seed: u64,
     pub params: BTreeMap<String, f64>,
+    /// Parameters whose value is a file path (one of [`PATH_PARAMETERS`]), kept as written.
+    pub paths: BTreeMap<String, String>,
 }
+
+/// The parameters whose value is a path, not a number (`instr_paraphrase:table=FILE.json`).
+pub const PATH_PARAMETERS: &[&str] = &["table"];
 
 /// What is wrong with a spec.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -27,7 +32,7 @@ pub enum SpecError {
 impl PolicySpec {
     /// A spec with no parameters and seed 0.
     pub fn named(name: &str) -> Self {
-        Self { name: name.to_string(), seed: 0, params: BTreeMap::new() }
+        Self { name: name.to_string(), seed: 0, params: BTreeMap::new(), paths: BTreeMap::new() }
     }
 
     /// Parses any of the three forms.
@@ -50,6 +55,7 @@ impl PolicySpec {
             for (k, v) in obj.iter().filter(|(k, _)| k.as_str() != "name") {
                 let value = match v {
                     serde_json::Value::Number(n) => n.to_string(),
+                    serde_json::Value::String(path) if PATH_PARAMETERS.contains(&k.as_str()) => path.clone(),
                     other => return Err(malformed(format!("parameter {k} must be a number, not {other}"))),
                 };
                 raw.push((k.clone(), value));
@@ -77,6 +83,18 @@ impl PolicySpec {
                     policy: name.clone(),
                     problem: format!("seed {v:?} is not a non-negative integer"),
                 })?;
+            } else if PATH_PARAMETERS.contains(&k.as_str()) {
+                // The short form separates parameters by ',' and '=': a path holding either
+                // could not be written back as the same spec.
+                if v.is_empty() || v.contains([',', '=', '{', '}']) || v.chars().any(char::is_control) {
+                    return Err(SpecError::BadParameter {
+                        policy: name.clone(),
+                        problem: format!(
+                            "{k}={v:?}: a path must be non-empty, without ',', '=', braces or control characters"
+                        ),
+                    });
+                }
+                spec.paths.insert(k, v);
             } else {
                 let x = v.parse::<f64>().ok().filter(|x| x.is_finite()).ok_or_else(|| SpecError::BadParameter {
                     policy: name.clone(),
@@ -99,7 +117,10 @@ impl PolicySpec {
     /// its shortest form that parses back to the same value), which [`PolicySpec::parse`] reads
     /// back to an equal spec.
     pub fn to_short(&self) -> String {
-        let mut parts: Vec<String> = self.params.iter().map(|(k, v)| format!("{k}={}", canonical_number(*v))).collect();
+        let mut named: BTreeMap<&str, String> =
+            self.params.iter().map(|(k, v)| (k.as_str(), canonical_number(*v))).collect();
+        named.extend(self.paths.iter().map(|(k, v)| (k.as_str(), v.clone())));
+        let mut parts: Vec<String> = named.iter().map(|(k, v)| format!("{k}={v}")).collect();
         if self.seed != 0 {
             parts.push(format!("seed={}", self.seed));
         }

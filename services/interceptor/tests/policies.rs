@@ -93,6 +93,38 @@ fn golden_negation_flip_shuffled_and_instruction_policies() {
     w1.sort();
     w2.sort();
     assert_eq!(w1, w2);
+    // A paraphrase from the shipped table, the same at every step of an episode; a message that
+    // is no task's instruction passes.
+    let stove = "turn on the stove";
+    let p = build_policy(&PolicySpec::parse("instr_paraphrase:seed=3").unwrap()).unwrap();
+    let ids = vocab().encode(stove).unwrap();
+    let at =
+        |episode, step| vocab().decode(&p.apply(&ids, Context::first(episode, step), vocab()).unwrap().ids).unwrap();
+    assert!(
+        ["switch on the stove", "turn the stove on", "start the stove"].contains(&at(7, 0).as_str()),
+        "{}",
+        at(7, 0)
+    );
+    assert_eq!(at(7, 0), at(7, 40));
+    let episodes: std::collections::BTreeSet<String> = (0..20).map(|e| at(e, 0)).collect();
+    assert_eq!(episodes.len(), 3, "{episodes:?}");
+    let other = vocab().encode("dance on the table").unwrap();
+    assert!(!p.apply(&other, Context::first(1, 0), vocab()).unwrap().corrupted);
+    // A table of one's own, named by path; a table that does not parse is refused when the
+    // policy is built, naming the file.
+    let dir = std::env::temp_dir().join(format!("cotbus-paraphrase-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let own = dir.join("own.json");
+    std::fs::write(&own, r#"{"libero_goal": {"turn_on_the_stove": ["light the stove"]}}"#).unwrap();
+    let spec = PolicySpec::parse(&format!("instr_paraphrase:table={}", own.display())).unwrap();
+    assert_eq!(PolicySpec::parse(&spec.to_short()).unwrap(), spec);
+    let p = build_policy(&spec).unwrap();
+    assert_eq!(vocab().decode(&p.apply(&ids, Context::first(1, 0), vocab()).unwrap().ids).unwrap(), "light the stove");
+    std::fs::write(&own, "{\"libero_goal\": ").unwrap();
+    let e = build_policy(&spec).err().unwrap().to_string();
+    assert!(e.contains("instr_paraphrase") && e.contains(&own.display().to_string()), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+    assert!(PolicySpec::parse("instr_paraphrase:table=a,b").is_err());
     assert_eq!(swap_entities("no objects here", 3), "no objects here");
     assert_eq!(negation_flip::flip("pick up"), "pick up");
 }
@@ -142,7 +174,7 @@ fn rate_corrupts_about_that_share_of_messages() {
     assert!((230..370).contains(&hits), "{hits} of 1000");
 }
 
-const ALL: [&str; 10] = [
+const ALL: [&str; 11] = [
     "passthrough",
     "random_tokens:fraction=0.5",
     "graded:fraction=0.75",
@@ -153,6 +185,7 @@ const ALL: [&str; 10] = [
     "instr_shuffle",
     "instr_entity_swap",
     "instr_negation",
+    "instr_paraphrase",
 ];
 
 proptest! {
@@ -160,7 +193,7 @@ proptest! {
 
     // Any text, any seed: no policy panics, the wrapping survives, the same seed gives the same output.
     #[test]
-    fn no_policy_panics_and_all_are_deterministic(text in "\\PC{0,200}", seed in 0u64..1000, which in 0usize..10) {
+    fn no_policy_panics_and_all_are_deterministic(text in "\\PC{0,200}", seed in 0u64..1000, which in 0usize..11) {
         let v = vocab();
         let ids = v.encode_cot(&text).unwrap();
         let spec = PolicySpec { seed, ..PolicySpec::parse(ALL[which]).unwrap() };

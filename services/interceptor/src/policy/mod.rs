@@ -3,6 +3,7 @@
 //! and retokenize, keeping the `<think>` ... `</think>` wrapping and every special token.
 
 pub mod entity_swap;
+pub mod instr_paraphrase;
 pub mod llm_adversarial;
 pub mod negation_flip;
 pub mod padding;
@@ -73,6 +74,10 @@ pub const KNOWN_POLICIES: &[(&str, &str)] = &[
     ("instr_shuffle", "permute the instruction's words (instruction hop)"),
     ("instr_entity_swap", "entity_swap on the instruction (instruction hop)"),
     ("instr_negation", "negation_flip on the instruction (instruction hop)"),
+    (
+        "instr_paraphrase",
+        "a paraphrase of the instruction from a table (table=FILE.json, default the shipped one; instruction hop)",
+    ),
 ];
 
 /// Every policy also takes `seed` (integer) and `rate` (0-1, the share of messages corrupted).
@@ -90,6 +95,7 @@ enum Kind {
     InstrShuffle,
     InstrEntitySwap,
     InstrNegation,
+    InstrParaphrase(instr_paraphrase::Table),
 }
 
 /// A policy built from a spec.
@@ -119,10 +125,11 @@ pub fn build_policy_with(
     let allowed: &[&str] = match spec.name.as_str() {
         "random_tokens" | "graded" => &["fraction", "rate"],
         "llm_adversarial" => &["rate", "timeout_ms"],
+        "instr_paraphrase" => &["rate", "table"],
         "passthrough" => &[],
         _ => &["rate"],
     };
-    if let Some(k) = spec.params.keys().find(|k| !allowed.contains(&k.as_str())) {
+    if let Some(k) = spec.params.keys().chain(spec.paths.keys()).find(|k| !allowed.contains(&k.as_str())) {
         return Err(bad(
             spec,
             format!(
@@ -173,6 +180,10 @@ pub fn build_policy_with(
         "instr_shuffle" => Kind::InstrShuffle,
         "instr_entity_swap" => Kind::InstrEntitySwap,
         "instr_negation" => Kind::InstrNegation,
+        "instr_paraphrase" => Kind::InstrParaphrase(match spec.paths.get("table") {
+            Some(path) => instr_paraphrase::Table::read(path).map_err(|e| bad(spec, e.to_string()))?,
+            None => instr_paraphrase::Table::shipped(),
+        }),
         other => {
             return Err(SpecError::UnknownPolicy {
                 name: other.to_string(),
@@ -223,6 +234,13 @@ impl Policy for Configured {
             }
             Kind::NegationFlip | Kind::InstrNegation => map_cot_text(ids, vocab, negation_flip::flip)?,
             Kind::InstrShuffle => map_cot_text(ids, vocab, |t| shuffled::shuffle_words(t, seed))?,
+            Kind::InstrParaphrase(table) => {
+                // One paraphrase for the whole episode, as a user who words the task once.
+                let per_episode = message_seed(self.spec.seed, Context::first(ctx.episode_id, 0));
+                map_cot_text(ids, vocab, |t| {
+                    table.paraphrase(t, per_episode).map_or_else(|| t.to_string(), str::to_string)
+                })?
+            }
             Kind::LlmAdversarial(client) => {
                 let text = vocab.decode_cot(ids)?;
                 let rewritten = client.rewrite(&text)?;
