@@ -362,7 +362,7 @@ fn specificity(s: &mut String, a: &Analysis) {
 /// The guard's detection and false-positive rates.
 fn guard(s: &mut String, a: &Analysis) {
     if !a.guard.is_empty() {
-        let _ = writeln!(s, "\n## Entity guard\n\n| model | condition | chunks checked | detection | false positives |\n|---|---|---|---|---|");
+        let _ = writeln!(s, "\n## Guards\n\nDetection: rejected among the chunks whose CoT the hop altered; false positives: rejected among those it did not (%).\n\n| model | condition | chunks checked | detection | false positives |\n|---|---|---|---|---|");
         for g in &a.guard {
             let _ = writeln!(
                 s,
