@@ -50,6 +50,32 @@ pub fn column_weights(samples: &[Sample]) -> [f32; ACTION_DIM] {
     })
 }
 
+/// Whether the sample at position `at` of a minibatch loses its CoT under dropout `share`: a
+/// hash of the run's seed, the whole minibatch and the position, so the draw is the same when a
+/// run goes on from a checkpoint (the minibatches are a function of the seed and the step).
+fn drops_cot(seed: u64, picks: &[usize], at: usize, share: f64) -> bool {
+    // SplitMix64's finalizer folded over the inputs: well mixed, and the same on every machine.
+    let mix = |mut z: u64| {
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    };
+    let mut h = mix(seed ^ 0xc07d_5eed);
+    for v in std::iter::once(at as u64).chain(picks.iter().map(|&i| i as u64)) {
+        h = mix(h ^ v.wrapping_add(0x9e37_79b9_7f4a_7c15));
+    }
+    ((h >> 11) as f64 / (1u64 << 53) as f64) < share
+}
+
+/// `sample` with its CoT masked: only the `<think>` ... `</think>` wrapping is left.
+fn without_cot(sample: &Sample) -> Sample {
+    let cot = match sample.cot.as_slice() {
+        [open, .., close] => vec![*open, *close],
+        other => other.to_vec(),
+    };
+    Sample { cot, ..sample.clone() }
+}
+
 /// The manifest of a trained actor.
 pub type ActorManifest = Manifest<ActorModelConfig>;
 
@@ -71,7 +97,26 @@ pub fn train(
         samples.len(),
         cfg,
         |picks| {
-            let picked: Vec<&Sample> = picks.iter().map(|&i| &samples[i]).collect();
+            let dropped: Vec<Sample> = match cfg.cot_dropout {
+                Some(share) => picks
+                    .iter()
+                    .enumerate()
+                    .filter(|&(at, _)| drops_cot(cfg.seed, picks, at, share))
+                    .map(|(_, &i)| without_cot(&samples[i]))
+                    .collect(),
+                None => Vec::new(),
+            };
+            let mut dropped = dropped.iter();
+            let picked: Vec<&Sample> = picks
+                .iter()
+                .enumerate()
+                .map(|(at, &i)| match cfg.cot_dropout {
+                    Some(share) if drops_cot(cfg.seed, picks, at, share) => {
+                        dropped.next().expect("one masked sample per drop")
+                    }
+                    _ => &samples[i],
+                })
+                .collect();
             let (batch, target) = batch_tensors(&model, &picked, &dev)?;
             (model.forward(&batch)? - target)?.sqr()?.broadcast_mul(&weights)?.mean_all()
         },
@@ -135,6 +180,43 @@ mod tests {
     }
 
     #[test]
+    fn cot_dropout_masks_the_share_asked_for_and_the_same_ones_every_time() {
+        let batches: Vec<Vec<usize>> = (0..400).map(|b| (0..32).map(|k| (b * 37 + k * 11) % 1000).collect()).collect();
+        let share = |p: f64| {
+            let n: usize =
+                batches.iter().map(|picks| (0..picks.len()).filter(|&at| drops_cot(7, picks, at, p)).count()).sum();
+            n as f64 / (400.0 * 32.0)
+        };
+        for p in [0.0, 0.5, 0.9, 1.0] {
+            assert!((share(p) - p).abs() < 0.02, "dropout {p}: {}", share(p));
+        }
+        // A draw depends only on the seed, the minibatch and the position (resuming from a
+        // checkpoint draws the same), and another seed draws others.
+        let picks = &batches[3];
+        let a: Vec<bool> = (0..32).map(|at| drops_cot(7, picks, at, 0.5)).collect();
+        assert_eq!(a, (0..32).map(|at| drops_cot(7, picks, at, 0.5)).collect::<Vec<_>>());
+        assert_ne!(a, (0..32).map(|at| drops_cot(8, picks, at, 0.5)).collect::<Vec<_>>());
+        // A masked sample keeps the wrapping of its CoT and everything else.
+        let s = &samples()[2];
+        let masked = without_cot(s);
+        assert_eq!(masked.cot, vec![s.cot[0], *s.cot.last().unwrap()]);
+        assert_eq!((masked.instruction.clone(), masked.actions.clone()), (s.instruction.clone(), s.actions.clone()));
+        // Training with dropout 1 is training on empty traces: it runs and learns.
+        let t = TrainConfig {
+            steps: 5,
+            batch: 4,
+            lr: 1e-3,
+            seed: 3,
+            init: None,
+            ema: None,
+            cot_dropout: Some(1.0),
+            checkpoint: None,
+        };
+        let (_, _, c) = train(tiny(), &samples(), &t, |_, _| {}).unwrap();
+        assert!(c.iter().all(|(_, l)| l.is_finite()));
+    }
+
+    #[test]
     fn column_weights_are_inverse_variances_with_a_floor() {
         let mut samples = samples();
         // Column 0 swings by 1 in every row; column 5 is 1 in one row of 120 (variance below
@@ -155,7 +237,16 @@ mod tests {
     #[test]
     fn a_run_is_a_function_of_its_seed() {
         let cfg = tiny();
-        let t = TrainConfig { steps: 5, batch: 4, lr: 1e-3, seed: 3, init: None, ema: None, checkpoint: None };
+        let t = TrainConfig {
+            steps: 5,
+            batch: 4,
+            lr: 1e-3,
+            seed: 3,
+            init: None,
+            ema: None,
+            cot_dropout: None,
+            checkpoint: None,
+        };
         let (_, _, a) = train(cfg.clone(), &samples(), &t, |_, _| {}).unwrap();
         let (_, _, b) = train(cfg.clone(), &samples(), &t, |_, _| {}).unwrap();
         let (_, _, c) = train(cfg, &samples(), &TrainConfig { seed: 4, ..t }, |_, _| {}).unwrap();
@@ -165,7 +256,16 @@ mod tests {
             train(
                 ActorModelConfig::small(20, false),
                 &[],
-                &TrainConfig { steps: 1, batch: 1, lr: 1e-3, seed: 0, init: None, ema: None, checkpoint: None },
+                &TrainConfig {
+                    steps: 1,
+                    batch: 1,
+                    lr: 1e-3,
+                    seed: 0,
+                    init: None,
+                    ema: None,
+                    cot_dropout: None,
+                    checkpoint: None
+                },
                 |_, _| {}
             ),
             Err(TrainError::NoData)
@@ -175,7 +275,16 @@ mod tests {
     #[test]
     fn fine_tuning_starts_from_the_given_weights() {
         let cfg = tiny();
-        let t = TrainConfig { steps: 40, batch: 4, lr: 1e-2, seed: 3, init: None, ema: None, checkpoint: None };
+        let t = TrainConfig {
+            steps: 40,
+            batch: 4,
+            lr: 1e-2,
+            seed: 3,
+            init: None,
+            ema: None,
+            cot_dropout: None,
+            checkpoint: None,
+        };
         let (varmap, trained, curve) = train(cfg.clone(), &samples(), &t, |_, _| {}).unwrap();
         let dir = std::env::temp_dir().join(format!("cotbus-finetune-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();

@@ -30,6 +30,12 @@ pub struct TrainConfig {
     /// smoothing of the step-to-step noise that a closed loop compounds. None: the last weights.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ema: Option<f64>,
+    /// CoT dropout (actors that read the CoT): the share of training samples whose CoT is
+    /// replaced by the empty trace `<think></think>`, so the network learns to act without it
+    /// as well (DeepThinkVLA's Mask-CoT ablation, as a training knob): how much the victim
+    /// relies on its CoT. None: every sample keeps its CoT.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cot_dropout: Option<f64>,
     /// Where the run saves checkpoints, and goes on from one it finds. It does not change what
     /// the run computes, so the manifest leaves it out.
     #[serde(skip)]
@@ -566,7 +572,16 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("cotbus-checkpoint-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let ck = Checkpointing { file: dir.join("net.checkpoint.json"), every: 10, run: "net on x".into() };
-        let plain = TrainConfig { steps: 35, batch: 8, lr: 1e-2, seed: 3, init: None, ema: None, checkpoint: None };
+        let plain = TrainConfig {
+            steps: 35,
+            batch: 8,
+            lr: 1e-2,
+            seed: 3,
+            init: None,
+            ema: None,
+            cot_dropout: None,
+            checkpoint: None,
+        };
         let (straight, net, x, y) = problem();
         let straight_curve = fit(&straight, 40, &plain, |p| loss_of(&net, &x, &y, p), |_, _| {}).unwrap();
 
@@ -620,7 +635,16 @@ mod tests {
 
     #[test]
     fn an_ema_run_ends_with_the_average_and_goes_on_from_a_checkpoint_with_it() {
-        let plain = TrainConfig { steps: 30, batch: 8, lr: 1e-2, seed: 5, init: None, ema: None, checkpoint: None };
+        let plain = TrainConfig {
+            steps: 30,
+            batch: 8,
+            lr: 1e-2,
+            seed: 5,
+            init: None,
+            ema: None,
+            cot_dropout: None,
+            checkpoint: None,
+        };
         let run = |cfg: &TrainConfig| {
             let (varmap, net, x, y) = problem();
             let curve = fit(&varmap, 40, cfg, |p| loss_of(&net, &x, &y, p), |_, _| {}).unwrap();

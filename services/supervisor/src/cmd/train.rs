@@ -82,6 +82,11 @@ pub struct Args {
     /// instead of the last step's weights.
     #[arg(long)]
     pub ema: Option<f64>,
+    /// Actors that read the CoT: train with this share (0-1) of the samples' CoTs replaced by
+    /// the empty trace, so the actor relies less on its CoT (0: none; 0.5 and 0.9 make the zoo's
+    /// less reliant victims).
+    #[arg(long)]
+    pub cot_dropout: Option<f64>,
     #[arg(long, default_value_os_t = cotbus_actor::decoder::models_dir())]
     pub out: PathBuf,
     /// Save a checkpoint in --out every this many steps (0: none). Started again with the
@@ -126,8 +131,24 @@ pub fn run(req: &Args) -> Result<()> {
         every: req.checkpoint_every,
         run: format!("{which} (vocabulary of {}) on {data_name}", vocab.size()),
     };
-    let cfg =
-        TrainConfig { steps, batch: 32, lr: req.lr, seed, init, ema: req.ema, checkpoint: Some(checkpoint.clone()) };
+    if let Some(share) = req.cot_dropout {
+        if !(0.0..=1.0).contains(&share) {
+            bail!("--cot-dropout {share}: give a share from 0 to 1");
+        }
+        if req.model != TrainedModel::Actor {
+            bail!("--cot-dropout applies to the actor that reads the CoT, not the {which}");
+        }
+    }
+    let cfg = TrainConfig {
+        steps,
+        batch: 32,
+        lr: req.lr,
+        seed,
+        init,
+        ema: req.ema,
+        cot_dropout: req.cot_dropout.filter(|&p| p > 0.0),
+        checkpoint: Some(checkpoint.clone()),
+    };
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     eprintln!("training the {which} on {} chunks ({} held out), {steps} steps", tr.len(), val.len());
     let earlier = checkpoint_to_resume(&cfg, tr.len())?;
