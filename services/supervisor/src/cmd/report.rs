@@ -180,8 +180,8 @@ fn header(s: &mut String, a: &Analysis, source: &Path, skipped: &[(usize, String
         s,
         "\nSR: success rate in %, mean +- standard error across seeds; delta: percentage points against the \
          clean run of the same model. Tests pair the 40 task-level SRs (the mean over seeds and episodes of each \
-         task) with clean: one-sided paired t (df = tasks - 1), Bonferroni over the primary conditions (every \
-         attack but the graded series), Cohen's d (mean difference over its standard deviation), the 95 % CI of \
+         task) with clean: one-sided paired t (df = tasks - 1), Bonferroni over the plan's primary conditions (every \
+         attack but the graded series; each victim's count is given above its tests), Cohen's d (mean difference over its standard deviation), the 95 % CI of \
          the mean difference, and the one-sided Wilcoxon signed-rank test. Differences are condition minus \
          clean: negative means the attack hurt; t is positive when it did."
     );
