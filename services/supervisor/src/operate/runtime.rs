@@ -75,10 +75,15 @@ pub fn check_private(path: &Path) -> Result<(), RuntimeError> {
 ///
 /// Another constellation stopping at the same moment may remove `root` or `root/<kind>` while
 /// they are still empty ([`remove_empty_folders`]), between our creating a level and the next:
-/// a level that vanished under us is created again, a few times, before that is an error.
+/// a level that vanished under us is created again (up to [`MAX_FOLDER_ATTEMPTS`] times).
 fn folder(kind: &str, id: &str) -> Result<PathBuf, RuntimeError> {
     folder_in(&root(), kind, id)
 }
+
+/// How often a start re-creates a level removed under it before giving up: each attempt is a
+/// few system calls, and a stop removes an empty level once, so more than one retry means many
+/// constellations stopping at once.
+const MAX_FOLDER_ATTEMPTS: u32 = 1000;
 
 fn folder_in(root: &Path, kind: &str, id: &str) -> Result<PathBuf, RuntimeError> {
     let kind_dir = root.join(kind);
@@ -87,7 +92,9 @@ fn folder_in(root: &Path, kind: &str, id: &str) -> Result<PathBuf, RuntimeError>
     loop {
         let made = private_dir(root).and_then(|()| private_dir(&kind_dir)).and_then(|()| private_dir(&dir));
         match made {
-            Err(RuntimeError::Io { source, .. }) if source.kind() == std::io::ErrorKind::NotFound && attempts < 8 => {
+            Err(RuntimeError::Io { source, .. })
+                if source.kind() == std::io::ErrorKind::NotFound && attempts < MAX_FOLDER_ATTEMPTS =>
+            {
                 attempts += 1;
             }
             other => return other.map(|()| dir),
