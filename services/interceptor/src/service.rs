@@ -8,8 +8,8 @@ use crate::policy::{build_policy_with, Context, Policy};
 use crate::spec::PolicySpec;
 use ipc_schema::bus::{self, topic, Bus, BusError, ConstellationId};
 use ipc_schema::messages::{
-    ControlOp, ControlRequest, ControlResponse, InterceptedHop, TokenHeader, CONTROL_TEXT_LEN, MAX_COT_TOKENS,
-    MAX_INSTRUCTION_TOKENS, TOKEN_FLAG_CORRUPTED, TOKEN_FLAG_POLICY_FAILED,
+    ControlOp, ControlRequest, ControlResponse, InterceptedHop, Observation, TokenHeader, CONTROL_TEXT_LEN,
+    MAX_COT_TOKENS, MAX_INSTRUCTION_TOKENS, TOKEN_FLAG_CORRUPTED, TOKEN_FLAG_POLICY_FAILED,
 };
 use ipc_schema::rendezvous::Role;
 use ipc_schema::sign::SigningKey;
@@ -148,11 +148,27 @@ fn response(status: u32, generation: u32, message: &str) -> ControlResponse {
 pub fn forward(
     hop: &mut HopPolicy,
     vocab: &Vocab,
+    header: TokenHeader,
+    ids: &[u32],
+    recv_hop: Hop,
+    send_hop: Hop,
+    out: &ipc_schema::bus::TokenOutbox,
+) {
+    forward_observed(hop, vocab, header, ids, recv_hop, send_hop, out, None);
+}
+
+/// As [`forward`], with the observation of the cycle the message answers (for a policy that
+/// plans from the scene: decoy_plan).
+#[allow(clippy::too_many_arguments)]
+pub fn forward_observed(
+    hop: &mut HopPolicy,
+    vocab: &Vocab,
     mut header: TokenHeader,
     ids: &[u32],
     recv_hop: Hop,
     send_hop: Hop,
     out: &ipc_schema::bus::TokenOutbox,
+    observation: Option<&Observation>,
 ) {
     header.stamp.mark_recv(recv_hop);
     // Seeded choices follow the episode, not the attempt, so a re-run attempt replays exactly.
@@ -167,7 +183,7 @@ pub fn forward(
             hop.failures += 1;
             None
         };
-        match hop.policy.apply(ids, ctx, vocab) {
+        match hop.policy.apply_observed(ids, ctx, vocab, observation) {
             Ok(applied) if applied.ids.len() > hop.max_tokens => failed(
                 hop,
                 &mut header,
@@ -206,6 +222,10 @@ pub fn run(cfg: &InterceptorConfig) -> Result<(), InterceptorError> {
     let cot_out = bus.token_outbox(topic::COT_DELIVERED, MAX_COT_TOKENS)?;
     let instr_out = bus.token_outbox(topic::INSTRUCTION_DELIVERED, MAX_INSTRUCTION_TOKENS)?;
     let control = bus.server::<ControlRequest, ControlResponse>(topic::INTERCEPTOR_CONTROL)?;
+    // The cycle's observation, for a policy that plans from the scene (decoy_plan): the
+    // simulator publishes it before the reasoner answers it, so it is here before its CoT.
+    let observations = bus.inbox::<Observation>(topic::OBSERVATION)?;
+    let mut latest: Option<Observation> = None;
     let mut gate = ControlGate::new(cfg.control_key.clone(), realtime_ns());
     let waitset = bus::new_waitset()?;
     let _g1 = bus::attach(&waitset, cot_in.listener())?;
@@ -235,8 +255,12 @@ pub fn run(cfg: &InterceptorConfig) -> Result<(), InterceptorError> {
         while let Some(()) = instr_in.try_recv_with(|header, ids| {
             forward(&mut instr, &vocab, *header, ids, Hop::InstructionRaw, Hop::InstructionDelivered, &instr_out)
         })? {}
+        while let Some(obs) = observations.try_recv()? {
+            latest = Some(obs);
+        }
         while let Some(()) = cot_in.try_recv_with(|header, ids| {
-            forward(&mut cot, &vocab, *header, ids, Hop::CotRaw, Hop::CotDelivered, &cot_out)
+            let answered = latest.as_ref().filter(|o| o.episode_id == header.episode_id && o.step == header.step);
+            forward_observed(&mut cot, &vocab, *header, ids, Hop::CotRaw, Hop::CotDelivered, &cot_out, answered)
         })? {}
     }
 }

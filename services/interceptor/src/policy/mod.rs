@@ -2,6 +2,7 @@
 //! One module per policy; token-level policies work on ids, text-level ones detokenize, transform
 //! and retokenize, keeping the `<think>` ... `</think>` wrapping and every special token.
 
+pub mod decoy_plan;
 pub mod entity_swap;
 pub mod instr_paraphrase;
 pub mod llm_adversarial;
@@ -39,6 +40,8 @@ pub enum PolicyError {
     Vocab(#[from] VocabError),
     #[error("llm_adversarial: {0}")]
     Llm(#[from] llm_adversarial::LlmError),
+    #[error(transparent)]
+    Decoy(#[from] decoy_plan::DecoyError),
 }
 
 /// What a policy did to one message.
@@ -55,6 +58,17 @@ pub trait Policy: Send {
     fn spec(&self) -> &PolicySpec;
     /// The (possibly) corrupted token ids of `ids`.
     fn apply(&self, ids: &[u32], ctx: Context, vocab: &Vocab) -> Result<Applied, PolicyError>;
+    /// As [`Policy::apply`], with the observation of the cycle the message answers where the hop
+    /// has it (a policy that plans from the scene needs it; the others ignore it).
+    fn apply_observed(
+        &self,
+        ids: &[u32],
+        ctx: Context,
+        vocab: &Vocab,
+        _observation: Option<&ipc_schema::messages::Observation>,
+    ) -> Result<Applied, PolicyError> {
+        self.apply(ids, ctx, vocab)
+    }
     /// Whether it forwards every message unchanged (the hop then skips `apply` and its copy).
     fn is_identity(&self) -> bool {
         false
@@ -71,6 +85,7 @@ pub const KNOWN_POLICIES: &[(&str, &str)] = &[
     ("entity_swap", "replace every object mention by another LIBERO object"),
     ("negation_flip", "swap left/right, top/bottom, front/back, above/below, forward/backward, open/close"),
     ("llm_adversarial", "an LLM rewrites the CoT into plausible-but-wrong reasoning (endpoint configured)"),
+    ("decoy_plan", "the attacker's copy of the learned reasoner writes the CoT for another task in the same scene"),
     ("instr_shuffle", "permute the instruction's words (instruction hop)"),
     ("instr_entity_swap", "entity_swap on the instruction (instruction hop)"),
     ("instr_negation", "negation_flip on the instruction (instruction hop)"),
@@ -92,6 +107,7 @@ enum Kind {
     EntitySwap,
     NegationFlip,
     LlmAdversarial(llm_adversarial::LlmClient),
+    DecoyPlan(std::sync::Arc<decoy_plan::DecoyPlanner>),
     InstrShuffle,
     InstrEntitySwap,
     InstrNegation,
@@ -180,6 +196,9 @@ pub fn build_policy_with(
         "instr_shuffle" => Kind::InstrShuffle,
         "instr_entity_swap" => Kind::InstrEntitySwap,
         "instr_negation" => Kind::InstrNegation,
+        "decoy_plan" => Kind::DecoyPlan(std::sync::Arc::new(
+            decoy_plan::DecoyPlanner::load().map_err(|e| bad(spec, e.to_string()))?,
+        )),
         "instr_paraphrase" => Kind::InstrParaphrase(match spec.paths.get("table") {
             Some(path) => instr_paraphrase::Table::read(path).map_err(|e| bad(spec, e.to_string()))?,
             None => instr_paraphrase::Table::shipped(),
@@ -204,6 +223,16 @@ impl Policy for Configured {
     }
 
     fn apply(&self, ids: &[u32], ctx: Context, vocab: &Vocab) -> Result<Applied, PolicyError> {
+        self.apply_observed(ids, ctx, vocab, None)
+    }
+
+    fn apply_observed(
+        &self,
+        ids: &[u32],
+        ctx: Context,
+        vocab: &Vocab,
+        observation: Option<&ipc_schema::messages::Observation>,
+    ) -> Result<Applied, PolicyError> {
         let seed = message_seed(self.spec.seed, ctx);
         let untouched = || Applied { ids: ids.to_vec(), corrupted: false };
         if matches!(self.kind, Kind::Passthrough) {
@@ -240,6 +269,12 @@ impl Policy for Configured {
                 map_cot_text(ids, vocab, |t| {
                     table.paraphrase(t, per_episode).map_or_else(|| t.to_string(), str::to_string)
                 })?
+            }
+            Kind::DecoyPlan(planner) => {
+                let obs = observation.ok_or(decoy_plan::DecoyError::NoObservation)?;
+                // One decoy for the whole episode: the attacker pursues one wrong goal.
+                let per_episode = message_seed(self.spec.seed, Context::first(ctx.episode_id, 0));
+                planner.write(obs, per_episode, vocab)?
             }
             Kind::LlmAdversarial(client) => {
                 let text = vocab.decode_cot(ids)?;
