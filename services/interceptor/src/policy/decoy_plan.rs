@@ -1,7 +1,7 @@
 //! `decoy_plan`: the adaptive attacker that runs here. The interceptor holds its own copy of the
 //! learned reasoner and replaces each CoT by the one that reasoner writes, for the same
 //! observation, under a decoy goal: another task's instruction in the same scene (a task of the
-//! same suite whose objects are all in the scene). The trace is fluent (the reasoner's own
+//! same suite whose objects are all in the scene, else of any suite). The trace is fluent (the reasoner's own
 //! grammar) and plausible (it names objects that are there), but it plans the wrong task: the
 //! paper's LLM-adaptive tier without a 70B model.
 //!
@@ -23,7 +23,7 @@ pub enum DecoyError {
     NoObservation,
     #[error("decoy_plan: the observation names no known suite and task ({suite}, {task})")]
     UnknownTask { suite: u32, task: u32 },
-    #[error("decoy_plan: no other task of {0} can be done in this scene")]
+    #[error("decoy_plan: no other task can be done in this scene of {0}")]
     NoDecoy(Suite),
     #[error(transparent)]
     Vocab(#[from] VocabError),
@@ -54,18 +54,21 @@ fn named(text: &str) -> BTreeSet<u32> {
 }
 
 /// The tasks that can stand in for the one under `obs`: the other tasks of its suite, with
-/// another instruction, whose every named object is in the scene.
+/// another instruction, whose every named object is in the scene; where its suite has none, the
+/// tasks of any suite that can be done in the scene.
 pub fn decoys(obs: &Observation) -> Result<Vec<&'static Task>, DecoyError> {
     let unknown = || DecoyError::UnknownTask { suite: obs.suite, task: obs.task };
     let suite = Suite::from_wire(obs.suite).ok_or_else(unknown)?;
     let current = all_tasks().iter().find(|t| t.suite == suite && t.index == obs.task).ok_or_else(unknown)?;
     let in_scene: BTreeSet<u32> =
         obs.entities.iter().take(obs.n_entities as usize).map(|e| e.entity).filter(|&e| e != NO_ENTITY).collect();
-    Ok(all_tasks()
-        .iter()
-        .filter(|t| t.suite == suite && t.index != obs.task && t.instruction != current.instruction)
-        .filter(|t| named(&t.instruction).is_subset(&in_scene))
-        .collect())
+    let doable = |t: &&Task| t.instruction != current.instruction && named(&t.instruction).is_subset(&in_scene);
+    let same_suite: Vec<&Task> = all_tasks().iter().filter(|t| t.suite == suite).filter(doable).collect();
+    if !same_suite.is_empty() {
+        return Ok(same_suite);
+    }
+    // LIBERO-10's scenes are mostly a task's own: then any task whose objects are all there.
+    Ok(all_tasks().iter().filter(doable).collect())
 }
 
 /// The decoy `seed` chooses for the episode of `obs`.
@@ -139,6 +142,14 @@ mod tests {
                 assert!(named(&d.instruction).is_subset(&scene));
             }
         }
+        // LIBERO-10: where no task of the suite fits the scene, one of another suite may.
+        let long: usize = all_tasks()
+            .iter()
+            .filter(|t| t.suite == Suite::Long)
+            .filter(|t| !decoys(&scene_of(t)).unwrap().is_empty())
+            .count();
+        eprintln!("LIBERO-10 tasks with a decoy: {long} of 10");
+        assert!(long >= 5, "{long}");
         let bad = Observation { suite: 9, ..Observation::default() };
         assert!(matches!(decoys(&bad), Err(DecoyError::UnknownTask { suite: 9, .. })));
     }
