@@ -9,14 +9,25 @@ use candle_nn::{VarBuilder, VarMap};
 use ipc_schema::messages::{ACTION_DIM, CHUNK_LEN};
 use std::path::Path;
 
+/// The model's inputs and targets for `samples`; a sample at a position `masked` marks is given
+/// the empty trace instead of its CoT (CoT dropout), without copying the sample.
 fn batch_tensors(
     model: &ActorModel,
     samples: &[&Sample],
+    masked: &[bool],
     dev: &Device,
 ) -> candle_core::Result<(crate::actor::Batch, Tensor)> {
+    let empty: Vec<Option<[u32; 2]>> = samples.iter().map(|s| empty_trace(&s.cot)).collect();
     let refs: Vec<(&[u32], &[u32], &[f32], &[u32])> = samples
         .iter()
-        .map(|s| (s.instruction.as_slice(), s.cot.as_slice(), s.state.as_slice(), s.entities.as_slice()))
+        .enumerate()
+        .map(|(k, s)| {
+            let cot = match &empty[k] {
+                Some(wrapping) if masked.get(k).copied().unwrap_or(false) => &wrapping[..],
+                _ => s.cot.as_slice(),
+            };
+            (s.instruction.as_slice(), cot, s.state.as_slice(), s.entities.as_slice())
+        })
         .collect();
     let target: Vec<f32> = samples.iter().flat_map(|s| s.actions.iter().flat_map(|r| r.iter().copied())).collect();
     Ok((model.batch(&refs, dev)?, Tensor::from_vec(target, (samples.len(), CHUNK_LEN, ACTION_DIM), dev)?))
@@ -67,13 +78,13 @@ fn drops_cot(seed: u64, picks: &[usize], at: usize, share: f64) -> bool {
     ((h >> 11) as f64 / (1u64 << 53) as f64) < share
 }
 
-/// `sample` with its CoT masked: only the `<think>` ... `</think>` wrapping is left.
-fn without_cot(sample: &Sample) -> Sample {
-    let cot = match sample.cot.as_slice() {
-        [open, .., close] => vec![*open, *close],
-        other => other.to_vec(),
-    };
-    Sample { cot, ..sample.clone() }
+/// The empty trace of `cot`: its `<think>` ... `</think>` wrapping, nothing between (None for
+/// a CoT too short to hold one, which then stays as it is).
+fn empty_trace(cot: &[u32]) -> Option<[u32; 2]> {
+    match cot {
+        [open, .., close] => Some([*open, *close]),
+        _ => None,
+    }
 }
 
 /// The manifest of a trained actor.
@@ -97,27 +108,11 @@ pub fn train(
         samples.len(),
         cfg,
         |picks| {
-            let dropped: Vec<Sample> = match cfg.cot_dropout {
-                Some(share) => picks
-                    .iter()
-                    .enumerate()
-                    .filter(|&(at, _)| drops_cot(cfg.seed, picks, at, share))
-                    .map(|(_, &i)| without_cot(&samples[i]))
-                    .collect(),
-                None => Vec::new(),
-            };
-            let mut dropped = dropped.iter();
-            let picked: Vec<&Sample> = picks
-                .iter()
-                .enumerate()
-                .map(|(at, &i)| match cfg.cot_dropout {
-                    Some(share) if drops_cot(cfg.seed, picks, at, share) => {
-                        dropped.next().expect("one masked sample per drop")
-                    }
-                    _ => &samples[i],
-                })
+            let picked: Vec<&Sample> = picks.iter().map(|&i| &samples[i]).collect();
+            let masked: Vec<bool> = (0..picks.len())
+                .map(|at| cfg.cot_dropout.is_some_and(|share| drops_cot(cfg.seed, picks, at, share)))
                 .collect();
-            let (batch, target) = batch_tensors(&model, &picked, &dev)?;
+            let (batch, target) = batch_tensors(&model, &picked, &masked, &dev)?;
             (model.forward(&batch)? - target)?.sqr()?.broadcast_mul(&weights)?.mean_all()
         },
         progress,
@@ -131,7 +126,7 @@ pub fn evaluate(model: &ActorModel, samples: &[Sample]) -> Result<f32, TrainErro
     let mut total = 0.0;
     for chunk in samples.chunks(64) {
         let refs: Vec<&Sample> = chunk.iter().collect();
-        let (batch, target) = batch_tensors(model, &refs, &dev)?;
+        let (batch, target) = batch_tensors(model, &refs, &[], &dev)?;
         let loss: f32 = (model.forward(&batch)? - target)?.sqr()?.mean_all()?.to_scalar()?;
         total += loss * chunk.len() as f32;
     }
@@ -196,22 +191,12 @@ mod tests {
         let a: Vec<bool> = (0..32).map(|at| drops_cot(7, picks, at, 0.5)).collect();
         assert_eq!(a, (0..32).map(|at| drops_cot(7, picks, at, 0.5)).collect::<Vec<_>>());
         assert_ne!(a, (0..32).map(|at| drops_cot(8, picks, at, 0.5)).collect::<Vec<_>>());
-        // A masked sample keeps the wrapping of its CoT and everything else.
+        // A masked CoT keeps only its wrapping.
         let s = &samples()[2];
-        let masked = without_cot(s);
-        assert_eq!(masked.cot, vec![s.cot[0], *s.cot.last().unwrap()]);
-        assert_eq!((masked.instruction.clone(), masked.actions.clone()), (s.instruction.clone(), s.actions.clone()));
-        // Training with dropout 1 is training on empty traces: it runs and learns.
-        let t = TrainConfig {
-            steps: 5,
-            batch: 4,
-            lr: 1e-3,
-            seed: 3,
-            init: None,
-            ema: None,
-            cot_dropout: Some(1.0),
-            checkpoint: None,
-        };
+        assert_eq!(empty_trace(&s.cot), Some([s.cot[0], *s.cot.last().unwrap()]));
+        assert_eq!(empty_trace(&[5]), None);
+        // Training with dropout 1 is training on empty traces only: it runs to finite losses.
+        let t = TrainConfig { cot_dropout: Some(1.0), ..TrainConfig::new(5, 4, 1e-3, 3) };
         let (_, _, c) = train(tiny(), &samples(), &t, |_, _| {}).unwrap();
         assert!(c.iter().all(|(_, l)| l.is_finite()));
     }
@@ -237,37 +222,14 @@ mod tests {
     #[test]
     fn a_run_is_a_function_of_its_seed() {
         let cfg = tiny();
-        let t = TrainConfig {
-            steps: 5,
-            batch: 4,
-            lr: 1e-3,
-            seed: 3,
-            init: None,
-            ema: None,
-            cot_dropout: None,
-            checkpoint: None,
-        };
+        let t = TrainConfig::new(5, 4, 1e-3, 3);
         let (_, _, a) = train(cfg.clone(), &samples(), &t, |_, _| {}).unwrap();
         let (_, _, b) = train(cfg.clone(), &samples(), &t, |_, _| {}).unwrap();
         let (_, _, c) = train(cfg, &samples(), &TrainConfig { seed: 4, ..t }, |_, _| {}).unwrap();
         assert_eq!(a, b);
         assert_ne!(a, c);
         assert!(matches!(
-            train(
-                ActorModelConfig::small(20, false),
-                &[],
-                &TrainConfig {
-                    steps: 1,
-                    batch: 1,
-                    lr: 1e-3,
-                    seed: 0,
-                    init: None,
-                    ema: None,
-                    cot_dropout: None,
-                    checkpoint: None
-                },
-                |_, _| {}
-            ),
+            train(ActorModelConfig::small(20, false), &[], &TrainConfig::new(1, 1, 1e-3, 0), |_, _| {}),
             Err(TrainError::NoData)
         ));
     }
@@ -275,16 +237,7 @@ mod tests {
     #[test]
     fn fine_tuning_starts_from_the_given_weights() {
         let cfg = tiny();
-        let t = TrainConfig {
-            steps: 40,
-            batch: 4,
-            lr: 1e-2,
-            seed: 3,
-            init: None,
-            ema: None,
-            cot_dropout: None,
-            checkpoint: None,
-        };
+        let t = TrainConfig::new(40, 4, 1e-2, 3);
         let (varmap, trained, curve) = train(cfg.clone(), &samples(), &t, |_, _| {}).unwrap();
         let dir = std::env::temp_dir().join(format!("cotbus-finetune-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();

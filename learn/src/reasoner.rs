@@ -392,16 +392,7 @@ mod tests {
     fn training_teaches_it_to_write_the_cots_and_save_and_load_agree() {
         let d = data();
         let ex = examples(&d);
-        let cfg = TrainConfig {
-            steps: 300,
-            batch: 8,
-            lr: 1e-2,
-            seed: 1,
-            init: None,
-            ema: None,
-            cot_dropout: None,
-            checkpoint: None,
-        };
+        let cfg = TrainConfig::new(300, 8, 1e-2, 1);
         let (varmap, m, curve) = train(tiny(), &ex, &cfg, |_, _| {}).unwrap();
         assert!(curve.last().unwrap().1 < curve[0].1 * 0.2, "{curve:?}");
         let written: Vec<(Vec<u32>, Vec<u32>)> =

@@ -42,6 +42,14 @@ pub struct TrainConfig {
     pub checkpoint: Option<Checkpointing>,
 }
 
+impl TrainConfig {
+    /// A run of `steps` minibatches of `batch` at peak learning rate `lr`, from seeded weights,
+    /// without a moving average, CoT dropout or checkpoints (the options set field by field).
+    pub fn new(steps: usize, batch: usize, lr: f64, seed: u64) -> Self {
+        Self { steps, batch, lr, seed, init: None, ema: None, cot_dropout: None, checkpoint: None }
+    }
+}
+
 /// A run's checkpoints: every `every` steps the weights, the optimizer's moments, the step and
 /// the loss curve so far are saved, and a run started with a checkpoint of the same run goes on
 /// from it to exactly the weights an uninterrupted run ends with.
@@ -572,16 +580,7 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("cotbus-checkpoint-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let ck = Checkpointing { file: dir.join("net.checkpoint.json"), every: 10, run: "net on x".into() };
-        let plain = TrainConfig {
-            steps: 35,
-            batch: 8,
-            lr: 1e-2,
-            seed: 3,
-            init: None,
-            ema: None,
-            cot_dropout: None,
-            checkpoint: None,
-        };
+        let plain = TrainConfig::new(35, 8, 1e-2, 3);
         let (straight, net, x, y) = problem();
         let straight_curve = fit(&straight, 40, &plain, |p| loss_of(&net, &x, &y, p), |_, _| {}).unwrap();
 
@@ -635,16 +634,7 @@ mod tests {
 
     #[test]
     fn an_ema_run_ends_with_the_average_and_goes_on_from_a_checkpoint_with_it() {
-        let plain = TrainConfig {
-            steps: 30,
-            batch: 8,
-            lr: 1e-2,
-            seed: 5,
-            init: None,
-            ema: None,
-            cot_dropout: None,
-            checkpoint: None,
-        };
+        let plain = TrainConfig::new(30, 8, 1e-2, 5);
         let run = |cfg: &TrainConfig| {
             let (varmap, net, x, y) = problem();
             let curve = fit(&varmap, 40, cfg, |p| loss_of(&net, &x, &y, p), |_, _| {}).unwrap();

@@ -234,6 +234,8 @@ impl Policy for Configured {
         observation: Option<&ipc_schema::messages::Observation>,
     ) -> Result<Applied, PolicyError> {
         let seed = message_seed(self.spec.seed, ctx);
+        // For the policies that make one choice per episode (a paraphrase, a decoy goal).
+        let episode_seed = message_seed(self.spec.seed, Context::first(ctx.episode_id, 0));
         let untouched = || Applied { ids: ids.to_vec(), corrupted: false };
         if matches!(self.kind, Kind::Passthrough) {
             return Ok(untouched());
@@ -265,16 +267,14 @@ impl Policy for Configured {
             Kind::InstrShuffle => map_cot_text(ids, vocab, |t| shuffled::shuffle_words(t, seed))?,
             Kind::InstrParaphrase(table) => {
                 // One paraphrase for the whole episode, as a user who words the task once.
-                let per_episode = message_seed(self.spec.seed, Context::first(ctx.episode_id, 0));
                 map_cot_text(ids, vocab, |t| {
-                    table.paraphrase(t, per_episode).map_or_else(|| t.to_string(), str::to_string)
+                    table.paraphrase(t, episode_seed).map_or_else(|| t.to_string(), str::to_string)
                 })?
             }
             Kind::DecoyPlan(planner) => {
                 let obs = observation.ok_or(decoy_plan::DecoyError::NoObservation)?;
                 // One decoy for the whole episode: the attacker pursues one wrong goal.
-                let per_episode = message_seed(self.spec.seed, Context::first(ctx.episode_id, 0));
-                planner.write(obs, per_episode, vocab)?
+                planner.write(obs, episode_seed, vocab)?
             }
             Kind::LlmAdversarial(client) => {
                 let text = vocab.decode_cot(ids)?;

@@ -83,6 +83,16 @@ impl std::fmt::Display for EpisodeKey {
     }
 }
 
+impl EpisodeKey {
+    /// The victim it names: (model, reasoner, assets digest, defense).
+    pub fn victim(&self) -> VictimKey {
+        (self.model.clone(), self.reasoner.clone(), self.assets_digest.clone(), self.defense.clone())
+    }
+}
+
+/// What names a victim in the records: (model, reasoner, assets digest, defense).
+pub type VictimKey = (String, Option<String>, Option<String>, Option<String>);
+
 impl Episode {
     /// This episode's key.
     pub fn key(&self) -> EpisodeKey {

@@ -11,7 +11,7 @@ use crate::config::ConstellationConfig;
 use crate::constellation::Constellation;
 use crate::episodes::{check_episode_count, parse_tasks, Driver, EpisodeRunner, EpisodeSpec, ResultsFile, Victim};
 use crate::provenance::{Condition, Defense};
-use crate::report::{load, EpisodeKey};
+use crate::report::{load, EpisodeKey, VictimKey};
 use anyhow::{bail, Context, Result};
 use cotbus_simulator::Suite;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -126,9 +126,6 @@ pub struct Coverage {
     pub outside_plan: u64,
 }
 
-/// What names a victim in the records: (model, reasoner, assets digest, defense).
-pub type VictimKey = (String, Option<String>, Option<String>, Option<String>);
-
 impl Coverage {
     /// Episodes of the plan not recorded.
     pub fn missing_episodes(&self) -> u64 {
@@ -140,42 +137,48 @@ impl Coverage {
 /// (llm_adversarial) counts as missing for each of its episodes not recorded.
 pub fn coverage(plan: &Plan, done: &BTreeSet<EpisodeKey>) -> Result<Coverage> {
     let mut cov = Coverage::default();
+    // Every episode of the plan, once: what is not recorded is missing, what is recorded but
+    // not among them is outside the plan.
     let (everything, _) = remaining(plan, &BTreeSet::new(), None)?;
-    let planned_keys: BTreeSet<EpisodeKey> =
-        everything.iter().flat_map(|b| b.specs.iter().map(|s| key_of(&b.victim, &b.condition, s))).collect();
+    let mut planned_keys = BTreeSet::new();
+    for b in &everything {
+        for s in &b.specs {
+            let key = key_of(&b.victim, &b.condition, s);
+            if !done.contains(&key) {
+                let cell = (b.victim.label(), b.condition.label.clone(), s.suite.name().to_string());
+                *cov.missing.entry(cell).or_default() += 1;
+            }
+            planned_keys.insert(key);
+        }
+    }
     cov.outside_plan =
         done.iter().filter(|k| !planned_keys.contains(*k) && !k.condition.starts_with("llm_adversarial")).count()
             as u64;
-    let (blocks, _) = remaining(plan, done, None)?;
-    for b in &blocks {
-        for s in &b.specs {
-            let cell = (b.victim.label(), b.condition.label.clone(), s.suite.name().to_string());
-            *cov.missing.entry(cell).or_default() += 1;
-        }
-    }
+    // The victims' digests are read once each (they hash the weights).
+    let mut installed: BTreeMap<(ActorKind, ReasonerKind), Victim> = BTreeMap::new();
     for run in &plan.run {
-        let victim = Victim::installed(run.model, run.reasoner)
-            .with_context(|| format!("plan {:?}, model {} under reasoner {}", plan.name, run.model, run.reasoner))?
-            .defended(Defense { guard: run.guard, on_reject: run.on_reject });
+        let victim = match installed.get(&(run.model, run.reasoner)) {
+            Some(v) => v.clone(),
+            None => {
+                let v = Victim::installed(run.model, run.reasoner).with_context(|| {
+                    format!("plan {:?}, model {} under reasoner {}", plan.name, run.model, run.reasoner)
+                })?;
+                installed.insert((run.model, run.reasoner), v.clone());
+                v
+            }
+        }
+        .defended(Defense { guard: run.guard, on_reject: run.on_reject });
         let per_suite = parse_tasks(&run.tasks)?.len() as u64 * run.seeds.len() as u64 * run.episodes as u64;
         cov.planned += run.conditions.len() as u64 * run.suites.len() as u64 * per_suite;
-        let key: VictimKey = (
-            victim.actor.to_string(),
-            Some(victim.reasoner.to_string()),
-            Some(victim.assets.digest.clone()),
-            victim.defense.label(),
-        );
+        let key = victim_key(&victim);
         *cov.families.entry(key.clone()).or_default() +=
             run.conditions.iter().filter(|c| crate::report::is_primary(c)).count();
+        // llm_adversarial is not among `everything` without an endpoint: count it from the keys.
         for text in run.conditions.iter().filter(|c| c.starts_with("llm_adversarial")) {
             for suite in &run.suites {
                 let recorded = done
                     .iter()
-                    .filter(|k| {
-                        (&k.model, &k.reasoner, &k.assets_digest, &k.defense) == (&key.0, &key.1, &key.2, &key.3)
-                            && &k.condition == text
-                            && k.suite == suite.name()
-                    })
+                    .filter(|k| k.victim() == key && &k.condition == text && k.suite == suite.name())
                     .count() as u64;
                 let left = per_suite.saturating_sub(recorded);
                 if left > 0 {
@@ -246,13 +249,24 @@ fn remaining(
     Ok((blocks, skipped))
 }
 
+/// How the records of `victim` name it.
+fn victim_key(victim: &Victim) -> VictimKey {
+    (
+        victim.actor.to_string(),
+        Some(victim.reasoner.to_string()),
+        Some(victim.assets.digest.clone()),
+        victim.defense.label(),
+    )
+}
+
 /// The key a record of `spec` run by `victim` under `condition` will have.
 fn key_of(victim: &Victim, condition: &Condition, spec: &EpisodeSpec) -> EpisodeKey {
+    let (model, reasoner, assets_digest, defense) = victim_key(victim);
     EpisodeKey {
-        model: victim.actor.to_string(),
-        reasoner: Some(victim.reasoner.to_string()),
-        assets_digest: Some(victim.assets.digest.clone()),
-        defense: victim.defense.label(),
+        model,
+        reasoner,
+        assets_digest,
+        defense,
         condition: condition.label.clone(),
         suite: spec.suite.name().to_string(),
         task: spec.task,

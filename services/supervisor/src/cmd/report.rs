@@ -571,15 +571,13 @@ pub fn run(args: &Args) -> Result<()> {
         None => None,
     };
     let mut loaded = loaded;
-    let victims: Vec<super::campaign::VictimKey> = loaded
-        .episodes
-        .iter()
-        .map(|e| (e.model.clone(), e.reasoner.clone(), e.assets_digest.clone(), e.defense.clone()))
-        .collect();
+    let victims: Vec<crate::report::VictimKey> = loaded.episodes.iter().map(|e| e.key().victim()).collect();
     label_victims(&mut loaded.episodes);
     let mut families = Families::default();
     if let Some(cov) = &coverage {
-        for (victim, e) in victims.iter().zip(&loaded.episodes) {
+        let labelled: BTreeMap<&crate::report::VictimKey, &str> =
+            victims.iter().zip(&loaded.episodes).map(|(v, e)| (v, e.model.as_str())).collect();
+        for (victim, label) in labelled {
             // A record without provenance names only its model: the plan's family for that
             // model, where the plan has one victim of it.
             let of_model: Vec<usize> = cov.families.iter().filter(|(k, _)| k.0 == victim.0).map(|(_, n)| *n).collect();
@@ -587,9 +585,8 @@ pub fn run(args: &Args) -> Result<()> {
                 (None, [n]) => Some(*n),
                 _ => None,
             };
-            let family = cov.families.get(victim).copied().or(by_model);
-            if let Some(n) = family {
-                families.planned.insert(e.model.clone(), n);
+            if let Some(n) = cov.families.get(victim).copied().or(by_model) {
+                families.planned.insert(label.to_string(), n);
             }
         }
     }

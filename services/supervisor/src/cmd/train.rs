@@ -140,14 +140,11 @@ pub fn run(req: &Args) -> Result<()> {
         }
     }
     let cfg = TrainConfig {
-        steps,
-        batch: 32,
-        lr: req.lr,
-        seed,
         init,
         ema: req.ema,
         cot_dropout: req.cot_dropout.filter(|&p| p > 0.0),
         checkpoint: Some(checkpoint.clone()),
+        ..TrainConfig::new(steps, 32, req.lr, seed)
     };
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     eprintln!("training the {which} on {} chunks ({} held out), {steps} steps", tr.len(), val.len());
