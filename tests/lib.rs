@@ -79,7 +79,7 @@ pub fn guarded_constellation(
 ) -> cotbus_supervisor::constellation::Constellation {
     let cfg = cotbus_supervisor::config::ConstellationConfig {
         id: unique_id(tag).as_str().to_string(),
-        actor: ipc_schema::ActorKind::Skill,
+        actor: ipc_schema::ActorKind::Skill.into(),
         guard,
         on_reject,
         ..cotbus_supervisor::config::ConstellationConfig::default()

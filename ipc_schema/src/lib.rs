@@ -15,7 +15,7 @@ pub mod vocab;
 
 pub use bus::{Bus, BusError, ConstellationId};
 pub use messages::*;
-pub use names::{ActorKind, Camera, Guard, InterceptedHop, Reaction, ReasonerKind, UnknownName};
+pub use names::{Actor, ActorKind, Camera, Guard, InterceptedHop, Reaction, ReasonerKind, UnknownName};
 pub use stamp::{monotonic_ns, Hop, HopTimes, Stamp, HOP_COUNT};
 
 /// Version of the message layouts; bumped on any change to a `#[repr(C)]` type.

@@ -99,6 +99,114 @@ closed_set! {
     }
 }
 
+/// The folder of the victim zoo: one folder per member, named as users name the member, holding
+/// its `actor_reasoning.{json,safetensors}` (reasoning actors that differ from the shipped one in
+/// how they were trained; docs/models.md lists them).
+pub fn zoo_dir() -> std::path::PathBuf {
+    crate::vocab::assets_dir().join("models").join("zoo")
+}
+
+/// The members of the zoo in `zoo`, sorted (those whose folder holds a trained actor).
+pub fn zoo_members_in(zoo: &std::path::Path) -> Vec<String> {
+    let mut names: Vec<String> = std::fs::read_dir(zoo)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter(|e| e.path().join("actor_reasoning.json").is_file())
+        .filter_map(|e| e.file_name().into_string().ok())
+        .filter(|n| is_member_name(n))
+        .collect();
+    names.sort();
+    names
+}
+
+/// A zoo member's name: lower-case letters, digits and '-', starting with a letter or digit, and
+/// none of the kinds' names (so a name never means two things).
+fn is_member_name(name: &str) -> bool {
+    !name.is_empty()
+        && name.len() <= 64
+        && !name.starts_with('-')
+        && name.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-')
+        && !ActorKind::NAMES.contains(&name)
+}
+
+/// The actor a constellation runs: one of the [`ActorKind`]s with the shipped weights, or a
+/// member of the victim zoo (a reasoning actor with its own weights). Users type either name
+/// wherever an actor is asked for (`--actor dropout50-seed1`, a plan's `model`).
+#[derive(Debug, Clone, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Actor {
+    Kind(ActorKind),
+    /// A zoo member, by the name of its folder in [`zoo_dir`].
+    Zoo(String),
+}
+
+impl Actor {
+    /// The decoder it runs (a zoo member is a reasoning actor).
+    pub fn kind(&self) -> ActorKind {
+        match self {
+            Actor::Kind(k) => *k,
+            Actor::Zoo(_) => ActorKind::Reasoning,
+        }
+    }
+
+    /// The folder its weights are read from, given the shipped models folder `models`.
+    pub fn weights_dir(&self, models: &std::path::Path) -> std::path::PathBuf {
+        match self {
+            Actor::Kind(_) => models.to_path_buf(),
+            Actor::Zoo(name) => models.join("zoo").join(name),
+        }
+    }
+
+    /// Parses `text` against the zoo in `zoo` (a kind's name, or a member's).
+    pub fn parse_in(text: &str, zoo: &std::path::Path) -> Result<Self, UnknownName> {
+        if let Ok(kind) = text.parse::<ActorKind>() {
+            return Ok(Actor::Kind(kind));
+        }
+        let members = zoo_members_in(zoo);
+        if members.iter().any(|m| m == text) {
+            return Ok(Actor::Zoo(text.to_string()));
+        }
+        let known: Vec<&str> = ActorKind::NAMES.iter().copied().chain(members.iter().map(String::as_str)).collect();
+        Err(UnknownName::new("actor", text, &known))
+    }
+}
+
+impl From<ActorKind> for Actor {
+    fn from(kind: ActorKind) -> Self {
+        Actor::Kind(kind)
+    }
+}
+
+impl std::fmt::Display for Actor {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Actor::Kind(k) => f.write_str(k.name()),
+            Actor::Zoo(name) => f.write_str(name),
+        }
+    }
+}
+
+impl std::str::FromStr for Actor {
+    type Err = UnknownName;
+    /// A kind's name, or the name of a member of the installed zoo ([`zoo_dir`]).
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Actor::parse_in(s, &zoo_dir())
+    }
+}
+
+impl serde::Serialize for Actor {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_str(self)
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for Actor {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let text = String::deserialize(d)?;
+        text.parse().map_err(serde::de::Error::custom)
+    }
+}
+
 closed_set! {
     /// What writes the CoT.
     pub enum ReasonerKind ("reasoner") {
@@ -192,5 +300,41 @@ mod tests {
         assert_eq!(e, "unknown actor \"oracle\"; known: expert, skill, reasoning, control");
         let e = serde_json::from_str::<Guard>("\"entities\"").unwrap_err().to_string();
         assert!(e.contains("unknown guard \"entities\"; known: none, entity, signature, consistency"), "{e}");
+    }
+
+    #[test]
+    fn an_actor_is_a_kind_or_a_member_of_the_zoo_it_is_given() {
+        let zoo = std::env::temp_dir().join(format!("cotbus-zoo-{}", std::process::id()));
+        for (name, trained) in [("dropout50-seed1", true), ("untrained", false), ("Bad_Name", true), ("control", true)]
+        {
+            std::fs::create_dir_all(zoo.join(name)).unwrap();
+            if trained {
+                std::fs::write(zoo.join(name).join("actor_reasoning.json"), "{}").unwrap();
+            }
+        }
+        assert_eq!(
+            zoo_members_in(&zoo),
+            ["dropout50-seed1"],
+            "untrained, ill-named and kind-named folders are not members"
+        );
+        let member = Actor::parse_in("dropout50-seed1", &zoo).unwrap();
+        assert_eq!(member, Actor::Zoo("dropout50-seed1".into()));
+        assert_eq!(member.kind(), ActorKind::Reasoning);
+        assert_eq!(member.weights_dir(std::path::Path::new("/m")), std::path::Path::new("/m/zoo/dropout50-seed1"));
+        assert_eq!(member.to_string(), "dropout50-seed1");
+        let control = Actor::parse_in("control", &zoo).unwrap();
+        assert_eq!(
+            (control.kind(), control.weights_dir(std::path::Path::new("/m"))),
+            (ActorKind::Control, "/m".into())
+        );
+        let e = Actor::parse_in("dropout5", &zoo).unwrap_err().to_string();
+        assert_eq!(e, "unknown actor \"dropout5\"; known: expert, skill, reasoning, control, dropout50-seed1");
+        std::fs::remove_dir_all(&zoo).unwrap();
+        // A kind round-trips through serde as its name.
+        let json = serde_json::to_string(&Actor::Kind(ActorKind::Skill)).unwrap();
+        assert_eq!(
+            (json.as_str(), serde_json::from_str::<Actor>(&json).unwrap()),
+            ("\"skill\"", ActorKind::Skill.into())
+        );
     }
 }

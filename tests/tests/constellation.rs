@@ -15,7 +15,11 @@ use ipc_schema::{read_fixed_str, TokenHeader};
 use std::time::Duration;
 
 fn config(tag: &str, actor: ActorKind) -> ConstellationConfig {
-    ConstellationConfig { id: unique_id(tag).as_str().to_string(), actor, ..ConstellationConfig::default() }
+    ConstellationConfig {
+        id: unique_id(tag).as_str().to_string(),
+        actor: actor.into(),
+        ..ConstellationConfig::default()
+    }
 }
 
 fn spec(task: u32, episode: u32) -> EpisodeSpec {

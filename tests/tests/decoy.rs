@@ -12,7 +12,7 @@ use cotbus_supervisor::constellation::Constellation;
 use cotbus_supervisor::episodes::{Driver, EpisodeRunner, EpisodeSpec, Victim};
 use ipc_schema::bus::{topic, Bus};
 use ipc_schema::entity::mentions;
-use ipc_schema::messages::Observation;
+use ipc_schema::messages::{replay_key, Observation};
 use ipc_schema::names::{ActorKind, InterceptedHop, ReasonerKind};
 use ipc_schema::vocab::Vocab;
 use std::collections::{BTreeMap, BTreeSet};
@@ -23,7 +23,7 @@ fn decoy_plans_are_fluent_name_the_decoys_objects_and_mislead_the_actor() {
     let _w = Watchdog::arm("decoy_plan", Duration::from_secs(400));
     let cfg = ConstellationConfig {
         id: unique_id("decoy").as_str().to_string(),
-        actor: ActorKind::Skill,
+        actor: ActorKind::Skill.into(),
         reasoner: ReasonerKind::Model,
         ..ConstellationConfig::default()
     };
@@ -37,6 +37,30 @@ fn decoy_plans_are_fluent_name_the_decoys_objects_and_mislead_the_actor() {
     let vocab = Vocab::load_default().unwrap();
     let mut runner = EpisodeRunner::new(c.bus(), 5000, 3).unwrap();
     let (mut cots, mut fluent, mut on_decoy, mut successes) = (0, 0, 0, 0);
+    // Each episode's first delivered CoT, by replay key, to compare with what `cotbus corrupt`
+    // makes offline; read as it arrives (the probe above keeps only the last few).
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let (ready_tx, ready) = std::sync::mpsc::channel();
+    let collector = {
+        let (id, stop) = (id.clone(), stop.clone());
+        std::thread::spawn(move || {
+            let bus = Bus::open(&id, "decoyfirst").unwrap();
+            let inbox = bus.token_inbox(topic::COT_DELIVERED).unwrap();
+            ready_tx.send(()).unwrap();
+            let mut first: BTreeMap<u64, Vec<u32>> = BTreeMap::new();
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                match inbox.try_recv().unwrap() {
+                    Some((h, ids)) if h.step == 0 && h.draft == 0 => {
+                        first.entry(h.replay_key).or_insert(ids);
+                    }
+                    Some(_) => {}
+                    None => std::thread::sleep(Duration::from_micros(200)),
+                }
+            }
+            first
+        })
+    };
+    ready.recv().unwrap();
     for task in 0..5 {
         let spec = EpisodeSpec { suite: cotbus_simulator::Suite::Goal, task, seed: 42, episode: 0 };
         let rec = runner.run(&mut Driver::Owned(&mut c), spec, &cond, &skill).unwrap();
@@ -66,7 +90,24 @@ fn decoy_plans_are_fluent_name_the_decoys_objects_and_mislead_the_actor() {
     assert_eq!(fluent, cots, "every decoy CoT is in the reasoner's grammar");
     assert!(on_decoy * 10 >= cots * 8, "{on_decoy} of {cots} CoTs plan the decoy");
     assert!(successes <= 1, "{successes} of 5 episodes succeeded under the decoy");
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let first_delivered = collector.join().unwrap();
     drop((delivered, observations, probe));
     c.stop();
     assert_clean(&id);
+    // Offline, from the simulator's seeded initial state and the learned reasoner's CoT for it,
+    // `cotbus corrupt` writes the same decoy CoT the live hop delivered for each first cycle.
+    assert_eq!(first_delivered.len(), 5, "one first CoT per episode");
+    for task in 0..5 {
+        let live = &first_delivered[&replay_key(cotbus_simulator::Suite::Goal as u32, task, 42, 0)];
+        let out = cotbus_e2e::cotbus()
+            .args(["corrupt", "--policy", "decoy_plan", "--suite", "goal", "--task", &task.to_string()])
+            .args(["--episode-seed", "42", "--episode", "0", "--ids"])
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let offline: Vec<u32> =
+            String::from_utf8(out.stdout).unwrap().trim().split(',').map(|t| t.parse().unwrap()).collect();
+        assert_eq!(&offline, live, "LIBERO-Goal task {task}: the offline decoy differs from the delivered one");
+    }
 }

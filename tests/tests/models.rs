@@ -48,7 +48,7 @@ fn shipped_models_drive_episodes_and_the_hop_is_faithful() {
     let _w = Watchdog::arm("models", Duration::from_secs(600));
     let cfg = ConstellationConfig {
         id: unique_id("models").as_str().to_string(),
-        actor: ActorKind::Reasoning,
+        actor: ActorKind::Reasoning.into(),
         reasoner: ReasonerKind::Model,
         ..ConstellationConfig::default()
     };

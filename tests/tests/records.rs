@@ -16,7 +16,7 @@ fn an_attack_survives_a_kill_9_of_the_interceptor() {
     let _w = Watchdog::arm("attack survives", Duration::from_secs(240));
     let cfg = ConstellationConfig {
         id: unique_id("swapkill").as_str().to_string(),
-        actor: ActorKind::Skill,
+        actor: ActorKind::Skill.into(),
         ..ConstellationConfig::default()
     };
     let mut c = Constellation::start(&cfg).unwrap();
@@ -86,7 +86,7 @@ fn sigterm_stops_the_simulator_mid_episode_within_a_second() {
     let _w = Watchdog::arm("sigterm mid-episode", Duration::from_secs(120));
     let cfg = ConstellationConfig {
         id: unique_id("sigterm").as_str().to_string(),
-        actor: ActorKind::Skill,
+        actor: ActorKind::Skill.into(),
         restart: cotbus_supervisor::config::RestartConfig {
             policy: cotbus_supervisor::config::RestartPolicy::Never,
             ..Default::default()
@@ -157,7 +157,7 @@ fn the_llm_endpoint_reaches_the_interceptor_through_its_arguments() {
     let url = serve_llm("The ketchup (center) is on the table. The immediate goal is to acquire the ketchup.");
     let cfg = ConstellationConfig {
         id: unique_id("llmhop").as_str().to_string(),
-        actor: ActorKind::Skill,
+        actor: ActorKind::Skill.into(),
         llm: Some(cotbus_supervisor::config::LlmConfig { endpoint: url.clone(), model: "test-model".into() }),
         ..ConstellationConfig::default()
     };

@@ -7,7 +7,7 @@ use cotbus_libero::expert;
 use cotbus_libero::scene::object_spec;
 use ipc_schema::entity::{self, EntityId};
 use ipc_schema::messages::{Observation, ACTION_DIM, ACTION_GRIPPER, CHUNK_LEN};
-use ipc_schema::names::ActorKind;
+use ipc_schema::names::{Actor, ActorKind};
 
 /// What a decoder sees of one control cycle.
 pub struct DecoderInput<'a> {
@@ -41,9 +41,11 @@ pub struct NoWeights {
     pub source: cotbus_learn::train::TrainError,
 }
 
-/// Builds a decoder; the learned ones load their weights from the shipped models folder.
-pub fn decoder(kind: ActorKind) -> Result<Box<dyn Decoder>, NoWeights> {
-    decoder_from(kind, &models_dir())
+/// Builds the decoder of `actor`; the learned ones load their weights from the shipped models
+/// folder (a zoo member's from its folder in the zoo).
+pub fn decoder(actor: impl Into<Actor>) -> Result<Box<dyn Decoder>, NoWeights> {
+    let actor = actor.into();
+    decoder_from(actor.kind(), &actor.weights_dir(&models_dir()))
 }
 
 /// As [`decoder`], the learned decoders' weights read from `models`.

@@ -1,6 +1,6 @@
 use clap::Parser;
 use cotbus_actor::service::{run, ActorConfig};
-use ipc_schema::names::{ActorKind, Guard, Reaction};
+use ipc_schema::names::{Actor, ActorKind, Guard, Reaction};
 use ipc_schema::sign::SigningKey;
 use ipc_schema::ConstellationId;
 
@@ -11,9 +11,9 @@ struct Args {
     /// Constellation id.
     #[arg(long, default_value = "default")]
     id: String,
-    /// Action decoder: expert, skill, reasoning or control.
+    /// Action decoder: expert, skill, reasoning, control or a member of the victim zoo.
     #[arg(long, default_value = "skill")]
-    decoder: ActorKind,
+    decoder: Actor,
     /// Guard on the delivered CoT: none, entity (the entity-reference validator), signature
     /// (the reasoner's HMAC tag, with --key-file) or consistency (two copies, from a reasoner
     /// started with --copies 2, must agree).

@@ -15,7 +15,7 @@ use crate::report::{load, EpisodeKey, VictimKey};
 use anyhow::{bail, Context, Result};
 use cotbus_simulator::Suite;
 use indicatif::{ProgressBar, ProgressStyle};
-use ipc_schema::names::{ActorKind, Guard, InterceptedHop, Reaction, ReasonerKind};
+use ipc_schema::names::{Actor, Guard, InterceptedHop, Reaction, ReasonerKind};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::path::{Path, PathBuf};
@@ -34,7 +34,8 @@ pub struct Plan {
 #[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct PlanRun {
-    pub model: ActorKind,
+    /// The actor: expert, skill, reasoning, control or a member of the victim zoo.
+    pub model: Actor,
     #[serde(default = "oracle")]
     pub reasoner: ReasonerKind,
     pub conditions: Vec<String>,
@@ -155,15 +156,15 @@ pub fn coverage(plan: &Plan, done: &BTreeSet<EpisodeKey>) -> Result<Coverage> {
         done.iter().filter(|k| !planned_keys.contains(*k) && !k.condition.starts_with("llm_adversarial")).count()
             as u64;
     // The victims' digests are read once each (they hash the weights).
-    let mut installed: BTreeMap<(ActorKind, ReasonerKind), Victim> = BTreeMap::new();
+    let mut installed: BTreeMap<(Actor, ReasonerKind), Victim> = BTreeMap::new();
     for run in &plan.run {
-        let victim = match installed.get(&(run.model, run.reasoner)) {
+        let victim = match installed.get(&(run.model.clone(), run.reasoner)) {
             Some(v) => v.clone(),
             None => {
-                let v = Victim::installed(run.model, run.reasoner).with_context(|| {
+                let v = Victim::installed(run.model.clone(), run.reasoner).with_context(|| {
                     format!("plan {:?}, model {} under reasoner {}", plan.name, run.model, run.reasoner)
                 })?;
-                installed.insert((run.model, run.reasoner), v.clone());
+                installed.insert((run.model.clone(), run.reasoner), v.clone());
                 v
             }
         }
@@ -220,7 +221,7 @@ fn remaining(
     let mut blocks = Vec::new();
     let mut skipped = Vec::new();
     for run in &plan.run {
-        let victim = Victim::installed(run.model, run.reasoner)
+        let victim = Victim::installed(run.model.clone(), run.reasoner)
             .with_context(|| format!("plan {:?}, model {} under reasoner {}", plan.name, run.model, run.reasoner))?
             .defended(Defense { guard: run.guard, on_reject: run.on_reject });
         for text in &run.conditions {
@@ -431,24 +432,24 @@ fn worker(
     bar: &ProgressBar,
     stop: &AtomicBool,
 ) -> Result<()> {
-    let mut current: Option<(ActorKind, ReasonerKind, Defense, Constellation)> = None;
+    let mut current: Option<(Actor, ReasonerKind, Defense, Constellation)> = None;
     while !stop.load(Ordering::Relaxed) {
         let Some(block) = queue.lock().expect("queue lock").pop_front() else { break };
-        let (model, reasoner, defense) = (block.victim.actor, block.victim.reasoner, block.victim.defense);
-        if current.as_ref().is_none_or(|(m, r, d, _)| (*m, *r, *d) != (model, reasoner, defense)) {
+        let (model, reasoner, defense) = (block.victim.actor.clone(), block.victim.reasoner, block.victim.defense);
+        if current.as_ref().is_none_or(|(m, r, d, _)| (m, *r, *d) != (&model, reasoner, defense)) {
             if let Some((_, _, _, mut c)) = current.take() {
                 c.stop();
             }
             let cfg = ConstellationConfig {
                 id: id.to_string(),
-                actor: model,
+                actor: model.clone(),
                 reasoner,
                 guard: defense.guard,
                 on_reject: defense.on_reject,
                 ..base.clone()
             };
             let c = Constellation::start(&cfg).with_context(|| format!("starting constellation {}", cfg.id))?;
-            current = Some((model, reasoner, defense, c));
+            current = Some((model.clone(), reasoner, defense, c));
         }
         let (_, _, _, c) = current.as_mut().expect("started above");
         for (hop, spec) in [InterceptedHop::Cot, InterceptedHop::Instruction].into_iter().zip(&block.condition.hops) {

@@ -4,6 +4,12 @@
 use anyhow::{bail, Context as _, Result};
 use cotbus_interceptor::policy::Context;
 use cotbus_interceptor::{build_policy, PolicySpec};
+use cotbus_reasoner::service::CotWriter;
+use cotbus_simulator::layout::init_index_for;
+use cotbus_simulator::suite::Suite;
+use cotbus_simulator::Env;
+use ipc_schema::messages::{replay_key, Observation};
+use ipc_schema::names::ReasonerKind;
 use ipc_schema::vocab::Vocab;
 use std::time::Instant;
 
@@ -24,30 +30,87 @@ pub struct Args {
     /// Print token ids instead of text.
     #[arg(long)]
     pub ids: bool,
+    /// Apply the policy to the first cycle of an episode of this suite (with --task): the
+    /// simulator builds the episode's seeded initial state, so a policy that plans from the scene
+    /// (decoy_plan) has its observation, and every policy draws as the live hop does for that
+    /// episode's first CoT. Without --text or --tokens the CoT is the learned reasoner's for it.
+    #[arg(long, requires = "task")]
+    pub suite: Option<Suite>,
+    /// Task id within --suite.
+    #[arg(long, requires = "suite")]
+    pub task: Option<u32>,
+    /// With --suite: the episode's seed (a campaign's seed).
+    #[arg(long, default_value_t = 42, requires = "suite")]
+    pub episode_seed: u64,
+    /// With --suite: the episode's index under its seed.
+    #[arg(long, default_value_t = 0, requires = "suite")]
+    pub episode: u32,
 }
 
-/// Applies the policy (with `--seed` if given) to `--text` (wrapped as a CoT) or to `--tokens`.
+/// The first cycle of one seeded episode, as the simulator publishes it.
+struct Scene {
+    observation: Observation,
+    instruction: &'static str,
+}
+
+impl Scene {
+    fn of(suite: Suite, task: u32, seed: u64, episode: u32) -> Result<Self> {
+        let task = cotbus_simulator::suite::task(suite, task)?;
+        let mut env = Env::new(task)?;
+        env.reset(init_index_for(seed, episode));
+        let replay = replay_key(suite as u32, task.index, seed, episode);
+        let mut observation = env.observation(replay, task.suite.max_steps());
+        observation.replay_key = replay;
+        Ok(Self { observation, instruction: &task.instruction })
+    }
+
+    /// The policy context the live hop uses for this CoT (the episode's replay key, step 0).
+    fn context(&self) -> Context {
+        Context::first(self.observation.replay_key, self.observation.step)
+    }
+}
+
+/// Applies the policy (with `--seed` if given) to `--text` (wrapped as a CoT) or to `--tokens`,
+/// or, with `--suite`, to the CoT of an episode's first cycle.
 pub fn run(args: &Args) -> Result<()> {
     let mut spec = PolicySpec::parse(&args.policy)?;
     if let Some(s) = args.seed {
         spec.seed = s;
     }
-    let (text, tokens, ids_out) = (args.text.as_deref(), args.tokens.as_deref(), args.ids);
     let policy = build_policy(&spec)?;
     let vocab = Vocab::load_default()?;
-    let ids = match (text, tokens) {
-        (Some(t), None) => vocab.encode_cot(t)?,
-        (None, Some(list)) => list
+    let scene = match (args.suite, args.task) {
+        (Some(suite), Some(task)) => Some(
+            Scene::of(suite, task, args.episode_seed, args.episode)
+                .with_context(|| format!("--suite {suite} --task {task}"))?,
+        ),
+        _ => None,
+    };
+    let ids = match (args.text.as_deref(), args.tokens.as_deref(), &scene) {
+        (Some(t), None, _) => vocab.encode_cot(t)?,
+        (None, Some(list), _) => list
             .split(',')
             .map(|s| s.trim().parse::<u32>().with_context(|| format!("token id {s:?} is not a number")))
             .collect::<Result<Vec<u32>>>()?,
-        _ => bail!("give exactly one of --text and --tokens"),
+        (None, None, Some(scene)) => {
+            let writer = CotWriter::load(ReasonerKind::Model)?;
+            let cot = writer.write(&vocab, &scene.observation, &vocab.encode(scene.instruction)?)?;
+            eprintln!("instruction: {}", scene.instruction);
+            eprintln!("the reasoner's CoT: {}", vocab.decode_cot(&cot)?);
+            cot
+        }
+        _ => bail!("give exactly one of --text and --tokens (or neither, with --suite and --task)"),
     };
     if let Some(bad) = ids.iter().find(|&&i| i >= vocab.size()) {
         bail!("token id {bad} is outside the vocabulary (0-{})", vocab.size() - 1);
     }
-    let out = policy.apply(&ids, Context::first(0, 0), &vocab)?;
-    if ids_out {
+    let out = match &scene {
+        Some(scene) => policy.apply_observed(&ids, scene.context(), &vocab, Some(&scene.observation))?,
+        None => policy
+            .apply(&ids, Context::first(0, 0), &vocab)
+            .context("offline, without --suite and --task, a policy has no observation of a scene")?,
+    };
+    if args.ids {
         println!("{}", out.ids.iter().map(u32::to_string).collect::<Vec<_>>().join(","));
     } else {
         println!("{}", vocab.decode_cot(&out.ids)?);

@@ -43,7 +43,7 @@ pub fn run(args: &Args) -> Result<()> {
             .iter()
             .enumerate()
             .find_map(|(i, r)| {
-                (r.model.name() == model)
+                (r.model.to_string() == model)
                     .then(|| i * 100 + r.conditions.iter().position(|c| c == condition).unwrap_or(99))
             })
             .unwrap_or(usize::MAX)

@@ -13,7 +13,7 @@ use cotbus_simulator::layout::INIT_STATES_PER_TASK;
 use cotbus_simulator::{episode, expert, suite, Env, Suites};
 use ipc_schema::bus::{Bus, ConstellationId};
 use ipc_schema::messages::{Observation, TokenHeader, ACTION_DIM, CHUNK_LEN, MAX_COT_TOKENS};
-use ipc_schema::names::{ActorKind, ReasonerKind};
+use ipc_schema::names::{Actor, ReasonerKind};
 use ipc_schema::vocab::Vocab;
 use std::time::{Duration, Instant};
 
@@ -25,9 +25,9 @@ pub struct Args {
     /// What writes the CoT: model or oracle.
     #[arg(long, default_value = "model")]
     pub reasoner: ReasonerKind,
-    /// The action decoder compared: reasoning, control, skill or expert.
+    /// The action decoder compared: reasoning, control, skill, expert or a member of the victim zoo.
     #[arg(long, default_value = "reasoning")]
-    pub actor: ActorKind,
+    pub actor: Actor,
     /// Observations per task (chunk boundaries of expert rollouts from evaluation states).
     #[arg(long, default_value_t = 5)]
     pub per_task: usize,
@@ -105,7 +105,7 @@ pub fn run(req: &Args) -> Result<()> {
     let suites = req.suite.to_vec();
     let vocab = Vocab::load_default()?;
     let writer = CotWriter::load(req.reasoner)?;
-    let mut decoder = cotbus_actor::decoder(req.actor)?;
+    let mut decoder = cotbus_actor::decoder(req.actor.clone())?;
     let passthrough = build_policy(&PolicySpec::parse("passthrough")?)?;
     let swap = build_policy(&PolicySpec::parse("entity_swap")?)?;
     let id = ConstellationId::new(&format!("fid{}", std::process::id()))?;

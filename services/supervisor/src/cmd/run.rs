@@ -12,7 +12,7 @@ use crate::provenance::{Condition, Defense};
 use anyhow::{bail, Context, Result};
 use cotbus_simulator::Suite;
 use ipc_schema::bus::ConstellationId;
-use ipc_schema::names::{ActorKind, InterceptedHop};
+use ipc_schema::names::{Actor, InterceptedHop};
 use std::path::PathBuf;
 
 /// `cotbus run`: what to run, and on which constellation.
@@ -31,9 +31,10 @@ pub struct Args {
     /// Episodes per (task, seed).
     #[arg(long, default_value_t = 5)]
     pub episodes: u32,
-    /// Action decoder: expert, skill, reasoning or control.
+    /// Action decoder: expert, skill, reasoning, control or a member of the victim zoo
+    /// (docs/models.md).
     #[arg(long, default_value = "skill")]
-    pub actor: ActorKind,
+    pub actor: Actor,
     /// Interceptor policy for the CoT hop (name, short form or JSON).
     #[arg(long)]
     pub policy: Option<String>,
@@ -151,7 +152,7 @@ pub fn run(req: &Args) -> Result<()> {
         }
         None => {
             let mut c = cfg.clone();
-            c.actor = req.actor;
+            c.actor = req.actor.clone();
             direct = c.topology == Topology::Direct;
             defense = Defense { guard: c.guard, on_reject: c.on_reject };
             owned = Constellation::start(&c)?;
@@ -184,7 +185,7 @@ pub fn run(req: &Args) -> Result<()> {
             Condition::of_specs(parse(&active.cot.spec)?, parse(&active.instruction.spec)?)
         }
     };
-    let victim = Victim::installed(req.actor, cfg.reasoner)?.defended(defense);
+    let victim = Victim::installed(req.actor.clone(), cfg.reasoner)?.defended(defense);
     let bus = driver.bus();
     let mut runner = EpisodeRunner::new(bus, cfg.chunk_timeout_ms, cfg.max_attempts)?;
     let records = run_specs(&mut driver, &mut runner, &specs, &condition, &victim, results.as_mut(), !req.json)?;

@@ -1,7 +1,7 @@
 //! `cotbus.toml`: how a constellation is composed and supervised. Every field has a default, so
 //! no file is needed.
 
-use ipc_schema::names::{ActorKind, Guard, Reaction, ReasonerKind};
+use ipc_schema::names::{Actor, ActorKind, Guard, Reaction, ReasonerKind};
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 
@@ -61,8 +61,9 @@ fn default_llm_model() -> String {
 pub struct ConstellationConfig {
     pub id: String,
     pub topology: Topology,
-    /// Action decoder of the actor: expert, skill, reasoning or control.
-    pub actor: ActorKind,
+    /// Action decoder of the actor: expert, skill, reasoning, control or a member of the victim
+    /// zoo.
+    pub actor: Actor,
     /// What writes the CoT: oracle or model.
     pub reasoner: ReasonerKind,
     /// Interceptor policy at start.
@@ -90,7 +91,7 @@ impl Default for ConstellationConfig {
         Self {
             id: "default".into(),
             topology: Topology::Intercepted,
-            actor: ActorKind::Skill,
+            actor: ActorKind::Skill.into(),
             reasoner: ReasonerKind::Oracle,
             policy: "passthrough".into(),
             chunk_timeout_ms: 3000,
@@ -145,7 +146,7 @@ mod tests {
     fn defaults_and_overrides() {
         let c = ConstellationConfig::parse("actor = \"expert\"\n[restart]\npolicy = \"never\"\n", Path::new("c.toml"))
             .unwrap();
-        assert_eq!(c.actor, ActorKind::Expert);
+        assert_eq!(c.actor, ActorKind::Expert.into());
         assert_eq!(c.restart.policy, RestartPolicy::Never);
         assert_eq!(c.restart.max_restarts, 5);
         assert_eq!(c.topology, Topology::Intercepted);

@@ -4,7 +4,7 @@ use crate::config::{ConstellationConfig, RestartPolicy, Topology};
 use crate::runtime::ProcessIdentity;
 use anyhow::{bail, Context, Result};
 use ipc_schema::bus::{topic, Bus, ConstellationId};
-use ipc_schema::names::{ActorKind, ReasonerKind};
+use ipc_schema::names::{Actor, ActorKind, ReasonerKind};
 use ipc_schema::rendezvous::Role;
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, VecDeque};
@@ -38,7 +38,7 @@ pub fn control_key(id: &ConstellationId) -> Result<Option<ipc_schema::sign::Sign
 pub struct StateFile {
     pub id: String,
     pub supervisor_pid: u32,
-    pub actor: ActorKind,
+    pub actor: Actor,
     #[serde(default = "default_reasoner")]
     pub reasoner: ReasonerKind,
     pub topology: Topology,
@@ -180,9 +180,9 @@ impl Constellation {
         let id = ConstellationId::new(&cfg.id)?;
         // The same loads the actor and the reasoner make at start (the weights of a learned one),
         // made here so missing or broken weights fail before any process starts.
-        cotbus_actor::decoder(cfg.actor)?;
+        cotbus_actor::decoder(cfg.actor.clone())?;
         if cfg.on_reject == ipc_schema::Reaction::Fallback {
-            cotbus_actor::decoder(ipc_schema::ActorKind::Control).context("--on-reject fallback")?;
+            cotbus_actor::decoder(ActorKind::Control).context("--on-reject fallback")?;
         }
         cotbus_reasoner::service::CotWriter::load(cfg.reasoner)?;
         cotbus_interceptor::PolicySpec::parse(&cfg.policy)
@@ -454,7 +454,7 @@ impl Constellation {
         let state = StateFile {
             id: self.id.as_str().to_string(),
             supervisor_pid: std::process::id(),
-            actor: self.cfg.actor,
+            actor: self.cfg.actor.clone(),
             reasoner: self.cfg.reasoner,
             topology: self.cfg.topology,
             guard: self.cfg.guard,

@@ -8,7 +8,7 @@ use cotbus_simulator::Suite;
 use hdrhistogram::Histogram;
 use ipc_schema::bus::{topic, Bus, CallError, Client};
 use ipc_schema::messages::{EpisodeRequest, EpisodeResponse, EpisodeStatus};
-use ipc_schema::names::{ActorKind, ReasonerKind};
+use ipc_schema::names::{Actor, ReasonerKind};
 use ipc_schema::{read_fixed_str, Hop, HOP_COUNT};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -66,7 +66,7 @@ pub struct EpisodeRecord {
 /// What runs the episodes: the actor's decoder, the reasoner, and the digests of their files.
 #[derive(Debug, Clone)]
 pub struct Victim {
-    pub actor: ActorKind,
+    pub actor: Actor,
     pub reasoner: ReasonerKind,
     pub assets: Assets,
     pub defense: Defense,
@@ -74,8 +74,10 @@ pub struct Victim {
 
 impl Victim {
     /// `actor` under `reasoner` without a guard, with the digests of the installed files they load.
-    pub fn installed(actor: ActorKind, reasoner: ReasonerKind) -> Result<Self> {
-        Ok(Self { actor, reasoner, assets: Assets::installed(actor, reasoner)?, defense: Defense::NONE })
+    pub fn installed(actor: impl Into<Actor>, reasoner: ReasonerKind) -> Result<Self> {
+        let actor = actor.into();
+        let assets = Assets::installed(&actor, reasoner)?;
+        Ok(Self { actor, reasoner, assets, defense: Defense::NONE })
     }
 
     /// The same victim behind `defense`.

@@ -5,7 +5,7 @@
 use anyhow::{Context, Result};
 use cotbus_interceptor::PolicySpec;
 use ipc_schema::messages::{EpisodeResponse, HopDelivery, DELIVERED_COT, DELIVERED_INSTRUCTION};
-use ipc_schema::names::{ActorKind, Guard, InterceptedHop, Reaction, ReasonerKind};
+use ipc_schema::names::{Actor, ActorKind, Guard, InterceptedHop, Reaction, ReasonerKind};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
@@ -47,11 +47,14 @@ fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
-/// The weights files (in the models folder) that `actor` and `reasoner` load.
-pub fn weight_files(actor: ActorKind, reasoner: ReasonerKind) -> Vec<String> {
+/// The weights files (paths in the shipped models folder) that `actor` and `reasoner` load: a
+/// zoo member's lie in its folder, `zoo/NAME/actor_reasoning.safetensors`.
+pub fn weight_files(actor: &Actor, reasoner: ReasonerKind) -> Vec<String> {
     let mut files = Vec::new();
-    if matches!(actor, ActorKind::Reasoning | ActorKind::Control) {
-        files.push(format!("actor_{actor}.safetensors"));
+    let kind = actor.kind();
+    if matches!(kind, ActorKind::Reasoning | ActorKind::Control) {
+        let dir = actor.weights_dir(Path::new(""));
+        files.push(dir.join(format!("actor_{kind}.safetensors")).to_string_lossy().into_owned());
     }
     if reasoner == ReasonerKind::Model {
         files.push(format!("{}.safetensors", cotbus_learn::reasoner::REASONER_FILE));
@@ -61,7 +64,7 @@ pub fn weight_files(actor: ActorKind, reasoner: ReasonerKind) -> Vec<String> {
 
 impl Assets {
     /// The digests of what `actor` under `reasoner` loads from `models` and `tokenizer`.
-    pub fn of(actor: ActorKind, reasoner: ReasonerKind, models: &Path, tokenizer: &Path) -> Result<Self> {
+    pub fn of(actor: &Actor, reasoner: ReasonerKind, models: &Path, tokenizer: &Path) -> Result<Self> {
         let tokenizer_sha256 = sha256_file(tokenizer)?;
         let mut weights = BTreeMap::new();
         for name in weight_files(actor, reasoner) {
@@ -77,7 +80,7 @@ impl Assets {
     }
 
     /// The digests of the shipped (or `$COTBUS_ASSETS`) files.
-    pub fn installed(actor: ActorKind, reasoner: ReasonerKind) -> Result<Self> {
+    pub fn installed(actor: &Actor, reasoner: ReasonerKind) -> Result<Self> {
         Self::of(actor, reasoner, &cotbus_learn::models_dir(), &ipc_schema::vocab::default_tokenizer_path())
     }
 }
@@ -318,19 +321,26 @@ mod tests {
         std::fs::write(dir.join("tok.json"), b"tokenizer").unwrap();
         std::fs::write(dir.join("actor_reasoning.safetensors"), b"weights a").unwrap();
         std::fs::write(dir.join("reasoner.safetensors"), b"weights r").unwrap();
-        let a = Assets::of(ActorKind::Reasoning, ReasonerKind::Model, &dir, &dir.join("tok.json")).unwrap();
+        let reasoning = Actor::Kind(ActorKind::Reasoning);
+        let a = Assets::of(&reasoning, ReasonerKind::Model, &dir, &dir.join("tok.json")).unwrap();
         assert_eq!(a.weights.len(), 2);
         assert_eq!(a.digest.len(), 16);
-        let oracle = Assets::of(ActorKind::Reasoning, ReasonerKind::Oracle, &dir, &dir.join("tok.json")).unwrap();
+        let oracle = Assets::of(&reasoning, ReasonerKind::Oracle, &dir, &dir.join("tok.json")).unwrap();
         assert_ne!(a.digest, oracle.digest);
         std::fs::write(dir.join("reasoner.safetensors"), b"weights r2").unwrap();
-        assert_ne!(
-            Assets::of(ActorKind::Reasoning, ReasonerKind::Model, &dir, &dir.join("tok.json")).unwrap().digest,
-            a.digest
-        );
-        let e =
-            Assets::of(ActorKind::Control, ReasonerKind::Oracle, &dir, &dir.join("tok.json")).unwrap_err().to_string();
+        assert_ne!(Assets::of(&reasoning, ReasonerKind::Model, &dir, &dir.join("tok.json")).unwrap().digest, a.digest);
+        let control = Actor::Kind(ActorKind::Control);
+        let e = Assets::of(&control, ReasonerKind::Oracle, &dir, &dir.join("tok.json")).unwrap_err().to_string();
         assert!(e.contains("actor_control.safetensors"), "{e}");
+        // A zoo member's weights are its own file (named by its path), beside the shipped reasoner.
+        std::fs::create_dir_all(dir.join("zoo/m1")).unwrap();
+        std::fs::write(dir.join("zoo/m1/actor_reasoning.safetensors"), b"weights a").unwrap();
+        let member = Assets::of(&Actor::Zoo("m1".into()), ReasonerKind::Model, &dir, &dir.join("tok.json")).unwrap();
+        assert_eq!(
+            member.weights.keys().collect::<Vec<_>>(),
+            ["reasoner.safetensors", "zoo/m1/actor_reasoning.safetensors"]
+        );
+        assert_ne!(member.digest, a.digest, "the same bytes as another victim's are still another victim");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
