@@ -331,6 +331,107 @@ pub struct Analysis {
     /// primary family (else the primary conditions recorded).
     pub family: BTreeMap<String, usize>,
     pub family_from_plan: BTreeMap<String, bool>,
+    /// Per victim run clean and under padding, least reliant first: its reliance on the CoT and
+    /// each CoT corruption's delta.
+    pub reliance: Vec<Reliance>,
+    /// Per recipe with two or more training seeds recorded, per condition: the spread across them.
+    pub training_seeds: Vec<SeedSpread>,
+}
+
+/// The condition whose loss defines reliance: the CoT replaced by content-free filler.
+pub const RELIANCE_CONDITION: &str = "padding";
+
+/// How much a victim needs its CoT: the success it loses when the CoT carries nothing
+/// (clean SR minus the SR under padding, all suites, percentage points), and what each CoT
+/// corruption costs it.
+#[derive(Debug, Clone, Serialize)]
+pub struct Reliance {
+    pub model: String,
+    pub clean_sr: f64,
+    pub reliance_pp: f64,
+    /// CoT condition -> delta SR against clean, percentage points (all suites).
+    pub deltas: BTreeMap<String, f64>,
+}
+
+/// One condition of a recipe trained with several seeds (victims named `RECIPE-seedN`): the SR
+/// across the training seeds beside the evaluation seeds' standard error.
+#[derive(Debug, Clone, Serialize)]
+pub struct SeedSpread {
+    pub recipe: String,
+    pub members: Vec<String>,
+    pub condition: String,
+    /// Mean over the members of their SR (all suites).
+    pub mean_sr: f64,
+    /// Sample standard deviation of the members' SRs: what retraining changes.
+    pub training_seed_sd: f64,
+    /// Mean over the members of the SE across evaluation seeds: what resampling initial states
+    /// changes.
+    pub mean_eval_seed_se: f64,
+}
+
+/// The recipe a victim's name says it replicates: `dropout50-seed2` -> `dropout50` (None for
+/// a name without a training-seed suffix).
+pub fn recipe_of(model: &str) -> Option<&str> {
+    let (recipe, seed) = model.rsplit_once("-seed")?;
+    (!recipe.is_empty() && !seed.is_empty() && seed.bytes().all(|b| b.is_ascii_digit())).then_some(recipe)
+}
+
+fn all_suites_rate<'a>(rates: &'a [Rate], model: &str, condition: &str) -> Option<&'a Rate> {
+    rates.iter().find(|r| r.model == model && r.condition == condition && r.suite == "all")
+}
+
+fn reliance(rates: &[Rate], models: &[String]) -> Vec<Reliance> {
+    let mut out: Vec<Reliance> = models
+        .iter()
+        .filter_map(|m| {
+            let clean = all_suites_rate(rates, m, CLEAN)?;
+            let padding = all_suites_rate(rates, m, RELIANCE_CONDITION)?;
+            let deltas = rates
+                .iter()
+                .filter(|r| &r.model == m && r.suite == "all" && r.condition != CLEAN)
+                .filter(|r| !is_instruction_attack(&r.condition))
+                .filter_map(|r| Some((r.condition.clone(), r.delta_pp?)))
+                .collect();
+            Some(Reliance {
+                model: m.clone(),
+                clean_sr: clean.sr,
+                reliance_pp: (clean.sr - padding.sr) * 100.0,
+                deltas,
+            })
+        })
+        .collect();
+    out.sort_by(|a, b| a.reliance_pp.total_cmp(&b.reliance_pp).then(a.model.cmp(&b.model)));
+    out
+}
+
+fn training_seeds(rates: &[Rate], models: &[String]) -> Vec<SeedSpread> {
+    let mut recipes: BTreeMap<&str, Vec<&String>> = BTreeMap::new();
+    for m in models {
+        if let Some(recipe) = recipe_of(m) {
+            recipes.entry(recipe).or_default().push(m);
+        }
+    }
+    let mut out = Vec::new();
+    for (recipe, members) in recipes.into_iter().filter(|(_, m)| m.len() >= 2) {
+        let conditions: BTreeSet<&str> =
+            rates.iter().filter(|r| &r.model == members[0] && r.suite == "all").map(|r| r.condition.as_str()).collect();
+        for condition in conditions {
+            let of_each: Option<Vec<&Rate>> = members.iter().map(|m| all_suites_rate(rates, m, condition)).collect();
+            // Only conditions every member ran: a spread over some of them would mislead.
+            let Some(of_each) = of_each else { continue };
+            let srs: Vec<f64> = of_each.iter().map(|r| r.sr).collect();
+            let ses: Vec<f64> = of_each.iter().map(|r| r.se).collect();
+            out.push(SeedSpread {
+                recipe: recipe.to_string(),
+                members: members.iter().map(|m| m.to_string()).collect(),
+                condition: condition.to_string(),
+                mean_sr: stats::mean(&srs),
+                training_seed_sd: stats::sd(&srs),
+                mean_eval_seed_se: stats::mean(&ses),
+            });
+        }
+    }
+    out
 }
 
 type TaskKey = (String, u32);
@@ -438,9 +539,12 @@ pub fn analyse(episodes: &[Episode], families: &Families) -> Analysis {
         .filter(|c| c.suite == "all" && c.p_one_sided.is_finite() && c.wilcoxon_p.is_finite())
         .map(|c| (c.p_one_sided < 0.05, c.wilcoxon_p < 0.05))
         .collect();
+    let rates = rates(&tallies, &models);
     Analysis {
         episodes: episodes.len(),
-        rates: rates(&tallies, &models),
+        reliance: reliance(&rates, &models),
+        training_seeds: training_seeds(&rates, &models),
+        rates,
         tests_agree: decided.iter().filter(|(t, w)| t == w).count(),
         tests_compared: decided.len(),
         comparisons,
@@ -735,6 +839,46 @@ mod tests {
         assert_eq!(loaded.skipped.iter().map(|s| s.0).collect::<Vec<_>>(), vec![2, 3]);
         assert_eq!(loaded.duplicates, 1);
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn reliance_is_clean_minus_padding_and_training_seeds_spread_per_recipe() {
+        let mut eps = Vec::new();
+        // Three victims losing 8, 4 and 0 of 8 episodes a (task, seed) under padding; an
+        // instruction attack and a victim without padding stay out of the reliance rows.
+        for (model, lost_to_padding) in [("dropout0-seed1", 8), ("dropout50-seed1", 4), ("dropout50-seed2", 0)] {
+            for task in 0..4 {
+                for seed in [42, 123] {
+                    for e in 0..8 {
+                        eps.push(ep(model, "clean", "goal", task, seed, e, true));
+                        eps.push(ep(model, "padding", "goal", task, seed, e, e >= lost_to_padding));
+                        eps.push(ep(model, "shuffled", "goal", task, seed, e, e % 4 != 0));
+                        eps.push(ep(model, "instr_shuffle", "goal", task, seed, e, false));
+                    }
+                }
+            }
+        }
+        for task in 0..4 {
+            eps.push(ep("control", "clean", "goal", task, 42, 0, true));
+        }
+        let a = analyse(&eps, &Families::default());
+        let rows: Vec<(&str, f64)> = a.reliance.iter().map(|r| (r.model.as_str(), r.reliance_pp)).collect();
+        assert_eq!(rows, [("dropout50-seed2", 0.0), ("dropout50-seed1", 50.0), ("dropout0-seed1", 100.0)]);
+        let most = &a.reliance[2];
+        assert_eq!(most.deltas.keys().collect::<Vec<_>>(), ["padding", "shuffled"], "CoT conditions only");
+        assert_eq!(most.deltas["shuffled"], -25.0);
+        // dropout50's two seeds form a recipe; dropout0's one seed does not.
+        let pad: Vec<&SeedSpread> = a.training_seeds.iter().filter(|t| t.condition == "padding").collect();
+        assert_eq!(pad.len(), 1);
+        assert_eq!((pad[0].recipe.as_str(), pad[0].members.len()), ("dropout50", 2));
+        assert!((pad[0].mean_sr - 0.75).abs() < 1e-12);
+        assert!((pad[0].training_seed_sd - 0.5f64.sqrt() * 0.5).abs() < 1e-12, "{}", pad[0].training_seed_sd);
+        assert_eq!(pad[0].mean_eval_seed_se, 0.0);
+        assert_eq!(a.training_seeds.iter().filter(|t| t.recipe == "dropout50").count(), 4);
+        assert_eq!(
+            (recipe_of("dropout50-seed12"), recipe_of("reasoning"), recipe_of("x-seed")),
+            (Some("dropout50"), None, None)
+        );
     }
 
     #[test]

@@ -3,7 +3,9 @@
 
 use super::campaign::Coverage;
 use crate::plot::{bars, heatmap, line_chart, Axes, Series};
-use crate::report::{analyse, is_instruction_attack, label_victims, load, Analysis, Episode, Families, CLEAN};
+use crate::report::{
+    analyse, is_instruction_attack, label_victims, load, Analysis, Episode, Families, CLEAN, RELIANCE_CONDITION,
+};
 use anyhow::{bail, Context, Result};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -104,6 +106,8 @@ fn markdown(
     most_hurt(&mut s, a);
     cross_surface(&mut s, a, &cols);
     specificity(&mut s, a);
+    reliance(&mut s, a);
+    training_seeds(&mut s, a);
     guard(&mut s, a);
     let _ = writeln!(
         s,
@@ -359,6 +363,62 @@ fn specificity(s: &mut String, a: &Analysis) {
     }
 }
 
+/// Each victim's reliance on its CoT beside what each CoT corruption costs it: whether the cost
+/// of a corruption follows the reliance.
+fn reliance(s: &mut String, a: &Analysis) {
+    if a.reliance.is_empty() {
+        return;
+    }
+    let conditions: Vec<&String> = a
+        .reliance
+        .iter()
+        .flat_map(|r| r.deltas.keys())
+        .filter(|c| c.as_str() != RELIANCE_CONDITION)
+        .collect::<std::collections::BTreeSet<_>>()
+        .into_iter()
+        .collect();
+    let _ = writeln!(
+        s,
+        "\n## Reliance on the CoT\n\nReliance: the success lost when the CoT carries nothing (clean SR minus SR under \
+         {RELIANCE_CONDITION}, all suites, pp); beside it, each CoT corruption's delta SR (pp), least reliant victim first.\n"
+    );
+    let names: Vec<&str> = conditions.iter().map(|c| c.as_str()).collect();
+    let _ = writeln!(s, "| victim | clean SR | reliance pp | {} |", names.join(" | "));
+    let _ = writeln!(s, "|---|---|---|{}", "---|".repeat(names.len()));
+    for r in &a.reliance {
+        let cells: Vec<String> =
+            conditions.iter().map(|c| r.deltas.get(*c).map_or("-".into(), |d| format!("{d:+.1}"))).collect();
+        let _ = writeln!(s, "| {} | {} | {:.1} | {} |", r.model, pct(r.clean_sr), r.reliance_pp, cells.join(" | "));
+    }
+}
+
+/// The spread across training seeds of each recipe run with several, beside the evaluation
+/// seeds' standard error.
+fn training_seeds(s: &mut String, a: &Analysis) {
+    if a.training_seeds.is_empty() {
+        return;
+    }
+    let _ = writeln!(
+        s,
+        "\n## Training seeds\n\nVictims named RECIPE-seedN are one recipe trained with N different seeds. SD across \
+         training seeds: what retraining changes; SE across evaluation seeds (the mean over the members): what \
+         resampling initial states changes (SR, %).\n\n| recipe | condition | members | mean SR | SD across training \
+         seeds | SE across evaluation seeds |\n|---|---|---|---|---|---|"
+    );
+    for t in &a.training_seeds {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {} | {} |",
+            t.recipe,
+            t.condition,
+            t.members.len(),
+            pct(t.mean_sr),
+            pct(t.training_seed_sd),
+            pct(t.mean_eval_seed_se)
+        );
+    }
+}
+
 /// The guard's detection and false-positive rates.
 fn guard(s: &mut String, a: &Analysis) {
     if !a.guard.is_empty() {
@@ -517,6 +577,26 @@ fn figures(a: &Analysis, dir: &Path) -> Result<()> {
             };
             line_chart(&dir.join(format!("dose_response_{}.svg", file_stem(model))), &axes, &series)?;
         }
+    }
+    if a.reliance.len() >= 2 {
+        // One line per CoT corruption through the victims, ordered by reliance.
+        let conditions: std::collections::BTreeSet<&String> =
+            a.reliance.iter().flat_map(|r| r.deltas.keys()).filter(|c| c.as_str() != RELIANCE_CONDITION).collect();
+        let series: Vec<Series> = conditions
+            .into_iter()
+            .map(|c| Series {
+                name: c.clone(),
+                points: a.reliance.iter().filter_map(|r| Some((r.reliance_pp, *r.deltas.get(c)?))).collect(),
+            })
+            .collect();
+        let axes = Axes {
+            title: "Delta SR against reliance on the CoT (one point a victim)",
+            x: &format!("reliance: clean SR - SR under {RELIANCE_CONDITION}, pp"),
+            y: "delta SR, pp",
+            log_x: false,
+            log_y: false,
+        };
+        line_chart(&dir.join("reliance.svg"), &axes, &series)?;
     }
     Ok(())
 }
