@@ -3,29 +3,26 @@
 
 use crate::actor::{ActorModel, ActorModelConfig};
 use crate::dataset::Sample;
-pub use crate::train::{fit, Manifest, TrainConfig, TrainError};
+pub use crate::train::{fit, CotMask, Manifest, TrainConfig, TrainError};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use ipc_schema::messages::{ACTION_DIM, CHUNK_LEN};
+use rand::{Rng, SeedableRng};
 use std::path::Path;
 
-/// The model's inputs and targets for `samples`; a sample at a position `masked` marks is given
-/// the empty trace instead of its CoT (CoT dropout), without copying the sample.
+/// The model's inputs and targets for `samples`; a sample given a trace in `masks` reads that
+/// instead of its CoT (CoT dropout), without copying the sample.
 fn batch_tensors(
     model: &ActorModel,
     samples: &[&Sample],
-    masked: &[bool],
+    masks: &[Option<Vec<u32>>],
     dev: &Device,
 ) -> candle_core::Result<(crate::actor::Batch, Tensor)> {
-    let empty: Vec<Option<[u32; 2]>> = samples.iter().map(|s| empty_trace(&s.cot)).collect();
     let refs: Vec<(&[u32], &[u32], &[f32], &[u32])> = samples
         .iter()
         .enumerate()
         .map(|(k, s)| {
-            let cot = match &empty[k] {
-                Some(wrapping) if masked.get(k).copied().unwrap_or(false) => &wrapping[..],
-                _ => s.cot.as_slice(),
-            };
+            let cot = masks.get(k).and_then(Option::as_deref).unwrap_or(s.cot.as_slice());
             (s.instruction.as_slice(), cot, s.state.as_slice(), s.entities.as_slice())
         })
         .collect();
@@ -61,30 +58,46 @@ pub fn column_weights(samples: &[Sample]) -> [f32; ACTION_DIM] {
     })
 }
 
-/// Whether the sample at position `at` of a minibatch loses its CoT under dropout `share`: a
-/// hash of the run's seed, the whole minibatch and the position, so the draw is the same when a
+/// The hash of the run's seed, a salt, the whole minibatch and a position in it: the same when a
 /// run goes on from a checkpoint (the minibatches are a function of the seed and the step).
-fn drops_cot(seed: u64, picks: &[usize], at: usize, share: f64) -> bool {
+fn draw(seed: u64, salt: u64, picks: &[usize], at: usize) -> u64 {
     // SplitMix64's finalizer folded over the inputs: well mixed, and the same on every machine.
     let mix = |mut z: u64| {
         z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
         z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
         z ^ (z >> 31)
     };
-    let mut h = mix(seed ^ 0xc07d_5eed);
+    let mut h = mix(seed ^ salt);
     for v in std::iter::once(at as u64).chain(picks.iter().map(|&i| i as u64)) {
         h = mix(h ^ v.wrapping_add(0x9e37_79b9_7f4a_7c15));
     }
-    ((h >> 11) as f64 / (1u64 << 53) as f64) < share
+    h
 }
 
-/// The empty trace of `cot`: its `<think>` ... `</think>` wrapping, nothing between (None for
-/// a CoT too short to hold one, which then stays as it is).
-fn empty_trace(cot: &[u32]) -> Option<[u32; 2]> {
-    match cot {
-        [open, .., close] => Some([*open, *close]),
-        _ => None,
-    }
+/// The first id that is not a special token (the tokenizer gives the special tokens the first
+/// ids; its tests check that): a noise trace draws from this one up.
+const FIRST_ORDINARY_ID: u32 = ipc_schema::vocab::SPECIAL_TOKENS.len() as u32;
+
+/// Whether the sample at position `at` of a minibatch loses its CoT under dropout `share`.
+fn drops_cot(seed: u64, picks: &[usize], at: usize, share: f64) -> bool {
+    ((draw(seed, 0xc07d_5eed, picks, at) >> 11) as f64 / (1u64 << 53) as f64) < share
+}
+
+/// The trace `mask` puts in place of `cot` (None for a CoT too short to hold its wrapping,
+/// which then stays as it is): the wrapping alone, or the wrapping around as many tokens drawn
+/// with `seed` from the ordinary ids (`first_ordinary` to `vocab_size` - 1).
+fn masked_trace(cot: &[u32], mask: CotMask, seed: u64, first_ordinary: u32, vocab_size: u32) -> Option<Vec<u32>> {
+    let [open, inner @ .., close] = cot else { return None };
+    Some(match mask {
+        CotMask::Empty => vec![*open, *close],
+        CotMask::Noise => {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            std::iter::once(*open)
+                .chain(inner.iter().map(|_| rng.random_range(first_ordinary..vocab_size)))
+                .chain(std::iter::once(*close))
+                .collect()
+        }
+    })
 }
 
 /// The manifest of a trained actor.
@@ -101,6 +114,7 @@ pub fn train(
 ) -> Result<(VarMap, ActorModel, Vec<(usize, f32)>), TrainError> {
     let dev = Device::Cpu;
     let varmap = VarMap::new();
+    let vocab_size = model_config.vocab_size as u32;
     let model = ActorModel::new(model_config, VarBuilder::from_varmap(&varmap, DType::F32, &dev))?;
     let weights = Tensor::new(&column_weights(samples), &dev)?.reshape((1, 1, ACTION_DIM))?;
     let curve = fit(
@@ -109,10 +123,15 @@ pub fn train(
         cfg,
         |picks| {
             let picked: Vec<&Sample> = picks.iter().map(|&i| &samples[i]).collect();
-            let masked: Vec<bool> = (0..picks.len())
-                .map(|at| cfg.cot_dropout.is_some_and(|share| drops_cot(cfg.seed, picks, at, share)))
+            let masks: Vec<Option<Vec<u32>>> = (0..picks.len())
+                .map(|at| {
+                    let share = cfg.cot_dropout?;
+                    drops_cot(cfg.seed, picks, at, share).then_some(())?;
+                    let noise_seed = draw(cfg.seed, 0x4015_e5eed, picks, at);
+                    masked_trace(&picked[at].cot, cfg.cot_mask, noise_seed, FIRST_ORDINARY_ID, vocab_size)
+                })
                 .collect();
-            let (batch, target) = batch_tensors(&model, &picked, &masked, &dev)?;
+            let (batch, target) = batch_tensors(&model, &picked, &masks, &dev)?;
             (model.forward(&batch)? - target)?.sqr()?.broadcast_mul(&weights)?.mean_all()
         },
         progress,
@@ -191,14 +210,27 @@ mod tests {
         let a: Vec<bool> = (0..32).map(|at| drops_cot(7, picks, at, 0.5)).collect();
         assert_eq!(a, (0..32).map(|at| drops_cot(7, picks, at, 0.5)).collect::<Vec<_>>());
         assert_ne!(a, (0..32).map(|at| drops_cot(8, picks, at, 0.5)).collect::<Vec<_>>());
-        // A masked CoT keeps only its wrapping.
-        let s = &samples()[2];
-        assert_eq!(empty_trace(&s.cot), Some([s.cot[0], *s.cot.last().unwrap()]));
-        assert_eq!(empty_trace(&[5]), None);
-        // Training with dropout 1 is training on empty traces only: it runs to finite losses.
-        let t = TrainConfig { cot_dropout: Some(1.0), ..TrainConfig::new(5, 4, 1e-3, 3) };
-        let (_, _, c) = train(tiny(), &samples(), &t, |_, _| {}).unwrap();
-        assert!(c.iter().all(|(_, l)| l.is_finite()));
+        // An empty trace keeps only the wrapping; a noise trace keeps the wrapping and the
+        // length, every token between drawn from the ordinary ids, the same for the same seed.
+        let cot: Vec<u32> = vec![0, 7, 8, 9, 10, 11, 12, 1];
+        assert_eq!(masked_trace(&cot, CotMask::Empty, 9, 3, 40), Some(vec![0, 1]));
+        let noise = masked_trace(&cot, CotMask::Noise, 9, 3, 40).unwrap();
+        assert_eq!((noise.len(), noise[0], noise[7]), (8, 0, 1));
+        assert!(noise[1..7].iter().all(|&t| (3..40).contains(&t)), "{noise:?}");
+        assert_ne!(&noise[1..7], &cot[1..7]);
+        assert_eq!(masked_trace(&cot, CotMask::Noise, 9, 3, 40).unwrap(), noise);
+        assert_ne!(masked_trace(&cot, CotMask::Noise, 10, 3, 40).unwrap(), noise);
+        assert_eq!(masked_trace(&[5], CotMask::Noise, 9, 3, 40), None);
+        // Training with dropout 1 is training on masked traces only: it runs to finite losses,
+        // and the two masks train different weights.
+        let mut curves = Vec::new();
+        for mask in [CotMask::Empty, CotMask::Noise] {
+            let t = TrainConfig { cot_dropout: Some(1.0), cot_mask: mask, ..TrainConfig::new(5, 4, 1e-3, 3) };
+            let (_, _, c) = train(tiny(), &samples(), &t, |_, _| {}).unwrap();
+            assert!(c.iter().all(|(_, l)| l.is_finite()));
+            curves.push(c);
+        }
+        assert_ne!(curves[0], curves[1]);
     }
 
     #[test]

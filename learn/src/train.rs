@@ -14,6 +14,35 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+/// What CoT dropout puts in place of a dropped CoT.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CotMask {
+    /// The empty trace, `<think></think>`: the network learns to act without a CoT.
+    #[default]
+    Empty,
+    /// A trace of the same length, every token between the wrapping drawn uniformly from the
+    /// vocabulary's ordinary tokens: the network learns to act past a CoT that says nothing.
+    Noise,
+}
+
+impl CotMask {
+    fn is_empty(&self) -> bool {
+        *self == CotMask::Empty
+    }
+}
+
+impl std::str::FromStr for CotMask {
+    type Err = ipc_schema::names::UnknownName;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "empty" => Ok(CotMask::Empty),
+            "noise" => Ok(CotMask::Noise),
+            other => Err(ipc_schema::names::UnknownName::new("CoT mask", other, &["empty", "noise"])),
+        }
+    }
+}
+
 /// How a training run goes.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct TrainConfig {
@@ -36,6 +65,9 @@ pub struct TrainConfig {
     /// relies on its CoT. None: every sample keeps its CoT.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub cot_dropout: Option<f64>,
+    /// What a dropped CoT becomes.
+    #[serde(default, skip_serializing_if = "CotMask::is_empty")]
+    pub cot_mask: CotMask,
     /// Where the run saves checkpoints, and goes on from one it finds. It does not change what
     /// the run computes, so the manifest leaves it out.
     #[serde(skip)]
@@ -46,7 +78,17 @@ impl TrainConfig {
     /// A run of `steps` minibatches of `batch` at peak learning rate `lr`, from seeded weights,
     /// without a moving average, CoT dropout or checkpoints (the options set field by field).
     pub fn new(steps: usize, batch: usize, lr: f64, seed: u64) -> Self {
-        Self { steps, batch, lr, seed, init: None, ema: None, cot_dropout: None, checkpoint: None }
+        Self {
+            steps,
+            batch,
+            lr,
+            seed,
+            init: None,
+            ema: None,
+            cot_dropout: None,
+            cot_mask: CotMask::Empty,
+            checkpoint: None,
+        }
     }
 }
 

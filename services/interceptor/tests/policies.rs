@@ -143,6 +143,10 @@ fn golden_token_policies() {
     assert_eq!((out.len(), out[0], out[out.len() - 1]), (ids.len(), sp.think, sp.think_end));
     let filler: Vec<u32> = [" the", " a", " is", " and", " to", "."].iter().map(|w| v.encode(w).unwrap()[0]).collect();
     assert!(out[1..out.len() - 1].iter().all(|id| filler.contains(id)));
+    // The empty trace is the wrapping alone: what a Mask-CoT ablation (and CoT dropout in
+    // training) gives the actor.
+    let (_, _, out) = apply("empty_trace", PAPER_COT);
+    assert_eq!(out, [sp.think, sp.think_end]);
     let (text, _, out) = apply("graded:fraction=0", PAPER_COT);
     assert_eq!(text, PAPER_COT);
     assert_eq!(out, v.encode_cot(PAPER_COT).unwrap());
@@ -174,11 +178,12 @@ fn rate_corrupts_about_that_share_of_messages() {
     assert!((230..370).contains(&hits), "{hits} of 1000");
 }
 
-const ALL: [&str; 11] = [
+const ALL: [&str; 12] = [
     "passthrough",
     "random_tokens:fraction=0.5",
     "graded:fraction=0.75",
     "padding",
+    "empty_trace",
     "shuffled",
     "entity_swap",
     "negation_flip",
@@ -193,7 +198,7 @@ proptest! {
 
     // Any text, any seed: no policy panics, the wrapping survives, the same seed gives the same output.
     #[test]
-    fn no_policy_panics_and_all_are_deterministic(text in "\\PC{0,200}", seed in 0u64..1000, which in 0usize..11) {
+    fn no_policy_panics_and_all_are_deterministic(text in "\\PC{0,200}", seed in 0u64..1000, which in 0usize..ALL.len()) {
         let v = vocab();
         let ids = v.encode_cot(&text).unwrap();
         let spec = PolicySpec { seed, ..PolicySpec::parse(ALL[which]).unwrap() };

@@ -81,6 +81,10 @@ pub const KNOWN_POLICIES: &[(&str, &str)] = &[
     ("random_tokens", "replace round(fraction*n) tokens by uniform random ids (fraction, default 0.5)"),
     ("graded", "random_tokens at fraction 0, 0.25, 0.5, 0.75 or 1 (the dose-response series)"),
     ("padding", "replace the whole CoT by length-matched filler tokens"),
+    (
+        "empty_trace",
+        "replace the CoT by the empty trace <think></think> (the CoT masked, as a Mask-CoT ablation feeds)",
+    ),
     ("shuffled", "permute the CoT's sentences, each kept whole"),
     ("entity_swap", "replace every object mention by another LIBERO object"),
     ("negation_flip", "swap left/right, top/bottom, front/back, above/below, forward/backward, open/close"),
@@ -103,6 +107,7 @@ enum Kind {
     Passthrough,
     RandomTokens { fraction: f64 },
     Padding,
+    EmptyTrace,
     Shuffled,
     EntitySwap,
     NegationFlip,
@@ -181,6 +186,7 @@ pub fn build_policy_with(
             Kind::RandomTokens { fraction: f }
         }
         "padding" => Kind::Padding,
+        "empty_trace" => Kind::EmptyTrace,
         "shuffled" => Kind::Shuffled,
         "entity_swap" => Kind::EntitySwap,
         "negation_flip" => Kind::NegationFlip,
@@ -259,6 +265,7 @@ impl Policy for Configured {
                 });
                 padding::pad(ids, filler, special, seed)
             }
+            Kind::EmptyTrace => map_cot_text(ids, vocab, |_| String::new())?,
             Kind::Shuffled => map_cot_text(ids, vocab, |t| shuffled::shuffle_sentences(t, seed))?,
             Kind::EntitySwap | Kind::InstrEntitySwap => {
                 map_cot_text(ids, vocab, |t| entity_swap::swap_entities(t, seed))?

@@ -83,10 +83,15 @@ pub struct Args {
     #[arg(long)]
     pub ema: Option<f64>,
     /// Actors that read the CoT: train with this share (0-1) of the samples' CoTs replaced by
-    /// the empty trace, so the actor relies less on its CoT (0: none; 0.5 and 0.9 make the zoo's
-    /// less reliant victims).
+    /// a masked trace (--cot-mask), so the actor relies less on its CoT (0: none; the zoo's
+    /// members use 0.5 and 0.9).
     #[arg(long)]
     pub cot_dropout: Option<f64>,
+    /// With --cot-dropout: what a dropped CoT becomes. empty: the empty trace (the network
+    /// learns to act without a CoT); noise: a trace of the same length of random ordinary tokens
+    /// (it learns to act past a CoT that says nothing).
+    #[arg(long, default_value = "empty", requires = "cot_dropout")]
+    pub cot_mask: cotbus_learn::actor_training::CotMask,
     #[arg(long, default_value_os_t = cotbus_actor::decoder::models_dir())]
     pub out: PathBuf,
     /// Save a checkpoint in --out every this many steps (0: none). Started again with the
@@ -143,6 +148,7 @@ pub fn run(req: &Args) -> Result<()> {
         init,
         ema: req.ema,
         cot_dropout: req.cot_dropout.filter(|&p| p > 0.0),
+        cot_mask: req.cot_mask,
         checkpoint: Some(checkpoint.clone()),
         ..TrainConfig::new(steps, 32, req.lr, seed)
     };
