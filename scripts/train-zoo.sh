@@ -33,23 +33,8 @@ for member in $MEMBERS; do
 done
 cotbus=./target/release/cotbus
 mkdir -p "$OUT" "$WORK"
-stage() {
-  local name=$1 manifest=$2
-  shift 2
-  if [ -e "$WORK/.done-$name" ]; then
-    echo "stage $name: done earlier"
-    return
-  fi
-  local t0 took
-  t0=$(date +%s)
-  "$@"
-  took=$(($(date +%s) - t0))
-  if [ -n "$manifest" ]; then
-    took=$(sed -n 's/.*"wall_s": *\([0-9.]*\).*/\1/p' "$manifest")
-  fi
-  echo "$name $took" >>"$WORK/stages.log"
-  touch "$WORK/.done-$name"
-}
+# shellcheck source=scripts/stage.sh
+source scripts/stage.sh
 stage demos "" "$cotbus" data collect --suite all --inits 160 --noise 0.15 --out "$WORK/demos"
 # The shipped weights' DAgger rounds used training states up to 879; these start past them.
 stage dagger-all "" "$cotbus" data collect --suite all --driver reasoning --models "$SHIPPED" \
