@@ -40,14 +40,15 @@ pub fn root() -> PathBuf {
     }
 }
 
-/// Creates `path` (0700) if it is missing and checks that it is this user's private directory.
+/// Creates `path` (0700) if it is missing, or checks that the one found is this user's private
+/// directory. A directory this call created is private by construction; checking only one found
+/// keeps the window in which a sweep can remove a fresh, empty level ([`folder_in`]) to one call.
 pub fn private_dir(path: &Path) -> Result<(), RuntimeError> {
     match DirBuilder::new().mode(0o700).create(path) {
-        Ok(()) => {}
-        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
-        Err(e) => return Err(io(path)(e)),
+        Ok(()) => Ok(()),
+        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => check_private(path),
+        Err(e) => Err(io(path)(e)),
     }
-    check_private(path)
 }
 
 /// Checks that `path` is a directory of this user, not a symlink, closed to group and others.
@@ -75,28 +76,26 @@ pub fn check_private(path: &Path) -> Result<(), RuntimeError> {
 ///
 /// Another constellation stopping at the same moment may remove `root` or `root/<kind>` while
 /// they are still empty ([`remove_empty_folders`]), between our creating a level and the next:
-/// a level that vanished under us is created again (up to [`MAX_FOLDER_ATTEMPTS`] times).
+/// a level that vanished under us is created again, for up to [`FOLDER_RETRY_FOR`]. Once
+/// `<id>` exists its parents are not empty and no sweep can remove them.
 fn folder(kind: &str, id: &str) -> Result<PathBuf, RuntimeError> {
     folder_in(&root(), kind, id)
 }
 
-/// How often a start re-creates a level removed under it before giving up: each attempt is a
-/// few system calls, and a stop removes an empty level once, so more than one retry means many
-/// constellations stopping at once.
-const MAX_FOLDER_ATTEMPTS: u32 = 1000;
+/// How long a start goes on re-creating levels removed under it. A stop removes an empty level
+/// once, so one retry is the usual case; the bound is in time rather than in attempts because
+/// on a loaded machine a sweeping thread can win many attempts in a row within a millisecond.
+const FOLDER_RETRY_FOR: std::time::Duration = std::time::Duration::from_secs(5);
 
 fn folder_in(root: &Path, kind: &str, id: &str) -> Result<PathBuf, RuntimeError> {
     let kind_dir = root.join(kind);
     let dir = kind_dir.join(id);
-    let mut attempts = 0;
+    let deadline = std::time::Instant::now() + FOLDER_RETRY_FOR;
     loop {
-        let made = private_dir(root).and_then(|()| private_dir(&kind_dir)).and_then(|()| private_dir(&dir));
+        let made = [root, &kind_dir, &dir].into_iter().try_for_each(private_dir);
         match made {
             Err(RuntimeError::Io { source, .. })
-                if source.kind() == std::io::ErrorKind::NotFound && attempts < MAX_FOLDER_ATTEMPTS =>
-            {
-                attempts += 1;
-            }
+                if source.kind() == std::io::ErrorKind::NotFound && std::time::Instant::now() < deadline => {}
             other => return other.map(|()| dir),
         }
     }
