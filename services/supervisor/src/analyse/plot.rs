@@ -103,6 +103,11 @@ fn range(values: impl Iterator<Item = f64>, log: bool) -> (f64, f64) {
 struct LineChart<'a> {
     axes: &'a Axes<'a>,
     series: &'a [Series],
+    /// Points only, no line through them (a scatter).
+    points_only: bool,
+    /// Named x positions, each drawn as a faint vertical line with its name (a scatter's
+    /// subjects); the names step down the plot so near positions stay readable.
+    marks: &'a [(f64, String)],
 }
 
 impl Figure for LineChart<'_> {
@@ -116,14 +121,30 @@ impl Figure for LineChart<'_> {
     {
         let axes = self.axes;
         root.fill(&WHITE).map_err(e)?;
-        let (x0, x1) = range(self.series.iter().flat_map(|s| s.points.iter().map(|p| p.0)), axes.log_x);
-        let (y0, y1) = range(self.series.iter().flat_map(|s| s.points.iter().map(|p| p.1)), axes.log_y);
+        let xs = self.series.iter().flat_map(|s| s.points.iter().map(|p| p.0));
+        let (x0, x1) = range(xs.chain(self.marks.iter().map(|m| m.0)), axes.log_x);
+        let (y0, mut y1) = range(self.series.iter().flat_map(|s| s.points.iter().map(|p| p.1)), axes.log_y);
+        let (mut x1, mut legend_at) = (x1, SeriesLabelPosition::UpperLeft);
+        if !self.marks.is_empty() && !axes.log_x && !axes.log_y {
+            // A band above the points for the marks' names, a strip right of every point and
+            // mark for the legend (so neither ever covers a point).
+            (x1, y1) = (x1 + (x1 - x0) * 0.3, y1 + (y1 - y0) * 0.3);
+            legend_at = SeriesLabelPosition::LowerRight;
+        }
         let mut builder = ChartBuilder::on(root);
         builder.caption(axes.title, ("sans-serif", 20)).margin(16).x_label_area_size(44).y_label_area_size(70);
         macro_rules! draw {
             ($chart:expr) => {{
                 let mut chart = $chart;
                 chart.configure_mesh().x_desc(axes.x).y_desc(axes.y).draw().map_err(e)?;
+                for (k, (x, name)) in self.marks.iter().enumerate() {
+                    let grey = RGBColor(170, 170, 170);
+                    chart.draw_series(LineSeries::new([(*x, y0), (*x, y1)], grey.stroke_width(1))).map_err(e)?;
+                    let y = y1 - (y1 - y0) * (0.02 + 0.045 * (k % 5) as f64);
+                    chart
+                        .draw_series(std::iter::once(Text::new(name.clone(), (*x, y), ("sans-serif", 12))))
+                        .map_err(e)?;
+                }
                 for (k, s) in self.series.iter().enumerate() {
                     let colour = COLOURS[k % COLOURS.len()];
                     let pts: Vec<(f64, f64)> = s
@@ -137,18 +158,22 @@ impl Figure for LineChart<'_> {
                                 && (!axes.log_y || p.1 > 0.0)
                         })
                         .collect();
-                    chart
-                        .draw_series(LineSeries::new(pts.clone(), colour.stroke_width(2)))
-                        .map_err(e)?
-                        .label(s.name.clone())
-                        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], colour.stroke_width(2)));
-                    chart.draw_series(pts.iter().map(|&p| Circle::new(p, 3, colour.filled()))).map_err(e)?;
+                    let dots = chart.draw_series(pts.iter().map(|&p| Circle::new(p, 4, colour.filled()))).map_err(e)?;
+                    if self.points_only {
+                        dots.label(s.name.clone()).legend(move |(x, y)| Circle::new((x + 9, y), 4, colour.filled()));
+                    } else {
+                        chart
+                            .draw_series(LineSeries::new(pts, colour.stroke_width(2)))
+                            .map_err(e)?
+                            .label(s.name.clone())
+                            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], colour.stroke_width(2)));
+                    }
                 }
                 chart
                     .configure_series_labels()
                     .background_style(WHITE.mix(0.85))
                     .border_style(BLACK)
-                    .position(SeriesLabelPosition::UpperLeft)
+                    .position(legend_at.clone())
                     .draw()
                     .map_err(e)?;
             }};
@@ -165,7 +190,13 @@ impl Figure for LineChart<'_> {
 
 /// A line chart of `series` at `path` (.svg, and .png beside it).
 pub fn line_chart(path: &Path, axes: &Axes<'_>, series: &[Series]) -> Result<()> {
-    render(&LineChart { axes, series }, path)
+    render(&LineChart { axes, series, points_only: false, marks: &[] }, path)
+}
+
+/// A scatter of `series` (points, one colour a series) with each of `marks` drawn as a named
+/// vertical line at its x, at `path` (.svg, and .png beside it).
+pub fn scatter(path: &Path, axes: &Axes<'_>, series: &[Series], marks: &[(f64, String)]) -> Result<()> {
+    render(&LineChart { axes, series, points_only: true, marks }, path)
 }
 
 struct Heatmap<'a> {

@@ -2,7 +2,7 @@
 //! (REPORT.md, CSV, SVG figures, LeRobot-style eval_info.json), or the comparisons as JSON.
 
 use super::campaign::Coverage;
-use crate::plot::{bars, heatmap, line_chart, Axes, Series};
+use crate::plot::{bars, heatmap, line_chart, scatter, Axes, Series};
 use crate::report::{
     analyse, is_instruction_attack, label_victims, load, Analysis, Episode, Families, CLEAN, RELIANCE_CONDITION,
 };
@@ -579,7 +579,8 @@ fn figures(a: &Analysis, dir: &Path) -> Result<()> {
         }
     }
     if a.reliance.len() >= 2 {
-        // One line per CoT corruption through the victims, ordered by reliance.
+        // One colour per CoT corruption, one named vertical line per victim at its reliance:
+        // victims of different recipes are not a series, so no line joins them.
         let conditions: std::collections::BTreeSet<&String> =
             a.reliance.iter().flat_map(|r| r.deltas.keys()).filter(|c| c.as_str() != RELIANCE_CONDITION).collect();
         let series: Vec<Series> = conditions
@@ -596,7 +597,8 @@ fn figures(a: &Analysis, dir: &Path) -> Result<()> {
             log_x: false,
             log_y: false,
         };
-        line_chart(&dir.join("reliance.svg"), &axes, &series)?;
+        let victims: Vec<(f64, String)> = a.reliance.iter().map(|r| (r.reliance_pp, r.model.clone())).collect();
+        scatter(&dir.join("reliance.svg"), &axes, &series, &victims)?;
     }
     Ok(())
 }
