@@ -211,11 +211,28 @@ pub struct Bus {
     slice_buffer: usize,
 }
 
-// Quality of service shared by every creator and opener (they must agree to open one service).
-const MAX_PUBLISHERS: usize = 4;
-const MAX_SUBSCRIBERS: usize = 8;
-const SUBSCRIBER_BUFFER: usize = 16;
-const MAX_NODES: usize = 16;
+/// Quality of service shared by every creator and opener of a constellation's services (they
+/// must agree to open one); what these leave out is iceoryx2's default ([`crate::schema`] lists
+/// both).
+pub mod qos {
+    /// Publishers per publish-subscribe service.
+    pub const MAX_PUBLISHERS: usize = 4;
+    /// Subscribers per publish-subscribe service.
+    pub const MAX_SUBSCRIBERS: usize = 8;
+    /// Unread samples a subscriber holds before the publisher overwrites the oldest.
+    pub const SUBSCRIBER_BUFFER: usize = 16;
+    /// Nodes per service, of every pattern.
+    pub const MAX_NODES: usize = 16;
+    /// Clients per request-response service.
+    pub const MAX_CLIENTS: usize = 8;
+    /// Servers per request-response service.
+    pub const MAX_SERVERS: usize = 2;
+    /// Requests one client may have in flight.
+    pub const MAX_ACTIVE_REQUESTS_PER_CLIENT: usize = 4;
+    /// Responses a client holds per request before the server's next one waits.
+    pub const MAX_RESPONSE_BUFFER: usize = 4;
+}
+use qos::{MAX_NODES, MAX_PUBLISHERS, MAX_SUBSCRIBERS, SUBSCRIBER_BUFFER};
 
 impl Bus {
     /// Creates this process's node in constellation `id`.
@@ -398,11 +415,11 @@ impl Bus {
             .node
             .service_builder(&name)
             .request_response::<Req, Resp>()
-            .max_clients(8)
-            .max_servers(2)
+            .max_clients(qos::MAX_CLIENTS)
+            .max_servers(qos::MAX_SERVERS)
             .max_nodes(MAX_NODES)
-            .max_active_requests_per_client(4)
-            .max_response_buffer_size(4)
+            .max_active_requests_per_client(qos::MAX_ACTIVE_REQUESTS_PER_CLIENT)
+            .max_response_buffer_size(qos::MAX_RESPONSE_BUFFER)
             .open_or_create()
             .map_err(|e| err_service(&full, e))?;
         Ok((full, service))

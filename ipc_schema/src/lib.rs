@@ -9,6 +9,7 @@ pub mod entity;
 pub mod messages;
 pub mod names;
 pub mod rendezvous;
+pub mod schema;
 pub mod sign;
 pub mod stamp;
 pub mod vocab;

@@ -15,6 +15,7 @@ pub mod policy;
 pub mod render;
 pub mod report;
 pub mod run;
+pub mod schema;
 pub mod sim;
 pub mod status;
 pub mod tokenizer;
@@ -78,6 +79,8 @@ pub enum Command {
     /// The project's tokenizer.
     #[command(subcommand)]
     Tokenizer(tokenizer::Action),
+    /// The wire, from the source: message layouts, services, QoS and the iceoryx2 config.
+    Schema(schema::Args),
 }
 
 impl Command {
@@ -101,6 +104,7 @@ impl Command {
             Command::Fidelity(args) => fidelity::run(&args),
             Command::Data(args) => data::run(&args),
             Command::Tokenizer(args) => tokenizer::run(&args),
+            Command::Schema(args) => schema::run(&args),
         }
     }
 }
