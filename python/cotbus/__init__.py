@@ -1,0 +1,43 @@
+"""Python peers for cotbus constellations: attach to a running constellation over iceoryx2
+shared memory, read and write its messages, control its interceptor, or fill one of its roles.
+
+>>> import cotbus
+>>> con = cotbus.connect("demo")            # waits for `cotbus up --id demo`
+>>> cots = con.subscriber("cot/delivered")
+>>> header, ids = cots.wait(1.0) or (None, None)
+"""
+
+from . import messages
+from .bus import (
+    CotbusError,
+    Constellation,
+    ControlClient,
+    Publisher,
+    Subscriber,
+    connect,
+    read_state,
+    runtime_root,
+    state_dir,
+    wait_up,
+)
+from .messages import SCHEMA, SCHEMA_VERSION, SchemaMismatch
+from .text import Vocab, goal_sentence
+
+__all__ = [
+    "CotbusError",
+    "Constellation",
+    "ControlClient",
+    "Publisher",
+    "Subscriber",
+    "connect",
+    "read_state",
+    "runtime_root",
+    "state_dir",
+    "wait_up",
+    "messages",
+    "SCHEMA",
+    "SCHEMA_VERSION",
+    "SchemaMismatch",
+    "Vocab",
+    "goal_sentence",
+]

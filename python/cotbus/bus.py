@@ -1,0 +1,437 @@
+"""Attaching to a running cotbus constellation over the PyPI iceoryx2 bindings.
+
+A constellation's services exist only while it is up: ``cotbus up`` removes whatever a previous
+constellation of the same id left and creates every service anew, so a peer never creates a
+service (a service it made before ``up`` would be orphaned by it). :func:`connect` waits until
+the supervisor says the constellation is ready, then opens each service with exactly the type
+names and quality of service that ``cotbus schema --json`` lists. When the supervisor that the
+peer attached to is gone (``cotbus down``, a crash, a new ``up``), :meth:`Constellation.alive`
+turns false and :meth:`Constellation.reattach` waits for the next one and opens everything again.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import hmac
+import json
+import os
+import re
+import stat
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Optional
+
+import iceoryx2 as iox2
+
+from . import messages as msg
+
+SCHEMA = msg.SCHEMA
+_SERVICES = {s["name"].split("/", 2)[2]: s for s in SCHEMA["services"]}
+_ID = re.compile(r"^[a-z0-9-]{1,24}$")
+
+
+class CotbusError(Exception):
+    """Something about the constellation that a peer cannot work around: says what and where."""
+
+
+def _check_id(cid: str) -> str:
+    if not _ID.match(cid) or cid in SCHEMA["config"]["reserved_ids"]:
+        raise CotbusError(
+            f"invalid constellation id {cid!r}: use 1-24 characters from a-z, 0-9 and '-', "
+            f"not one of {SCHEMA['config']['reserved_ids']}"
+        )
+    return cid
+
+
+def runtime_root() -> Path:
+    """The supervisor's runtime folder: ``$XDG_RUNTIME_DIR/cotbus`` where that is a private
+    folder of this user, else ``/tmp/cotbus-<uid>`` (the same rule as the supervisor's)."""
+    xdg = os.environ.get("XDG_RUNTIME_DIR")
+    if xdg:
+        try:
+            st = os.lstat(xdg)
+            if stat.S_ISDIR(st.st_mode) and st.st_uid == os.geteuid() and st.st_mode & 0o077 == 0:
+                return Path(xdg) / "cotbus"
+        except OSError:
+            pass
+    return Path(f"/tmp/cotbus-{os.geteuid()}")
+
+
+def state_dir(cid: str) -> Path:
+    """The private folder of constellation ``cid``'s state and keys."""
+    return runtime_root() / "state" / cid
+
+
+@dataclass(frozen=True)
+class Supervisor:
+    """The supervisor a peer attached to: a pid is reused by the kernel, a start time is not."""
+
+    pid: int
+    start_ticks: int
+
+    def runs(self) -> bool:
+        try:
+            fields = Path(f"/proc/{self.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            return False
+        return int(fields[19]) == self.start_ticks
+
+
+def read_state(cid: str) -> Optional[dict]:
+    """The supervisor's state file of ``cid``, if there is one that parses."""
+    try:
+        return json.loads((state_dir(cid) / "state.json").read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def running_supervisor(cid: str) -> Optional[Supervisor]:
+    """The supervisor of ``cid`` if it runs and has said that every service is up."""
+    state = read_state(cid)
+    if not state or not state.get("ready") or not state.get("supervisor"):
+        return None
+    sup = Supervisor(state["supervisor"]["pid"], state["supervisor"]["start_ticks"])
+    return sup if sup.runs() else None
+
+
+def wait_up(cid: str, timeout: float = 60.0, poll: float = 0.05) -> Supervisor:
+    """Waits until constellation ``cid`` is up (``cotbus up`` or a command that starts one)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        sup = running_supervisor(cid)
+        if sup:
+            return sup
+        if time.monotonic() >= deadline:
+            raise CotbusError(
+                f"constellation {cid} is not up after {timeout:.0f} s (no ready supervisor in "
+                f"{state_dir(cid) / 'state.json'}); start it with `cotbus up --id {cid}`"
+            )
+        time.sleep(poll)
+
+
+def config_for(cid: str):
+    """The iceoryx2 config of constellation ``cid``: its file prefix and root folder."""
+    cfg = iox2.config.default()
+    cfg.global_cfg.prefix = iox2.FileName.new(SCHEMA["config"]["prefix"].replace("{id}", cid))
+    root = SCHEMA["config"]["root_path"].replace("{id}", cid)
+    cfg.global_cfg.root_path = iox2.Path.new(root if root.endswith("/") else root + "/")
+    return cfg
+
+
+def _service(topic: str, pattern: str) -> dict:
+    svc = _SERVICES.get(topic)
+    if svc is None or svc["pattern"] != pattern:
+        raise CotbusError(f"no {pattern} service {topic!r} in the schema (known: {sorted(_SERVICES)})")
+    return svc
+
+
+class Subscriber:
+    """Receives one topic. ``receive()`` returns the next message of this schema version, copied
+    out of shared memory, or None; messages of another version are counted in ``dropped``.
+    ``listener`` wakes on every send (attach it to a WaitSet, or call :meth:`wait`)."""
+
+    def __init__(self, con: "Constellation", topic: str):
+        svc = _service(topic, "publish_subscribe")
+        q = svc["qos"]
+        payload = svc["payload"]
+        self.topic = topic
+        self.header_type = msg.MESSAGES.get(payload["user_header"]) if payload["user_header"] else None
+        if payload["variant"] == "dynamic":
+            element = {"u32": ctypes.c_uint32, "u8": ctypes.c_uint8}[payload["type_name"]]
+            self._element = element
+            builder = con.node.service_builder(con.name(topic)).publish_subscribe(iox2.Slice[element])
+            builder = builder.user_header(self.header_type)
+        else:
+            self._element = None
+            self.payload_type = msg.MESSAGES[payload["type_name"]]
+            builder = con.node.service_builder(con.name(topic)).publish_subscribe(self.payload_type)
+        builder = (
+            builder.max_publishers(q["max_publishers"])
+            .max_subscribers(q["max_subscribers"])
+            .max_nodes(q["max_nodes"])
+            .subscriber_max_buffer_size(q["subscriber_max_buffer_size"])
+            .history_size(q["history_size"])
+            .subscriber_max_borrowed_samples(q["subscriber_max_borrowed_samples"])
+            .enable_safe_overflow(q["safe_overflow"])
+        )
+        service = con.open(topic, builder)
+        self._sub = service.subscriber_builder().buffer_size(q["subscriber_max_buffer_size"]).create()
+        self.listener = con.listener(topic)
+        self.dropped = 0
+
+    def _admit(self, version: int) -> bool:
+        if version == msg.SCHEMA_VERSION:
+            return True
+        self.dropped += 1
+        return False
+
+    def receive(self):
+        """The next message: a structure, or for a slice topic ``(header, list_of_elements)``."""
+        while True:
+            sample = self._sub.receive()
+            if sample is None:
+                return None
+            if self._element is None:
+                value = sample.payload().contents.copy()
+                if self._admit(value.schema_version):
+                    return value
+                continue
+            header = sample.user_header().contents.copy()
+            if not self._admit(header.schema_version):
+                continue
+            # The bindings' Slice.len() counts bytes, not elements, for a u32 slice: the header
+            # says how many elements were sent.
+            n = header.n_tokens if hasattr(header, "n_tokens") else header.n_bytes
+            data = (self._element * n).from_address(sample.payload().as_ptr())
+            return header, list(data) if self._element is ctypes.c_uint32 else bytes(data)
+
+    def drain(self):
+        """Every waiting message, oldest first (the pending wake-ups consumed too)."""
+        self.listener.try_wait()
+        out = []
+        while (m := self.receive()) is not None:
+            out.append(m)
+        return out
+
+    def wait(self, timeout: float):
+        """Sleeps until a message comes (or ``timeout`` seconds pass); returns it or None."""
+        m = self.receive()
+        if m is not None:
+            return m
+        self.listener.timed_wait(iox2.Duration.from_secs_f64(timeout))
+        return self.receive()
+
+
+class Publisher:
+    """Sends on one topic and wakes its subscribers."""
+
+    def __init__(self, con: "Constellation", topic: str):
+        svc = _service(topic, "publish_subscribe")
+        q = svc["qos"]
+        payload = svc["payload"]
+        self.topic = topic
+        self._slice = payload["variant"] == "dynamic"
+        if self._slice:
+            element = {"u32": ctypes.c_uint32, "u8": ctypes.c_uint8}[payload["type_name"]]
+            self._element = element
+            self.header_type = msg.MESSAGES[payload["user_header"]]
+            builder = con.node.service_builder(con.name(topic)).publish_subscribe(iox2.Slice[element])
+            builder = builder.user_header(self.header_type)
+        else:
+            self.payload_type = msg.MESSAGES[payload["type_name"]]
+            builder = con.node.service_builder(con.name(topic)).publish_subscribe(self.payload_type)
+        builder = (
+            builder.max_publishers(q["max_publishers"])
+            .max_subscribers(q["max_subscribers"])
+            .max_nodes(q["max_nodes"])
+            .subscriber_max_buffer_size(q["subscriber_max_buffer_size"])
+            .history_size(q["history_size"])
+            .enable_safe_overflow(q["safe_overflow"])
+        )
+        service = con.open(topic, builder)
+        factory = service.publisher_builder()
+        if self._slice:
+            self.max_len = payload["max_slice_len"]
+            factory = factory.initial_max_slice_len(self.max_len).allocation_strategy(iox2.AllocationStrategy.Static)
+        self._pub = factory.create()
+        self.notifier = con.notifier(topic)
+
+    def send(self, value, data=None) -> None:
+        """Sends a structure, or for a slice topic ``send(header, elements)`` (the header's
+        length field is set here; more than the topic's limit is refused)."""
+        if not self._slice:
+            self._pub.send_copy(value)
+        else:
+            data = list(data or [])
+            if len(data) > self.max_len:
+                raise CotbusError(f"{self.topic}: {len(data)} elements, over the limit of {self.max_len}")
+            if hasattr(value, "n_tokens"):
+                value.n_tokens = len(data)
+            else:
+                value.n_bytes = len(data)
+            sample = self._pub.loan_slice_uninit(len(data))
+            if data:
+                array = (self._element * len(data))(*data)
+                ctypes.memmove(sample.payload().as_ptr(), array, ctypes.sizeof(array))
+            ctypes.memmove(sample.user_header_ptr, ctypes.byref(value), ctypes.sizeof(value))
+            sample.assume_init().send()
+        self.notifier.notify()
+
+
+class Constellation:
+    """One peer's attachment to constellation ``id``: an iceoryx2 node with its config."""
+
+    def __init__(self, cid: str, timeout: float = 60.0, name: str = "python-peer"):
+        self.id = _check_id(cid)
+        self.node_name = name
+        self._timeout = timeout
+        self._attach()
+
+    def _attach(self) -> None:
+        self.supervisor = wait_up(self.id, self._timeout)
+        iox2.set_log_level(iox2.LogLevel.Error)
+        self.node = (
+            iox2.NodeBuilder.new()
+            .name(iox2.NodeName.new(self.node_name))
+            .config(config_for(self.id))
+            .signal_handling_mode(iox2.SignalHandlingMode.HandleTerminationRequests)
+            .create(iox2.ServiceType.Ipc)
+        )
+
+    def name(self, topic: str):
+        return iox2.ServiceName.new(SCHEMA["config"]["service_name"].replace("{id}", self.id).replace("<topic>", topic))
+
+    def open(self, topic: str, builder):
+        """Opens (never creates) a service of the running constellation."""
+        try:
+            return builder.open()
+        except Exception as e:  # the bindings raise one exception class per failure kind
+            if not self.alive():
+                raise CotbusError(f"constellation {self.id} went down while opening {topic}") from e
+            raise CotbusError(
+                f"cannot open {topic} of constellation {self.id}: {type(e).__name__} {e} "
+                f"(this package's schema is version {msg.SCHEMA_VERSION}; "
+                f"compare with `cotbus schema --json` of the cotbus that runs)"
+            ) from e
+
+    def _event(self, topic: str):
+        q = next(s for s in SCHEMA["services"] if s["pattern"] == "event")["qos"]
+        builder = (
+            self.node.service_builder(self.name(topic))
+            .event()
+            .max_nodes(q["max_nodes"])
+            .max_listeners(q["max_listeners"])
+            .max_notifiers(q["max_notifiers"])
+            .event_id_max_value(q["event_id_max_value"])
+        )
+        return self.open(topic + " (event)", builder)
+
+    def listener(self, topic: str):
+        """A listener on the event service paired with ``topic``."""
+        return self._event(topic).listener_builder().create()
+
+    def notifier(self, topic: str):
+        """A notifier on the event service paired with ``topic``."""
+        return self._event(topic).notifier_builder().create()
+
+    def subscriber(self, topic: str) -> Subscriber:
+        return Subscriber(self, topic)
+
+    def publisher(self, topic: str) -> Publisher:
+        return Publisher(self, topic)
+
+    def alive(self) -> bool:
+        """Whether the supervisor this peer attached to still runs (false after ``cotbus down``,
+        a crash or a new ``up``: the services the peer holds are then orphaned)."""
+        return self.supervisor.runs() and running_supervisor(self.id) == self.supervisor
+
+    def reattach(self) -> None:
+        """Waits for the constellation to be up again and opens a fresh node; ports opened
+        before are orphaned and must be opened again."""
+        self.node = None
+        self._attach()
+
+    def waitset(self):
+        return iox2.WaitSetBuilder.new().signal_handling_mode(iox2.SignalHandlingMode.HandleTerminationRequests).create(
+            iox2.ServiceType.Ipc
+        )
+
+    def announce_ready(self, role: str) -> None:
+        """Tells the supervisor that this peer's ports for ``role`` are up (an external slot)."""
+        self.notifier("lifecycle").notify_with_custom_event_id(iox2.EventId.new(SCHEMA["lifecycle_event_ids"][role]))
+
+    def control(self) -> "ControlClient":
+        return ControlClient(self)
+
+
+def connect(cid: str, timeout: float = 60.0, name: str = "python-peer") -> Constellation:
+    """Waits for constellation ``cid`` to be up and attaches to it."""
+    return Constellation(cid, timeout, name)
+
+
+_CONTROL_DOMAIN = b"cotbus/control/v1"
+HOPS = {"cot": 0, "instruction": 1}
+
+
+class ControlClient:
+    """Gets and sets the interceptor's policies, as ``cotbus policy`` does: a Set is signed with
+    the constellation's control key (read from its private state folder) and dated, so the
+    interceptor takes it once."""
+
+    def __init__(self, con: Constellation):
+        svc = _service("interceptor/control", "request_response")
+        q = svc["qos"]
+        builder = (
+            con.node.service_builder(con.name("interceptor/control"))
+            .request_response(msg.ControlRequest, msg.ControlResponse)
+            .max_clients(q["max_clients"])
+            .max_servers(q["max_servers"])
+            .max_nodes(q["max_nodes"])
+            .max_active_requests_per_client(q["max_active_requests_per_client"])
+            .max_response_buffer_size(q["max_response_buffer_size"])
+            .max_loaned_requests(q["max_loaned_requests"])
+            .max_borrowed_responses_per_pending_response(q["max_borrowed_responses_per_pending_response"])
+            .enable_safe_overflow_for_requests(q["safe_overflow_for_requests"])
+            .enable_safe_overflow_for_responses(q["safe_overflow_for_responses"])
+        )
+        self._client = con.open("interceptor/control", builder).client_builder().create()
+        self._notifier = con.notifier("interceptor/control")
+        self._reply = con.listener("interceptor/control/reply")
+        self._id = con.id
+        key_file = state_dir(con.id) / "control.key"
+        self._key = key_file.read_bytes() if key_file.exists() else None
+
+    def _call(self, req, timeout: float):
+        req.schema_version = msg.SCHEMA_VERSION
+        if self._key is not None:
+            req.mac[:] = bytes(32)
+            tag = hmac.new(self._key, _CONTROL_DOMAIN + bytes(req), hashlib.sha256).digest()
+            req.mac[:] = tag
+        pending = self._client.send_copy(req)
+        self._notifier.notify()
+        deadline = time.monotonic() + timeout
+        while True:
+            response = pending.receive()
+            if response is not None:
+                return response.payload().contents.copy()
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise CotbusError(f"the interceptor did not answer within {timeout} s")
+            self._reply.timed_wait(iox2.Duration.from_secs_f64(min(left, 0.1)))
+
+    def get(self, timeout: float = 5.0) -> dict:
+        """The active policies, as the interceptor reports them."""
+        req = msg.ControlRequest(op=0, hop=HOPS["cot"])
+        r = self._call(req, timeout)
+        return json.loads(r.text)
+
+    def set(self, spec: str, hop: str = "cot", timeout: float = 5.0) -> int:
+        """Replaces the policy of ``hop`` (a name, short form or JSON spec); returns the new
+        generation. A refused spec raises CotbusError with the interceptor's reason."""
+        raw = spec.encode()
+        if len(raw) >= msg.CONTROL_TEXT_LEN:
+            raise CotbusError(f"policy spec of {len(raw)} bytes, over the limit of {msg.CONTROL_TEXT_LEN - 1}")
+        req = msg.ControlRequest(op=1, hop=HOPS[hop], issued_ns=time.time_ns())
+        req.spec[: len(raw)] = raw
+        r = self._call(req, timeout)
+        if r.status != 0:
+            raise CotbusError(f"policy {spec!r} refused: {r.text}")
+        # As `cotbus policy set` does: the interceptor's report of both hops becomes the desired
+        # state, so an interceptor the supervisor restarts comes back with this policy.
+        _write_atomically(state_dir(self._id) / "policies.json", json.dumps(json.loads(r.text), indent=2).encode())
+        return r.generation
+
+
+def _write_atomically(path: Path, data: bytes) -> None:
+    """A fresh 0600 file beside ``path`` (never through a link), renamed over it."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        os.unlink(tmp)
+    except FileNotFoundError:
+        pass
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC, 0o600)
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+    os.rename(tmp, path)
