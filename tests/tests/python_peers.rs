@@ -1,0 +1,105 @@
+//! Python peers on the bus: the `cotbus` package in `python/`, installed with pip into a fresh
+//! virtual environment, attaches to a running constellation. Its CoT logger sees every CoT the
+//! actor was delivered, in order, as many as the records count; its control client sets the
+//! interceptor's policy, and the episodes then run under it.
+
+use cotbus_e2e::{assert_clean, run_object_episodes, unique_id, Watchdog};
+use cotbus_supervisor::config::ConstellationConfig;
+use cotbus_supervisor::constellation::Constellation;
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// A fresh virtual environment with `pip install ./python` in it; returns its python.
+fn fresh_venv(dir: &Path) -> PathBuf {
+    let _ = std::fs::remove_dir_all(dir);
+    let status = Command::new("python3").args(["-m", "venv"]).arg(dir).status().expect("python3 runs");
+    assert!(status.success(), "python3 -m venv {} failed", dir.display());
+    let python = dir.join("bin/python");
+    let out = Command::new(&python)
+        .args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check"])
+        .arg(repo().join("python"))
+        .output()
+        .expect("pip runs");
+    assert!(out.status.success(), "pip install ./python failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    python
+}
+
+fn python(venv: &Path, args: &[&str]) -> Command {
+    let mut cmd = Command::new(venv);
+    cmd.args(args).current_dir(repo());
+    cmd
+}
+
+#[test]
+fn a_python_peer_sees_every_delivered_cot_and_sets_the_policy() {
+    let _w = Watchdog::arm("python peers", Duration::from_secs(500));
+    let venv_dir = std::env::temp_dir().join(format!("cotbus-pyenv-{}", std::process::id()));
+    let py = fresh_venv(&venv_dir);
+    let unit = python(&py, &["-m", "unittest", "discover", "-s", "python/tests"]).output().unwrap();
+    assert!(unit.status.success(), "the package's own tests failed:\n{}", String::from_utf8_lossy(&unit.stderr));
+
+    let cfg = ConstellationConfig {
+        id: unique_id("pypeer").as_str().to_string(),
+        actor: ipc_schema::ActorKind::Skill.into(),
+        ..ConstellationConfig::default()
+    };
+    let mut c = Constellation::start(&cfg).unwrap();
+    let id = c.id().clone();
+    let mut logger = python(&py, &["python/examples/cot_logger.py", "--id", id.as_str()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // The logger says on stderr when its ports are open; every CoT after that is its to see.
+    let mut stderr = BufReader::new(logger.stderr.take().unwrap());
+    let mut line = String::new();
+    stderr.read_line(&mut line).unwrap();
+    assert!(line.contains("attached"), "the logger did not attach: {line}");
+    let records = run_object_episodes(&mut c, "passthrough", 0..3, 1);
+    let delivered: u64 = records.iter().map(|r| r.delivered.cot.chunks as u64).sum();
+    assert!(records.iter().all(|r| r.attempts == 1), "an attempt was re-run: the counts would differ");
+    // SIGINT: the logger's WaitSet takes it as a termination request and it prints its summary.
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(logger.id() as i32), nix::sys::signal::Signal::SIGINT).unwrap();
+    let mut rest = String::new();
+    std::io::Read::read_to_string(&mut stderr, &mut rest).unwrap();
+    let out = logger.wait_with_output().unwrap();
+    assert!(out.status.success(), "the logger failed: {rest}");
+    let lines: Vec<serde_json::Value> =
+        String::from_utf8(out.stdout).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(lines.len() as u64, delivered, "CoTs the logger saw against the records' delivered counts");
+    let sequences: Vec<u64> = lines.iter().map(|l| l["sequence"].as_u64().unwrap()).collect();
+    assert!(sequences.windows(2).all(|w| w[1] == w[0] + 1), "a sequence gap: {sequences:?}");
+    assert!(rest.contains("\"sequence_gaps\": 0"), "{rest}");
+    assert!(lines.iter().all(|l| l["text"].as_str().unwrap().contains("The immediate goal is")));
+    assert!(lines.iter().all(|l| l["policy"] == "passthrough" && l["corrupted"] == false));
+
+    // The control client: a signed Set the interceptor takes, remembered as the desired policy.
+    let set = python(
+        &py,
+        &[
+            "-c",
+            &format!("import cotbus; c = cotbus.connect('{}').control(); print(c.set('entity_swap'))", id.as_str()),
+        ],
+    )
+    .output()
+    .unwrap();
+    assert!(set.status.success(), "{}", String::from_utf8_lossy(&set.stderr));
+    let desired = cotbus_supervisor::control::Policies::load(&id).unwrap();
+    assert_eq!(desired.cot.spec, "entity_swap");
+    let refused =
+        python(&py, &["-c", &format!("import cotbus; cotbus.connect('{}').control().set('no_such')", id.as_str())])
+            .output()
+            .unwrap();
+    assert!(!refused.status.success());
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("unknown policy \"no_such\""));
+
+    c.stop();
+    assert_clean(&id);
+    let _ = std::fs::remove_dir_all(&venv_dir);
+}
