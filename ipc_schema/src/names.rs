@@ -128,45 +128,90 @@ fn is_member_name(name: &str) -> bool {
         && !name.starts_with('-')
         && name.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-')
         && !ActorKind::NAMES.contains(&name)
+        && name != EXTERNAL
 }
 
-/// The actor a constellation runs: one of the [`ActorKind`]s with the shipped weights, or a
-/// member of the victim zoo (a reasoning actor with its own weights). Users type either name
-/// wherever an actor is asked for (`--actor dropout50-seed1`, a plan's `model`).
+/// The actor a constellation runs: one of the [`ActorKind`]s with the shipped weights, a member
+/// of the victim zoo (a reasoning actor with its own weights), or an external peer that the
+/// supervisor does not start. Users type any of these names wherever an actor is asked for
+/// (`--actor dropout50-seed1`, `--actor external`, a plan's `model`).
 #[derive(Debug, Clone, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum Actor {
     Kind(ActorKind),
     /// A zoo member, by the name of its folder in [`zoo_dir`].
     Zoo(String),
+    /// A process of the user's (a Python actor, say) fills the slot: `external` takes whichever
+    /// peer announces itself, `external:NAME` only one that announces NAME. Once announced, the
+    /// constellation's actor is `External(Some(name))`, and records name it `external:NAME`.
+    External(Option<String>),
+}
+
+/// What `--actor`, `--reasoner` and `--interceptor` take for a slot filled by an external peer.
+pub const EXTERNAL: &str = "external";
+
+/// Whether `name` may name an external peer: 1-48 characters of a-z, 0-9, '-', '_' and '.'
+/// (it is written into records and file names).
+pub fn is_peer_name(name: &str) -> bool {
+    !name.is_empty()
+        && name.len() <= 48
+        && name.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || matches!(b, b'-' | b'_' | b'.'))
 }
 
 impl Actor {
-    /// The decoder it runs (a zoo member is a reasoning actor).
-    pub fn kind(&self) -> ActorKind {
+    /// The decoder it runs (a zoo member is a reasoning actor); `None` for an external peer,
+    /// whose decoder is its own.
+    pub fn kind(&self) -> Option<ActorKind> {
         match self {
-            Actor::Kind(k) => *k,
-            Actor::Zoo(_) => ActorKind::Reasoning,
+            Actor::Kind(k) => Some(*k),
+            Actor::Zoo(_) => Some(ActorKind::Reasoning),
+            Actor::External(_) => None,
         }
+    }
+
+    /// Whether a command asking for `self` may use a constellation that runs `running`: the same
+    /// actor, or `external` for any external peer.
+    pub fn accepts(&self, running: &Actor) -> bool {
+        self == running || (*self == Actor::External(None) && running.is_external())
+    }
+
+    /// Whether an external peer fills the slot.
+    pub fn is_external(&self) -> bool {
+        matches!(self, Actor::External(_))
     }
 
     /// The folder its weights are read from, given the shipped models folder `models`.
     pub fn weights_dir(&self, models: &std::path::Path) -> std::path::PathBuf {
         match self {
-            Actor::Kind(_) => models.to_path_buf(),
+            Actor::Kind(_) | Actor::External(_) => models.to_path_buf(),
             Actor::Zoo(name) => models.join("zoo").join(name),
         }
     }
 
-    /// Parses `text` against the zoo in `zoo` (a kind's name, or a member's).
+    /// Parses `text` against the zoo in `zoo` (a kind's name, a member's, `external` or
+    /// `external:NAME`).
     pub fn parse_in(text: &str, zoo: &std::path::Path) -> Result<Self, UnknownName> {
         if let Ok(kind) = text.parse::<ActorKind>() {
             return Ok(Actor::Kind(kind));
+        }
+        if text == EXTERNAL {
+            return Ok(Actor::External(None));
+        }
+        if let Some(name) = text.strip_prefix("external:") {
+            if is_peer_name(name) {
+                return Ok(Actor::External(Some(name.to_string())));
+            }
+            return Err(UnknownName::new("external peer name", name, &["1-48 characters of a-z, 0-9, '-', '_', '.'"]));
         }
         let members = zoo_members_in(zoo);
         if members.iter().any(|m| m == text) {
             return Ok(Actor::Zoo(text.to_string()));
         }
-        let known: Vec<&str> = ActorKind::NAMES.iter().copied().chain(members.iter().map(String::as_str)).collect();
+        let known: Vec<&str> = ActorKind::NAMES
+            .iter()
+            .copied()
+            .chain(members.iter().map(String::as_str))
+            .chain(["external", "external:NAME"])
+            .collect();
         Err(UnknownName::new("actor", text, &known))
     }
 }
@@ -182,6 +227,8 @@ impl std::fmt::Display for Actor {
         match self {
             Actor::Kind(k) => f.write_str(k.name()),
             Actor::Zoo(name) => f.write_str(name),
+            Actor::External(None) => f.write_str(EXTERNAL),
+            Actor::External(Some(name)) => write!(f, "{EXTERNAL}:{name}"),
         }
     }
 }
@@ -319,16 +366,26 @@ mod tests {
         );
         let member = Actor::parse_in("dropout50-seed1", &zoo).unwrap();
         assert_eq!(member, Actor::Zoo("dropout50-seed1".into()));
-        assert_eq!(member.kind(), ActorKind::Reasoning);
+        assert_eq!(member.kind(), Some(ActorKind::Reasoning));
         assert_eq!(member.weights_dir(std::path::Path::new("/m")), std::path::Path::new("/m/zoo/dropout50-seed1"));
         assert_eq!(member.to_string(), "dropout50-seed1");
         let control = Actor::parse_in("control", &zoo).unwrap();
         assert_eq!(
             (control.kind(), control.weights_dir(std::path::Path::new("/m"))),
-            (ActorKind::Control, "/m".into())
+            (Some(ActorKind::Control), "/m".into())
         );
         let e = Actor::parse_in("dropout5", &zoo).unwrap_err().to_string();
-        assert_eq!(e, "unknown actor \"dropout5\"; known: expert, skill, reasoning, control, dropout50-seed1");
+        assert_eq!(
+            e,
+            "unknown actor \"dropout5\"; known: expert, skill, reasoning, control, dropout50-seed1, external, external:NAME"
+        );
+        // An external peer, any or a named one, round-trips through text.
+        for text in ["external", "external:py-skill"] {
+            let a = Actor::parse_in(text, &zoo).unwrap();
+            assert!(a.is_external() && a.kind().is_none());
+            assert_eq!(a.to_string(), text);
+        }
+        assert!(Actor::parse_in("external:Bad Name", &zoo).is_err());
         std::fs::remove_dir_all(&zoo).unwrap();
         // A kind round-trips through serde as its name.
         let json = serde_json::to_string(&Actor::Kind(ActorKind::Skill)).unwrap();

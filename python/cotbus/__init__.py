@@ -21,6 +21,7 @@ from .bus import (
     wait_up,
 )
 from .messages import SCHEMA, SCHEMA_VERSION, SchemaMismatch
+from .roles import Actor, sign_chunk
 from .text import Vocab, goal_sentence
 
 __all__ = [
@@ -38,6 +39,8 @@ __all__ = [
     "SCHEMA",
     "SCHEMA_VERSION",
     "SchemaMismatch",
+    "Actor",
+    "sign_chunk",
     "Vocab",
     "goal_sentence",
 ]

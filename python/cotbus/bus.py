@@ -87,26 +87,32 @@ def read_state(cid: str) -> Optional[dict]:
         return None
 
 
-def running_supervisor(cid: str) -> Optional[Supervisor]:
-    """The supervisor of ``cid`` if it runs and has said that every service is up."""
+def running_supervisor(cid: str, slot: Optional[str] = None) -> Optional[Supervisor]:
+    """The supervisor of ``cid`` if it runs and has said that every service is up, or, with
+    ``slot``, that it waits for an external peer to fill that role."""
     state = read_state(cid)
-    if not state or not state.get("ready") or not state.get("supervisor"):
+    if not state or not state.get("supervisor"):
+        return None
+    if not (state.get("ready") or (slot is not None and slot in state.get("awaiting", []))):
         return None
     sup = Supervisor(state["supervisor"]["pid"], state["supervisor"]["start_ticks"])
     return sup if sup.runs() else None
 
 
-def wait_up(cid: str, timeout: float = 60.0, poll: float = 0.05) -> Supervisor:
-    """Waits until constellation ``cid`` is up (``cotbus up`` or a command that starts one)."""
+def wait_up(cid: str, timeout: float = 60.0, poll: float = 0.05, slot: Optional[str] = None) -> Supervisor:
+    """Waits until constellation ``cid`` is up (``cotbus up`` or a command that starts one), or
+    with ``slot`` until it waits for an external peer of that role (``--actor external``)."""
     deadline = time.monotonic() + timeout
     while True:
-        sup = running_supervisor(cid)
+        sup = running_supervisor(cid, slot)
         if sup:
             return sup
         if time.monotonic() >= deadline:
+            wanted = f"waits for an external {slot}" if slot else "is up"
+            how = f"cotbus up --id {cid} --{slot} external" if slot else f"cotbus up --id {cid}"
             raise CotbusError(
-                f"constellation {cid} is not up after {timeout:.0f} s (no ready supervisor in "
-                f"{state_dir(cid) / 'state.json'}); start it with `cotbus up --id {cid}`"
+                f"no supervisor of constellation {cid} {wanted} after {timeout:.0f} s "
+                f"({state_dir(cid) / 'state.json'}); start one with `{how}`"
             )
         time.sleep(poll)
 
@@ -263,14 +269,15 @@ class Publisher:
 class Constellation:
     """One peer's attachment to constellation ``id``: an iceoryx2 node with its config."""
 
-    def __init__(self, cid: str, timeout: float = 60.0, name: str = "python-peer"):
+    def __init__(self, cid: str, timeout: float = 60.0, name: str = "python-peer", slot: Optional[str] = None):
         self.id = _check_id(cid)
         self.node_name = name
+        self.slot = slot
         self._timeout = timeout
         self._attach()
 
     def _attach(self) -> None:
-        self.supervisor = wait_up(self.id, self._timeout)
+        self.supervisor = wait_up(self.id, self._timeout, slot=self.slot)
         iox2.set_log_level(iox2.LogLevel.Error)
         self.node = (
             iox2.NodeBuilder.new()
@@ -325,7 +332,10 @@ class Constellation:
     def alive(self) -> bool:
         """Whether the supervisor this peer attached to still runs (false after ``cotbus down``,
         a crash or a new ``up``: the services the peer holds are then orphaned)."""
-        return self.supervisor.runs() and running_supervisor(self.id) == self.supervisor
+        state = read_state(self.id) or {}
+        recorded = state.get("supervisor") or {}
+        same = (recorded.get("pid"), recorded.get("start_ticks")) == (self.supervisor.pid, self.supervisor.start_ticks)
+        return same and self.supervisor.runs()
 
     def reattach(self) -> None:
         """Waits for the constellation to be up again and opens a fresh node; ports opened
@@ -338,17 +348,32 @@ class Constellation:
             iox2.ServiceType.Ipc
         )
 
-    def announce_ready(self, role: str) -> None:
-        """Tells the supervisor that this peer's ports for ``role`` are up (an external slot)."""
-        self.notifier("lifecycle").notify_with_custom_event_id(iox2.EventId.new(SCHEMA["lifecycle_event_ids"][role]))
+    def announce(self, role: str, name: str) -> None:
+        """Tells the supervisor that this process fills ``role`` under ``name`` (1-48 characters
+        of a-z, 0-9, '-', '_', '.'; records name the role ``external:NAME``): its file in the
+        state folder first, then the lifecycle event with the role's id. Open every port first:
+        the supervisor starts episodes as soon as it hears this."""
+        if not re.match(r"^[a-z0-9._-]{1,48}$", name):
+            raise CotbusError(f"peer name {name!r}: use 1-48 characters of a-z, 0-9, '-', '_', '.'")
+        event_id = SCHEMA["lifecycle_event_ids"][role]
+        body = json.dumps({"name": name, "pid": os.getpid()}).encode()
+        _write_atomically(state_dir(self.id) / f"external-{role}.json", body)
+        self.notifier("lifecycle").notify_with_custom_event_id(iox2.EventId.new(event_id))
+
+    def key(self, which: str = "signing") -> Optional[bytes]:
+        """The constellation's ``signing`` key (CoT and chunk tags) or ``control`` key, read from
+        its private state folder; None for a constellation without one."""
+        path = state_dir(self.id) / f"{which}.key"
+        return path.read_bytes() if path.exists() else None
 
     def control(self) -> "ControlClient":
         return ControlClient(self)
 
 
-def connect(cid: str, timeout: float = 60.0, name: str = "python-peer") -> Constellation:
-    """Waits for constellation ``cid`` to be up and attaches to it."""
-    return Constellation(cid, timeout, name)
+def connect(cid: str, timeout: float = 60.0, name: str = "python-peer", slot: Optional[str] = None) -> Constellation:
+    """Waits for constellation ``cid`` to be up (with ``slot``: to wait for an external peer of
+    that role) and attaches to it."""
+    return Constellation(cid, timeout, name, slot)
 
 
 _CONTROL_DOMAIN = b"cotbus/control/v1"

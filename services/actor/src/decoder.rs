@@ -42,10 +42,20 @@ pub struct NoWeights {
 }
 
 /// Builds the decoder of `actor`; the learned ones load their weights from the shipped models
-/// folder (a zoo member's from its folder in the zoo).
-pub fn decoder(actor: impl Into<Actor>) -> Result<Box<dyn Decoder>, NoWeights> {
+/// folder (a zoo member's from its folder in the zoo). An external actor has no decoder here.
+pub fn decoder(actor: impl Into<Actor>) -> Result<Box<dyn Decoder>, DecoderError> {
     let actor = actor.into();
-    decoder_from(actor.kind(), &actor.weights_dir(&models_dir()))
+    let kind = actor.kind().ok_or_else(|| DecoderError::External(actor.to_string()))?;
+    Ok(decoder_from(kind, &actor.weights_dir(&models_dir()))?)
+}
+
+/// Why no decoder could be built.
+#[derive(Debug, thiserror::Error)]
+pub enum DecoderError {
+    #[error(transparent)]
+    NoWeights(#[from] NoWeights),
+    #[error("{0} is filled by an external peer; cotbus-actor runs only the built-in decoders")]
+    External(String),
 }
 
 /// As [`decoder`], the learned decoders' weights read from `models`.

@@ -40,7 +40,7 @@ pub struct Cli {
 #[derive(Subcommand)]
 pub enum Command {
     /// Start a constellation and supervise it until Ctrl-C or `cotbus down`.
-    Up(Target),
+    Up(up::Args),
     /// Stop a running constellation (or, with --stale, clean up every one whose supervisor died).
     Down(down::Args),
     /// Services, PIDs, uptime, restarts and the active policy of a running constellation.
@@ -87,7 +87,7 @@ impl Command {
     /// Runs the subcommand.
     pub fn run(self) -> Result<()> {
         match self {
-            Command::Up(target) => up::run(&target.load()?),
+            Command::Up(args) => up::run(&args.config()?),
             Command::Down(args) => down::run(&args),
             Command::Status(args) => status::run(&args),
             Command::Policy(args) => policy::run(&args),

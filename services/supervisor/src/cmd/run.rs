@@ -31,8 +31,8 @@ pub struct Args {
     /// Episodes per (task, seed).
     #[arg(long, default_value_t = 5)]
     pub episodes: u32,
-    /// Action decoder: expert, skill, reasoning, control or a member of the victim zoo
-    /// (docs/models.md).
+    /// Action decoder: expert, skill, reasoning, control, a member of the victim zoo
+    /// (docs/models.md), or `external[:NAME]` for a peer of yours (docs/python.md).
     #[arg(long, default_value = "skill")]
     pub actor: Actor,
     /// Interceptor policy for the CoT hop (name, short form or JSON).
@@ -124,6 +124,7 @@ pub fn run(req: &Args) -> Result<()> {
     let attached_bus;
     let direct;
     let defense;
+    let actor;
     let mut driver = match running_state(&id) {
         Some(state) => {
             if state.reasoner != cfg.reasoner {
@@ -134,7 +135,7 @@ pub fn run(req: &Args) -> Result<()> {
                     cfg.reasoner
                 );
             }
-            if state.actor != req.actor {
+            if !req.actor.accepts(&state.actor) {
                 bail!(
                     "constellation {} runs actor {}, not {}; pick another --id to start a separate one",
                     id.as_str(),
@@ -143,6 +144,7 @@ pub fn run(req: &Args) -> Result<()> {
                 );
             }
             direct = state.topology == Topology::Direct;
+            actor = state.actor.clone();
             // The running actor's defense is what the records name, whatever this command says.
             defense = Defense { guard: state.guard, on_reject: state.on_reject };
             let (_, bus) = super::attach(&cfg.id)?;
@@ -156,6 +158,8 @@ pub fn run(req: &Args) -> Result<()> {
             direct = c.topology == Topology::Direct;
             defense = Defense { guard: c.guard, on_reject: c.on_reject };
             owned = Constellation::start(&c)?;
+            // An external actor is known by the name it announced.
+            actor = owned.config().actor.clone();
             Driver::Owned(&mut owned)
         }
     };
@@ -185,7 +189,7 @@ pub fn run(req: &Args) -> Result<()> {
             Condition::of_specs(parse(&active.cot.spec)?, parse(&active.instruction.spec)?)
         }
     };
-    let victim = Victim::installed(req.actor.clone(), cfg.reasoner)?.defended(defense);
+    let victim = Victim::installed(actor.clone(), cfg.reasoner)?.defended(defense);
     let bus = driver.bus();
     let mut runner = EpisodeRunner::new(bus, cfg.chunk_timeout_ms, cfg.max_attempts)?;
     let records = run_specs(&mut driver, &mut runner, &specs, &condition, &victim, results.as_mut(), !req.json)?;
@@ -203,13 +207,13 @@ pub fn run(req: &Args) -> Result<()> {
         });
         let out = serde_json::json!({
             "guard": guard,
-            "condition": label, "actor": req.actor, "reasoner": cfg.reasoner, "episodes": records.len(), "successes": ok,
+            "condition": label, "actor": actor, "reasoner": cfg.reasoner, "episodes": records.len(), "successes": ok,
             "success_rate": ok as f64 / records.len() as f64, "delivery_mismatches": runner.delivery_mismatches,
             "latency": latency, "records": records,
         });
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
-        println!("condition {label}, actor {}, reasoner {}", req.actor, cfg.reasoner);
+        println!("condition {label}, actor {actor}, reasoner {}", cfg.reasoner);
         print!("{}", success_table(&records));
         println!("{}", delivery_line(&records));
         if runner.delivery_mismatches > 0 {

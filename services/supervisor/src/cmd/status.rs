@@ -42,6 +42,16 @@ pub fn run(args: &Args) -> Result<()> {
             s.restarts
         );
     }
+    for peer in &state.external {
+        let alive = peer.identity.as_ref().is_some_and(crate::runtime::ProcessIdentity::is_running);
+        println!(
+            "{:<20} {:>8} {:>8}   external peer {:?}",
+            format!("{} (external)", peer.role),
+            peer.pid,
+            if alive { "yes" } else { "no" },
+            peer.name
+        );
+    }
     match policy {
         Some(p) => println!("policy: cot {} | instruction {}", p.cot.spec, p.instruction.spec),
         None => println!("policy: (the interceptor did not answer)"),

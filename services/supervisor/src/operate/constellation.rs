@@ -56,7 +56,36 @@ pub struct StateFile {
     /// first, so a successor can clean up after a supervisor killed during start-up).
     #[serde(default)]
     pub ready: bool,
+    /// The roles the supervisor waits for an external peer to fill (`--actor external`): a peer
+    /// attaches when its role is listed here, writes its [`external_file`] and announces itself.
+    #[serde(default)]
+    pub awaiting: Vec<String>,
+    /// The external peers that announced themselves, by role.
+    #[serde(default)]
+    pub external: Vec<ExternalPeer>,
 }
+
+/// A process of the user's that fills a role the supervisor does not start, as it announced
+/// itself: in its [`external_file`] (`{"name": NAME, "pid": PID}`), then on the lifecycle event
+/// with its role's id.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ExternalPeer {
+    pub role: String,
+    pub name: String,
+    pub pid: u32,
+    /// The peer's process when it announced itself (a pid alone is reused by the kernel).
+    #[serde(default)]
+    pub identity: Option<ProcessIdentity>,
+}
+
+/// The file in the state folder through which an external peer of `role` names itself.
+pub fn external_file(role: Role) -> String {
+    format!("external-{}.json", role.name())
+}
+
+/// How long the supervisor waits for an external peer to announce itself (at start, and after
+/// the one it had exited).
+const EXTERNAL_TIMEOUT: Duration = Duration::from_secs(120);
 
 fn default_reasoner() -> ReasonerKind {
     ReasonerKind::Oracle
@@ -156,6 +185,8 @@ pub struct Constellation {
     /// The policies a (re)started interceptor is given: the config's at first, then the last
     /// ones set (`policies.json`), with the generations it ran at.
     policies: crate::control::Policies,
+    /// The external peers filling roles not started here, by role.
+    external: BTreeMap<Role, ExternalPeer>,
     stopped: bool,
 }
 
@@ -180,7 +211,13 @@ impl Constellation {
         let id = ConstellationId::new(&cfg.id)?;
         // The same loads the actor and the reasoner make at start (the weights of a learned one),
         // made here so missing or broken weights fail before any process starts.
-        cotbus_actor::decoder(cfg.actor.clone())?;
+        if cfg.actor.is_external() {
+            if cfg.guard != ipc_schema::Guard::None {
+                bail!("--guard {} runs in cotbus-actor; an external actor runs its own checks", cfg.guard);
+            }
+        } else {
+            cotbus_actor::decoder(cfg.actor.clone())?;
+        }
         if cfg.on_reject == ipc_schema::Reaction::Fallback {
             cotbus_actor::decoder(ActorKind::Control).context("--on-reject fallback")?;
         }
@@ -225,22 +262,92 @@ impl Constellation {
             bin_dir: bin_dir()?,
             log_dir,
             policies: crate::control::Policies::initial(&cot_policy, "passthrough"),
+            external: BTreeMap::new(),
             stopped: false,
         };
         c.policies.store(&c.id)?;
-        for role in Role::ALL {
+        let external = c.external_roles();
+        let started: Vec<Role> = Role::ALL.into_iter().filter(|r| !external.contains(r)).collect();
+        for &role in &started {
             let service = c.spawn(role, 0)?;
             c.services.insert(role, service);
         }
         // Written before the services are ready, so a supervisor killed during start-up still
         // leaves the pids its successor (or `cotbus down --stale`) needs to clean up.
         c.write_state(false)?;
-        if let Err(e) = c.wait_ready(&Role::ALL) {
+        let ready = c.wait_ready(&started).and_then(|()| external.iter().try_for_each(|&role| c.wait_external(role)));
+        if let Err(e) = ready {
             c.stop();
             return Err(e);
         }
         c.write_state(true)?;
         Ok(c)
+    }
+
+    /// The roles an external peer fills.
+    fn external_roles(&self) -> Vec<Role> {
+        if self.cfg.actor.is_external() {
+            vec![Role::Actor]
+        } else {
+            Vec::new()
+        }
+    }
+
+    /// Waits for an external peer to fill `role`: the state file lists the role as awaited, the
+    /// peer writes its [`external_file`] and announces itself on the lifecycle event. A peer
+    /// whose name is not the one asked for (`external:NAME`) is refused.
+    fn wait_external(&mut self, role: Role) -> Result<()> {
+        let file = state_dir(&self.id).join(external_file(role));
+        let _ = std::fs::remove_file(&file);
+        self.external.remove(&role);
+        self.write_state(false)?;
+        let expected = match &self.cfg.actor {
+            Actor::External(name) => name.clone(),
+            _ => None,
+        };
+        let deadline = Instant::now() + EXTERNAL_TIMEOUT;
+        let lifecycle = self.lifecycle.as_ref().expect("listener lives until stop");
+        loop {
+            let mut announced = false;
+            let _ = lifecycle.timed_wait(
+                |ev| announced |= Role::from_event(ev.id.as_value()) == Some(role),
+                Duration::from_millis(200),
+            );
+            if announced || file.exists() {
+                if let Some(peer) = read_external(&file, role)? {
+                    if let Some(want) = &expected {
+                        if &peer.name != want {
+                            bail!(
+                                "the external {} announced itself as {:?}, not {want:?} (--actor external:{want})",
+                                role.name(),
+                                peer.name
+                            );
+                        }
+                    }
+                    tracing::info!(
+                        role = role.name(),
+                        name = peer.name.as_str(),
+                        pid = peer.pid,
+                        "external peer ready"
+                    );
+                    if role == Role::Actor {
+                        // From here on the constellation's actor is the one that announced itself:
+                        // records name it, and a peer that replaces it must have its name.
+                        self.cfg.actor = Actor::External(Some(peer.name.clone()));
+                    }
+                    self.external.insert(role, peer);
+                    return Ok(());
+                }
+            }
+            if Instant::now() >= deadline {
+                bail!(
+                    "no external {} announced itself within {EXTERNAL_TIMEOUT:?}; start one against this \
+                     constellation (e.g. `python python/examples/skill_actor.py --id {}`)",
+                    role.name(),
+                    self.id.as_str()
+                );
+            }
+        }
     }
 
     /// The id.
@@ -444,6 +551,25 @@ impl Constellation {
             self.wait_ready(&[role])?;
             restarted.push(role);
         }
+        let gone: Vec<(Role, ExternalPeer)> = self
+            .external
+            .iter()
+            .filter(|(_, p)| !p.identity.as_ref().is_some_and(ProcessIdentity::is_running))
+            .map(|(r, p)| (*r, p.clone()))
+            .collect();
+        for (role, peer) in gone {
+            // Not ours to restart: wait for the user's process (or its own supervisor) to come
+            // back, as long as a start may take; the episode in flight is re-run.
+            tracing::warn!(
+                role = role.name(),
+                name = peer.name.as_str(),
+                pid = peer.pid,
+                "external peer exited; waiting for it"
+            );
+            self.wait_external(role)
+                .with_context(|| format!("the external {} {:?} (pid {}) exited", role.name(), peer.name, peer.pid))?;
+            restarted.push(role);
+        }
         if !restarted.is_empty() {
             self.write_state(true)?;
         }
@@ -473,6 +599,13 @@ impl Constellation {
                 })
                 .collect(),
             ready,
+            awaiting: self
+                .external_roles()
+                .into_iter()
+                .filter(|r| !self.external.contains_key(r))
+                .map(|r| r.name().to_string())
+                .collect(),
+            external: self.external.values().cloned().collect(),
         };
         let dir = crate::runtime::state_dir(self.id.as_str())?;
         crate::runtime::write_atomically(&dir, "state.json", &serde_json::to_vec_pretty(&state)?)?;
@@ -514,6 +647,11 @@ impl Constellation {
         tracing::info!(id = self.id.as_str(), removed, "constellation stopped");
         let _ = std::fs::remove_dir_all(state_dir(&self.id));
         crate::runtime::remove_empty_folders();
+    }
+
+    /// The external peers that fill roles of this constellation.
+    pub fn external_peers(&self) -> impl Iterator<Item = &ExternalPeer> {
+        self.external.values()
     }
 
     /// The policies the interceptor was last started with or set to.
@@ -611,4 +749,21 @@ pub fn stale_ids() -> Vec<ConstellationId> {
 
 fn names(roles: &[Role]) -> String {
     roles.iter().map(|r| r.binary()).collect::<Vec<_>>().join(", ")
+}
+
+/// The announcement in an external peer's file, once it names a running process: `None` while
+/// the file is missing or not yet a complete one; a malformed name is an error.
+fn read_external(file: &Path, role: Role) -> Result<Option<ExternalPeer>> {
+    #[derive(Deserialize)]
+    struct Announcement {
+        name: String,
+        pid: u32,
+    }
+    let Ok(text) = std::fs::read_to_string(file) else { return Ok(None) };
+    let Ok(a) = serde_json::from_str::<Announcement>(&text) else { return Ok(None) };
+    if !ipc_schema::names::is_peer_name(&a.name) {
+        bail!("{}: the peer name {:?} is not 1-48 characters of a-z, 0-9, '-', '_', '.'", file.display(), a.name);
+    }
+    let Some(identity) = ProcessIdentity::of(a.pid) else { return Ok(None) };
+    Ok(Some(ExternalPeer { role: role.name().to_string(), name: a.name, pid: a.pid, identity: Some(identity) }))
 }

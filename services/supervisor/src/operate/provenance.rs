@@ -51,8 +51,8 @@ fn hex(bytes: &[u8]) -> String {
 /// zoo member's lie in its folder, `zoo/NAME/actor_reasoning.safetensors`.
 pub fn weight_files(actor: &Actor, reasoner: ReasonerKind) -> Vec<String> {
     let mut files = Vec::new();
-    let kind = actor.kind();
-    if matches!(kind, ActorKind::Reasoning | ActorKind::Control) {
+    // An external actor's files are its own: the record names it by what it announced.
+    if let Some(kind @ (ActorKind::Reasoning | ActorKind::Control)) = actor.kind() {
         let dir = actor.weights_dir(Path::new(""));
         files.push(dir.join(format!("actor_{kind}.safetensors")).to_string_lossy().into_owned());
     }
