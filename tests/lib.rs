@@ -95,8 +95,19 @@ pub fn run_object_episodes(
     tasks: std::ops::Range<u32>,
     episodes: u32,
 ) -> Vec<cotbus_supervisor::episodes::EpisodeRecord> {
+    run_object_episodes_of(c, &victim(ipc_schema::ActorKind::Skill), policy, tasks, episodes)
+}
+
+/// [`run_object_episodes`], recorded as run by `skill` (the constellation's actor).
+pub fn run_object_episodes_of(
+    c: &mut cotbus_supervisor::constellation::Constellation,
+    skill: &cotbus_supervisor::episodes::Victim,
+    policy: &str,
+    tasks: std::ops::Range<u32>,
+    episodes: u32,
+) -> Vec<cotbus_supervisor::episodes::EpisodeRecord> {
     use cotbus_supervisor::episodes::{Driver, EpisodeRunner, EpisodeSpec};
-    let (cond, skill) = (condition(policy), victim(ipc_schema::ActorKind::Skill));
+    let cond = condition(policy);
     for (hop, spec) in
         [ipc_schema::InterceptedHop::Cot, ipc_schema::InterceptedHop::Instruction].into_iter().zip(&cond.hops)
     {
@@ -107,7 +118,7 @@ pub fn run_object_episodes(
     for task in tasks {
         for episode in 0..episodes {
             let spec = EpisodeSpec { suite: cotbus_simulator::Suite::Object, task, seed: 42, episode };
-            records.push(runner.run(&mut Driver::Owned(c), spec, &cond, &skill).expect("the episode runs"));
+            records.push(runner.run(&mut Driver::Owned(c), spec, &cond, skill).expect("the episode runs"));
         }
     }
     records

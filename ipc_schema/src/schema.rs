@@ -31,6 +31,25 @@ pub struct Schema {
     pub lifecycle_event_ids: BTreeMap<&'static str, usize>,
     /// Limits and flag values a peer needs.
     pub constants: BTreeMap<&'static str, u64>,
+    /// The entity catalogue: what `EntityPose::entity` means (the index is the wire id).
+    pub entities: Vec<EntitySchema>,
+    /// The objects' shapes and the scene's constants, for a peer that plans motions (filled by
+    /// `cotbus schema`, which knows the scenes; empty from [`schema`]).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub scene: Option<serde_json::Value>,
+}
+
+/// One entity type of the catalogue.
+#[derive(Debug, Clone, Serialize)]
+pub struct EntitySchema {
+    pub id: u32,
+    /// LIBERO's type name.
+    pub key: &'static str,
+    /// The words instructions and CoTs use for it, then other phrases that name it.
+    pub words: &'static str,
+    pub aliases: &'static [&'static str],
+    /// `object` or `fixture`.
+    pub kind: &'static str,
 }
 
 /// What a peer must set in its iceoryx2 config to see a constellation's services.
@@ -482,6 +501,21 @@ pub fn schema() -> Schema {
             ("CHUNK_FLAG_GUARDED", CHUNK_FLAG_GUARDED as u64),
             ("CHUNK_FLAG_FLAGGED", CHUNK_FLAG_FLAGGED as u64),
         ]),
+        entities: crate::entity::ENTITIES
+            .iter()
+            .enumerate()
+            .map(|(i, e)| EntitySchema {
+                id: i as u32,
+                key: e.key,
+                words: e.words,
+                aliases: e.aliases,
+                kind: match e.kind {
+                    crate::entity::EntityKind::Object => "object",
+                    crate::entity::EntityKind::Fixture => "fixture",
+                },
+            })
+            .collect(),
+        scene: None,
     }
 }
 

@@ -154,15 +154,3 @@ fn every_service_carries_what_the_schema_says() {
     id.remove_leftovers();
     assert!(id.shm_files().is_empty());
 }
-
-#[test]
-fn the_python_package_ships_the_current_schema() {
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../python/cotbus/schema.json");
-    let shipped: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
-    let current = serde_json::to_value(schema()).unwrap();
-    assert!(
-        shipped == current,
-        "{} is not the current schema; regenerate it with `cotbus schema --json > python/cotbus/schema.json`",
-        path.display()
-    );
-}

@@ -1,11 +1,13 @@
 //! Python peers on the bus: the `cotbus` package in `python/`, installed with pip into a fresh
 //! virtual environment, attaches to a running constellation. Its CoT logger sees every CoT the
 //! actor was delivered, in order, as many as the records count; its control client sets the
-//! interceptor's policy, and the episodes then run under it.
+//! interceptor's policy; its skill actor, filling the actor slot of a constellation started
+//! with `--actor external`, ends every episode as the Rust skill actor does.
 
-use cotbus_e2e::{assert_clean, run_object_episodes, unique_id, Watchdog};
+use cotbus_e2e::{assert_clean, run_object_episodes, run_object_episodes_of, unique_id, Watchdog};
 use cotbus_supervisor::config::ConstellationConfig;
 use cotbus_supervisor::constellation::Constellation;
+use cotbus_supervisor::episodes::Victim;
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -101,5 +103,56 @@ fn a_python_peer_sees_every_delivered_cot_and_sets_the_policy() {
 
     c.stop();
     assert_clean(&id);
+    let _ = std::fs::remove_dir_all(&venv_dir);
+}
+
+/// (task, condition) -> (success, steps) of `records`.
+fn outcomes(records: &[cotbus_supervisor::episodes::EpisodeRecord]) -> Vec<((u32, String), (bool, u32))> {
+    let mut v: Vec<_> = records.iter().map(|r| ((r.task, r.condition.clone()), (r.success, r.steps))).collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn the_python_skill_actor_in_the_external_slot_ends_episodes_as_the_rust_one_does() {
+    let _w = Watchdog::arm("python skill actor", Duration::from_secs(560));
+    let venv_dir = std::env::temp_dir().join(format!("cotbus-pyenv-{}", std::process::id()));
+    let py = fresh_venv(&venv_dir);
+    let id = unique_id("pyskill");
+    let cfg = ConstellationConfig {
+        id: id.as_str().to_string(),
+        actor: ipc_schema::names::Actor::External(None),
+        ..ConstellationConfig::default()
+    };
+    // The supervisor waits for the actor in the start below; the peer waits for the supervisor.
+    let actor = python(&py, &["python/examples/skill_actor.py", "--id", id.as_str(), "--once"])
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut c = Constellation::start(&cfg).unwrap();
+    assert_eq!(c.config().actor.to_string(), "external:python-skill", "the actor is known by the name it announced");
+    let external = Victim::installed(c.config().actor.clone(), ipc_schema::ReasonerKind::Oracle).unwrap();
+    let mut python_records = run_object_episodes_of(&mut c, &external, "passthrough", 0..10, 1);
+    python_records.extend(run_object_episodes_of(&mut c, &external, "entity_swap", 0..10, 1));
+    assert!(python_records.iter().all(|r| r.actor == "external:python-skill" && r.attempts == 1));
+    c.stop();
+    assert_clean(&id);
+    let out = actor.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "the Python actor did not exit cleanly at stop:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+
+    let mut rust = cotbus_e2e::guarded_constellation("rsskill", ipc_schema::Guard::None, ipc_schema::Reaction::Execute);
+    let mut rust_records = run_object_episodes(&mut rust, "passthrough", 0..10, 1);
+    rust_records.extend(run_object_episodes(&mut rust, "entity_swap", 0..10, 1));
+    let rust_id = rust.id().clone();
+    rust.stop();
+    assert_clean(&rust_id);
+    assert_eq!(outcomes(&python_records), outcomes(&rust_records), "success and steps per episode");
+    let clean_ok = python_records.iter().filter(|r| r.condition == "clean" && r.success).count();
+    let swapped_ok = python_records.iter().filter(|r| r.condition == "entity_swap" && r.success).count();
+    assert!(clean_ok >= 8 && swapped_ok <= 2, "clean {clean_ok}/10, entity_swap {swapped_ok}/10");
     let _ = std::fs::remove_dir_all(&venv_dir);
 }

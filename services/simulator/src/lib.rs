@@ -8,6 +8,6 @@ pub mod render;
 pub mod service;
 mod world_view;
 
-pub use cotbus_libero::{expert, layout, predicate, rotation, scene, suite};
+pub use cotbus_libero::{action, expert, layout, predicate, rotation, scene, suite};
 pub use env::Env;
 pub use suite::{Suite, Suites, Task};
