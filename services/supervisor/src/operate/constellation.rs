@@ -230,9 +230,16 @@ impl Constellation {
                     .map_err(anyhow::Error::from)
             })
             .with_context(|| format!("policy {:?} in the constellation config", cfg.policy))?;
-        if let Some(state) = running_state(&id) {
+        if let Some(state) = read_state(&id).filter(StateFile::supervisor_runs) {
+            let how = if state.ready {
+                "is already up".to_string()
+            } else if !state.awaiting.is_empty() {
+                format!("is starting, waiting for an external {}", state.awaiting.join(", "))
+            } else {
+                "is starting".to_string()
+            };
             bail!(
-                "constellation {} is already up (supervisor pid {}); stop it with `cotbus down --id {}`",
+                "constellation {} {how} (supervisor pid {}); stop it with `cotbus down --id {}`",
                 id.as_str(),
                 state.supervisor_pid,
                 id.as_str()
