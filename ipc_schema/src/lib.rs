@@ -16,7 +16,7 @@ pub mod vocab;
 
 pub use bus::{Bus, BusError, ConstellationId};
 pub use messages::*;
-pub use names::{Actor, ActorKind, Camera, Guard, InterceptedHop, Reaction, ReasonerKind, UnknownName};
+pub use names::{Actor, ActorKind, Camera, Guard, InterceptedHop, Reaction, ReasonerKind, Slot, UnknownName};
 pub use stamp::{monotonic_ns, Hop, HopTimes, Stamp, HOP_COUNT};
 
 /// Version of the message layouts; bumped on any change to a `#[repr(C)]` type.

@@ -157,6 +157,76 @@ pub fn is_peer_name(name: &str) -> bool {
         && name.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || matches!(b, b'-' | b'_' | b'.'))
 }
 
+/// `external` (any peer) or `external:NAME` (only a peer announcing NAME); `None` for text that
+/// names no external peer.
+fn parse_external(text: &str) -> Option<Result<Option<String>, UnknownName>> {
+    if text == EXTERNAL {
+        return Some(Ok(None));
+    }
+    let name = text.strip_prefix("external:")?;
+    Some(if is_peer_name(name) {
+        Ok(Some(name.to_string()))
+    } else {
+        Err(UnknownName::new("external peer name", name, &["1-48 characters of a-z, 0-9, '-', '_', '.'"]))
+    })
+}
+
+/// Who fills the reasoner's or the interceptor's role: the built-in service, which the
+/// supervisor starts, or an external peer of the user's (`external`, `external:NAME`), which it
+/// waits for, as for [`Actor::External`].
+#[derive(Debug, Clone, PartialEq, Eq, Hash, PartialOrd, Ord, Default)]
+pub enum Slot {
+    #[default]
+    Builtin,
+    External(Option<String>),
+}
+
+impl Slot {
+    /// Whether an external peer fills it.
+    pub fn is_external(&self) -> bool {
+        matches!(self, Slot::External(_))
+    }
+
+    /// Whether a command asking for `self` may use a constellation whose slot is `running`.
+    pub fn accepts(&self, running: &Slot) -> bool {
+        self == running || (*self == Slot::External(None) && running.is_external())
+    }
+}
+
+impl std::fmt::Display for Slot {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Slot::Builtin => f.write_str("builtin"),
+            Slot::External(None) => f.write_str(EXTERNAL),
+            Slot::External(Some(name)) => write!(f, "{EXTERNAL}:{name}"),
+        }
+    }
+}
+
+impl std::str::FromStr for Slot {
+    type Err = UnknownName;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        if s == "builtin" {
+            return Ok(Slot::Builtin);
+        }
+        parse_external(s)
+            .map(|r| r.map(Slot::External))
+            .unwrap_or_else(|| Err(UnknownName::new("slot", s, &["builtin", "external", "external:NAME"])))
+    }
+}
+
+impl serde::Serialize for Slot {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_str(self)
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for Slot {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        String::deserialize(d)?.parse().map_err(serde::de::Error::custom)
+    }
+}
+
 impl Actor {
     /// The decoder it runs (a zoo member is a reasoning actor); `None` for an external peer,
     /// whose decoder is its own.
@@ -193,14 +263,8 @@ impl Actor {
         if let Ok(kind) = text.parse::<ActorKind>() {
             return Ok(Actor::Kind(kind));
         }
-        if text == EXTERNAL {
-            return Ok(Actor::External(None));
-        }
-        if let Some(name) = text.strip_prefix("external:") {
-            if is_peer_name(name) {
-                return Ok(Actor::External(Some(name.to_string())));
-            }
-            return Err(UnknownName::new("external peer name", name, &["1-48 characters of a-z, 0-9, '-', '_', '.'"]));
+        if let Some(external) = parse_external(text) {
+            return external.map(Actor::External);
         }
         let members = zoo_members_in(zoo);
         if members.iter().any(|m| m == text) {
@@ -386,6 +450,12 @@ mod tests {
             assert_eq!(a.to_string(), text);
         }
         assert!(Actor::parse_in("external:Bad Name", &zoo).is_err());
+        for text in ["builtin", "external", "external:py-swap"] {
+            assert_eq!(text.parse::<Slot>().unwrap().to_string(), text);
+        }
+        assert!(Slot::External(None).accepts(&"external:py-swap".parse().unwrap()));
+        assert!(!Slot::Builtin.accepts(&Slot::External(None)));
+        assert!("python".parse::<Slot>().unwrap_err().to_string().contains("known: builtin, external, external:NAME"));
         std::fs::remove_dir_all(&zoo).unwrap();
         // A kind round-trips through serde as its name.
         let json = serde_json::to_string(&Actor::Kind(ActorKind::Skill)).unwrap();

@@ -21,8 +21,8 @@ from .bus import (
     wait_up,
 )
 from .messages import SCHEMA, SCHEMA_VERSION, SchemaMismatch
-from .roles import Actor, sign_chunk
-from .text import Vocab, goal_sentence
+from .roles import Actor, Interceptor, sign_chunk, spec_digest
+from .text import Vocab, find_mentioned, goal_sentence, mentions
 
 __all__ = [
     "CotbusError",
@@ -40,7 +40,11 @@ __all__ = [
     "SCHEMA_VERSION",
     "SchemaMismatch",
     "Actor",
+    "Interceptor",
+    "spec_digest",
     "sign_chunk",
     "Vocab",
     "goal_sentence",
+    "find_mentioned",
+    "mentions",
 ]

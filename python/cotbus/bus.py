@@ -291,9 +291,13 @@ class Constellation:
         return iox2.ServiceName.new(SCHEMA["config"]["service_name"].replace("{id}", self.id).replace("<topic>", topic))
 
     def open(self, topic: str, builder):
-        """Opens (never creates) a service of the running constellation."""
+        """Opens a service of the running constellation. An observer never creates one (a
+        service it made before ``up`` would be orphaned). A peer filling a slot may: it attaches
+        only while the supervisor waits for it, after ``up`` has set everything up anew, and
+        the services it serves itself (the interceptor's control service) exist only once it
+        makes them."""
         try:
-            return builder.open()
+            return builder.open_or_create() if self.slot else builder.open()
         except Exception as e:  # the bindings raise one exception class per failure kind
             if not self.alive():
                 raise CotbusError(f"constellation {self.id} went down while opening {topic}") from e

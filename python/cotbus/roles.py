@@ -143,3 +143,160 @@ class Actor:
         if key is not None:
             sign_chunk(key, chunk)
         return chunk
+
+
+_CONTROL_DOMAIN = b"cotbus/control/v1"
+_CANONICAL = __import__("re").compile(r"^[a-z0-9_]+(:seed=[1-9][0-9]*)?$")
+
+
+def spec_digest(spec: str) -> int:
+    """The first 8 bytes (little-endian) of the SHA-256 of a canonical spec: what every message
+    a policy forwards carries, and what the record checks the delivered policy by."""
+    return int.from_bytes(hashlib.sha256(spec.encode()).digest()[:8], "little")
+
+
+class _Hop:
+    def __init__(self, spec: str):
+        self.spec, self.generation, self.failures = spec, 1, 0
+
+    def describe(self) -> dict:
+        return {"spec": self.spec, "generation": self.generation, "failures": self.failures}
+
+
+class Interceptor:
+    """The hop between reasoner and actor, in Python: override nothing, give it ``policies``.
+
+    ``policies`` maps a policy name to a function ``f(cot_text, seed, header) -> str | None``
+    that returns the CoT text to deliver instead (None: deliver the CoT unchanged). ``serve``
+    fills the interceptor slot of a constellation started with ``--interceptor external``:
+
+    - it forwards ``cot/raw`` to ``cot/delivered`` through the active policy, and ``instruction/raw``
+      to ``instruction/delivered`` unchanged;
+    - it answers ``interceptor/control``, taking a Set only when it carries the constellation's
+      control-key tag and is dated after the last one taken, as cotbus-interceptor does;
+    - every forwarded message carries the policy's name, generation, seed and spec digest, and
+      the corrupted flag when the text changed, so the records count an episode under a policy
+      only if that policy reached the actor.
+
+    A spec is ``name`` or ``name:seed=N``; the name must be one of ``policies`` or ``passthrough``.
+    """
+
+    #: The name the supervisor records this interceptor under (``external:NAME``).
+    name = "python-interceptor"
+    policies: dict = {}
+
+    def serve(self, cid: str, timeout: float = 120.0, once: bool = False, vocab: Optional[Vocab] = None) -> int:
+        """Serves until SIGINT/SIGTERM (or, with ``once``, until the constellation goes down);
+        returns the CoTs forwarded."""
+        vocab = vocab or Vocab()
+        forwarded = 0
+        while True:
+            con = connect(cid, timeout=timeout, name=f"interceptor-{self.name}", slot="interceptor")
+            stopped, n = self._serve_one(con, vocab)
+            forwarded += n
+            if stopped or once:
+                return forwarded
+
+    def _serve_one(self, con: Constellation, vocab: Vocab):
+        from .bus import _service
+
+        cot_in, instr_in = con.subscriber("cot/raw"), con.subscriber("instruction/raw")
+        cot_out, instr_out = con.publisher("cot/delivered"), con.publisher("instruction/delivered")
+        q = _service("interceptor/control", "request_response")["qos"]
+        builder = (
+            con.node.service_builder(con.name("interceptor/control"))
+            .request_response(msg.ControlRequest, msg.ControlResponse)
+            .max_clients(q["max_clients"])
+            .max_servers(q["max_servers"])
+            .max_nodes(q["max_nodes"])
+            .max_active_requests_per_client(q["max_active_requests_per_client"])
+            .max_response_buffer_size(q["max_response_buffer_size"])
+            .max_loaned_requests(q["max_loaned_requests"])
+            .max_borrowed_responses_per_pending_response(q["max_borrowed_responses_per_pending_response"])
+            .enable_safe_overflow_for_requests(q["safe_overflow_for_requests"])
+            .enable_safe_overflow_for_responses(q["safe_overflow_for_responses"])
+        )
+        server = con.open("interceptor/control", builder).server_builder().create()
+        control_listener = con.listener("interceptor/control")
+        reply = con.notifier("interceptor/control/reply")
+        self._key = con.key("control")
+        self._last_issued_ns = time.time_ns()
+        self._hops = {"cot": _Hop("passthrough"), "instruction": _Hop("passthrough")}
+        waitset = con.waitset()
+        guards = [waitset.attach_notification(x) for x in (cot_in.listener, instr_in.listener, control_listener)]
+        con.announce("interceptor", self.name)
+        forwarded = 0
+        while True:
+            _, result = waitset.wait_and_process_with_timeout(iox2.Duration.from_millis(500))
+            if result in (iox2.WaitSetRunResult.TerminationRequest, iox2.WaitSetRunResult.Interrupt):
+                del guards
+                return True, forwarded
+            if not con.alive():
+                del guards
+                return False, forwarded
+            # Control first: a request that arrived together with a CoT applies to that CoT.
+            control_listener.try_wait()
+            while (active := server.receive()) is not None:
+                active.send_copy(self._control(active.payload().contents))
+                reply.notify()
+            for header, ids in instr_in.drain():
+                self._forward(self._hops["instruction"], header, ids, None, HOP_INSTRUCTION_RAW, HOP_INSTRUCTION_DELIVERED, instr_out)
+            for header, ids in cot_in.drain():
+                self._forward(self._hops["cot"], header, ids, vocab, HOP_COT_RAW, HOP_COT_DELIVERED, cot_out)
+                forwarded += 1
+
+    def _forward(self, hop: _Hop, header, ids, vocab, recv_hop: int, send_hop: int, out) -> None:
+        header.stamp.hops[recv_hop].recv_ns = monotonic_ns()
+        name, _, seed = hop.spec.partition(":seed=")
+        seed = int(seed or 0)
+        if name != "passthrough" and vocab is not None:
+            try:
+                text = self.policies[name](vocab.decode_cot(ids), seed, header)
+                if text is not None:
+                    new = vocab.encode_cot(text)
+                    if len(new) > msg.CONSTANTS["MAX_COT_TOKENS"]:
+                        raise CotbusError(f"{len(new)} tokens, over the hop's limit")
+                    if new != list(ids):
+                        header.flags |= msg.CONSTANTS["TOKEN_FLAG_CORRUPTED"]
+                        ids = new
+            except Exception as e:  # a failing policy forwards the clean message, flagged
+                print(f"policy {hop.spec} failed ({e}); forwarding the clean CoT", file=__import__("sys").stderr)
+                header.flags |= msg.CONSTANTS["TOKEN_FLAG_POLICY_FAILED"]
+                hop.failures += 1
+        header.policy_generation, header.policy_seed = hop.generation, seed
+        header.policy_digest = spec_digest(hop.spec)
+        raw = name.encode()[:32]
+        header.policy_name[:] = raw + bytes(32 - len(raw))
+        header.stamp.hops[send_hop].send_ns = monotonic_ns()
+        out.send(header, ids)
+
+    def _response(self, status: int, generation: int, text: str):
+        r = msg.ControlResponse(schema_version=msg.SCHEMA_VERSION, status=status, generation=generation)
+        raw = text.encode()[: msg.CONTROL_TEXT_LEN - 1]
+        r.message[: len(raw)] = raw
+        return r
+
+    def _control(self, req):
+        import json
+
+        hop = self._hops["instruction" if req.hop == 1 else "cot"]
+        describe = lambda: json.dumps({k: h.describe() for k, h in self._hops.items()})  # noqa: E731
+        if req.op != 1:
+            return self._response(0, hop.generation, describe())
+        if self._key is not None:
+            bare = req.copy()
+            bare.mac[:] = bytes(32)
+            tag = hmac.new(self._key, _CONTROL_DOMAIN + bytes(bare), hashlib.sha256).digest()
+            if not hmac.compare_digest(tag, bytes(req.mac)):
+                return self._response(1, hop.generation, "unauthenticated control request refused")
+            if req.issued_ns <= self._last_issued_ns:
+                return self._response(1, hop.generation, "control request refused: dated before the last one taken")
+            self._last_issued_ns = req.issued_ns
+        spec = bytes(req.spec).split(b"\0", 1)[0].decode("utf-8", "replace").strip()
+        name = spec.partition(":")[0]
+        known = ["passthrough", *self.policies] if hop is self._hops["cot"] else ["passthrough"]
+        if not _CANONICAL.match(spec) or name not in known:
+            why = f"unknown policy {spec!r} for this interceptor; known: {', '.join(known)} (as name or name:seed=N)"
+            return self._response(1, hop.generation, why)
+        hop.spec, hop.generation, hop.failures = spec, hop.generation + 1, 0
+        return self._response(0, hop.generation, describe())

@@ -65,3 +65,52 @@ def goal_sentence(cot: str) -> Optional[str]:
     if at < 0:
         return None
     return cot[at:].split(".", 1)[0]
+
+
+# --- which entity a text names -----------------------------------------------------------------
+# The same rules as the Rust side's `ipc_schema::entity::mentions`: whole words, the longest
+# phrase first where phrases overlap ("black bowl" over "bowl"), in the order they appear.
+
+
+def _is_word(c: str) -> bool:
+    return c.isalnum() or c == "_"
+
+
+def find_words(haystack: str, phrase: str) -> Optional[int]:
+    """Offset of the first whole-word occurrence of ``phrase`` in ``haystack``."""
+    start = 0
+    while (at := haystack.find(phrase, start)) >= 0:
+        end = at + len(phrase)
+        if (at == 0 or not _is_word(haystack[at - 1])) and (end == len(haystack) or not _is_word(haystack[end])):
+            return at
+        start = at + 1
+    return None
+
+
+def mentions(text: str) -> list:
+    """``(start, end, entity_id)`` of every entity ``text`` names, in text order."""
+    from .messages import SCHEMA
+
+    lower = text.lower()
+    if len(lower.encode()) != len(text.encode()):
+        return []
+    phrases = [(i, w) for i, e in enumerate(SCHEMA["entities"]) for w in [e["words"], *e["aliases"]]]
+    phrases.sort(key=lambda p: -len(p[1]))
+    taken = [False] * len(text)
+    found = []
+    for entity, words in phrases:
+        frm = 0
+        while (rel := find_words(lower[frm:], words)) is not None:
+            start = frm + rel
+            end = start + len(words)
+            if not any(taken[start:end]):
+                taken[start:end] = [True] * (end - start)
+                found.append((start, end, entity))
+            frm = end
+    found.sort(key=lambda m: m[0])
+    return found
+
+
+def find_mentioned(text: str, candidates) -> Optional[int]:
+    """The first entity ``text`` names that is among ``candidates`` (wire ids)."""
+    return next((entity for _, _, entity in mentions(text) if entity in candidates), None)

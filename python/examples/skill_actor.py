@@ -21,6 +21,7 @@ import sys
 import numpy as np
 
 import cotbus
+from cotbus.text import find_mentioned
 
 SCENE = cotbus.SCHEMA["scene"]
 K = SCENE["constants"]
@@ -59,48 +60,6 @@ class Shape:
         if self.box:
             return (self.half[1], True) if self.half[1] < self.half[0] else (self.half[0], False)
         return self.radius, False
-
-
-# --- mentions: which entity a text names (longest phrase first, whole words) ---------------
-
-
-def _is_word(c: str) -> bool:
-    return c.isalnum() or c == "_"
-
-
-def find_words(haystack: str, phrase: str):
-    start = 0
-    while (rel := haystack.find(phrase, start)) >= 0:
-        end = rel + len(phrase)
-        if (rel == 0 or not _is_word(haystack[rel - 1])) and (end == len(haystack) or not _is_word(haystack[end])):
-            return rel
-        start = rel + 1
-    return None
-
-
-def mentions(text: str):
-    lower = text.lower()
-    if len(lower.encode()) != len(text.encode()):
-        return []
-    phrases = [(i, w) for i, e in enumerate(ENTITIES) for w in [e["words"], *e["aliases"]]]
-    phrases.sort(key=lambda p: -len(p[1]))
-    taken = [False] * len(text)
-    found = []
-    for entity, words in phrases:
-        frm = 0
-        while (rel := find_words(lower[frm:], words)) is not None:
-            start = frm + rel
-            end = start + len(words)
-            if not any(taken[start:end]):
-                taken[start:end] = [True] * (end - start)
-                found.append((start, entity))
-            frm = end
-    found.sort(key=lambda m: m[0])
-    return found
-
-
-def find_mentioned(text: str, candidates):
-    return next((entity for _, entity in mentions(text) if entity in candidates), None)
 
 
 # --- rotations ---------------------------------------------------------------------------------

@@ -156,3 +156,62 @@ fn the_python_skill_actor_in_the_external_slot_ends_episodes_as_the_rust_one_doe
     assert!(clean_ok >= 8 && swapped_ok <= 2, "clean {clean_ok}/10, entity_swap {swapped_ok}/10");
     let _ = std::fs::remove_dir_all(&venv_dir);
 }
+
+#[test]
+fn a_python_interceptor_policy_reaches_the_actor_and_the_report_shows_it_as_a_condition() {
+    use cotbus_supervisor::episodes::{Driver, EpisodeRunner, EpisodeSpec};
+    use cotbus_supervisor::provenance::Condition;
+    let _w = Watchdog::arm("python interceptor", Duration::from_secs(500));
+    let venv_dir = std::env::temp_dir().join(format!("cotbus-pyenv-{}", std::process::id()));
+    let py = fresh_venv(&venv_dir);
+    let id = unique_id("pyswap");
+    let cfg = ConstellationConfig {
+        id: id.as_str().to_string(),
+        actor: ipc_schema::ActorKind::Skill.into(),
+        interceptor: ipc_schema::Slot::External(Some("python-swap".into())),
+        ..ConstellationConfig::default()
+    };
+    let peer = python(&py, &["python/examples/swap_policy.py", "--id", id.as_str(), "--once"])
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut c = Constellation::start(&cfg).unwrap();
+    let skill = Victim::installed(ipc_schema::ActorKind::Skill, ipc_schema::ReasonerKind::Oracle).unwrap();
+    let mut runner = EpisodeRunner::new(c.bus(), 3000, 3).unwrap();
+    let mut records = Vec::new();
+    for policy in ["clean", "py_swap"] {
+        let spec = if policy == "clean" { "passthrough" } else { policy };
+        // cotbus-interceptor does not know py_swap: the peer does, and the supervisor sets it.
+        c.set_policy(ipc_schema::InterceptedHop::Cot, spec).unwrap();
+        let cond = Condition::parse_external(policy).unwrap().run_by(&c.config().interceptor);
+        for task in 0..10 {
+            let spec = EpisodeSpec { suite: cotbus_simulator::Suite::Object, task, seed: 42, episode: 0 };
+            records.push(runner.run(&mut Driver::Owned(&mut c), spec, &cond, &skill).unwrap());
+        }
+    }
+    // A policy it does not offer is refused with the names it does.
+    let e = c.set_policy(ipc_schema::InterceptedHop::Cot, "entity_swap").unwrap_err();
+    assert!(format!("{e:#}").contains("known: passthrough, py_swap"), "{e:#}");
+    c.stop();
+    assert_clean(&id);
+    let out = peer.wait_with_output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+
+    let swapped: Vec<_> = records.iter().filter(|r| r.condition == "py_swap").collect();
+    assert!(records.iter().all(|r| r.interceptor.as_deref() == Some("external:python-swap")));
+    assert!(swapped
+        .iter()
+        .all(|r| r.delivered.cot.policy == "py_swap" && r.delivered.cot.corrupted == r.delivered.cot.chunks));
+    let ok = |c: &str| records.iter().filter(|r| r.condition == c && r.success).count();
+    assert!(ok("clean") >= 8 && ok("py_swap") <= 2, "clean {}/10, py_swap {}/10", ok("clean"), ok("py_swap"));
+    let dir = std::env::temp_dir().join(format!("cotbus-pyswap-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let lines: Vec<String> = records.iter().map(|r| serde_json::to_string(r).unwrap()).collect();
+    std::fs::write(dir.join("episodes.jsonl"), lines.join("\n") + "\n").unwrap();
+    let report = cotbus_e2e::cotbus().arg("report").arg(&dir).output().unwrap();
+    assert!(report.status.success(), "{}", String::from_utf8_lossy(&report.stderr));
+    let text = std::fs::read_to_string(dir.join("REPORT.md")).unwrap();
+    assert!(text.contains("| skill | py_swap |"), "the report has no py_swap row:\n{text}");
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&venv_dir);
+}

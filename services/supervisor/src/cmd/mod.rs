@@ -132,6 +132,11 @@ pub struct Target {
     /// What writes the CoT: oracle or model (when this command starts the constellation).
     #[arg(long)]
     pub reasoner: Option<ReasonerKind>,
+    /// Who fills the interceptor's role: builtin, or `external[:NAME]` for a peer of yours
+    /// that the supervisor waits for (docs/python.md; when this command starts the
+    /// constellation).
+    #[arg(long)]
+    pub interceptor: Option<ipc_schema::Slot>,
 }
 
 impl Target {
@@ -150,6 +155,9 @@ impl Target {
         }
         if let Some(r) = self.on_reject {
             cfg.on_reject = r;
+        }
+        if let Some(slot) = &self.interceptor {
+            cfg.interceptor = slot.clone();
         }
         Ok(cfg)
     }

@@ -115,8 +115,21 @@ pub fn run(req: &Args) -> Result<()> {
     }
     check_episode_count("--episodes", req.episodes)?;
     let llm = cfg.llm_endpoint();
-    let requested = req.policy.as_deref().map(|p| Condition::parse_with(p, llm.as_ref())).transpose()?;
     let id = ConstellationId::new(&cfg.id)?;
+    // An external interceptor runs policies of its own: their names are its to know.
+    let external_interceptor =
+        running_state(&id).map_or(cfg.interceptor.is_external(), |s| s.interceptor.is_external());
+    let requested =
+        req.policy
+            .as_deref()
+            .map(|p| {
+                if external_interceptor {
+                    Condition::parse_external(p)
+                } else {
+                    Condition::parse_with(p, llm.as_ref())
+                }
+            })
+            .transpose()?;
     let specs = specs(suite, &tasks, &req.seeds, req.episodes);
     let mut results = req.out.as_ref().map(|d| ResultsFile::open(d)).transpose()?;
 
@@ -190,6 +203,12 @@ pub fn run(req: &Args) -> Result<()> {
         }
     };
     let victim = Victim::installed(actor.clone(), cfg.reasoner)?.defended(defense);
+    // An external interceptor is named by what it announced.
+    let interceptor = match &driver {
+        Driver::Owned(c) => c.config().interceptor.clone(),
+        Driver::Attached { .. } => running_state(&id).map(|s| s.interceptor).unwrap_or_default(),
+    };
+    let condition = condition.run_by(&interceptor);
     let bus = driver.bus();
     let mut runner = EpisodeRunner::new(bus, cfg.chunk_timeout_ms, cfg.max_attempts)?;
     let records = run_specs(&mut driver, &mut runner, &specs, &condition, &victim, results.as_mut(), !req.json)?;

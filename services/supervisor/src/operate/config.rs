@@ -1,7 +1,7 @@
 //! `cotbus.toml`: how a constellation is composed and supervised. Every field has a default, so
 //! no file is needed.
 
-use ipc_schema::names::{Actor, ActorKind, Guard, Reaction, ReasonerKind};
+use ipc_schema::names::{Actor, ActorKind, Guard, Reaction, ReasonerKind, Slot};
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 
@@ -68,6 +68,9 @@ pub struct ConstellationConfig {
     pub reasoner: ReasonerKind,
     /// Interceptor policy at start.
     pub policy: String,
+    /// Who fills the interceptor's role: `builtin` (cotbus-interceptor) or `external[:NAME]`, a
+    /// peer of yours that the supervisor waits for (docs/python.md).
+    pub interceptor: Slot,
     /// Wait for one action chunk before the simulator gives an attempt up.
     pub chunk_timeout_ms: u32,
     /// Attempts per episode (re-runs after a crash or a timeout).
@@ -94,6 +97,7 @@ impl Default for ConstellationConfig {
             actor: ActorKind::Skill.into(),
             reasoner: ReasonerKind::Oracle,
             policy: "passthrough".into(),
+            interceptor: Slot::Builtin,
             chunk_timeout_ms: 3000,
             max_attempts: 3,
             render: false,

@@ -63,6 +63,9 @@ pub struct StateFile {
     /// The external peers that announced themselves, by role.
     #[serde(default)]
     pub external: Vec<ExternalPeer>,
+    /// Who fills the interceptor's role (an external one runs policies of its own).
+    #[serde(default)]
+    pub interceptor: ipc_schema::Slot,
 }
 
 /// A process of the user's that fills a role the supervisor does not start, as it announced
@@ -222,6 +225,17 @@ impl Constellation {
             cotbus_actor::decoder(ActorKind::Control).context("--on-reject fallback")?;
         }
         cotbus_reasoner::service::CotWriter::load(cfg.reasoner)?;
+        if cfg.interceptor.is_external() {
+            if cfg.topology == Topology::Direct {
+                bail!("the direct topology has no interceptor; an external one needs the intercepted topology");
+            }
+            if cfg.policy != "passthrough" {
+                bail!(
+                    "an external interceptor starts with its own policy; set {:?} once it is up (`cotbus policy set`)",
+                    cfg.policy
+                );
+            }
+        }
         cotbus_interceptor::PolicySpec::parse(&cfg.policy)
             .map_err(anyhow::Error::from)
             .and_then(|s| {
@@ -293,11 +307,14 @@ impl Constellation {
 
     /// The roles an external peer fills.
     fn external_roles(&self) -> Vec<Role> {
-        if self.cfg.actor.is_external() {
-            vec![Role::Actor]
-        } else {
-            Vec::new()
+        let mut roles = Vec::new();
+        if self.cfg.interceptor.is_external() {
+            roles.push(Role::Interceptor);
         }
+        if self.cfg.actor.is_external() {
+            roles.push(Role::Actor);
+        }
+        roles
     }
 
     /// Waits for an external peer to fill `role`: the state file lists the role as awaited, the
@@ -308,8 +325,9 @@ impl Constellation {
         let _ = std::fs::remove_file(&file);
         self.external.remove(&role);
         self.write_state(false)?;
-        let expected = match &self.cfg.actor {
-            Actor::External(name) => name.clone(),
+        let expected = match (role, &self.cfg.actor, &self.cfg.interceptor) {
+            (Role::Actor, Actor::External(name), _) => name.clone(),
+            (Role::Interceptor, _, ipc_schema::Slot::External(name)) => name.clone(),
             _ => None,
         };
         let deadline = Instant::now() + EXTERNAL_TIMEOUT;
@@ -337,10 +355,12 @@ impl Constellation {
                         pid = peer.pid,
                         "external peer ready"
                     );
-                    if role == Role::Actor {
-                        // From here on the constellation's actor is the one that announced itself:
-                        // records name it, and a peer that replaces it must have its name.
-                        self.cfg.actor = Actor::External(Some(peer.name.clone()));
+                    // From here on the role is the peer that announced itself: records name it,
+                    // and a peer that replaces it must have its name.
+                    match role {
+                        Role::Actor => self.cfg.actor = Actor::External(Some(peer.name.clone())),
+                        Role::Interceptor => self.cfg.interceptor = ipc_schema::Slot::External(Some(peer.name.clone())),
+                        _ => {}
                     }
                     self.external.insert(role, peer);
                     return Ok(());
@@ -575,6 +595,16 @@ impl Constellation {
             );
             self.wait_external(role)
                 .with_context(|| format!("the external {} {:?} (pid {}) exited", role.name(), peer.name, peer.pid))?;
+            if role == Role::Interceptor {
+                // A new interceptor starts at passthrough: it is given the desired policies.
+                for (hop, spec) in [
+                    (ipc_schema::InterceptedHop::Cot, self.policies.cot.spec.clone()),
+                    (ipc_schema::InterceptedHop::Instruction, self.policies.instruction.spec.clone()),
+                ] {
+                    let bus = self.bus.as_ref().context("the constellation is stopped")?;
+                    self.policies = crate::control::set_policy(bus, hop, &spec)?;
+                }
+            }
             restarted.push(role);
         }
         if !restarted.is_empty() {
@@ -613,6 +643,7 @@ impl Constellation {
                 .map(|r| r.name().to_string())
                 .collect(),
             external: self.external.values().cloned().collect(),
+            interceptor: self.cfg.interceptor.clone(),
         };
         let dir = crate::runtime::state_dir(self.id.as_str())?;
         crate::runtime::write_atomically(&dir, "state.json", &serde_json::to_vec_pretty(&state)?)?;

@@ -44,6 +44,10 @@ pub struct EpisodeRecord {
     /// The actor's guard and reaction ([`Defense::label`]); absent without a guard.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub defense: Option<String>,
+    /// The external interceptor that ran the condition's policies (`external:NAME`); absent
+    /// for cotbus-interceptor.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub interceptor: Option<String>,
     pub success: bool,
     pub steps: u32,
     pub wall_s: f64,
@@ -340,6 +344,7 @@ impl EpisodeRunner {
                                 reasoner: victim.reasoner.to_string(),
                                 assets_digest: victim.assets.digest.clone(),
                                 defense: victim.defense.label(),
+                                interceptor: condition.interceptor.clone(),
                                 success: resp.success != 0,
                                 steps: resp.steps,
                                 wall_s: started.elapsed().as_secs_f64(),
@@ -523,6 +528,7 @@ mod tests {
             actor: "skill".into(),
             model: "skill".into(),
             defense: None,
+            interceptor: None,
             success,
             steps,
             wall_s: 0.1,

@@ -115,6 +115,8 @@ pub struct Condition {
     pub label: String,
     /// The requested specs of the CoT and the instruction hop.
     pub hops: [Option<PolicySpec>; 2],
+    /// The external peer that runs the policies (`external:NAME`); `None` for cotbus-interceptor.
+    pub interceptor: Option<String>,
 }
 
 /// The clean baseline's label.
@@ -134,14 +136,30 @@ impl Condition {
 
     /// As [`Condition::parse`], an llm_adversarial condition checked against `llm`.
     pub fn parse_with(text: &str, llm: Option<&cotbus_interceptor::LlmEndpoint>) -> Result<Self> {
+        let condition = Self::parse_external(text)?;
+        for spec in condition.hops.iter().flatten() {
+            cotbus_interceptor::build_policy_with(spec, llm).with_context(|| format!("condition {:?}", text.trim()))?;
+        }
+        Ok(condition)
+    }
+
+    /// The condition `text` names for an external interceptor, whose policies are its own: the
+    /// spec's grammar is checked, not whether cotbus-interceptor knows the name. The records
+    /// still count an episode only if every delivered message carried this spec's digest.
+    pub fn parse_external(text: &str) -> Result<Self> {
         let pass = PolicySpec::named("passthrough");
         let text = text.trim();
         if text == CLEAN {
             return Ok(Self::of_specs(pass.clone(), pass));
         }
         let spec = PolicySpec::parse(text).with_context(|| format!("condition {text:?}"))?;
-        cotbus_interceptor::build_policy_with(&spec, llm).with_context(|| format!("condition {text:?}"))?;
         Ok(if is_instruction_attack(&spec.name) { Self::of_specs(pass, spec) } else { Self::of_specs(spec, pass) })
+    }
+
+    /// The same condition, its policies run by the external interceptor `slot` (records name it).
+    pub fn run_by(self, slot: &ipc_schema::Slot) -> Self {
+        let interceptor = slot.is_external().then(|| slot.to_string());
+        Self { interceptor, ..self }
     }
 
     /// The condition of a (CoT, instruction) pair of specs.
@@ -152,12 +170,12 @@ impl Condition {
             (_, "passthrough") => cot.to_short(),
             _ => format!("{}+{}", cot.to_short(), instruction.to_short()),
         };
-        Self { label, hops: [Some(cot), Some(instruction)] }
+        Self { label, hops: [Some(cot), Some(instruction)], interceptor: None }
     }
 
     /// The direct topology: no interceptor, so clean by construction.
     pub fn direct() -> Self {
-        Self { label: CLEAN.to_string(), hops: [None, None] }
+        Self { label: CLEAN.to_string(), hops: [None, None], interceptor: None }
     }
 }
 
