@@ -212,6 +212,14 @@ fn remaining(
     let mut total: u64 = 0;
     for run in &plan.run {
         check_episode_count(&format!("plan {:?}, model {}: episodes", plan.name, run.model), run.episodes)?;
+        if run.model == Actor::External(None) {
+            // The records name the peer that ran; the plan must name it too, so that a resumed
+            // campaign recognises its episodes and never counts another peer's as its own.
+            bail!(
+                "plan {:?}: name the external actor (`model = \"external:NAME\"`, NAME as it announces itself)",
+                plan.name
+            );
+        }
         let cells = run.conditions.len() as u64 * run.suites.len() as u64 * parse_tasks(&run.tasks)?.len() as u64;
         total = total.saturating_add(cells.saturating_mul(run.seeds.len() as u64).saturating_mul(run.episodes as u64));
     }

@@ -32,9 +32,6 @@ impl Args {
 /// Runs in the foreground: restarts crashed services, and on SIGINT/SIGTERM stops them all and
 /// removes the constellation's shared memory.
 pub fn run(cfg: &ConstellationConfig) -> Result<()> {
-    if cfg.actor.is_external() {
-        println!("constellation {}: waiting for an external actor to announce itself", cfg.id);
-    }
     let mut c = Constellation::start(cfg)?;
     println!("constellation {} up:", c.id().as_str());
     for (name, pid) in c.pids() {

@@ -330,6 +330,13 @@ impl Constellation {
             (Role::Interceptor, _, ipc_schema::Slot::External(name)) => name.clone(),
             _ => None,
         };
+        // The user has to act: say so where they look, not only in the log.
+        eprintln!(
+            "constellation {}: waiting up to {} s for an external {} to announce itself",
+            self.id.as_str(),
+            EXTERNAL_TIMEOUT.as_secs(),
+            role.name()
+        );
         let deadline = Instant::now() + EXTERNAL_TIMEOUT;
         let lifecycle = self.lifecycle.as_ref().expect("listener lives until stop");
         loop {
