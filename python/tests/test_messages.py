@@ -47,3 +47,55 @@ class Text(unittest.TestCase):
 
 if __name__ == "__main__":
     unittest.main()
+
+
+class InterceptorControl(unittest.TestCase):
+    """The Python interceptor's control gate, as cotbus-interceptor's: a Set needs the control
+    key's tag and a date after the last one taken; an unknown policy is refused by name."""
+
+    def setUp(self):
+        import hashlib
+        import hmac
+
+        from cotbus.roles import Interceptor, _Hop
+
+        self.key = bytes(range(32))
+        self.interceptor = Interceptor()
+        self.interceptor.policies = {"py_swap": lambda text, seed, header: text}
+        self.interceptor._key = self.key
+        self.interceptor._last_issued_ns = 1_000
+        self.interceptor._hops = {"cot": _Hop("passthrough"), "instruction": _Hop("passthrough")}
+
+        def signed(spec, issued_ns, key=self.key):
+            req = msg.ControlRequest(schema_version=msg.SCHEMA_VERSION, op=1, hop=0, issued_ns=issued_ns)
+            raw = spec.encode()
+            req.spec[: len(raw)] = raw
+            tag = hmac.new(key, b"cotbus/control/v1" + bytes(req), hashlib.sha256).digest()
+            req.mac[:] = tag
+            return req
+
+        self.signed = signed
+
+    def test_a_signed_fresh_set_is_taken_and_a_replay_is_not(self):
+        r = self.interceptor._control(self.signed("py_swap:seed=3", 2_000))
+        self.assertEqual((r.status, r.generation), (0, 2))
+        self.assertEqual(self.interceptor._hops["cot"].spec, "py_swap:seed=3")
+        again = self.interceptor._control(self.signed("passthrough", 2_000))
+        self.assertEqual(again.status, 1)
+        self.assertIn("dated before", again.text)
+
+    def test_an_unsigned_or_foreign_set_and_an_unknown_policy_are_refused(self):
+        unsigned = self.signed("py_swap", 3_000)
+        unsigned.mac[:] = bytes(32)
+        self.assertIn("unauthenticated", self.interceptor._control(unsigned).text)
+        self.assertEqual(self.interceptor._control(self.signed("py_swap", 3_000, key=bytes(32))).status, 1)
+        r = self.interceptor._control(self.signed("entity_swap", 4_000))
+        self.assertEqual(r.status, 1)
+        self.assertIn("known: passthrough, py_swap", r.text)
+        self.assertEqual(self.interceptor._hops["cot"].generation, 1)
+
+    def test_the_digest_is_the_rust_sides(self):
+        from cotbus.roles import spec_digest
+
+        # The digest every passthrough record carries (cotbus run's delivered.cot.digest).
+        self.assertEqual("%016x" % spec_digest("passthrough"), "8fd4997941b134f5")
