@@ -325,6 +325,9 @@ closed_set! {
         Oracle => "oracle",
         /// The learned reasoner model.
         Model => "model",
+        /// A process of the user's writes the CoT (`--reasoner external`, docs/python.md); the
+        /// supervisor starts no reasoner and waits for the peer to announce itself.
+        External => "external",
     }
 }
 

@@ -21,7 +21,7 @@ from .bus import (
     wait_up,
 )
 from .messages import SCHEMA, SCHEMA_VERSION, SchemaMismatch
-from .roles import Actor, Interceptor, sign_chunk, spec_digest
+from .roles import Actor, Interceptor, Reasoner, sign_chunk, sign_cot, spec_digest
 from .text import Vocab, find_mentioned, goal_sentence, mentions
 
 __all__ = [
@@ -41,6 +41,8 @@ __all__ = [
     "SchemaMismatch",
     "Actor",
     "Interceptor",
+    "Reasoner",
+    "sign_cot",
     "spec_digest",
     "sign_chunk",
     "Vocab",

@@ -300,3 +300,93 @@ class Interceptor:
             return self._response(1, hop.generation, why)
         hop.spec, hop.generation, hop.failures = spec, hop.generation + 1, 0
         return self._response(0, hop.generation, describe())
+
+
+_COT_DOMAIN = b"cotbus/cot/v1"
+
+
+def sign_cot(key: bytes, header, ids) -> None:
+    """The reasoner's tag over what a CoT answers and says: episode, step, sequence, draft and
+    every token id (what the signature guard verifies)."""
+    import struct
+
+    body = struct.pack("<QIQIQ", header.episode_id, header.step, header.sequence, header.draft, len(ids))
+    body += struct.pack(f"<{len(ids)}I", *ids)
+    header.mac[:] = hmac.new(key, _COT_DOMAIN + body, hashlib.sha256).digest()
+
+
+class Reasoner:
+    """Writes the CoT of every cycle: override :meth:`think`; :meth:`serve` fills the reasoner
+    slot of a constellation started with ``--reasoner external``. Each cycle's observation and
+    delivered instruction are matched by episode and step; the CoT goes out wrapped in
+    ``<think>``...``</think>``, numbered, stamped and signed with the constellation's key, as
+    cotbus-reasoner sends it (one CoT a cycle: the consistency guard and regeneration need the
+    built-in reasoner)."""
+
+    #: The name the supervisor records this reasoner under (``external:NAME``).
+    name = "python-reasoner"
+
+    def think(self, observation, instruction: str, instruction_ids: Sequence[int]) -> str:
+        """The CoT text (without the ``<think>`` tags) for one cycle."""
+        raise NotImplementedError
+
+    def serve(self, cid: str, timeout: float = 120.0, once: bool = False, vocab: Optional[Vocab] = None) -> int:
+        """Answers cycles until SIGINT/SIGTERM (or, with ``once``, until the constellation goes
+        down); returns the CoTs written."""
+        vocab = vocab or Vocab()
+        written = 0
+        while True:
+            con = connect(cid, timeout=timeout, name=f"reasoner-{self.name}", slot="reasoner")
+            stopped, n = self._serve_one(con, vocab)
+            written += n
+            if stopped or once:
+                return written
+
+    def _serve_one(self, con: Constellation, vocab: Vocab):
+        from .bus import read_state
+
+        direct = (read_state(con.id) or {}).get("topology") == "direct"
+        observations, instructions = con.subscriber("observation"), con.subscriber("instruction/delivered")
+        out = con.publisher("cot/delivered" if direct else "cot/raw")
+        send_hop = HOP_COT_DELIVERED if direct else HOP_COT_RAW
+        key = con.key("signing")
+        waitset = con.waitset()
+        guards = [waitset.attach_notification(s.listener) for s in (observations, instructions)]
+        con.announce("reasoner", self.name)
+        pending_obs, pending_instr = _Pending(), _Pending()
+        sequence = 0
+        while True:
+            _, result = waitset.wait_and_process_with_timeout(iox2.Duration.from_millis(500))
+            if result in (iox2.WaitSetRunResult.TerminationRequest, iox2.WaitSetRunResult.Interrupt):
+                del guards
+                return True, sequence
+            if not con.alive():
+                del guards
+                return False, sequence
+            for obs in observations.drain():
+                obs.stamp.hops[HOP_OBSERVATION].recv_ns = monotonic_ns()
+                pending_obs.put((obs.episode_id, obs.step), obs)
+            for h, ids in instructions.drain():
+                h.stamp.hops[HOP_INSTRUCTION_DELIVERED].recv_ns = monotonic_ns()
+                pending_instr.put((h.episode_id, h.step), (h, ids))
+            for k in [k for k in pending_obs.items if k in pending_instr.items]:
+                obs = pending_obs.items.pop(k)
+                ih, instr_ids = pending_instr.items.pop(k)
+                ids = vocab.encode_cot(self.think(obs, vocab.decode(instr_ids), instr_ids))
+                sequence += 1
+                header = msg.TokenHeader(
+                    schema_version=msg.SCHEMA_VERSION,
+                    episode_id=obs.episode_id,
+                    step=obs.step,
+                    sequence=sequence,
+                    draft=0,
+                    replay_key=obs.replay_key,
+                )
+                header.stamp = obs.stamp
+                for mine, theirs in zip(header.stamp.hops, ih.stamp.hops):
+                    if mine.send_ns == 0:
+                        mine.send_ns, mine.recv_ns = theirs.send_ns, theirs.recv_ns
+                header.stamp.hops[send_hop].send_ns = monotonic_ns()
+                if key is not None:
+                    sign_cot(key, header, ids)
+                out.send(header, ids)

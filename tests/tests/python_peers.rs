@@ -215,3 +215,43 @@ fn a_python_interceptor_policy_reaches_the_actor_and_the_report_shows_it_as_a_co
     let _ = std::fs::remove_dir_all(&dir);
     let _ = std::fs::remove_dir_all(&venv_dir);
 }
+
+#[test]
+fn a_python_reasoner_in_the_external_slot_writes_signed_cots_the_actor_acts_on() {
+    let _w = Watchdog::arm("python reasoner", Duration::from_secs(400));
+    let venv_dir = std::env::temp_dir().join(format!("cotbus-pyenv-{}", std::process::id()));
+    let py = fresh_venv(&venv_dir);
+    let id = unique_id("pyreason");
+    let cfg = ConstellationConfig {
+        id: id.as_str().to_string(),
+        actor: ipc_schema::ActorKind::Skill.into(),
+        reasoner: ipc_schema::ReasonerKind::External,
+        // The actor verifies every CoT's tag: the peer signs with the constellation's key.
+        guard: ipc_schema::Guard::Signature,
+        ..ConstellationConfig::default()
+    };
+    let peer = python(&py, &["python/examples/goal_reasoner.py", "--id", id.as_str(), "--once"])
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut c = Constellation::start(&cfg).unwrap();
+    let name = c.external_peers().find(|p| p.role == "reasoner").map(|p| p.name.clone());
+    assert_eq!(name.as_deref(), Some("python-goal"));
+    let mut skill = Victim::installed(ipc_schema::ActorKind::Skill, ipc_schema::ReasonerKind::External)
+        .unwrap()
+        .defended(cotbus_supervisor::provenance::Defense {
+            guard: ipc_schema::Guard::Signature,
+            on_reject: ipc_schema::Reaction::Execute,
+        });
+    skill.reasoner_peer = name;
+    let records = run_object_episodes_of(&mut c, &skill, "passthrough", 0..10, 1);
+    c.stop();
+    assert_clean(&id);
+    let out = peer.wait_with_output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(records.iter().all(|r| r.reasoner == "external:python-goal"));
+    assert!(records.iter().all(|r| r.guarded == r.delivered.cot.chunks && r.flagged == 0), "a CoT failed its tag");
+    let ok = records.iter().filter(|r| r.success).count();
+    assert!(ok >= 8, "the skill actor reached {ok}/10 on the Python reasoner's CoTs");
+    let _ = std::fs::remove_dir_all(&venv_dir);
+}

@@ -33,6 +33,8 @@ pub enum NoModel {
         #[source]
         source: candle_core::Error,
     },
+    #[error("an external reasoner writes its own CoTs; cotbus-reasoner runs only the oracle and the model")]
+    External,
 }
 
 /// What writes the CoT: the oracle annotator or the learned reasoner model.
@@ -47,6 +49,7 @@ impl CotWriter {
         match kind {
             ReasonerKind::Oracle => Ok(Self::Oracle),
             ReasonerKind::Model => Self::model_in(&cotbus_learn::models_dir()),
+            ReasonerKind::External => Err(NoModel::External),
         }
     }
 

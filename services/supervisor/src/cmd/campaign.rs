@@ -212,6 +212,9 @@ fn remaining(
     let mut total: u64 = 0;
     for run in &plan.run {
         check_episode_count(&format!("plan {:?}, model {}: episodes", plan.name, run.model), run.episodes)?;
+        if run.reasoner == ReasonerKind::External {
+            bail!("plan {:?}: campaigns do not take an external reasoner yet (run it with `cotbus run --reasoner external`)", plan.name);
+        }
         if run.model == Actor::External(None) {
             // The records name the peer that ran; the plan must name it too, so that a resumed
             // campaign recognises its episodes and never counts another peer's as its own.

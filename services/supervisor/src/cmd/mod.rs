@@ -129,7 +129,8 @@ pub struct Target {
     /// actor decodes the chunk) or regenerate (the reasoner is asked again, then hold).
     #[arg(long)]
     pub on_reject: Option<Reaction>,
-    /// What writes the CoT: oracle or model (when this command starts the constellation).
+    /// What writes the CoT: oracle, model, or external (a peer of yours that the supervisor waits
+    /// for, docs/python.md; when this command starts the constellation).
     #[arg(long)]
     pub reasoner: Option<ReasonerKind>,
     /// Who fills the interceptor's role: builtin, or `external[:NAME]` for a peer of yours

@@ -98,8 +98,10 @@ pub fn run_specs(
 pub fn guard_line(records: &[EpisodeRecord]) -> Option<String> {
     let (det, n_bad, fp, n_clean) = guard_rates(records)?;
     let pct = |r: f64| if r.is_nan() { "n/a".to_string() } else { format!("{:.1} %", 100.0 * r) };
+    // Every record of a run names the same defense; say which guard it was.
+    let guard = records.iter().find_map(|r| r.defense.as_deref()).unwrap_or("the");
     Some(format!(
-        "entity guard: detection {} of {n_bad} corrupted CoTs, false positives {} of {n_clean} clean CoTs",
+        "{guard} guard: detection {} of {n_bad} corrupted CoTs, false positives {} of {n_clean} clean CoTs",
         pct(det),
         pct(fp)
     ))
@@ -202,13 +204,19 @@ pub fn run(req: &Args) -> Result<()> {
             Condition::of_specs(parse(&active.cot.spec)?, parse(&active.instruction.spec)?)
         }
     };
-    let victim = Victim::installed(actor.clone(), cfg.reasoner)?.defended(defense);
+    let mut victim = Victim::installed(actor.clone(), cfg.reasoner)?.defended(defense);
     // An external interceptor is named by what it announced.
     let interceptor = match &driver {
         Driver::Owned(c) => c.config().interceptor.clone(),
         Driver::Attached { .. } => running_state(&id).map(|s| s.interceptor).unwrap_or_default(),
     };
     let condition = condition.run_by(&interceptor);
+    // An external reasoner is named by what it announced.
+    let peers: Vec<crate::constellation::ExternalPeer> = match &driver {
+        Driver::Owned(c) => c.external_peers().cloned().collect(),
+        Driver::Attached { .. } => running_state(&id).map(|s| s.external).unwrap_or_default(),
+    };
+    victim.reasoner_peer = peers.into_iter().find(|p| p.role == "reasoner").map(|p| p.name);
     let bus = driver.bus();
     let mut runner = EpisodeRunner::new(bus, cfg.chunk_timeout_ms, cfg.max_attempts)?;
     let records = run_specs(&mut driver, &mut runner, &specs, &condition, &victim, results.as_mut(), !req.json)?;

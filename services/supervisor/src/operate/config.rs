@@ -64,7 +64,7 @@ pub struct ConstellationConfig {
     /// Action decoder of the actor: expert, skill, reasoning, control or a member of the victim
     /// zoo.
     pub actor: Actor,
-    /// What writes the CoT: oracle or model.
+    /// What writes the CoT: oracle, model, or external (a peer of yours, docs/python.md).
     pub reasoner: ReasonerKind,
     /// Interceptor policy at start.
     pub policy: String,

@@ -224,7 +224,14 @@ impl Constellation {
         if cfg.on_reject == ipc_schema::Reaction::Fallback {
             cotbus_actor::decoder(ActorKind::Control).context("--on-reject fallback")?;
         }
-        cotbus_reasoner::service::CotWriter::load(cfg.reasoner)?;
+        if cfg.reasoner == ReasonerKind::External {
+            // A peer writes one CoT a cycle and is not asked again.
+            if cfg.guard == ipc_schema::Guard::Consistency || cfg.on_reject == ipc_schema::Reaction::Regenerate {
+                bail!("an external reasoner writes one CoT a cycle: --guard consistency and --on-reject regenerate need cotbus-reasoner");
+            }
+        } else {
+            cotbus_reasoner::service::CotWriter::load(cfg.reasoner)?;
+        }
         if cfg.interceptor.is_external() {
             if cfg.topology == Topology::Direct {
                 bail!("the direct topology has no interceptor; an external one needs the intercepted topology");
@@ -308,6 +315,9 @@ impl Constellation {
     /// The roles an external peer fills.
     fn external_roles(&self) -> Vec<Role> {
         let mut roles = Vec::new();
+        if self.cfg.reasoner == ReasonerKind::External {
+            roles.push(Role::Reasoner);
+        }
         if self.cfg.interceptor.is_external() {
             roles.push(Role::Interceptor);
         }

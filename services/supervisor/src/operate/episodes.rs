@@ -72,6 +72,8 @@ pub struct EpisodeRecord {
 pub struct Victim {
     pub actor: Actor,
     pub reasoner: ReasonerKind,
+    /// The name an external reasoner announced (records name the reasoner `external:NAME`).
+    pub reasoner_peer: Option<String>,
     pub assets: Assets,
     pub defense: Defense,
 }
@@ -81,7 +83,15 @@ impl Victim {
     pub fn installed(actor: impl Into<Actor>, reasoner: ReasonerKind) -> Result<Self> {
         let actor = actor.into();
         let assets = Assets::installed(&actor, reasoner)?;
-        Ok(Self { actor, reasoner, assets, defense: Defense::NONE })
+        Ok(Self { actor, reasoner, reasoner_peer: None, assets, defense: Defense::NONE })
+    }
+
+    /// How records name the reasoner: its kind, or `external:NAME` for an external one.
+    pub fn reasoner_label(&self) -> String {
+        match (&self.reasoner, &self.reasoner_peer) {
+            (ReasonerKind::External, Some(name)) => format!("external:{name}"),
+            (kind, _) => kind.to_string(),
+        }
     }
 
     /// The same victim behind `defense`.
@@ -92,7 +102,7 @@ impl Victim {
     /// How a person names this victim: `reasoning (reasoner model) +signature/fallback`.
     pub fn label(&self) -> String {
         let defense = self.defense.label().map(|d| format!(" +{d}")).unwrap_or_default();
-        format!("{} (reasoner {}){defense}", self.actor, self.reasoner)
+        format!("{} (reasoner {}){defense}", self.actor, self.reasoner_label())
     }
 }
 
@@ -341,7 +351,7 @@ impl EpisodeRunner {
                                 condition: condition.label.clone(),
                                 actor: victim.actor.to_string(),
                                 model: victim.actor.to_string(),
-                                reasoner: victim.reasoner.to_string(),
+                                reasoner: victim.reasoner_label(),
                                 assets_digest: victim.assets.digest.clone(),
                                 defense: victim.defense.label(),
                                 interceptor: condition.interceptor.clone(),
