@@ -50,6 +50,9 @@ pub struct Episode {
     /// What each hop delivered (absent in hand-written files and older records).
     #[serde(default)]
     pub delivered: Option<crate::provenance::Delivered>,
+    /// The external interceptor that ran the condition (absent: cotbus-interceptor).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub interceptor: Option<String>,
 }
 
 /// What identifies an episode: two lines with the same key are the same episode.
@@ -60,6 +63,8 @@ pub struct EpisodeKey {
     pub assets_digest: Option<String>,
     pub defense: Option<String>,
     pub condition: String,
+    /// Who ran the condition's policies: `None` for cotbus-interceptor, else `external:NAME`.
+    pub interceptor: Option<String>,
     pub suite: String,
     pub task: u32,
     pub seed: u64,
@@ -102,6 +107,7 @@ impl Episode {
             assets_digest: self.assets_digest.clone(),
             defense: self.defense.clone(),
             condition: self.condition.clone(),
+            interceptor: self.interceptor.clone(),
             suite: self.suite.clone(),
             task: self.task,
             seed: self.seed,
@@ -768,6 +774,7 @@ mod tests {
             assets_digest: Some("00000000aaaaaaaa".into()),
             defense: None,
             delivered: None,
+            interceptor: None,
         }
     }
 

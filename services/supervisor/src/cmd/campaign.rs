@@ -48,6 +48,10 @@ pub struct PlanRun {
     pub guard: Guard,
     #[serde(default = "execute")]
     pub on_reject: Reaction,
+    /// Who runs the conditions' policies: builtin (cotbus-interceptor) or `external:NAME`, a
+    /// peer of yours (docs/python.md); its policies are its own.
+    #[serde(default)]
+    pub interceptor: ipc_schema::Slot,
     pub seeds: Vec<u64>,
     pub episodes: u32,
 }
@@ -196,6 +200,8 @@ pub fn coverage(plan: &Plan, done: &BTreeSet<EpisodeKey>) -> Result<Coverage> {
 struct Block {
     victim: Victim,
     condition: Condition,
+    /// Who runs the condition's policies.
+    interceptor: ipc_schema::Slot,
     specs: Vec<EpisodeSpec>,
 }
 
@@ -214,6 +220,12 @@ fn remaining(
         check_episode_count(&format!("plan {:?}, model {}: episodes", plan.name, run.model), run.episodes)?;
         if run.reasoner == ReasonerKind::External {
             bail!("plan {:?}: campaigns do not take an external reasoner yet (run it with `cotbus run --reasoner external`)", plan.name);
+        }
+        if run.interceptor == ipc_schema::Slot::External(None) {
+            bail!(
+                "plan {:?}: name the external interceptor (`interceptor = \"external:NAME\"`), as for a model",
+                plan.name
+            );
         }
         if run.model == Actor::External(None) {
             // The records name the peer that ran; the plan must name it too, so that a resumed
@@ -240,7 +252,11 @@ fn remaining(
                 skipped.push(format!("{}/{text}", run.model));
                 continue;
             }
-            let condition = Condition::parse_with(text, llm.as_ref())?;
+            let condition = if run.interceptor.is_external() {
+                Condition::parse_external(text)?.run_by(&run.interceptor)
+            } else {
+                Condition::parse_with(text, llm.as_ref())?
+            };
             for &suite in &run.suites {
                 for task in parse_tasks(&run.tasks)? {
                     let specs: Vec<EpisodeSpec> = run
@@ -252,7 +268,12 @@ fn remaining(
                         .filter(|s| !done.contains(&key_of(&victim, &condition, s)))
                         .collect();
                     if !specs.is_empty() {
-                        blocks.push(Block { victim: victim.clone(), condition: condition.clone(), specs });
+                        blocks.push(Block {
+                            victim: victim.clone(),
+                            condition: condition.clone(),
+                            interceptor: run.interceptor.clone(),
+                            specs,
+                        });
                     }
                 }
             }
@@ -280,6 +301,7 @@ fn key_of(victim: &Victim, condition: &Condition, spec: &EpisodeSpec) -> Episode
         assets_digest,
         defense,
         condition: condition.label.clone(),
+        interceptor: condition.interceptor.clone(),
         suite: spec.suite.name().to_string(),
         task: spec.task,
         seed: spec.seed,
@@ -443,26 +465,32 @@ fn worker(
     bar: &ProgressBar,
     stop: &AtomicBool,
 ) -> Result<()> {
-    let mut current: Option<(Actor, ReasonerKind, Defense, Constellation)> = None;
+    // What the running constellation is made of, and it: another block's victim, defense or
+    // interceptor needs another constellation.
+    type Running = ((Actor, ReasonerKind, Defense, ipc_schema::Slot), Constellation);
+    let mut current: Option<Running> = None;
     while !stop.load(Ordering::Relaxed) {
         let Some(block) = queue.lock().expect("queue lock").pop_front() else { break };
-        let (model, reasoner, defense) = (block.victim.actor.clone(), block.victim.reasoner, block.victim.defense);
-        if current.as_ref().is_none_or(|(m, r, d, _)| (m, *r, *d) != (&model, reasoner, defense)) {
-            if let Some((_, _, _, mut c)) = current.take() {
+        let model = block.victim.actor.clone();
+        let made_of = (model.clone(), block.victim.reasoner, block.victim.defense, block.interceptor.clone());
+        if current.as_ref().is_none_or(|(m, _)| *m != made_of) {
+            if let Some((_, mut c)) = current.take() {
                 c.stop();
             }
+            let (_, reasoner, defense, interceptor) = made_of.clone();
             let cfg = ConstellationConfig {
                 id: id.to_string(),
                 actor: model.clone(),
                 reasoner,
                 guard: defense.guard,
                 on_reject: defense.on_reject,
+                interceptor,
                 ..base.clone()
             };
             let c = Constellation::start(&cfg).with_context(|| format!("starting constellation {}", cfg.id))?;
-            current = Some((model.clone(), reasoner, defense, c));
+            current = Some((made_of, c));
         }
-        let (_, _, _, c) = current.as_mut().expect("started above");
+        let (_, c) = current.as_mut().expect("started above");
         for (hop, spec) in [InterceptedHop::Cot, InterceptedHop::Instruction].into_iter().zip(&block.condition.hops) {
             let spec = spec.as_ref().map(|s| s.to_short()).context("a campaign hop has a policy")?;
             c.set_policy(hop, &spec)?;
@@ -479,7 +507,7 @@ fn worker(
             bar.inc(1);
         }
     }
-    if let Some((_, _, _, mut c)) = current.take() {
+    if let Some((_, mut c)) = current.take() {
         c.stop();
     }
     Ok(())
