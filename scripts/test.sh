@@ -3,11 +3,15 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
+# The constellations the end-to-end tests start write their logs to a scratch folder, so the
+# runtime directory is left as it was found.
+logs="$(mktemp -d)"
+trap 'rm -rf "$logs"' EXIT
 if cargo nextest --version >/dev/null 2>&1; then
   # One process per test suits iceoryx2; every test uses its own constellation id. The fast
   # library tests first, then the end-to-end ones (.config/nextest.toml).
   cargo nextest run --release --locked --workspace --no-fail-fast --profile unit
-  cargo nextest run --release --locked --workspace --no-fail-fast --profile e2e
+  COTBUS_LOG_DIR="$logs" cargo nextest run --release --locked --workspace --no-fail-fast --profile e2e
 else
-  cargo test --release --locked --workspace --no-fail-fast
+  COTBUS_LOG_DIR="$logs" cargo test --release --locked --workspace --no-fail-fast
 fi

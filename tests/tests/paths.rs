@@ -15,7 +15,9 @@ fn stderr_of(out: &Output) -> String {
 fn a_symlink_planted_at_a_log_is_refused_and_its_target_untouched() {
     let _w = Watchdog::arm("planted log link", Duration::from_secs(60));
     let id = unique_id("loglink");
-    let logs = runtime::log_dir(id.as_str(), None).unwrap();
+    // Where `cotbus up` will put this constellation's logs (the suite may point them elsewhere).
+    let base = std::env::var_os("COTBUS_LOG_DIR").filter(|d| !d.is_empty()).map(std::path::PathBuf::from);
+    let logs = runtime::log_dir(id.as_str(), base.as_deref()).unwrap();
     let victim = std::env::temp_dir().join(format!("cotbus-victim-{}", std::process::id()));
     std::fs::write(&victim, b"not a log").unwrap();
     std::os::unix::fs::symlink(&victim, logs.join("simulator.log")).unwrap();

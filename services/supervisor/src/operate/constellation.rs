@@ -270,7 +270,10 @@ impl Constellation {
         // any still run, then its shared memory and state.
         reap_stale(&id);
         let cot_policy = cotbus_interceptor::PolicySpec::parse(&cfg.policy)?.to_short();
-        let log_dir = crate::runtime::log_dir(id.as_str(), cfg.log_dir.as_deref())?;
+        // The config's folder, else `$COTBUS_LOG_DIR` (the test suite points it at a scratch
+        // folder, so tests leave no logs in the runtime directory), else the runtime directory.
+        let env_logs = std::env::var_os("COTBUS_LOG_DIR").filter(|d| !d.is_empty()).map(PathBuf::from);
+        let log_dir = crate::runtime::log_dir(id.as_str(), cfg.log_dir.as_deref().or(env_logs.as_deref()))?;
         // The constellation's signing key, drawn fresh: a file in the private state folder that
         // only the reasoner and the actor are told of (never the interceptor, never argv).
         let state = crate::runtime::state_dir(id.as_str())?;
