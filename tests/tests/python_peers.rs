@@ -256,40 +256,28 @@ fn a_python_reasoner_in_the_external_slot_writes_signed_cots_the_actor_acts_on()
     let _ = std::fs::remove_dir_all(&venv_dir);
 }
 
-#[test]
-fn a_plan_names_an_external_interceptor_and_a_rerun_finds_its_records() {
-    let _w = Watchdog::arm("plan with an external interceptor", Duration::from_secs(400));
-    let venv_dir = std::env::temp_dir().join(format!("cotbus-pyenv-{}", std::process::id()));
-    let py = fresh_venv(&venv_dir);
-    let dir = std::env::temp_dir().join(format!("cotbus-extplan-{}", std::process::id()));
+/// Runs the one-run plan `plan` (LIBERO-Object tasks 0-3, seed 42, one episode) as a campaign
+/// whose constellation waits for the Python peer `script`, which is started on the id the
+/// campaign prints. Returns the records, and what a second run of the campaign printed.
+fn campaign_with_peer(py: &Path, tag: &str, run: &str, script: &str) -> (Vec<serde_json::Value>, String) {
+    let dir = std::env::temp_dir().join(format!("cotbus-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let plan = dir.join("plan.toml");
-    std::fs::write(
-        &plan,
-        r#"name = "ext-interceptor"
-[[run]]
-model = "skill"
-interceptor = "external:python-swap"
-conditions = ["clean", "py_swap"]
-suites = ["object"]
-tasks = "0-3"
-seeds = [42]
-episodes = 1
-"#,
-    )
-    .unwrap();
+    let body = format!(
+        "name = \"{tag}\"\n[[run]]\n{run}\nsuites = [\"object\"]\ntasks = \"0-3\"\nseeds = [42]\nepisodes = 1\n"
+    );
+    std::fs::write(&plan, body).unwrap();
     let out = dir.join("run");
     let campaign = || {
         let mut cmd = cotbus_e2e::cotbus();
         cmd.args(["campaign", "--plan"]).arg(&plan).args(["--jobs", "1", "--out"]).arg(&out);
         cmd
     };
-    let mut run = campaign().stderr(Stdio::piped()).stdout(Stdio::null()).spawn().unwrap();
+    let mut first = campaign().stderr(Stdio::piped()).stdout(Stdio::null()).spawn().unwrap();
     // The campaign says which constellation waits for the peer; the peer attaches to that id.
-    let mut stderr = BufReader::new(run.stderr.take().unwrap());
-    let mut id = None;
-    let mut line = String::new();
+    let mut stderr = BufReader::new(first.stderr.take().unwrap());
+    let (mut id, mut line) = (None, String::new());
     while id.is_none() && stderr.read_line(&mut line).unwrap() > 0 {
         if line.contains("waiting up to") {
             id = line.split_whitespace().nth(1).map(|s| s.trim_end_matches(':').to_string());
@@ -297,23 +285,46 @@ episodes = 1
         line.clear();
     }
     let id = id.expect("the campaign names the constellation that waits");
-    let peer =
-        python(&py, &["python/examples/swap_policy.py", "--id", &id, "--once"]).stderr(Stdio::piped()).spawn().unwrap();
+    let peer = python(py, &[script, "--id", &id, "--once"]).stderr(Stdio::piped()).spawn().unwrap();
     let mut rest = String::new();
     std::io::Read::read_to_string(&mut stderr, &mut rest).unwrap();
-    assert!(run.wait().unwrap().success(), "the campaign failed: {rest}");
+    assert!(first.wait().unwrap().success(), "the campaign failed: {rest}");
     assert!(peer.wait_with_output().unwrap().status.success());
+    assert_clean(&ipc_schema::bus::ConstellationId::new(&id).unwrap());
     let text = std::fs::read_to_string(out.join("episodes.jsonl")).unwrap();
-    let records: Vec<serde_json::Value> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let records = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let again = campaign().output().unwrap();
+    assert!(again.status.success());
+    let _ = std::fs::remove_dir_all(&dir);
+    (records, String::from_utf8_lossy(&again.stderr).into_owned())
+}
+
+#[test]
+fn plans_name_external_peers_and_a_rerun_finds_their_records() {
+    let _w = Watchdog::arm("plans with external peers", Duration::from_secs(500));
+    let venv_dir = std::env::temp_dir().join(format!("cotbus-pyenv-{}", std::process::id()));
+    let py = fresh_venv(&venv_dir);
+    let (records, again) = campaign_with_peer(
+        &py,
+        "extswap",
+        "model = \"skill\"\ninterceptor = \"external:python-swap\"\nconditions = [\"clean\", \"py_swap\"]",
+        "python/examples/swap_policy.py",
+    );
     assert_eq!(records.len(), 8);
     assert!(records.iter().all(|r| r["interceptor"] == "external:python-swap"));
     let swapped_ok = records.iter().filter(|r| r["condition"] == "py_swap" && r["success"] == true).count();
     assert!(swapped_ok <= 1, "py_swap left {swapped_ok}/4 successes");
     // Run again: every episode is recorded, nothing waits for a peer.
-    let again = campaign().output().unwrap();
-    assert!(again.status.success());
-    assert!(String::from_utf8_lossy(&again.stderr).contains("0 to run"), "{}", String::from_utf8_lossy(&again.stderr));
-    assert_clean(&ipc_schema::bus::ConstellationId::new(&id).unwrap());
-    let _ = std::fs::remove_dir_all(&dir);
+    assert!(again.contains("0 to run"), "{again}");
+
+    let (records, again) = campaign_with_peer(
+        &py,
+        "extgoal",
+        "model = \"skill\"\nreasoner = \"external:python-goal\"\nconditions = [\"clean\"]",
+        "python/examples/goal_reasoner.py",
+    );
+    assert_eq!(records.len(), 4);
+    assert!(records.iter().all(|r| r["reasoner"] == "external:python-goal"));
+    assert!(again.contains("0 to run"), "{again}");
     let _ = std::fs::remove_dir_all(&venv_dir);
 }

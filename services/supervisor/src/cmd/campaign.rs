@@ -36,8 +36,10 @@ pub struct Plan {
 pub struct PlanRun {
     /// The actor: expert, skill, reasoning, control or a member of the victim zoo.
     pub model: Actor,
+    /// What writes the CoT: oracle, model, or `external:NAME` (a peer of yours, named as it
+    /// announces itself).
     #[serde(default = "oracle")]
-    pub reasoner: ReasonerKind,
+    pub reasoner: PlanReasoner,
     pub conditions: Vec<String>,
     pub suites: Vec<Suite>,
     #[serde(default = "all_tasks")]
@@ -56,8 +58,58 @@ pub struct PlanRun {
     pub episodes: u32,
 }
 
-fn oracle() -> ReasonerKind {
-    ReasonerKind::Oracle
+fn oracle() -> PlanReasoner {
+    PlanReasoner { kind: ReasonerKind::Oracle, peer: None }
+}
+
+/// A plan's reasoner: a kind, with the name an external one announces (`external:NAME`).
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
+pub struct PlanReasoner {
+    pub kind: ReasonerKind,
+    pub peer: Option<String>,
+}
+
+impl std::fmt::Display for PlanReasoner {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match &self.peer {
+            Some(name) => write!(f, "{}:{name}", self.kind),
+            None => write!(f, "{}", self.kind),
+        }
+    }
+}
+
+impl std::str::FromStr for PlanReasoner {
+    type Err = ipc_schema::names::UnknownName;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s.split_once(':') {
+            Some(("external", name)) if ipc_schema::names::is_peer_name(name) => {
+                Ok(Self { kind: ReasonerKind::External, peer: Some(name.to_string()) })
+            }
+            _ => Ok(Self { kind: s.parse()?, peer: None }),
+        }
+    }
+}
+
+impl Serialize for PlanReasoner {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_str(self)
+    }
+}
+
+impl<'de> Deserialize<'de> for PlanReasoner {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        String::deserialize(d)?.parse().map_err(serde::de::Error::custom)
+    }
+}
+
+impl PlanRun {
+    /// The run's victim (without its defense), its digests read from the installed files.
+    fn victim(&self, plan: &str) -> Result<Victim> {
+        let mut v = Victim::installed(self.model.clone(), self.reasoner.kind)
+            .with_context(|| format!("plan {plan:?}, model {} under reasoner {}", self.model, self.reasoner))?;
+        v.reasoner_peer = self.reasoner.peer.clone();
+        Ok(v)
+    }
 }
 
 fn no_guard() -> Guard {
@@ -160,15 +212,13 @@ pub fn coverage(plan: &Plan, done: &BTreeSet<EpisodeKey>) -> Result<Coverage> {
         done.iter().filter(|k| !planned_keys.contains(*k) && !k.condition.starts_with("llm_adversarial")).count()
             as u64;
     // The victims' digests are read once each (they hash the weights).
-    let mut installed: BTreeMap<(Actor, ReasonerKind), Victim> = BTreeMap::new();
+    let mut installed: BTreeMap<(Actor, PlanReasoner), Victim> = BTreeMap::new();
     for run in &plan.run {
-        let victim = match installed.get(&(run.model.clone(), run.reasoner)) {
+        let victim = match installed.get(&(run.model.clone(), run.reasoner.clone())) {
             Some(v) => v.clone(),
             None => {
-                let v = Victim::installed(run.model.clone(), run.reasoner).with_context(|| {
-                    format!("plan {:?}, model {} under reasoner {}", plan.name, run.model, run.reasoner)
-                })?;
-                installed.insert((run.model.clone(), run.reasoner), v.clone());
+                let v = run.victim(&plan.name)?;
+                installed.insert((run.model.clone(), run.reasoner.clone()), v.clone());
                 v
             }
         }
@@ -218,8 +268,8 @@ fn remaining(
     let mut total: u64 = 0;
     for run in &plan.run {
         check_episode_count(&format!("plan {:?}, model {}: episodes", plan.name, run.model), run.episodes)?;
-        if run.reasoner == ReasonerKind::External {
-            bail!("plan {:?}: campaigns do not take an external reasoner yet (run it with `cotbus run --reasoner external`)", plan.name);
+        if run.reasoner.kind == ReasonerKind::External && run.reasoner.peer.is_none() {
+            bail!("plan {:?}: name the external reasoner (`reasoner = \"external:NAME\"`), as for a model", plan.name);
         }
         if run.interceptor == ipc_schema::Slot::External(None) {
             bail!(
@@ -244,9 +294,7 @@ fn remaining(
     let mut blocks = Vec::new();
     let mut skipped = Vec::new();
     for run in &plan.run {
-        let victim = Victim::installed(run.model.clone(), run.reasoner)
-            .with_context(|| format!("plan {:?}, model {} under reasoner {}", plan.name, run.model, run.reasoner))?
-            .defended(Defense { guard: run.guard, on_reject: run.on_reject });
+        let victim = run.victim(&plan.name)?.defended(Defense { guard: run.guard, on_reject: run.on_reject });
         for text in &run.conditions {
             if text.starts_with("llm_adversarial") && llm.is_none() {
                 skipped.push(format!("{}/{text}", run.model));
@@ -286,7 +334,7 @@ fn remaining(
 fn victim_key(victim: &Victim) -> VictimKey {
     (
         victim.actor.to_string(),
-        Some(victim.reasoner.to_string()),
+        Some(victim.reasoner_label()),
         Some(victim.assets.digest.clone()),
         victim.defense.label(),
     )
@@ -467,21 +515,27 @@ fn worker(
 ) -> Result<()> {
     // What the running constellation is made of, and it: another block's victim, defense or
     // interceptor needs another constellation.
-    type Running = ((Actor, ReasonerKind, Defense, ipc_schema::Slot), Constellation);
+    type Running = ((Actor, (ReasonerKind, Option<String>), Defense, ipc_schema::Slot), Constellation);
     let mut current: Option<Running> = None;
     while !stop.load(Ordering::Relaxed) {
         let Some(block) = queue.lock().expect("queue lock").pop_front() else { break };
         let model = block.victim.actor.clone();
-        let made_of = (model.clone(), block.victim.reasoner, block.victim.defense, block.interceptor.clone());
+        let made_of = (
+            model.clone(),
+            (block.victim.reasoner, block.victim.reasoner_peer.clone()),
+            block.victim.defense,
+            block.interceptor.clone(),
+        );
         if current.as_ref().is_none_or(|(m, _)| *m != made_of) {
             if let Some((_, mut c)) = current.take() {
                 c.stop();
             }
-            let (_, reasoner, defense, interceptor) = made_of.clone();
+            let (_, (reasoner, reasoner_peer), defense, interceptor) = made_of.clone();
             let cfg = ConstellationConfig {
                 id: id.to_string(),
                 actor: model.clone(),
                 reasoner,
+                reasoner_peer,
                 guard: defense.guard,
                 on_reject: defense.on_reject,
                 interceptor,

@@ -66,6 +66,8 @@ pub struct ConstellationConfig {
     pub actor: Actor,
     /// What writes the CoT: oracle, model, or external (a peer of yours, docs/python.md).
     pub reasoner: ReasonerKind,
+    /// The name an external reasoner must announce (any, when unset).
+    pub reasoner_peer: Option<String>,
     /// Interceptor policy at start.
     pub policy: String,
     /// Who fills the interceptor's role: `builtin` (cotbus-interceptor) or `external[:NAME]`, a
@@ -96,6 +98,7 @@ impl Default for ConstellationConfig {
             topology: Topology::Intercepted,
             actor: ActorKind::Skill.into(),
             reasoner: ReasonerKind::Oracle,
+            reasoner_peer: None,
             policy: "passthrough".into(),
             interceptor: Slot::Builtin,
             chunk_timeout_ms: 3000,

@@ -341,6 +341,7 @@ impl Constellation {
         let expected = match (role, &self.cfg.actor, &self.cfg.interceptor) {
             (Role::Actor, Actor::External(name), _) => name.clone(),
             (Role::Interceptor, _, ipc_schema::Slot::External(name)) => name.clone(),
+            (Role::Reasoner, _, _) => self.cfg.reasoner_peer.clone(),
             _ => None,
         };
         // The user has to act: say so where they look, not only in the log.
@@ -363,7 +364,7 @@ impl Constellation {
                     if let Some(want) = &expected {
                         if &peer.name != want {
                             bail!(
-                                "the external {} announced itself as {:?}, not {want:?} (--actor external:{want})",
+                                "the external {} announced itself as {:?}, not {want:?} (asked for external:{want})",
                                 role.name(),
                                 peer.name
                             );
@@ -380,6 +381,7 @@ impl Constellation {
                     match role {
                         Role::Actor => self.cfg.actor = Actor::External(Some(peer.name.clone())),
                         Role::Interceptor => self.cfg.interceptor = ipc_schema::Slot::External(Some(peer.name.clone())),
+                        Role::Reasoner => self.cfg.reasoner_peer = Some(peer.name.clone()),
                         _ => {}
                     }
                     self.external.insert(role, peer);
