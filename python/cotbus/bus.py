@@ -70,6 +70,9 @@ class Supervisor:
 
     pid: int
     start_ticks: int
+    #: Drawn by the supervisor at every start: one supervisor process may start several
+    #: constellations of an id in turn.
+    instance: int = 0
 
     def runs(self) -> bool:
         try:
@@ -95,7 +98,7 @@ def running_supervisor(cid: str, slot: Optional[str] = None) -> Optional[Supervi
         return None
     if not (state.get("ready") or (slot is not None and slot in state.get("awaiting", []))):
         return None
-    sup = Supervisor(state["supervisor"]["pid"], state["supervisor"]["start_ticks"])
+    sup = Supervisor(state["supervisor"]["pid"], state["supervisor"]["start_ticks"], state.get("instance", 0))
     return sup if sup.runs() else None
 
 
@@ -338,7 +341,8 @@ class Constellation:
         a crash or a new ``up``: the services the peer holds are then orphaned)."""
         state = read_state(self.id) or {}
         recorded = state.get("supervisor") or {}
-        same = (recorded.get("pid"), recorded.get("start_ticks")) == (self.supervisor.pid, self.supervisor.start_ticks)
+        now = (recorded.get("pid"), recorded.get("start_ticks"), state.get("instance", 0))
+        same = now == (self.supervisor.pid, self.supervisor.start_ticks, self.supervisor.instance)
         return same and self.supervisor.runs()
 
     def reattach(self) -> None:

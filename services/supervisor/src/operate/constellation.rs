@@ -66,6 +66,10 @@ pub struct StateFile {
     /// Who fills the interceptor's role (an external one runs policies of its own).
     #[serde(default)]
     pub interceptor: ipc_schema::Slot,
+    /// Drawn at every start: a peer tells this constellation from the next one of its id by it
+    /// (one supervisor process may start several in turn, as the tests do).
+    #[serde(default)]
+    pub instance: u64,
 }
 
 /// A process of the user's that fills a role the supervisor does not start, as it announced
@@ -190,6 +194,11 @@ pub struct Constellation {
     policies: crate::control::Policies,
     /// The external peers filling roles not started here, by role.
     external: BTreeMap<Role, ExternalPeer>,
+    /// The role waited for now, listed in the state file: a peer attaches only then, after the
+    /// other services are up and its previous announcement is gone.
+    awaiting: Option<Role>,
+    /// [`StateFile::instance`].
+    instance: u64,
     stopped: bool,
 }
 
@@ -294,6 +303,12 @@ impl Constellation {
             log_dir,
             policies: crate::control::Policies::initial(&cot_policy, "passthrough"),
             external: BTreeMap::new(),
+            awaiting: None,
+            instance: {
+                let mut b = [0u8; 8];
+                getrandom::fill(&mut b).map_err(|e| anyhow::anyhow!("drawing the instance id: {e}"))?;
+                u64::from_le_bytes(b)
+            },
             stopped: false,
         };
         c.policies.store(&c.id)?;
@@ -337,6 +352,14 @@ impl Constellation {
         let file = state_dir(&self.id).join(external_file(role));
         let _ = std::fs::remove_file(&file);
         self.external.remove(&role);
+        self.awaiting = Some(role);
+        let waited = self.wait_for_announcement(role, &file);
+        self.awaiting = None;
+        waited
+    }
+
+    /// [`Self::wait_external`] once the state file lists `role` as awaited.
+    fn wait_for_announcement(&mut self, role: Role, file: &Path) -> Result<()> {
         self.write_state(false)?;
         let expected = match (role, &self.cfg.actor, &self.cfg.interceptor) {
             (Role::Actor, Actor::External(name), _) => name.clone(),
@@ -360,7 +383,7 @@ impl Constellation {
                 Duration::from_millis(200),
             );
             if announced || file.exists() {
-                if let Some(peer) = read_external(&file, role)? {
+                if let Some(peer) = read_external(file, role)? {
                     if let Some(want) = &expected {
                         if &peer.name != want {
                             bail!(
@@ -391,8 +414,13 @@ impl Constellation {
             if Instant::now() >= deadline {
                 bail!(
                     "no external {} announced itself within {EXTERNAL_TIMEOUT:?}; start one against this \
-                     constellation (e.g. `python python/examples/skill_actor.py --id {}`)",
+                     constellation (e.g. `python python/examples/{}.py --id {}`)",
                     role.name(),
+                    match role {
+                        Role::Reasoner => "goal_reasoner",
+                        Role::Interceptor => "swap_policy",
+                        _ => "skill_actor",
+                    },
                     self.id.as_str()
                 );
             }
@@ -658,14 +686,10 @@ impl Constellation {
                 })
                 .collect(),
             ready,
-            awaiting: self
-                .external_roles()
-                .into_iter()
-                .filter(|r| !self.external.contains_key(r))
-                .map(|r| r.name().to_string())
-                .collect(),
+            awaiting: self.awaiting.iter().map(|r| r.name().to_string()).collect(),
             external: self.external.values().cloned().collect(),
             interceptor: self.cfg.interceptor.clone(),
+            instance: self.instance,
         };
         let dir = crate::runtime::state_dir(self.id.as_str())?;
         crate::runtime::write_atomically(&dir, "state.json", &serde_json::to_vec_pretty(&state)?)?;
