@@ -23,13 +23,34 @@ fn fresh_venv(dir: &Path) -> PathBuf {
     let status = Command::new("python3").args(["-m", "venv"]).arg(dir).status().expect("python3 runs");
     assert!(status.success(), "python3 -m venv {} failed", dir.display());
     let python = dir.join("bin/python");
+    // pip builds in the source tree (python/build, the egg-info): tests that install at the same
+    // time would share it, so each installs from a copy of its own.
+    let source = dir.join("source");
+    copy_tree(&repo().join("python"), &source);
     let out = Command::new(&python)
         .args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check"])
-        .arg(repo().join("python"))
+        .arg(&source)
         .output()
         .expect("pip runs");
     assert!(out.status.success(), "pip install ./python failed:\n{}", String::from_utf8_lossy(&out.stderr));
     python
+}
+
+/// Copies the files of `from` (no build outputs or caches) to `to`.
+fn copy_tree(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap().flatten() {
+        let name = entry.file_name();
+        let skip = ["build", "__pycache__"].iter().any(|n| name == *n) || name.to_string_lossy().ends_with(".egg-info");
+        if skip {
+            continue;
+        }
+        if entry.file_type().unwrap().is_dir() {
+            copy_tree(&entry.path(), &to.join(&name));
+        } else {
+            std::fs::copy(entry.path(), to.join(&name)).unwrap();
+        }
+    }
 }
 
 fn python(venv: &Path, args: &[&str]) -> Command {
