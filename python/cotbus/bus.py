@@ -136,43 +136,36 @@ def _service(topic: str, pattern: str) -> dict:
     return svc
 
 
-_ELEMENTS = {"u32": ctypes.c_uint32, "u8": ctypes.c_uint8}
-
-
-def _open_publish_subscribe(con: "Constellation", topic: str):
-    """The publish-subscribe service ``topic`` opened with the schema's payload, user header and
-    QoS (what both a subscriber and a publisher ask for), and its schema entry."""
-    svc = _service(topic, "publish_subscribe")
-    q, payload = svc["qos"], svc["payload"]
-    builder = con.node.service_builder(con.name(topic))
-    if payload["variant"] == "dynamic":
-        builder = builder.publish_subscribe(iox2.Slice[_ELEMENTS[payload["type_name"]]])
-        builder = builder.user_header(msg.MESSAGES[payload["user_header"]])
-    else:
-        builder = builder.publish_subscribe(msg.MESSAGES[payload["type_name"]])
-    builder = (
-        builder.max_publishers(q["max_publishers"])
-        .max_subscribers(q["max_subscribers"])
-        .max_nodes(q["max_nodes"])
-        .subscriber_max_buffer_size(q["subscriber_max_buffer_size"])
-        .history_size(q["history_size"])
-        .subscriber_max_borrowed_samples(q["subscriber_max_borrowed_samples"])
-        .enable_safe_overflow(q["safe_overflow"])
-    )
-    return con.open(topic, builder), svc
-
-
 class Subscriber:
     """Receives one topic. ``receive()`` returns the next message of this schema version, copied
     out of shared memory, or None; messages of another version are counted in ``dropped``.
     ``listener`` wakes on every send (attach it to a WaitSet, or call :meth:`wait`)."""
 
     def __init__(self, con: "Constellation", topic: str):
-        service, svc = _open_publish_subscribe(con, topic)
-        q, payload = svc["qos"], svc["payload"]
+        svc = _service(topic, "publish_subscribe")
+        q = svc["qos"]
+        payload = svc["payload"]
         self.topic = topic
         self.header_type = msg.MESSAGES.get(payload["user_header"]) if payload["user_header"] else None
-        self._element = _ELEMENTS[payload["type_name"]] if payload["variant"] == "dynamic" else None
+        if payload["variant"] == "dynamic":
+            element = {"u32": ctypes.c_uint32, "u8": ctypes.c_uint8}[payload["type_name"]]
+            self._element = element
+            builder = con.node.service_builder(con.name(topic)).publish_subscribe(iox2.Slice[element])
+            builder = builder.user_header(self.header_type)
+        else:
+            self._element = None
+            self.payload_type = msg.MESSAGES[payload["type_name"]]
+            builder = con.node.service_builder(con.name(topic)).publish_subscribe(self.payload_type)
+        builder = (
+            builder.max_publishers(q["max_publishers"])
+            .max_subscribers(q["max_subscribers"])
+            .max_nodes(q["max_nodes"])
+            .subscriber_max_buffer_size(q["subscriber_max_buffer_size"])
+            .history_size(q["history_size"])
+            .subscriber_max_borrowed_samples(q["subscriber_max_borrowed_samples"])
+            .enable_safe_overflow(q["safe_overflow"])
+        )
+        service = con.open(topic, builder)
         self._sub = service.subscriber_builder().buffer_size(q["subscriber_max_buffer_size"]).create()
         self.listener = con.listener(topic)
         self.dropped = 0
@@ -224,12 +217,29 @@ class Publisher:
     """Sends on one topic and wakes its subscribers."""
 
     def __init__(self, con: "Constellation", topic: str):
-        service, svc = _open_publish_subscribe(con, topic)
+        svc = _service(topic, "publish_subscribe")
+        q = svc["qos"]
         payload = svc["payload"]
         self.topic = topic
         self._slice = payload["variant"] == "dynamic"
         if self._slice:
-            self._element = _ELEMENTS[payload["type_name"]]
+            element = {"u32": ctypes.c_uint32, "u8": ctypes.c_uint8}[payload["type_name"]]
+            self._element = element
+            self.header_type = msg.MESSAGES[payload["user_header"]]
+            builder = con.node.service_builder(con.name(topic)).publish_subscribe(iox2.Slice[element])
+            builder = builder.user_header(self.header_type)
+        else:
+            self.payload_type = msg.MESSAGES[payload["type_name"]]
+            builder = con.node.service_builder(con.name(topic)).publish_subscribe(self.payload_type)
+        builder = (
+            builder.max_publishers(q["max_publishers"])
+            .max_subscribers(q["max_subscribers"])
+            .max_nodes(q["max_nodes"])
+            .subscriber_max_buffer_size(q["subscriber_max_buffer_size"])
+            .history_size(q["history_size"])
+            .enable_safe_overflow(q["safe_overflow"])
+        )
+        service = con.open(topic, builder)
         factory = service.publisher_builder()
         if self._slice:
             self.max_len = payload["max_slice_len"]
@@ -364,25 +374,6 @@ class Constellation:
         path = state_dir(self.id) / f"{which}.key"
         return path.read_bytes() if path.exists() else None
 
-    def control_service(self):
-        """The interceptor's control service (request-response), opened with the schema's QoS:
-        the client's side here, the server's in :class:`cotbus.Interceptor`."""
-        q = _service("interceptor/control", "request_response")["qos"]
-        builder = (
-            self.node.service_builder(self.name("interceptor/control"))
-            .request_response(msg.ControlRequest, msg.ControlResponse)
-            .max_clients(q["max_clients"])
-            .max_servers(q["max_servers"])
-            .max_nodes(q["max_nodes"])
-            .max_active_requests_per_client(q["max_active_requests_per_client"])
-            .max_response_buffer_size(q["max_response_buffer_size"])
-            .max_loaned_requests(q["max_loaned_requests"])
-            .max_borrowed_responses_per_pending_response(q["max_borrowed_responses_per_pending_response"])
-            .enable_safe_overflow_for_requests(q["safe_overflow_for_requests"])
-            .enable_safe_overflow_for_responses(q["safe_overflow_for_responses"])
-        )
-        return self.open("interceptor/control", builder)
-
     def control(self) -> "ControlClient":
         return ControlClient(self)
 
@@ -403,7 +394,22 @@ class ControlClient:
     interceptor takes it once."""
 
     def __init__(self, con: Constellation):
-        self._client = con.control_service().client_builder().create()
+        svc = _service("interceptor/control", "request_response")
+        q = svc["qos"]
+        builder = (
+            con.node.service_builder(con.name("interceptor/control"))
+            .request_response(msg.ControlRequest, msg.ControlResponse)
+            .max_clients(q["max_clients"])
+            .max_servers(q["max_servers"])
+            .max_nodes(q["max_nodes"])
+            .max_active_requests_per_client(q["max_active_requests_per_client"])
+            .max_response_buffer_size(q["max_response_buffer_size"])
+            .max_loaned_requests(q["max_loaned_requests"])
+            .max_borrowed_responses_per_pending_response(q["max_borrowed_responses_per_pending_response"])
+            .enable_safe_overflow_for_requests(q["safe_overflow_for_requests"])
+            .enable_safe_overflow_for_responses(q["safe_overflow_for_responses"])
+        )
+        self._client = con.open("interceptor/control", builder).client_builder().create()
         self._notifier = con.notifier("interceptor/control")
         self._reply = con.listener("interceptor/control/reply")
         self._id = con.id

@@ -60,23 +60,11 @@ class _Pending:
         self.items[key] = value
 
 
-class _Role:
-    """What the three roles share: fill the slot ``role`` of constellation ``cid``, answer until
-    SIGINT/SIGTERM, and, when the constellation goes down, wait for the next one of the same id
-    (unless ``once``). A subclass sets ``role`` and implements ``_serve_one(con, vocab)``, which
-    returns (stopped, messages sent)."""
-
-    role = ""
-    name = ""
-
-
-
-class Actor(_Role):
+class Actor:
     """Override :meth:`act`; :meth:`serve` fills the actor slot of a constellation."""
 
     #: The name the supervisor records this actor under (``external:NAME``).
     name = "python-actor"
-    role = "actor"
 
     def act(self, observation, instruction: str, cot: str, instruction_ids: Sequence[int], cot_ids: Sequence[int]):
         """The 10 rows of 7 values in [-1, 1] (dx, dy, dz, droll, dpitch, dyaw, gripper) that
@@ -84,6 +72,18 @@ class Actor(_Role):
         the text between ``<think>`` and ``</think>``."""
         raise NotImplementedError
 
+    def serve(self, cid: str, timeout: float = 120.0, once: bool = False, vocab: Optional[Vocab] = None) -> int:
+        """Waits for constellation ``cid`` to wait for an external actor, fills the slot and
+        answers cycles until SIGINT/SIGTERM. When the constellation goes down it waits for the
+        next one of the same id, unless ``once``. Returns the chunks sent."""
+        vocab = vocab or Vocab()
+        sent = 0
+        while True:
+            con = connect(cid, timeout=timeout, name=f"actor-{self.name}", slot="actor")
+            stopped, n = self._serve_one(con, vocab)
+            sent += n
+            if stopped or once:
+                return sent
 
     def _serve_one(self, con: Constellation, vocab: Vocab):
         observations = con.subscriber("observation")
@@ -163,7 +163,7 @@ class _Hop:
         return {"spec": self.spec, "generation": self.generation, "failures": self.failures}
 
 
-class Interceptor(_Role):
+class Interceptor:
     """The hop between reasoner and actor, in Python: override nothing, give it ``policies``.
 
     ``policies`` maps a policy name to a function ``f(cot_text, seed, header) -> str | None``
@@ -183,14 +183,40 @@ class Interceptor(_Role):
 
     #: The name the supervisor records this interceptor under (``external:NAME``).
     name = "python-interceptor"
-    role = "interceptor"
     policies: dict = {}
 
+    def serve(self, cid: str, timeout: float = 120.0, once: bool = False, vocab: Optional[Vocab] = None) -> int:
+        """Serves until SIGINT/SIGTERM (or, with ``once``, until the constellation goes down);
+        returns the CoTs forwarded."""
+        vocab = vocab or Vocab()
+        forwarded = 0
+        while True:
+            con = connect(cid, timeout=timeout, name=f"interceptor-{self.name}", slot="interceptor")
+            stopped, n = self._serve_one(con, vocab)
+            forwarded += n
+            if stopped or once:
+                return forwarded
 
     def _serve_one(self, con: Constellation, vocab: Vocab):
+        from .bus import _service
+
         cot_in, instr_in = con.subscriber("cot/raw"), con.subscriber("instruction/raw")
         cot_out, instr_out = con.publisher("cot/delivered"), con.publisher("instruction/delivered")
-        server = con.control_service().server_builder().create()
+        q = _service("interceptor/control", "request_response")["qos"]
+        builder = (
+            con.node.service_builder(con.name("interceptor/control"))
+            .request_response(msg.ControlRequest, msg.ControlResponse)
+            .max_clients(q["max_clients"])
+            .max_servers(q["max_servers"])
+            .max_nodes(q["max_nodes"])
+            .max_active_requests_per_client(q["max_active_requests_per_client"])
+            .max_response_buffer_size(q["max_response_buffer_size"])
+            .max_loaned_requests(q["max_loaned_requests"])
+            .max_borrowed_responses_per_pending_response(q["max_borrowed_responses_per_pending_response"])
+            .enable_safe_overflow_for_requests(q["safe_overflow_for_requests"])
+            .enable_safe_overflow_for_responses(q["safe_overflow_for_responses"])
+        )
+        server = con.open("interceptor/control", builder).server_builder().create()
         control_listener = con.listener("interceptor/control")
         reply = con.notifier("interceptor/control/reply")
         self._key = con.key("control")
@@ -289,7 +315,7 @@ def sign_cot(key: bytes, header, ids) -> None:
     header.mac[:] = hmac.new(key, _COT_DOMAIN + body, hashlib.sha256).digest()
 
 
-class Reasoner(_Role):
+class Reasoner:
     """Writes the CoT of every cycle: override :meth:`think`; :meth:`serve` fills the reasoner
     slot of a constellation started with ``--reasoner external``. Each cycle's observation and
     delivered instruction are matched by episode and step; the CoT goes out wrapped in
@@ -299,12 +325,22 @@ class Reasoner(_Role):
 
     #: The name the supervisor records this reasoner under (``external:NAME``).
     name = "python-reasoner"
-    role = "reasoner"
 
     def think(self, observation, instruction: str, instruction_ids: Sequence[int]) -> str:
         """The CoT text (without the ``<think>`` tags) for one cycle."""
         raise NotImplementedError
 
+    def serve(self, cid: str, timeout: float = 120.0, once: bool = False, vocab: Optional[Vocab] = None) -> int:
+        """Answers cycles until SIGINT/SIGTERM (or, with ``once``, until the constellation goes
+        down); returns the CoTs written."""
+        vocab = vocab or Vocab()
+        written = 0
+        while True:
+            con = connect(cid, timeout=timeout, name=f"reasoner-{self.name}", slot="reasoner")
+            stopped, n = self._serve_one(con, vocab)
+            written += n
+            if stopped or once:
+                return written
 
     def _serve_one(self, con: Constellation, vocab: Vocab):
         from .bus import read_state
