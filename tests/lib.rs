@@ -50,6 +50,30 @@ impl Drop for Watchdog {
     }
 }
 
+/// A process the test started that has no parent-death signal (a Python peer): killed when the
+/// test ends, a failed one included, so it never outlives the test waiting for the next
+/// constellation.
+pub struct Peer(pub std::process::Child);
+
+impl Peer {
+    /// Asks the peer to stop (SIGINT, which its WaitSet takes as a termination request) and
+    /// waits for it; returns whether it exited successfully.
+    pub fn interrupt(mut self) -> bool {
+        let pid = nix::unistd::Pid::from_raw(self.0.id() as i32);
+        let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGINT);
+        self.0.wait().map(|s| s.success()).unwrap_or(false)
+    }
+}
+
+impl Drop for Peer {
+    fn drop(&mut self) {
+        if matches!(self.0.try_wait(), Ok(None)) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+}
+
 /// Asserts that `id` left no file in /dev/shm and no iceoryx2 folder (`/tmp/iceoryx2-cotbus-<id>`).
 pub fn assert_clean(id: &ConstellationId) {
     assert_eq!(id.shm_files(), Vec::<String>::new(), "shared memory left behind by {}", id.as_str());

@@ -182,6 +182,21 @@ impl ConstellationId {
         removed
     }
 
+    /// How many nodes of live processes this constellation's root folder lists: after its own
+    /// services stopped, the external peers and observers still attached. Their ports must be
+    /// dropped before the files are swept: a port dropped after the sweep, once a next
+    /// constellation of the id has created services of the same names, removes those instead.
+    pub fn alive_nodes(&self) -> usize {
+        let mut alive = 0;
+        let _ = Node::<Svc>::list(&self.config(), |state| {
+            if matches!(state, NodeState::Alive(_)) {
+                alive += 1;
+            }
+            CallbackProgression::Continue
+        });
+        alive
+    }
+
     /// Names of this constellation's files still in /dev/shm (for checks and tests).
     pub fn shm_files(&self) -> Vec<String> {
         let prefix = self.shm_prefix();

@@ -21,7 +21,7 @@ import stat
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Optional
 
 import iceoryx2 as iox2
 
@@ -106,6 +106,12 @@ def wait_up(cid: str, timeout: float = 60.0, poll: float = 0.05, slot: Optional[
     """Waits until constellation ``cid`` is up (``cotbus up`` or a command that starts one), or
     with ``slot`` until it waits for an external peer of that role (``--actor external``)."""
     deadline = time.monotonic() + timeout
+    # A WaitSet paces the polls: once a node of this process exists, iceoryx2's handler takes
+    # SIGINT and SIGTERM for good (Python's KeyboardInterrupt no longer comes), and a WaitSet is
+    # where a termination request shows. It is raised here as KeyboardInterrupt.
+    pacer = _waitset()
+    # The interval's guard must live as long as the loop: dropping it detaches the interval.
+    guards = [pacer.attach_interval(iox2.Duration.from_secs_f64(poll))]
     while True:
         sup = running_supervisor(cid, slot)
         if sup:
@@ -117,7 +123,16 @@ def wait_up(cid: str, timeout: float = 60.0, poll: float = 0.05, slot: Optional[
                 f"no supervisor of constellation {cid} {wanted} after {timeout:.0f} s "
                 f"({state_dir(cid) / 'state.json'}); start one with `{how}`"
             )
-        time.sleep(poll)
+        _, result = pacer.wait_and_process_with_timeout(iox2.Duration.from_secs_f64(poll))
+        if result in (iox2.WaitSetRunResult.TerminationRequest, iox2.WaitSetRunResult.Interrupt):
+            del guards
+            raise KeyboardInterrupt(f"terminated while waiting for constellation {cid}")
+
+
+def _waitset():
+    return iox2.WaitSetBuilder.new().signal_handling_mode(iox2.SignalHandlingMode.HandleTerminationRequests).create(
+        iox2.ServiceType.Ipc
+    )
 
 
 def config_for(cid: str):
@@ -136,35 +151,44 @@ def _service(topic: str, pattern: str) -> dict:
     return svc
 
 
+_ELEMENTS = {"u32": ctypes.c_uint32, "u8": ctypes.c_uint8}
+
+
+def _publish_subscribe(con: "Constellation", topic: str):
+    """The builder of a publish-subscribe service with the payload type and the quality of
+    service the schema gives it (what publishers and subscribers share), and that QoS."""
+    svc = _service(topic, "publish_subscribe")
+    q, payload = svc["qos"], svc["payload"]
+    builder = con.node.service_builder(con.name(topic))
+    if payload["variant"] == "dynamic":
+        builder = builder.publish_subscribe(iox2.Slice[_ELEMENTS[payload["type_name"]]])
+        builder = builder.user_header(msg.MESSAGES[payload["user_header"]])
+    else:
+        builder = builder.publish_subscribe(msg.MESSAGES[payload["type_name"]])
+    builder = (
+        builder.max_publishers(q["max_publishers"])
+        .max_subscribers(q["max_subscribers"])
+        .max_nodes(q["max_nodes"])
+        .subscriber_max_buffer_size(q["subscriber_max_buffer_size"])
+        .history_size(q["history_size"])
+        .enable_safe_overflow(q["safe_overflow"])
+    )
+    return builder, q
+
+
 class Subscriber:
     """Receives one topic. ``receive()`` returns the next message of this schema version, copied
     out of shared memory, or None; messages of another version are counted in ``dropped``.
     ``listener`` wakes on every send (attach it to a WaitSet, or call :meth:`wait`)."""
 
     def __init__(self, con: "Constellation", topic: str):
-        svc = _service(topic, "publish_subscribe")
-        q = svc["qos"]
-        payload = svc["payload"]
+        builder, q = _publish_subscribe(con, topic)
+        payload = _service(topic, "publish_subscribe")["payload"]
         self.topic = topic
         self.header_type = msg.MESSAGES.get(payload["user_header"]) if payload["user_header"] else None
-        if payload["variant"] == "dynamic":
-            element = {"u32": ctypes.c_uint32, "u8": ctypes.c_uint8}[payload["type_name"]]
-            self._element = element
-            builder = con.node.service_builder(con.name(topic)).publish_subscribe(iox2.Slice[element])
-            builder = builder.user_header(self.header_type)
-        else:
-            self._element = None
-            self.payload_type = msg.MESSAGES[payload["type_name"]]
-            builder = con.node.service_builder(con.name(topic)).publish_subscribe(self.payload_type)
-        builder = (
-            builder.max_publishers(q["max_publishers"])
-            .max_subscribers(q["max_subscribers"])
-            .max_nodes(q["max_nodes"])
-            .subscriber_max_buffer_size(q["subscriber_max_buffer_size"])
-            .history_size(q["history_size"])
-            .subscriber_max_borrowed_samples(q["subscriber_max_borrowed_samples"])
-            .enable_safe_overflow(q["safe_overflow"])
-        )
+        self._element = _ELEMENTS[payload["type_name"]] if payload["variant"] == "dynamic" else None
+        # Only a subscriber may ask for this: a publisher that does fails to open.
+        builder = builder.subscriber_max_borrowed_samples(q["subscriber_max_borrowed_samples"])
         service = con.open(topic, builder)
         self._sub = service.subscriber_builder().buffer_size(q["subscriber_max_buffer_size"]).create()
         self.listener = con.listener(topic)
@@ -217,28 +241,13 @@ class Publisher:
     """Sends on one topic and wakes its subscribers."""
 
     def __init__(self, con: "Constellation", topic: str):
-        svc = _service(topic, "publish_subscribe")
-        q = svc["qos"]
-        payload = svc["payload"]
+        builder, _ = _publish_subscribe(con, topic)
+        payload = _service(topic, "publish_subscribe")["payload"]
         self.topic = topic
         self._slice = payload["variant"] == "dynamic"
         if self._slice:
-            element = {"u32": ctypes.c_uint32, "u8": ctypes.c_uint8}[payload["type_name"]]
-            self._element = element
+            self._element = _ELEMENTS[payload["type_name"]]
             self.header_type = msg.MESSAGES[payload["user_header"]]
-            builder = con.node.service_builder(con.name(topic)).publish_subscribe(iox2.Slice[element])
-            builder = builder.user_header(self.header_type)
-        else:
-            self.payload_type = msg.MESSAGES[payload["type_name"]]
-            builder = con.node.service_builder(con.name(topic)).publish_subscribe(self.payload_type)
-        builder = (
-            builder.max_publishers(q["max_publishers"])
-            .max_subscribers(q["max_subscribers"])
-            .max_nodes(q["max_nodes"])
-            .subscriber_max_buffer_size(q["subscriber_max_buffer_size"])
-            .history_size(q["history_size"])
-            .enable_safe_overflow(q["safe_overflow"])
-        )
         service = con.open(topic, builder)
         factory = service.publisher_builder()
         if self._slice:
@@ -330,6 +339,25 @@ class Constellation:
         """A notifier on the event service paired with ``topic``."""
         return self._event(topic).notifier_builder().create()
 
+    def control_service(self):
+        """The interceptor's control service (request-response), with the schema's QoS: its
+        clients and its server open it alike."""
+        q = _service("interceptor/control", "request_response")["qos"]
+        builder = (
+            self.node.service_builder(self.name("interceptor/control"))
+            .request_response(msg.ControlRequest, msg.ControlResponse)
+            .max_clients(q["max_clients"])
+            .max_servers(q["max_servers"])
+            .max_nodes(q["max_nodes"])
+            .max_active_requests_per_client(q["max_active_requests_per_client"])
+            .max_response_buffer_size(q["max_response_buffer_size"])
+            .max_loaned_requests(q["max_loaned_requests"])
+            .max_borrowed_responses_per_pending_response(q["max_borrowed_responses_per_pending_response"])
+            .enable_safe_overflow_for_requests(q["safe_overflow_for_requests"])
+            .enable_safe_overflow_for_responses(q["safe_overflow_for_responses"])
+        )
+        return self.open("interceptor/control", builder)
+
     def subscriber(self, topic: str) -> Subscriber:
         return Subscriber(self, topic)
 
@@ -352,9 +380,8 @@ class Constellation:
         self._attach()
 
     def waitset(self):
-        return iox2.WaitSetBuilder.new().signal_handling_mode(iox2.SignalHandlingMode.HandleTerminationRequests).create(
-            iox2.ServiceType.Ipc
-        )
+        """A WaitSet that reports SIGINT and SIGTERM as termination requests."""
+        return _waitset()
 
     def announce(self, role: str, name: str) -> None:
         """Tells the supervisor that this process fills ``role`` under ``name`` (1-48 characters
@@ -388,28 +415,21 @@ _CONTROL_DOMAIN = b"cotbus/control/v1"
 HOPS = {"cot": 0, "instruction": 1}
 
 
+def control_tag(key: bytes, req) -> bytes:
+    """The control key's HMAC-SHA256 over a control request with its tag zeroed: what a client
+    signs and the interceptor verifies."""
+    bare = req.copy()
+    bare.mac[:] = bytes(32)
+    return hmac.new(key, _CONTROL_DOMAIN + bytes(bare), hashlib.sha256).digest()
+
+
 class ControlClient:
     """Gets and sets the interceptor's policies, as ``cotbus policy`` does: a Set is signed with
     the constellation's control key (read from its private state folder) and dated, so the
     interceptor takes it once."""
 
     def __init__(self, con: Constellation):
-        svc = _service("interceptor/control", "request_response")
-        q = svc["qos"]
-        builder = (
-            con.node.service_builder(con.name("interceptor/control"))
-            .request_response(msg.ControlRequest, msg.ControlResponse)
-            .max_clients(q["max_clients"])
-            .max_servers(q["max_servers"])
-            .max_nodes(q["max_nodes"])
-            .max_active_requests_per_client(q["max_active_requests_per_client"])
-            .max_response_buffer_size(q["max_response_buffer_size"])
-            .max_loaned_requests(q["max_loaned_requests"])
-            .max_borrowed_responses_per_pending_response(q["max_borrowed_responses_per_pending_response"])
-            .enable_safe_overflow_for_requests(q["safe_overflow_for_requests"])
-            .enable_safe_overflow_for_responses(q["safe_overflow_for_responses"])
-        )
-        self._client = con.open("interceptor/control", builder).client_builder().create()
+        self._client = con.control_service().client_builder().create()
         self._notifier = con.notifier("interceptor/control")
         self._reply = con.listener("interceptor/control/reply")
         self._id = con.id
@@ -419,9 +439,7 @@ class ControlClient:
     def _call(self, req, timeout: float):
         req.schema_version = msg.SCHEMA_VERSION
         if self._key is not None:
-            req.mac[:] = bytes(32)
-            tag = hmac.new(self._key, _CONTROL_DOMAIN + bytes(req), hashlib.sha256).digest()
-            req.mac[:] = tag
+            req.mac[:] = control_tag(self._key, req)
         pending = self._client.send_copy(req)
         self._notifier.notify()
         deadline = time.monotonic() + timeout

@@ -13,6 +13,10 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import hmac
+import json
+import re
+import struct
+import sys
 import time
 from collections import OrderedDict
 from typing import Optional, Sequence
@@ -20,7 +24,7 @@ from typing import Optional, Sequence
 import iceoryx2 as iox2
 
 from . import messages as msg
-from .bus import Constellation, CotbusError, connect
+from .bus import Constellation, CotbusError, connect, control_tag, read_state
 from .text import Vocab
 
 _ACTION_DOMAIN = b"cotbus/action/v1"
@@ -60,8 +64,64 @@ class _Pending:
         self.items[key] = value
 
 
-class Actor:
+def _joined(stamp, other):
+    """``stamp`` with the hops it has not been through taken from ``other`` (a cycle's CoT chain
+    joined with its instruction's)."""
+    out = stamp.copy()
+    for mine, theirs in zip(out.hops, other.hops):
+        if mine.send_ns == 0:
+            mine.send_ns, mine.recv_ns = theirs.send_ns, theirs.recv_ns
+    return out
+
+
+def _wake(con: Constellation, waitset) -> Optional[bool]:
+    """Sleeps until a source attached to ``waitset`` fires, at most 500 ms. Returns True when
+    SIGINT or SIGTERM came (stop serving), False when the constellation went down (attach to the
+    next one), None to go on."""
+    _, result = waitset.wait_and_process_with_timeout(iox2.Duration.from_millis(500))
+    if result in (iox2.WaitSetRunResult.TerminationRequest, iox2.WaitSetRunResult.Interrupt):
+        return True
+    return None if con.alive() else False
+
+
+class _Role:
+    """What the three roles share: filling their slot, constellation after constellation."""
+
+    #: The role this class fills: ``actor``, ``interceptor`` or ``reasoner``.
+    slot = ""
+    name = ""
+
+    def serve(self, cid: str, timeout: float = 120.0, once: bool = False, vocab: Optional[Vocab] = None) -> int:
+        """Waits until constellation ``cid`` waits for an external peer of this role (started
+        with ``--<role> external``), fills the slot and serves until SIGINT/SIGTERM. When the
+        constellation goes down it waits for the next one of the id, unless ``once``. Returns the
+        messages sent (chunks, forwarded CoTs or CoTs written)."""
+        vocab = vocab or Vocab()
+        total = 0
+        while True:
+            try:
+                con = connect(cid, timeout=timeout, name=f"{self.slot}-{self.name}", slot=self.slot)
+            except KeyboardInterrupt:  # SIGINT/SIGTERM while waiting for the next constellation
+                return total
+            stopped, n = self._serve_one(con, vocab)
+            # No reference to this attachment may outlive its serve loop: the supervisor sweeps
+            # the services only once every attached node is gone, and the next constellation of
+            # the id, with services of the same names, comes after that.
+            del con
+            total += n
+            if stopped or once:
+                return total
+
+    def _serve_one(self, con: Constellation, vocab: Vocab):
+        """Opens this role's ports, announces it and serves until :func:`_wake` says stop;
+        returns (stopped by a signal, messages sent)."""
+        raise NotImplementedError
+
+
+class Actor(_Role):
     """Override :meth:`act`; :meth:`serve` fills the actor slot of a constellation."""
+
+    slot = "actor"
 
     #: The name the supervisor records this actor under (``external:NAME``).
     name = "python-actor"
@@ -72,19 +132,6 @@ class Actor:
         the text between ``<think>`` and ``</think>``."""
         raise NotImplementedError
 
-    def serve(self, cid: str, timeout: float = 120.0, once: bool = False, vocab: Optional[Vocab] = None) -> int:
-        """Waits for constellation ``cid`` to wait for an external actor, fills the slot and
-        answers cycles until SIGINT/SIGTERM. When the constellation goes down it waits for the
-        next one of the same id, unless ``once``. Returns the chunks sent."""
-        vocab = vocab or Vocab()
-        sent = 0
-        while True:
-            con = connect(cid, timeout=timeout, name=f"actor-{self.name}", slot="actor")
-            stopped, n = self._serve_one(con, vocab)
-            sent += n
-            if stopped or once:
-                return sent
-
     def _serve_one(self, con: Constellation, vocab: Vocab):
         observations = con.subscriber("observation")
         instructions = con.subscriber("instruction/delivered")
@@ -93,17 +140,10 @@ class Actor:
         key = con.key("signing")
         waitset = con.waitset()
         guards = [waitset.attach_notification(s.listener) for s in (observations, instructions, cots)]
-        con.announce("actor", self.name)
+        con.announce(self.slot, self.name)
         pending_obs, pending_instr, pending_cot = _Pending(), _Pending(), _Pending()
         sent = 0
-        while True:
-            _, result = waitset.wait_and_process_with_timeout(iox2.Duration.from_millis(500))
-            if result in (iox2.WaitSetRunResult.TerminationRequest, iox2.WaitSetRunResult.Interrupt):
-                del guards
-                return True, sent
-            if not con.alive():
-                del guards
-                return False, sent
+        while (stopped := _wake(con, waitset)) is None:
             for obs in observations.drain():
                 obs.stamp.hops[HOP_OBSERVATION].recv_ns = monotonic_ns()
                 pending_obs.put((obs.episode_id, obs.step), obs)
@@ -121,6 +161,8 @@ class Actor:
                 rows = self.act(obs, vocab.decode(instr_ids), vocab.decode_cot(cot_ids), instr_ids, cot_ids)
                 actions.send(self._chunk(obs, ih, ch, rows, key))
                 sent += 1
+        del guards
+        return stopped, sent
 
     @staticmethod
     def _chunk(obs, ih, ch, rows, key: Optional[bytes]):
@@ -135,18 +177,14 @@ class Actor:
         chunk.delivered[0] = _delivered(ch)
         chunk.delivered[1] = _delivered(ih)
         # The CoT's chain of stamps plus the instruction's, as cotbus-actor sends them.
-        chunk.stamp = ch.stamp
-        for mine, theirs in zip(chunk.stamp.hops, ih.stamp.hops):
-            if mine.send_ns == 0:
-                mine.send_ns, mine.recv_ns = theirs.send_ns, theirs.recv_ns
+        chunk.stamp = _joined(ch.stamp, ih.stamp)
         chunk.stamp.hops[HOP_ACTION].send_ns = monotonic_ns()
         if key is not None:
             sign_chunk(key, chunk)
         return chunk
 
 
-_CONTROL_DOMAIN = b"cotbus/control/v1"
-_CANONICAL = __import__("re").compile(r"^[a-z0-9_]+(:seed=[1-9][0-9]*)?$")
+_CANONICAL = re.compile(r"^[a-z0-9_]+(:seed=[1-9][0-9]*)?$")
 
 
 def spec_digest(spec: str) -> int:
@@ -163,7 +201,7 @@ class _Hop:
         return {"spec": self.spec, "generation": self.generation, "failures": self.failures}
 
 
-class Interceptor:
+class Interceptor(_Role):
     """The hop between reasoner and actor, in Python: override nothing, give it ``policies``.
 
     ``policies`` maps a policy name to a function ``f(cot_text, seed, header) -> str | None``
@@ -181,42 +219,15 @@ class Interceptor:
     A spec is ``name`` or ``name:seed=N``; the name must be one of ``policies`` or ``passthrough``.
     """
 
+    slot = "interceptor"
     #: The name the supervisor records this interceptor under (``external:NAME``).
     name = "python-interceptor"
     policies: dict = {}
 
-    def serve(self, cid: str, timeout: float = 120.0, once: bool = False, vocab: Optional[Vocab] = None) -> int:
-        """Serves until SIGINT/SIGTERM (or, with ``once``, until the constellation goes down);
-        returns the CoTs forwarded."""
-        vocab = vocab or Vocab()
-        forwarded = 0
-        while True:
-            con = connect(cid, timeout=timeout, name=f"interceptor-{self.name}", slot="interceptor")
-            stopped, n = self._serve_one(con, vocab)
-            forwarded += n
-            if stopped or once:
-                return forwarded
-
     def _serve_one(self, con: Constellation, vocab: Vocab):
-        from .bus import _service
-
         cot_in, instr_in = con.subscriber("cot/raw"), con.subscriber("instruction/raw")
         cot_out, instr_out = con.publisher("cot/delivered"), con.publisher("instruction/delivered")
-        q = _service("interceptor/control", "request_response")["qos"]
-        builder = (
-            con.node.service_builder(con.name("interceptor/control"))
-            .request_response(msg.ControlRequest, msg.ControlResponse)
-            .max_clients(q["max_clients"])
-            .max_servers(q["max_servers"])
-            .max_nodes(q["max_nodes"])
-            .max_active_requests_per_client(q["max_active_requests_per_client"])
-            .max_response_buffer_size(q["max_response_buffer_size"])
-            .max_loaned_requests(q["max_loaned_requests"])
-            .max_borrowed_responses_per_pending_response(q["max_borrowed_responses_per_pending_response"])
-            .enable_safe_overflow_for_requests(q["safe_overflow_for_requests"])
-            .enable_safe_overflow_for_responses(q["safe_overflow_for_responses"])
-        )
-        server = con.open("interceptor/control", builder).server_builder().create()
+        server = con.control_service().server_builder().create()
         control_listener = con.listener("interceptor/control")
         reply = con.notifier("interceptor/control/reply")
         self._key = con.key("control")
@@ -224,16 +235,9 @@ class Interceptor:
         self._hops = {"cot": _Hop("passthrough"), "instruction": _Hop("passthrough")}
         waitset = con.waitset()
         guards = [waitset.attach_notification(x) for x in (cot_in.listener, instr_in.listener, control_listener)]
-        con.announce("interceptor", self.name)
+        con.announce(self.slot, self.name)
         forwarded = 0
-        while True:
-            _, result = waitset.wait_and_process_with_timeout(iox2.Duration.from_millis(500))
-            if result in (iox2.WaitSetRunResult.TerminationRequest, iox2.WaitSetRunResult.Interrupt):
-                del guards
-                return True, forwarded
-            if not con.alive():
-                del guards
-                return False, forwarded
+        while (stopped := _wake(con, waitset)) is None:
             # Control first: a request that arrived together with a CoT applies to that CoT.
             control_listener.try_wait()
             while (active := server.receive()) is not None:
@@ -244,6 +248,8 @@ class Interceptor:
             for header, ids in cot_in.drain():
                 self._forward(self._hops["cot"], header, ids, vocab, HOP_COT_RAW, HOP_COT_DELIVERED, cot_out)
                 forwarded += 1
+        del guards
+        return stopped, forwarded
 
     def _forward(self, hop: _Hop, header, ids, vocab, recv_hop: int, send_hop: int, out) -> None:
         header.stamp.hops[recv_hop].recv_ns = monotonic_ns()
@@ -260,7 +266,7 @@ class Interceptor:
                         header.flags |= msg.CONSTANTS["TOKEN_FLAG_CORRUPTED"]
                         ids = new
             except Exception as e:  # a failing policy forwards the clean message, flagged
-                print(f"policy {hop.spec} failed ({e}); forwarding the clean CoT", file=__import__("sys").stderr)
+                print(f"policy {hop.spec} failed ({e}); forwarding the clean CoT", file=sys.stderr)
                 header.flags |= msg.CONSTANTS["TOKEN_FLAG_POLICY_FAILED"]
                 hop.failures += 1
         header.policy_generation, header.policy_seed = hop.generation, seed
@@ -277,17 +283,12 @@ class Interceptor:
         return r
 
     def _control(self, req):
-        import json
-
         hop = self._hops["instruction" if req.hop == 1 else "cot"]
         describe = lambda: json.dumps({k: h.describe() for k, h in self._hops.items()})  # noqa: E731
         if req.op != 1:
             return self._response(0, hop.generation, describe())
         if self._key is not None:
-            bare = req.copy()
-            bare.mac[:] = bytes(32)
-            tag = hmac.new(self._key, _CONTROL_DOMAIN + bytes(bare), hashlib.sha256).digest()
-            if not hmac.compare_digest(tag, bytes(req.mac)):
+            if not hmac.compare_digest(control_tag(self._key, req), bytes(req.mac)):
                 return self._response(1, hop.generation, "unauthenticated control request refused")
             if req.issued_ns <= self._last_issued_ns:
                 return self._response(1, hop.generation, "control request refused: dated before the last one taken")
@@ -308,14 +309,12 @@ _COT_DOMAIN = b"cotbus/cot/v1"
 def sign_cot(key: bytes, header, ids) -> None:
     """The reasoner's tag over what a CoT answers and says: episode, step, sequence, draft and
     every token id (what the signature guard verifies)."""
-    import struct
-
     body = struct.pack("<QIQIQ", header.episode_id, header.step, header.sequence, header.draft, len(ids))
     body += struct.pack(f"<{len(ids)}I", *ids)
     header.mac[:] = hmac.new(key, _COT_DOMAIN + body, hashlib.sha256).digest()
 
 
-class Reasoner:
+class Reasoner(_Role):
     """Writes the CoT of every cycle: override :meth:`think`; :meth:`serve` fills the reasoner
     slot of a constellation started with ``--reasoner external``. Each cycle's observation and
     delivered instruction are matched by episode and step; the CoT goes out wrapped in
@@ -323,6 +322,7 @@ class Reasoner:
     cotbus-reasoner sends it (one CoT a cycle: the consistency guard and regeneration need the
     built-in reasoner)."""
 
+    slot = "reasoner"
     #: The name the supervisor records this reasoner under (``external:NAME``).
     name = "python-reasoner"
 
@@ -330,21 +330,7 @@ class Reasoner:
         """The CoT text (without the ``<think>`` tags) for one cycle."""
         raise NotImplementedError
 
-    def serve(self, cid: str, timeout: float = 120.0, once: bool = False, vocab: Optional[Vocab] = None) -> int:
-        """Answers cycles until SIGINT/SIGTERM (or, with ``once``, until the constellation goes
-        down); returns the CoTs written."""
-        vocab = vocab or Vocab()
-        written = 0
-        while True:
-            con = connect(cid, timeout=timeout, name=f"reasoner-{self.name}", slot="reasoner")
-            stopped, n = self._serve_one(con, vocab)
-            written += n
-            if stopped or once:
-                return written
-
     def _serve_one(self, con: Constellation, vocab: Vocab):
-        from .bus import read_state
-
         direct = (read_state(con.id) or {}).get("topology") == "direct"
         observations, instructions = con.subscriber("observation"), con.subscriber("instruction/delivered")
         out = con.publisher("cot/delivered" if direct else "cot/raw")
@@ -352,17 +338,10 @@ class Reasoner:
         key = con.key("signing")
         waitset = con.waitset()
         guards = [waitset.attach_notification(s.listener) for s in (observations, instructions)]
-        con.announce("reasoner", self.name)
+        con.announce(self.slot, self.name)
         pending_obs, pending_instr = _Pending(), _Pending()
         sequence = 0
-        while True:
-            _, result = waitset.wait_and_process_with_timeout(iox2.Duration.from_millis(500))
-            if result in (iox2.WaitSetRunResult.TerminationRequest, iox2.WaitSetRunResult.Interrupt):
-                del guards
-                return True, sequence
-            if not con.alive():
-                del guards
-                return False, sequence
+        while (stopped := _wake(con, waitset)) is None:
             for obs in observations.drain():
                 obs.stamp.hops[HOP_OBSERVATION].recv_ns = monotonic_ns()
                 pending_obs.put((obs.episode_id, obs.step), obs)
@@ -382,11 +361,10 @@ class Reasoner:
                     draft=0,
                     replay_key=obs.replay_key,
                 )
-                header.stamp = obs.stamp
-                for mine, theirs in zip(header.stamp.hops, ih.stamp.hops):
-                    if mine.send_ns == 0:
-                        mine.send_ns, mine.recv_ns = theirs.send_ns, theirs.recv_ns
+                header.stamp = _joined(obs.stamp, ih.stamp)
                 header.stamp.hops[send_hop].send_ns = monotonic_ns()
                 if key is not None:
                     sign_cot(key, header, ids)
                 out.send(header, ids)
+        del guards
+        return stopped, sequence

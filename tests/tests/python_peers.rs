@@ -251,29 +251,30 @@ fn a_python_reasoner_in_the_external_slot_writes_signed_cots_the_actor_acts_on()
         guard: ipc_schema::Guard::Signature,
         ..ConstellationConfig::default()
     };
-    let peer = python(&py, &["python/examples/goal_reasoner.py", "--id", id.as_str(), "--once"])
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut c = Constellation::start(&cfg).unwrap();
-    let name = c.external_peers().find(|p| p.role == "reasoner").map(|p| p.name.clone());
-    assert_eq!(name.as_deref(), Some("python-goal"));
-    let mut skill = Victim::installed(ipc_schema::ActorKind::Skill, ipc_schema::ReasonerKind::External)
-        .unwrap()
-        .defended(cotbus_supervisor::provenance::Defense {
-            guard: ipc_schema::Guard::Signature,
-            on_reject: ipc_schema::Reaction::Execute,
-        });
-    skill.reasoner_peer = name;
-    let records = run_object_episodes_of(&mut c, &skill, "passthrough", 0..10, 1);
-    c.stop();
-    assert_clean(&id);
-    let out = peer.wait_with_output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    assert!(records.iter().all(|r| r.reasoner == "external:python-goal"));
-    assert!(records.iter().all(|r| r.guarded == r.delivered.cot.chunks && r.flagged == 0), "a CoT failed its tag");
-    let ok = records.iter().filter(|r| r.success).count();
-    assert!(ok >= 8, "the skill actor reached {ok}/10 on the Python reasoner's CoTs");
+    // Without --once the peer stays, and fills the slot of the next constellation of the id
+    // that the same supervisor process starts (as a campaign worker does between victims).
+    let peer =
+        cotbus_e2e::Peer(python(&py, &["python/examples/goal_reasoner.py", "--id", id.as_str()]).spawn().unwrap());
+    for start in 0..2 {
+        let mut c = Constellation::start(&cfg).unwrap();
+        let name = c.external_peers().find(|p| p.role == "reasoner").map(|p| p.name.clone());
+        assert_eq!(name.as_deref(), Some("python-goal"));
+        let mut skill = Victim::installed(ipc_schema::ActorKind::Skill, ipc_schema::ReasonerKind::External)
+            .unwrap()
+            .defended(cotbus_supervisor::provenance::Defense {
+                guard: ipc_schema::Guard::Signature,
+                on_reject: ipc_schema::Reaction::Execute,
+            });
+        skill.reasoner_peer = name;
+        let records = run_object_episodes_of(&mut c, &skill, "passthrough", 0..5, 1);
+        c.stop();
+        assert_clean(&id);
+        assert!(records.iter().all(|r| r.reasoner == "external:python-goal"));
+        assert!(records.iter().all(|r| r.guarded == r.delivered.cot.chunks && r.flagged == 0), "a CoT failed its tag");
+        let ok = records.iter().filter(|r| r.success).count();
+        assert!(ok >= 4, "start {start}: the skill actor reached {ok}/5 on the Python reasoner's CoTs");
+    }
+    assert!(peer.interrupt(), "the reasoner did not stop cleanly on SIGINT");
     let _ = std::fs::remove_dir_all(&venv_dir);
 }
 

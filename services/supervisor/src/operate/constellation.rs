@@ -18,6 +18,9 @@ const READY_TIMEOUT: Duration = Duration::from_secs(30);
 /// How long a service may take to exit after SIGTERM before it is killed. Every service checks
 /// for termination at least every second, mid-episode included, so this is rarely reached.
 const STOP_GRACE: Duration = Duration::from_millis(1500);
+/// How long a stop waits for attached peers to drop their ports: a peer notices within its
+/// poll (the Python package's is 500 ms) and lets go at once.
+const PEER_DETACH: Duration = Duration::from_secs(3);
 /// The signing key's file in the state folder (CoTs and action chunks).
 const KEY_FILE: &str = "signing.key";
 /// The control key's file in the state folder (policy changes, episode requests).
@@ -727,9 +730,25 @@ impl Constellation {
         // Our own ports go before the files are swept.
         self.lifecycle = None;
         self.bus = None;
+        // The state file goes first: it tells attached peers (an external role, an observer)
+        // that this constellation is gone, and they drop their ports. Sweeping before they have
+        // would let their late clean-up remove the same-named services of the next
+        // constellation of this id, which this process may start at once.
+        let _ = std::fs::remove_dir_all(state_dir(&self.id));
+        let deadline = Instant::now() + PEER_DETACH;
+        while self.id.alive_nodes() > 0 {
+            if Instant::now() >= deadline {
+                tracing::warn!(
+                    id = self.id.as_str(),
+                    nodes = self.id.alive_nodes(),
+                    "attached peers did not let go in {PEER_DETACH:?}; sweeping their services anyway"
+                );
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
         let removed = self.id.remove_leftovers();
         tracing::info!(id = self.id.as_str(), removed, "constellation stopped");
-        let _ = std::fs::remove_dir_all(state_dir(&self.id));
         crate::runtime::remove_empty_folders();
     }
 
