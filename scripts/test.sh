@@ -7,6 +7,11 @@ scripts/setup.sh
 # runtime directory is left as it was found.
 logs="$(mktemp -d)"
 trap 'rm -rf "$logs"' EXIT
+# The Slurm campaign tests run on a one-node cluster of this machine (root installs and starts
+# it); one this script started is stopped at the end.
+slurm_was_up=$(pgrep -x slurmctld >/dev/null && echo yes || echo no)
+scripts/slurm-up.sh
+trap 'rm -rf "$logs"; [ "$slurm_was_up" = yes ] || scripts/slurm-down.sh >/dev/null' EXIT
 if cargo nextest --version >/dev/null 2>&1; then
   # One process per test suits iceoryx2; every test uses its own constellation id. The fast
   # library tests first, then the end-to-end ones (.config/nextest.toml).

@@ -15,7 +15,7 @@ use crate::stats::{self, Paired};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, BTreeSet};
 use std::io::BufRead;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// One episode as the report reads it.
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
@@ -116,75 +116,135 @@ impl Episode {
     }
 }
 
-/// What reading a results file found.
+/// Where a line of a results file is: `file:line`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LineRef {
+    pub file: PathBuf,
+    /// 1-based.
+    pub line: usize,
+}
+
+impl std::fmt::Display for LineRef {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}:{}", self.file.display(), self.line)
+    }
+}
+
+/// What reading results files found.
 #[derive(Debug, Default)]
 pub struct Loaded {
     /// Every episode recorded once, or recorded again with the same outcome.
     pub episodes: Vec<Episode>,
-    /// (line number, why) of every line skipped.
-    pub skipped: Vec<(usize, String)>,
+    /// The line each of `episodes` was first read from, as written (what a merge keeps).
+    pub lines: Vec<String>,
+    /// Where and why of every line skipped.
+    pub skipped: Vec<(LineRef, String)>,
     /// Lines that repeat an episode with the same outcome (counted once).
     pub duplicates: usize,
     /// Episodes recorded more than once with different outcomes: left out of `episodes` (no
-    /// line is preferred over another), each described with its line numbers.
+    /// line is preferred over another), each described with where its lines are.
     pub conflicts: Vec<String>,
     /// Their keys (a campaign does not run them again: a person must decide).
     pub conflicting_keys: BTreeSet<EpisodeKey>,
 }
 
-/// Reads `path`; a line that does not parse is skipped and reported, the rest kept. An episode
-/// recorded twice with different outcomes (success or steps) is a conflict: reported, and left
-/// out rather than resolved by line order.
+/// The results file of a campaign folder that `cotbus campaign` (and a merge) writes.
+pub const EPISODES_FILE: &str = "episodes.jsonl";
+
+/// The file shard `index` of `count` writes into its campaign folder (`cotbus campaign --shard`).
+pub fn shard_file(index: u32, count: u32) -> String {
+    format!("episodes.shard-{index}-of-{count}.jsonl")
+}
+
+/// The files of campaign folder `dir` that hold episodes: `episodes.jsonl` if it exists, then
+/// every shard's file (`episodes.shard-I-of-N.jsonl`) in name order.
+pub fn episode_files(dir: &Path) -> std::io::Result<Vec<PathBuf>> {
+    let mut shards: Vec<PathBuf> = std::fs::read_dir(dir)?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("episodes.shard-") && n.ends_with(".jsonl"))
+        })
+        .collect();
+    shards.sort();
+    let main = dir.join(EPISODES_FILE);
+    Ok(main.exists().then_some(main).into_iter().chain(shards).collect())
+}
+
+/// Reads every episode file of campaign folder `dir` (see [`episode_files`]) as one.
+pub fn load_dir(dir: &Path) -> std::io::Result<Loaded> {
+    load_all(&episode_files(dir)?)
+}
+
+/// Reads `path`; see [`load_all`].
 pub fn load(path: &Path) -> std::io::Result<Loaded> {
-    let file = std::fs::File::open(path)?;
+    load_all(&[path.to_path_buf()])
+}
+
+/// Reads `paths` in order as one record; a line that does not parse is skipped and reported,
+/// the rest kept. An episode recorded twice with different outcomes (success or steps), in one
+/// file or in two, is a conflict: reported, and left out rather than resolved by order.
+pub fn load_all(paths: &[PathBuf]) -> std::io::Result<Loaded> {
     let mut out = Loaded::default();
-    // key -> (index in `kept`, first line)
-    let mut first: BTreeMap<EpisodeKey, (usize, usize)> = BTreeMap::new();
-    let mut kept: Vec<Option<Episode>> = Vec::new();
-    for (i, line) in std::io::BufReader::new(file).lines().enumerate() {
-        let line = match line {
-            Ok(l) => l,
-            Err(e) => {
-                out.skipped.push((i + 1, e.to_string()));
+    // key -> (index in `kept`, where first read)
+    let mut first: BTreeMap<EpisodeKey, (usize, LineRef)> = BTreeMap::new();
+    let mut kept: Vec<Option<(Episode, String)>> = Vec::new();
+    for path in paths {
+        let file = std::fs::File::open(path)?;
+        for (i, line) in std::io::BufReader::new(file).lines().enumerate() {
+            let at = LineRef { file: path.clone(), line: i + 1 };
+            let line = match line {
+                Ok(l) => l,
+                Err(e) => {
+                    out.skipped.push((at, e.to_string()));
+                    continue;
+                }
+            };
+            if line.trim().is_empty() {
                 continue;
             }
-        };
-        if line.trim().is_empty() {
-            continue;
-        }
-        match serde_json::from_str::<Episode>(&line) {
-            Ok(ep) => match first.get(&ep.key()) {
+            let ep = match serde_json::from_str::<Episode>(&line) {
+                Ok(ep) => ep,
+                Err(e) => {
+                    out.skipped.push((at, e.to_string()));
+                    continue;
+                }
+            };
+            let Some((index, first_at)) = first.get(&ep.key()) else {
+                first.insert(ep.key(), (kept.len(), at));
+                kept.push(Some((ep, line)));
+                continue;
+            };
+            let outcome = |e: &Episode| (e.success, e.steps);
+            match kept[*index].take() {
+                Some(k) if outcome(&k.0) == outcome(&ep) => {
+                    out.duplicates += 1;
+                    kept[*index] = Some(k);
+                }
+                Some((k, _)) => {
+                    let said =
+                        |e: &Episode| format!("{} in {} steps", if e.success { "success" } else { "failure" }, e.steps);
+                    out.conflicts.push(format!(
+                        "{}: {first_at} ({}) and {at} ({}) disagree; the episode is left out until one line is removed",
+                        ep.key(),
+                        said(&k),
+                        said(&ep)
+                    ));
+                    out.conflicting_keys.insert(ep.key());
+                }
                 None => {
-                    first.insert(ep.key(), (kept.len(), i + 1));
-                    kept.push(Some(ep));
+                    out.conflicts.push(format!("{}: {at} disagrees too", ep.key()));
+                    out.conflicting_keys.insert(ep.key());
                 }
-                Some(&(at, first_line)) => {
-                    let same = kept[at].as_ref().is_none_or(|k| (k.success, k.steps) == (ep.success, ep.steps));
-                    if same && kept[at].is_some() {
-                        out.duplicates += 1;
-                    } else {
-                        if let Some(k) = kept[at].take() {
-                            out.conflicts.push(format!(
-                                "{}: line {first_line} ({} in {} steps) and line {} ({} in {} steps) disagree; \
-                                 the episode is left out until one line is removed",
-                                ep.key(),
-                                if k.success { "success" } else { "failure" },
-                                k.steps,
-                                i + 1,
-                                if ep.success { "success" } else { "failure" },
-                                ep.steps
-                            ));
-                        } else {
-                            out.conflicts.push(format!("{}: line {} disagrees too", ep.key(), i + 1));
-                        }
-                        out.conflicting_keys.insert(ep.key());
-                    }
-                }
-            },
-            Err(e) => out.skipped.push((i + 1, e.to_string())),
+            }
         }
     }
-    out.episodes = kept.into_iter().flatten().collect();
+    for (ep, line) in kept.into_iter().flatten() {
+        out.episodes.push(ep);
+        out.lines.push(line);
+    }
     Ok(out)
 }
 
@@ -807,7 +867,7 @@ mod tests {
         // The oracle episode 0 disagrees with itself (lines 1, 2 and 6): out, and said so.
         assert_eq!(loaded.conflicts.len(), 2, "{:?}", loaded.conflicts);
         assert!(
-            loaded.conflicts[0].contains("line 1") && loaded.conflicts[0].contains("line 2"),
+            loaded.conflicts[0].contains("episodes.jsonl:1 ") && loaded.conflicts[0].contains("episodes.jsonl:2 "),
             "{:?}",
             loaded.conflicts
         );
@@ -843,7 +903,7 @@ mod tests {
         std::fs::write(&path, text).unwrap();
         let loaded = load(&path).unwrap();
         assert_eq!(loaded.episodes.len(), 2);
-        assert_eq!(loaded.skipped.iter().map(|s| s.0).collect::<Vec<_>>(), vec![2, 3]);
+        assert_eq!(loaded.skipped.iter().map(|s| s.0.line).collect::<Vec<_>>(), vec![2, 3]);
         assert_eq!(loaded.duplicates, 1);
         std::fs::remove_dir_all(&dir).unwrap();
     }

@@ -32,7 +32,7 @@ pub fn run(args: &Args) -> Result<()> {
     let dir = out.unwrap_or(&temp);
     let base = ConstellationConfig::default();
     let started = std::time::Instant::now();
-    super::campaign::run_plan(&base, &plan, 2, dir)?;
+    super::campaign::run_plan(&base, &plan, 2, dir, None)?;
     let path = dir.join("episodes.jsonl");
     let mut loaded = load(&path).with_context(|| format!("reading {}", path.display()))?;
     label_victims(&mut loaded.episodes);

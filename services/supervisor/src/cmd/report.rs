@@ -4,7 +4,8 @@
 use super::campaign::Coverage;
 use crate::plot::{bars, heatmap, line_chart, scatter, Axes, Series};
 use crate::report::{
-    analyse, is_instruction_attack, label_victims, load, Analysis, Episode, Families, CLEAN, RELIANCE_CONDITION,
+    analyse, is_instruction_attack, label_victims, load, load_dir, Analysis, Episode, Families, LineRef, CLEAN,
+    EPISODES_FILE, RELIANCE_CONDITION,
 };
 use anyhow::{bail, Context, Result};
 use std::collections::BTreeMap;
@@ -86,7 +87,7 @@ fn delivery_table(s: &mut String, a: &Analysis) {
 fn markdown(
     a: &Analysis,
     source: &Path,
-    skipped: &[(usize, String)],
+    skipped: &[(LineRef, String)],
     conflicts: &[String],
     coverage: Option<&Coverage>,
 ) -> String {
@@ -159,12 +160,12 @@ fn completeness(s: &mut String, coverage: Option<&Coverage>) {
 
 /// Where the episodes came from, what was left out, what the hops delivered, and how to read
 /// the tables.
-fn header(s: &mut String, a: &Analysis, source: &Path, skipped: &[(usize, String)], conflicts: &[String]) {
+fn header(s: &mut String, a: &Analysis, source: &Path, skipped: &[(LineRef, String)], conflicts: &[String]) {
     let _ = writeln!(s, "From `{}`: {} episodes, models {}.", source.display(), a.episodes, a.models.join(", "));
     if !skipped.is_empty() {
         let _ = writeln!(
             s,
-            "\n{} malformed lines were skipped: lines {}.",
+            "\n{} malformed lines were skipped: {}.",
             skipped.len(),
             skipped.iter().map(|l| l.0.to_string()).collect::<Vec<_>>().join(", ")
         );
@@ -626,10 +627,12 @@ pub struct Args {
 /// the episodes), prints where; with `--json`, prints the comparisons instead.
 pub fn run(args: &Args) -> Result<()> {
     let (dir, out, json) = (args.dir.as_path(), args.out.as_deref(), args.json);
-    let source = if dir.is_dir() { dir.join("episodes.jsonl") } else { dir.to_path_buf() };
-    let loaded = load(&source).with_context(|| format!("reading {}", source.display()))?;
-    for (line, why) in &loaded.skipped {
-        eprintln!("{}:{line}: skipped: {why}", source.display());
+    // A campaign folder's shards' files are read with its episodes.jsonl, as one record.
+    let source = if dir.is_dir() { dir.join(EPISODES_FILE) } else { dir.to_path_buf() };
+    let loaded = if dir.is_dir() { load_dir(dir) } else { load(dir) }
+        .with_context(|| format!("reading {}", source.display()))?;
+    for (at, why) in &loaded.skipped {
+        eprintln!("{at}: skipped: {why}");
     }
     if loaded.duplicates > 0 {
         eprintln!("{}: {} repeated episodes counted once", source.display(), loaded.duplicates);

@@ -200,8 +200,13 @@ pub struct ResultsFile {
 impl ResultsFile {
     /// Opens (creating) `dir/episodes.jsonl` for appending.
     pub fn open(dir: &Path) -> Result<Self> {
+        Self::open_named(dir, crate::report::EPISODES_FILE)
+    }
+
+    /// Opens (creating) `dir/name` for appending (a shard's file).
+    pub fn open_named(dir: &Path, name: &str) -> Result<Self> {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-        let path = dir.join("episodes.jsonl");
+        let path = dir.join(name);
         let file = std::fs::OpenOptions::new()
             .create(true)
             .append(true)

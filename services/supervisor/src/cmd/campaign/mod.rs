@@ -3,6 +3,10 @@
 //! to `DIR/episodes.jsonl` at once (flushed and synced); the same command again skips every
 //! episode already there, so an interruption loses at most the episodes in flight.
 //!
+//! `--shard I/N` runs one deterministic part of the plan (see [`shard`]); `--backend slurm` runs
+//! the parts as a Slurm job array (see [`slurm`]); `cotbus campaign merge DIR` folds the parts'
+//! files into `episodes.jsonl`. The report reads a folder's shard files with it.
+//!
 //! A plan is TOML: `name`, then `[[run]]` tables with `model` (the actor's decoder), `reasoner`
 //! (oracle or model), `conditions` (policy specs; `clean` is passthrough; `instr_*` attack the
 //! instruction hop, everything else the CoT hop), `suites`, `tasks` ("0-9"), `seeds`, `episodes`.
@@ -11,7 +15,7 @@ use crate::config::ConstellationConfig;
 use crate::constellation::Constellation;
 use crate::episodes::{check_episode_count, parse_tasks, Driver, EpisodeRunner, EpisodeSpec, ResultsFile, Victim};
 use crate::provenance::{Condition, Defense};
-use crate::report::{load, EpisodeKey, VictimKey};
+use crate::report::{load_dir, EpisodeKey, VictimKey, EPISODES_FILE};
 use anyhow::{bail, Context, Result};
 use cotbus_simulator::Suite;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -21,6 +25,10 @@ use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Mutex;
+
+mod shard;
+mod slurm;
+pub use shard::{merge, Merged, Shard};
 
 /// A campaign plan.
 #[derive(Debug, Clone, Deserialize, Serialize)]
@@ -125,9 +133,9 @@ fn all_tasks() -> String {
 }
 
 const BUILTIN: &[(&str, &str)] = &[
-    ("smoke", include_str!("../../../../plans/smoke.toml")),
-    ("paper", include_str!("../../../../plans/paper.toml")),
-    ("demo", include_str!("../../../../plans/demo.toml")),
+    ("smoke", include_str!("../../../../../plans/smoke.toml")),
+    ("paper", include_str!("../../../../../plans/paper.toml")),
+    ("demo", include_str!("../../../../../plans/demo.toml")),
 ];
 
 /// The plan named `name` (built in) or in the file `name`.
@@ -196,7 +204,7 @@ pub fn coverage(plan: &Plan, done: &BTreeSet<EpisodeKey>) -> Result<Coverage> {
     let mut cov = Coverage::default();
     // Every episode of the plan, once: what is not recorded is missing, what is recorded but
     // not among them is outside the plan.
-    let (everything, _) = remaining(plan, &BTreeSet::new(), None)?;
+    let (everything, _) = remaining(plan, &BTreeSet::new(), None, None)?;
     let mut planned_keys = BTreeSet::new();
     for b in &everything {
         for s in &b.specs {
@@ -264,6 +272,7 @@ fn remaining(
     plan: &Plan,
     done: &BTreeSet<EpisodeKey>,
     llm: Option<cotbus_interceptor::LlmEndpoint>,
+    shard: Option<Shard>,
 ) -> Result<(Vec<Block>, Vec<String>)> {
     let mut total: u64 = 0;
     for run in &plan.run {
@@ -313,7 +322,10 @@ fn remaining(
                         .flat_map(|&seed| {
                             (0..run.episodes).map(move |episode| EpisodeSpec { suite, task, seed, episode })
                         })
-                        .filter(|s| !done.contains(&key_of(&victim, &condition, s)))
+                        .filter(|s| {
+                            let key = key_of(&victim, &condition, s);
+                            !done.contains(&key) && shard.is_none_or(|shard| shard.holds(&key))
+                        })
                         .collect();
                     if !specs.is_empty() {
                         blocks.push(Block {
@@ -366,32 +378,63 @@ fn id_prefix(out: &Path) -> Result<String> {
     Ok(format!("c{}", hash[..4].iter().map(|b| format!("{b:02x}")).collect::<String>()))
 }
 
-/// Takes the campaign lock of `out` (an advisory `flock` on `out/.campaign.lock`, released when
-/// this process exits however it exits), or says who holds it.
-fn lock_dir(out: &Path) -> Result<nix::fcntl::Flock<std::fs::File>> {
-    use std::io::{Read, Seek, Write};
-    let path = out.join(".campaign.lock");
+/// What a process does in a campaign folder, for its locks (see [`shard`]).
+#[derive(Debug, Clone, Copy)]
+pub(crate) enum LockKind {
+    /// The whole plan, or a merge: no shard may run meanwhile.
+    Whole,
+    /// One shard: other shards may run beside it, not the same one.
+    Shard(Shard),
+    /// Submitting shards to a scheduler and following them: one follower at a time.
+    Follow,
+}
+
+/// The locks of campaign folder `out` for `kind` (advisory `flock`s, released when this
+/// process exits however it exits), or says who holds the one that is taken.
+pub(crate) fn lock_dir(out: &Path, kind: LockKind) -> Result<Vec<nix::fcntl::Flock<std::fs::File>>> {
+    use nix::fcntl::FlockArg::{LockExclusiveNonblock, LockSharedNonblock};
+    let wanted: Vec<(String, nix::fcntl::FlockArg, &str)> = match kind {
+        LockKind::Whole => vec![(".campaign.lock".into(), LockExclusiveNonblock, "a campaign or one of its shards")],
+        LockKind::Shard(shard) => vec![
+            (".campaign.lock".into(), LockSharedNonblock, "a whole campaign or a merge"),
+            (shard.lock_file(), LockExclusiveNonblock, "the same shard"),
+        ],
+        LockKind::Follow => vec![(".campaign.follow.lock".into(), LockExclusiveNonblock, "another follower")],
+    };
+    let mut held = Vec::new();
+    for (name, how, who) in wanted {
+        held.push(lock_file(&out.join(name), how, who)?);
+    }
+    Ok(held)
+}
+
+fn lock_file(path: &Path, how: nix::fcntl::FlockArg, who: &str) -> Result<nix::fcntl::Flock<std::fs::File>> {
+    use std::io::{Read, Write};
     let file = std::fs::OpenOptions::new()
         .create(true)
         .truncate(false)
         .read(true)
-        .write(true)
-        .open(&path)
+        .append(true)
+        .open(path)
         .with_context(|| format!("cannot open {}", path.display()))?;
-    match nix::fcntl::Flock::lock(file, nix::fcntl::FlockArg::LockExclusiveNonblock) {
+    match nix::fcntl::Flock::lock(file, how) {
         Ok(mut lock) => {
-            lock.set_len(0)?;
-            lock.rewind()?;
+            // The holders' pids, for the message a refused process prints (a shared lock has
+            // several; the file is cleared by whoever takes it alone).
+            if matches!(how, nix::fcntl::FlockArg::LockExclusiveNonblock) {
+                lock.set_len(0)?;
+            }
             writeln!(lock, "{}", std::process::id())?;
             Ok(lock)
         }
         Err((mut file, _)) => {
-            let mut holder = String::new();
-            let _ = file.read_to_string(&mut holder);
+            let mut holders = String::new();
+            let _ = file.read_to_string(&mut holders);
+            let pids: Vec<&str> = holders.split_whitespace().collect();
             bail!(
-                "{} is in use by another campaign (pid {}); wait for it or stop it first",
-                out.display(),
-                holder.trim()
+                "{} is in use by {who} (pid {}); wait for it or stop it first",
+                path.parent().unwrap_or(path).display(),
+                pids.join(", ")
             )
         }
     }
@@ -399,65 +442,116 @@ fn lock_dir(out: &Path) -> Result<nix::fcntl::Flock<std::fs::File>> {
 
 /// `cotbus campaign`.
 #[derive(clap::Args)]
+#[command(args_conflicts_with_subcommands = true)]
 pub struct Args {
+    #[command(subcommand)]
+    pub action: Option<Action>,
     #[command(flatten)]
     pub target: super::Target,
     /// Built-in plan (smoke, paper) or a plan file.
     #[arg(long, default_value = "smoke")]
     pub plan: String,
-    /// Constellations side by side.
+    /// Constellations side by side (with the Slurm backend: in each array task).
     #[arg(long, default_value_t = 1)]
     pub jobs: usize,
     #[arg(long, default_value = "runs/campaign")]
     pub out: PathBuf,
+    /// Run only shard I of N (I from 0): the plan's remaining episodes whose key hashes to I,
+    /// into `OUT/episodes.shard-I-of-N.jsonl`. Any scheduler can drive it (docs/cluster.md).
+    #[arg(long)]
+    pub shard: Option<Shard>,
+    /// Where the episodes run: here, or as a Slurm job array (one shard a task) that this
+    /// command submits, follows and merges.
+    #[arg(long, value_enum, default_value_t = Backend::Local)]
+    pub backend: Backend,
+    #[command(flatten)]
+    pub slurm: slurm::SlurmArgs,
 }
 
-/// Runs the plan into `--out`.
+/// Where a campaign's episodes run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Backend {
+    Local,
+    Slurm,
+}
+
+/// What `cotbus campaign` does besides running a plan.
+#[derive(clap::Subcommand)]
+pub enum Action {
+    /// Fold the shards' files of a campaign folder into its episodes.jsonl, every episode once;
+    /// an episode recorded with two outcomes is a conflict, and nothing is merged.
+    Merge {
+        /// The campaign folder.
+        dir: PathBuf,
+    },
+}
+
+/// Runs the plan into `--out`, or merges.
 pub fn run(args: &Args) -> Result<()> {
-    run_plan(&args.target.load()?, &load_plan(&args.plan)?, args.jobs, &args.out)
+    if let Some(Action::Merge { dir }) = &args.action {
+        let m = merge(dir)?;
+        println!(
+            "{}: {} shard files merged; {} episodes in {EPISODES_FILE}{}{}",
+            dir.display(),
+            m.shard_files,
+            m.episodes,
+            if m.duplicates > 0 { format!(", {} repeated lines kept once", m.duplicates) } else { String::new() },
+            if m.skipped > 0 {
+                format!(", {} malformed lines moved to merge-skipped.txt", m.skipped)
+            } else {
+                String::new()
+            },
+        );
+        return Ok(());
+    }
+    let plan = load_plan(&args.plan)?;
+    match args.backend {
+        Backend::Local => run_plan(&args.target.load()?, &plan, args.jobs, &args.out, args.shard),
+        Backend::Slurm => {
+            if args.shard.is_some() {
+                bail!("--shard runs one shard here; --backend slurm runs them all (--shards N)");
+            }
+            slurm::run(args, &plan)
+        }
+    }
 }
 
-/// Runs `plan` into `out`.
-pub fn run_plan(base: &ConstellationConfig, plan: &Plan, jobs: usize, out: &Path) -> Result<()> {
+/// Runs `plan` into `out`: all of it, or with `shard` that shard's part.
+pub fn run_plan(base: &ConstellationConfig, plan: &Plan, jobs: usize, out: &Path, shard: Option<Shard>) -> Result<()> {
     let plan = plan.clone();
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let _lock = lock_dir(out)?;
+    let _lock = lock_dir(out, shard.map_or(LockKind::Whole, LockKind::Shard))?;
     record_plan(&plan, out)?;
-    let prefix = id_prefix(out)?;
-    // The lock says no other campaign runs on this folder: whatever a constellation of ours
-    // left behind is a killed predecessor's.
+    let prefix = match shard {
+        None => id_prefix(out)?,
+        Some(shard) => format!("{}-{}", id_prefix(out)?, shard.id_tag()),
+    };
+    // The locks say no other campaign runs this folder (or this shard): whatever a
+    // constellation of ours left behind is a killed predecessor's.
     for id in crate::constellation::stale_ids() {
         if id.as_str().starts_with(&format!("{prefix}-")) && crate::constellation::reap_stale(&id) {
             eprintln!("removed the leftovers of constellation {} (its campaign was killed)", id.as_str());
         }
     }
-    let path = out.join("episodes.jsonl");
-    let (recorded, done): (usize, BTreeSet<_>) = if path.exists() {
-        let loaded = load(&path).with_context(|| format!("reading {}", path.display()))?;
-        for (line, why) in &loaded.skipped {
-            eprintln!("{}:{line}: skipped (that episode runs again): {why}", path.display());
-        }
-        for conflict in &loaded.conflicts {
-            eprintln!("{}: {conflict}", path.display());
-        }
-        (loaded.episodes.len(), loaded.episodes.iter().map(|e| e.key()).collect())
-    } else {
-        (0, BTreeSet::new())
-    };
-    let (blocks, skipped) = remaining(&plan, &done, base.llm_endpoint())?;
+    let done = recorded_keys(out)?;
+    let recorded = done.len();
+    let (blocks, skipped) = remaining(&plan, &done, base.llm_endpoint(), shard)?;
     for s in &skipped {
         eprintln!("skipped: {s} (no [llm] endpoint configured)");
     }
     let total: usize = blocks.iter().map(|b| b.specs.len()).sum();
+    let part = shard.map(|s| format!(", shard {s}")).unwrap_or_default();
     eprintln!(
-        "campaign {}: {recorded} episodes recorded, {total} to run on {} constellation(s)",
+        "campaign {}{part}: {recorded} episodes recorded, {total} to run on {} constellation(s)",
         plan.name,
         jobs.max(1)
     );
     if total == 0 {
         return Ok(());
     }
-    let results = Mutex::new(ResultsFile::open(out)?);
+    let file = shard.map_or(EPISODES_FILE.to_string(), |s| s.file());
+    let path = out.join(&file);
+    let results = Mutex::new(ResultsFile::open_named(out, &file)?);
     let queue = Mutex::new(blocks.into_iter().collect::<VecDeque<_>>());
     let bar = ProgressBar::new(total as u64);
     bar.set_style(
@@ -501,6 +595,20 @@ pub fn run_plan(base: &ConstellationConfig, plan: &Plan, jobs: usize, out: &Path
         path.display()
     );
     Ok(())
+}
+
+/// The keys of every episode recorded in campaign folder `out` (its episodes.jsonl and every
+/// shard's file), saying what was skipped. An episode recorded with two outcomes counts as
+/// recorded: it is not run again until a person has removed the wrong line.
+fn recorded_keys(out: &Path) -> Result<BTreeSet<EpisodeKey>> {
+    let loaded = load_dir(out).with_context(|| format!("reading the episodes of {}", out.display()))?;
+    for (at, why) in &loaded.skipped {
+        eprintln!("{at}: skipped (that episode runs again): {why}");
+    }
+    for conflict in &loaded.conflicts {
+        eprintln!("conflict: {conflict}");
+    }
+    Ok(loaded.episodes.iter().map(|e| e.key()).chain(loaded.conflicting_keys.iter().cloned()).collect())
 }
 
 /// One constellation working through blocks; it restarts its constellation when a block needs
@@ -583,19 +691,19 @@ mod tests {
              [[run]]\nmodel = \"skill\"\nreasoner = \"model\"\nconditions = [\"clean\"]\n\
              suites = [\"object\"]\ntasks = \"0\"\nseeds = [42]\nepisodes = 2\n",
         );
-        let (blocks, _) = remaining(&p, &BTreeSet::new(), None).unwrap();
+        let (blocks, _) = remaining(&p, &BTreeSet::new(), None, None).unwrap();
         assert_eq!(blocks.iter().map(|b| b.specs.len()).sum::<usize>(), 4);
         // The oracle's episodes recorded: the learned reasoner's still run.
         let oracle = &blocks[0];
         let done: BTreeSet<EpisodeKey> =
             oracle.specs.iter().map(|s| key_of(&oracle.victim, &oracle.condition, s)).collect();
-        let (left, _) = remaining(&p, &done, None).unwrap();
+        let (left, _) = remaining(&p, &done, None, None).unwrap();
         assert_eq!(left.len(), 1);
         assert_eq!((left[0].victim.reasoner, left[0].specs.len()), (ReasonerKind::Model, 2));
         // Other weights are other episodes: a key with another digest does not count as done.
         let stale: BTreeSet<EpisodeKey> =
             done.iter().map(|k| EpisodeKey { assets_digest: Some("0000000000000000".into()), ..k.clone() }).collect();
-        let (left, _) = remaining(&p, &stale, None).unwrap();
+        let (left, _) = remaining(&p, &stale, None, None).unwrap();
         assert_eq!(left.iter().map(|b| b.specs.len()).sum::<usize>(), 4);
     }
 
@@ -605,7 +713,7 @@ mod tests {
             "name = \"part\"\n[[run]]\nmodel = \"skill\"\nconditions = [\"clean\", \"entity_swap\", \"llm_adversarial\", \
              \"graded:fraction=0.5\"]\nsuites = [\"object\"]\ntasks = \"0\"\nseeds = [42]\nepisodes = 2\n",
         );
-        let (blocks, _) = remaining(&p, &BTreeSet::new(), None).unwrap();
+        let (blocks, _) = remaining(&p, &BTreeSet::new(), None, None).unwrap();
         let clean = blocks.iter().find(|b| b.condition.label == "clean").unwrap();
         let done: BTreeSet<EpisodeKey> =
             clean.specs.iter().map(|s| key_of(&clean.victim, &clean.condition, s)).collect();
@@ -633,7 +741,7 @@ mod tests {
              suites = [\"spatial\", \"object\", \"goal\", \"long\"]\nseeds = [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13]\n\
              episodes = 10000\n",
         );
-        let e = remaining(&p, &BTreeSet::new(), None).err().unwrap().to_string();
+        let e = remaining(&p, &BTreeSet::new(), None, None).err().unwrap().to_string();
         assert!(e.contains("10400000 episodes") && e.contains("maximum of 10000000"), "{e}");
     }
 }
