@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # Everything a fresh machine needs, from the project's own pinned files: the Debian packages for
-# offscreen rendering (EGL on Mesa's llvmpipe), the MuJoCo library (hash-pinned wheel) and a
-# release build of every binary.
+# offscreen rendering (EGL on Mesa's llvmpipe) and for encoding recordings (ffmpeg), the MuJoCo
+# library (hash-pinned wheel) and a release build of every binary.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-packages=(libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 fonts-dejavu-core)
+packages=(libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 fonts-dejavu-core ffmpeg)
 missing=()
 for p in "${packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

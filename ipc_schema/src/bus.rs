@@ -39,8 +39,12 @@ pub mod topic {
     pub const INTERCEPTOR_CONTROL: &str = "interceptor/control";
     /// Event only: each service announces here, with its role's event id, that its ports are up.
     pub const LIFECYCLE: &str = "lifecycle";
-    /// Camera images, published by the simulator only when started with `--render`.
+    /// Camera images, published by the simulator only when started with `--render` (at every
+    /// chunk boundary) or `--record` (at every control step).
     pub const IMAGE: &str = "image";
+    /// Every control step's state (an observation), published by the simulator only when
+    /// started with `--record`: what a recording's timeline shows.
+    pub const FRAME: &str = "frame";
 }
 
 /// iceoryx2's own error, kept typed as the source of a [`BusError`].
@@ -212,6 +216,30 @@ impl ConstellationId {
     }
 }
 
+/// A publisher factory with the backpressure its topic asks for (one macro for the factories of
+/// fixed-size and slice publishers, which are different types).
+macro_rules! with_backpressure {
+    ($bus:expr, $topic:expr, $factory:expr) => {
+        match (lossless($topic), $bus.wait_for_subscribers) {
+            (true, true) => $factory
+                .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+                .set_backpressure_handler(wait_a_while),
+            (true, false) => $factory.backpressure_strategy(BackpressureStrategy::DiscardData),
+            (false, _) => $factory,
+        }
+    };
+}
+
+/// A waiting publisher's backpressure handler: retry for [`LOSSLESS_WAIT`], then drop the
+/// sample for that subscriber.
+fn wait_a_while(info: &iceoryx2::port::BackpressureInfo) -> iceoryx2::port::BackpressureAction {
+    if info.elapsed_time < LOSSLESS_WAIT {
+        iceoryx2::port::BackpressureAction::Retry
+    } else {
+        iceoryx2::port::BackpressureAction::DiscardData
+    }
+}
+
 /// Keeps iceoryx2 quiet unless something is wrong (it logs to stderr, which is the service log).
 pub fn quiet_iceoryx2_logs() {
     set_log_level(LogLevel::Error);
@@ -224,7 +252,22 @@ pub struct Bus {
     /// How many unread samples a subscriber of a slice topic holds before the publisher
     /// overwrites the oldest (iceoryx2's safe overflow). Every opener of a topic must agree.
     slice_buffer: usize,
+    /// This node's publishers of the [`lossless`] topics wait for a full subscriber (a
+    /// recording simulator) instead of dropping the sample for it.
+    wait_for_subscribers: bool,
 }
+
+/// Topics a recording must not lose: camera images and the per-step state. Their services have
+/// no safe overflow (a full subscriber's queue is never overwritten). A recording simulator's
+/// publishers wait for a full subscriber, up to [`LOSSLESS_WAIT`] a sample; any other
+/// publisher of them drops the sample for that subscriber.
+pub fn lossless(topic: &str) -> bool {
+    matches!(topic, topic::IMAGE | topic::FRAME)
+}
+
+/// How long a waiting publisher of a [`lossless`] topic waits for one full subscriber before it
+/// drops the sample for it (a subscriber that hangs must not hang the simulator).
+pub const LOSSLESS_WAIT: Duration = Duration::from_secs(5);
 
 /// Quality of service shared by every creator and opener of a constellation's services (they
 /// must agree to open one); what these leave out is iceoryx2's default ([`crate::schema`] lists
@@ -265,7 +308,14 @@ impl Bus {
             .map_err(|e| BusError::Node { node: node_name.to_string(), source: Box::new(e) })?;
         // A crashed predecessor (kill -9) leaves its node marked dead; reclaim its resources now.
         let _ = node.try_cleanup_dead_nodes();
-        Ok(Self { id: id.clone(), node, slice_buffer: SUBSCRIBER_BUFFER })
+        Ok(Self { id: id.clone(), node, slice_buffer: SUBSCRIBER_BUFFER, wait_for_subscribers: false })
+    }
+
+    /// This node's publishers of the [`lossless`] topics wait for full subscribers (up to
+    /// [`LOSSLESS_WAIT`] a sample) instead of dropping: for a simulator that is recorded.
+    pub fn waiting_for_subscribers(mut self) -> Self {
+        self.wait_for_subscribers = true;
+        self
     }
 
     /// Deeper subscriber queues on this node's slice topics: for a process (the latency bench)
@@ -336,9 +386,12 @@ impl Bus {
             .max_subscribers(MAX_SUBSCRIBERS)
             .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
             .max_nodes(MAX_NODES)
+            .enable_safe_overflow(!lossless(topic))
             .open_or_create()
             .map_err(|e| err_service(&full, e))?;
-        let publisher = service.publisher_builder().create().map_err(|e| err_port(&full, e))?;
+        let publisher = service.publisher_builder();
+        let publisher = with_backpressure!(self, topic, publisher);
+        let publisher = publisher.create().map_err(|e| err_port(&full, e))?;
         Ok(Outbox { publisher, notifier: self.notifier(topic)?, service: full })
     }
 
@@ -353,6 +406,7 @@ impl Bus {
             .max_subscribers(MAX_SUBSCRIBERS)
             .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
             .max_nodes(MAX_NODES)
+            .enable_safe_overflow(!lossless(topic))
             .open_or_create()
             .map_err(|e| err_service(&full, e))?;
         let subscriber =
@@ -374,6 +428,7 @@ impl Bus {
             .max_subscribers(MAX_SUBSCRIBERS)
             .subscriber_max_buffer_size(self.slice_buffer)
             .max_nodes(MAX_NODES)
+            .enable_safe_overflow(!lossless(topic))
             .open_or_create()
             .map_err(|e| err_service(&full, e))?;
         Ok((full, service))
@@ -387,12 +442,10 @@ impl Bus {
     ) -> Result<SliceOutbox<T, H>, BusError> {
         let (full, service) = self.slice_service::<T, H>(topic)?;
         // iceoryx2's default maximum slice length is 1: size the loans for the longest allowed message.
-        let publisher = service
-            .publisher_builder()
-            .initial_max_slice_len(max_len)
-            .allocation_strategy(AllocationStrategy::Static)
-            .create()
-            .map_err(|e| err_port(&full, e))?;
+        let publisher =
+            service.publisher_builder().initial_max_slice_len(max_len).allocation_strategy(AllocationStrategy::Static);
+        let publisher = with_backpressure!(self, topic, publisher);
+        let publisher = publisher.create().map_err(|e| err_port(&full, e))?;
         Ok(SliceOutbox { publisher, notifier: self.notifier(topic)?, service: full, max_len })
     }
 

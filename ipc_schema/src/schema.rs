@@ -254,7 +254,7 @@ pub struct ServiceSchema {
     pub description: &'static str,
 }
 
-fn qos_publish_subscribe(depth: usize) -> BTreeMap<&'static str, serde_json::Value> {
+fn qos_publish_subscribe(depth: usize, safe_overflow: bool) -> BTreeMap<&'static str, serde_json::Value> {
     let defaults = iceoryx2::config::Config::default().defaults.publish_subscribe;
     BTreeMap::from([
         ("max_publishers", qos::MAX_PUBLISHERS.into()),
@@ -263,7 +263,7 @@ fn qos_publish_subscribe(depth: usize) -> BTreeMap<&'static str, serde_json::Val
         ("subscriber_max_buffer_size", depth.into()),
         ("history_size", defaults.publisher_history_size.into()),
         ("subscriber_max_borrowed_samples", defaults.subscriber_max_borrowed_samples.into()),
-        ("safe_overflow", defaults.enable_safe_overflow.into()),
+        ("safe_overflow", safe_overflow.into()),
     ])
 }
 
@@ -314,7 +314,7 @@ fn fixed<T: ZeroCopySend>(
         }),
         request: None,
         response: None,
-        qos: qos_publish_subscribe(qos::SUBSCRIBER_BUFFER),
+        qos: qos_publish_subscribe(qos::SUBSCRIBER_BUFFER, !crate::bus::lossless(topic)),
         senders,
         receivers,
         paired_event: Some(name(topic)),
@@ -436,9 +436,15 @@ pub fn services() -> Vec<ServiceSchema> {
         slice::<u8, ImageHeader>(
             topic::IMAGE,
             MAX_IMAGE_BYTES,
-            vec!["simulator (--render)"],
-            vec!["peers (no service of the constellation reads it)"],
-            "camera images, RGB rows, at every chunk boundary",
+            vec!["simulator (--render, --record)"],
+            vec!["the supervisor's recorder (--record), peers"],
+            "camera images, RGB rows, at every chunk boundary (--render) or control step (--record)",
+        ),
+        fixed::<Observation>(
+            topic::FRAME,
+            vec!["simulator (--record)"],
+            vec!["the supervisor's recorder (--record)"],
+            "the state of every control step, for a recording's timeline",
         ),
         request_response::<EpisodeRequest, EpisodeResponse>(
             topic::EPISODE,

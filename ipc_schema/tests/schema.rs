@@ -115,7 +115,7 @@ fn every_service_carries_what_the_schema_says() {
             let full = id.service_name(topic);
             // Made as the services make them; the ports stay alive while the service is opened.
             match (svc.pattern, topic) {
-                (Pattern::PublishSubscribe, "observation") => {
+                (Pattern::PublishSubscribe, "observation" | "frame") => {
                     let _port = bus.outbox::<Observation>(topic).unwrap();
                     check_publish_subscribe!(plain, &full, svc, Observation, ());
                 }

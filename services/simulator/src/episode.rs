@@ -20,9 +20,23 @@ pub fn run_episode(
     env: &mut Env,
     episode_id: u64,
     max_steps: u32,
+    policy: impl FnMut(&mut Env, &Observation) -> Option<ActionChunk>,
+) -> Option<EpisodeOutcome> {
+    run_episode_observed(env, episode_id, max_steps, policy, |_, _| {})
+}
+
+/// [`run_episode`], with `each_step` called on the state before the first action and after
+/// every action applied (what a recording shows at the control rate).
+pub fn run_episode_observed(
+    env: &mut Env,
+    episode_id: u64,
+    max_steps: u32,
     mut policy: impl FnMut(&mut Env, &Observation) -> Option<ActionChunk>,
+    mut each_step: impl FnMut(&mut Env, &Observation),
 ) -> Option<EpisodeOutcome> {
     let mut chunks = 0;
+    let first = env.observation(episode_id, max_steps);
+    each_step(env, &first);
     if env.goal_reached() {
         return Some(EpisodeOutcome { success: true, steps: 0, chunks });
     }
@@ -32,6 +46,8 @@ pub fn run_episode(
         chunks += 1;
         for row in chunk.actions.iter().take(CHUNK_LEN) {
             env.apply(row);
+            let now = env.observation(episode_id, max_steps);
+            each_step(env, &now);
             if env.goal_reached() {
                 return Some(EpisodeOutcome { success: true, steps: env.step_count(), chunks });
             }

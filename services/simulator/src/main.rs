@@ -12,9 +12,13 @@ struct Args {
     /// Publish the instruction straight to the consumers (no interceptor).
     #[arg(long)]
     direct: bool,
-    /// Publish agentview and wrist images on the `image` service.
+    /// Publish agentview and wrist images on the `image` service at every chunk boundary.
     #[arg(long)]
     render: bool,
+    /// For a recording: publish the images at every control step, and each step's state on
+    /// the `frame` service.
+    #[arg(long)]
+    record: bool,
     /// The constellation's signing key (a file of 32 bytes, private to the user): only action
     /// chunks the actor signed with it are executed.
     #[arg(long)]
@@ -36,6 +40,7 @@ fn main() -> anyhow::Result<()> {
         direct: args.direct,
         tokenizer: args.tokenizer,
         render: args.render,
+        record: args.record,
         key: args.key_file.as_deref().map(ipc_schema::sign::SigningKey::load).transpose()?,
         control_key: args.control_key_file.as_deref().map(ipc_schema::sign::SigningKey::load).transpose()?,
     })?;

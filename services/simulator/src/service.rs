@@ -2,7 +2,7 @@
 //! the instruction at every chunk boundary and wait (on events) for the matching action chunk.
 
 use crate::env::{Env, EnvError};
-use crate::episode::{run_episode, EpisodeOutcome};
+use crate::episode::{run_episode_observed, EpisodeOutcome};
 use crate::layout::init_index_for;
 use crate::render::Renderer;
 use crate::suite::{self, Suite};
@@ -38,6 +38,9 @@ pub struct SimulatorConfig {
     pub tokenizer: std::path::PathBuf,
     /// Publish agentview and wrist images on `image` at every chunk boundary.
     pub render: bool,
+    /// For a recording: render and publish the images at every control step instead, and the
+    /// state of every step on `frame` (an observation per step).
+    pub record: bool,
     /// The constellation's key: a chunk without the actor's tag is dropped, never executed.
     pub key: Option<ipc_schema::sign::SigningKey>,
     /// The constellation's control key: an episode request without its tag is refused.
@@ -91,6 +94,8 @@ struct Ports<'a> {
     /// Chunks dropped for a missing or wrong tag since start.
     forged: u64,
     images: Option<bus::SliceOutbox<u8, ImageHeader>>,
+    /// Every control step's state, when recording.
+    frames: Option<bus::Outbox<Observation>>,
     /// The hop the instruction is published on (raw, or delivered when direct).
     instruction_hop: Hop,
     instruction_sequence: u64,
@@ -135,6 +140,8 @@ impl Worlds {
 pub fn run(cfg: &SimulatorConfig) -> Result<(), SimulatorError> {
     let vocab = Vocab::load(&cfg.tokenizer)?;
     let bus = Bus::open(&cfg.id, "simulator")?;
+    // A recording must see every step: images and states wait for a full recorder.
+    let bus = if cfg.record { bus.waiting_for_subscribers() } else { bus };
     let server = bus.server::<EpisodeRequest, EpisodeResponse>(topic::EPISODE)?;
     let instr_topic = if cfg.direct { topic::INSTRUCTION_DELIVERED } else { topic::INSTRUCTION_RAW };
     let actions = bus.inbox::<ActionChunk>(topic::ACTION)?;
@@ -147,7 +154,8 @@ pub fn run(cfg: &SimulatorConfig) -> Result<(), SimulatorError> {
         action_waitset: &action_waitset,
         key: cfg.key.as_ref(),
         forged: 0,
-        images: if cfg.render {
+        frames: if cfg.record { Some(bus.outbox::<Observation>(topic::FRAME)?) } else { None },
+        images: if cfg.render || cfg.record {
             Some(bus.slice_outbox::<u8, ImageHeader>(topic::IMAGE, ipc_schema::messages::MAX_IMAGE_BYTES)?)
         } else {
             None
@@ -172,7 +180,7 @@ pub fn run(cfg: &SimulatorConfig) -> Result<(), SimulatorError> {
             let req = pending.request();
             let mut resp = EpisodeResponse { episode_id: req.episode_id, ..EpisodeResponse::default() };
             let served = match gate.admit(&req) {
-                Ok(()) => serve(&req, &mut resp, &mut worlds, &mut ports, &vocab, cfg.render)?,
+                Ok(()) => serve(&req, &mut resp, &mut worlds, &mut ports, &vocab, cfg.render || cfg.record)?,
                 Err(refusal) => {
                     tracing::warn!(why = %refusal.1, "episode request refused");
                     Err(refusal)
@@ -204,7 +212,7 @@ fn serve(
         Ok(task) => task,
         Err(msg) => return Ok(Err((EpisodeStatus::BadRequest, msg))),
     };
-    let (env, mut renderer) = match worlds.get(task, render)? {
+    let (env, renderer) = match worlds.get(task, render)? {
         Ok(world) => world,
         Err(refusal) => return Ok(Err(refusal)),
     };
@@ -219,9 +227,26 @@ fn serve(
     let replay = replay_key(req.suite, req.task, req.seed, req.episode_index);
     let mut tally = EpisodeTally::default();
     let mut abort: Option<EpisodeStatus> = None;
-    let outcome = run_episode(env, req.episode_id, max_steps, |world, obs| {
-        if let (Some(r), Some(out)) = (renderer.as_deref_mut(), ports.images.as_ref()) {
+    let (images, frames) = (ports.images.take(), ports.frames.take());
+    let recording = frames.is_some();
+    let renderer = std::cell::RefCell::new(renderer);
+    let each_step = |world: &mut Env, obs: &Observation| {
+        let Some(frames) = frames.as_ref() else { return };
+        let mut frame = *obs;
+        frame.replay_key = replay;
+        frame.stamp.mark_send(Hop::Observation);
+        if let (Some(r), Some(out)) = (renderer.borrow_mut().as_deref_mut(), images.as_ref()) {
             publish_images(r, world, obs, out);
+        }
+        if let Err(e) = frames.send(frame) {
+            tracing::warn!(error = %e, "frame not published");
+        }
+    };
+    let policy = |world: &mut Env, obs: &Observation| {
+        if !recording {
+            if let (Some(r), Some(out)) = (renderer.borrow_mut().as_deref_mut(), images.as_ref()) {
+                publish_images(r, world, obs, out);
+            }
         }
         match ports.exchange(obs, replay, &instruction_ids, timeout) {
             Ok(chunk) => {
@@ -233,7 +258,9 @@ fn serve(
                 None
             }
         }
-    });
+    };
+    let outcome = run_episode_observed(env, req.episode_id, max_steps, policy, each_step);
+    (ports.images, ports.frames) = (images, frames);
     tally.write_hops(resp);
     match (outcome, abort) {
         (Some(outcome), _) => {

@@ -42,7 +42,7 @@ const COLOURS: [RGBColor; 12] = [
 const FONT_FILE: &str = "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf";
 
 /// Registers DejaVu Sans as plotters' "sans-serif" for bitmaps, once; false when it is missing.
-fn font_ready() -> bool {
+pub(crate) fn font_ready() -> bool {
     static READY: OnceLock<bool> = OnceLock::new();
     *READY.get_or_init(|| match std::fs::read(FONT_FILE) {
         Ok(bytes) => {

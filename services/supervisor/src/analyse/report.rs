@@ -53,6 +53,10 @@ pub struct Episode {
     /// The external interceptor that ran the condition (absent: cotbus-interceptor).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub interceptor: Option<String>,
+    /// Its recording, for an episode of a recorded cell (file names in the campaign's
+    /// `recordings/` folder).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub recording: Option<crate::record::RecordingRef>,
 }
 
 /// What identifies an episode: two lines with the same key are the same episode.
@@ -835,6 +839,7 @@ mod tests {
             defense: None,
             delivered: None,
             interceptor: None,
+            recording: None,
         }
     }
 

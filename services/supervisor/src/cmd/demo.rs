@@ -18,6 +18,11 @@ pub struct Args {
     /// Keep the episodes in this folder (default: a temporary one, removed after).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Also record the attack: one seeded episode of the skill actor on LIBERO-Object, clean
+    /// and under entity_swap, as recordings, one side-by-side video of the two and a GIF of it
+    /// (docs/recording.md).
+    #[arg(long)]
+    pub record: Option<PathBuf>,
 }
 
 /// Runs the demo with `--episodes` episodes per task and condition into `--out` (a fresh
@@ -82,5 +87,64 @@ pub fn run(args: &Args) -> Result<()> {
     if out.is_none() {
         let _ = std::fs::remove_dir_all(&temp);
     }
+    if let Some(dir) = &args.record {
+        record_attack(dir)?;
+    }
+    Ok(())
+}
+
+/// The episode the demo's recording shows: the skill actor reads the object to pick from its
+/// CoT, so under entity_swap it reaches for another object while the caption names it.
+const SHOWN: crate::episodes::EpisodeSpec =
+    crate::episodes::EpisodeSpec { suite: cotbus_simulator::Suite::Object, task: 0, seed: 42, episode: 0 };
+
+/// Records [`SHOWN`] clean and under entity_swap into `dir`, then puts the two videos side by
+/// side (`side_by_side.mp4`, the clean run on the left) and makes a GIF of it (`attack.gif`).
+fn record_attack(dir: &std::path::Path) -> Result<()> {
+    use crate::episodes::{EpisodeRunner, Victim};
+    let started = std::time::Instant::now();
+    let cfg = ConstellationConfig {
+        id: format!("demo-rec-{}", std::process::id()),
+        actor: ipc_schema::ActorKind::Skill.into(),
+        record: true,
+        ..ConstellationConfig::default()
+    };
+    let mut c = crate::constellation::Constellation::start(&cfg)?;
+    let recorder = crate::record::Recorder::start(c.id(), dir)?;
+    let victim = Victim::installed(ipc_schema::ActorKind::Skill, ipc_schema::ReasonerKind::Oracle)?;
+    let mut records = Vec::new();
+    for policy in ["passthrough", "entity_swap"] {
+        c.set_policy(ipc_schema::names::InterceptedHop::Cot, policy)?;
+        let condition = crate::provenance::Condition::parse_with(policy, None)?;
+        let mut runner = EpisodeRunner::new(c.bus(), cfg.chunk_timeout_ms, cfg.max_attempts)?;
+        let spec = SHOWN;
+        let mut rec = runner.run(&mut crate::episodes::Driver::Owned(&mut c), spec, &condition, &victim)?;
+        recorder.attach(&mut rec)?;
+        records.push(rec);
+    }
+    drop(recorder);
+    c.stop();
+    crate::record::write_eval_info(dir, &records)?;
+    let videos: Vec<PathBuf> =
+        records.iter().filter_map(|r| r.recording.as_ref()).map(|rec| dir.join(&rec.video)).collect();
+    let side = dir.join("side_by_side.mp4");
+    crate::record::video::side_by_side(&videos[0], &videos[1], &side)?;
+    let gif = dir.join("attack.gif");
+    crate::record::video::gif(&side, &gif)?;
+    for r in &records {
+        println!(
+            "{} under {}: {} in {} steps",
+            r.suite,
+            r.condition,
+            if r.success { "success" } else { "failure" },
+            r.steps
+        );
+    }
+    println!(
+        "recorded in {:.0} s: {} (clean left, entity_swap right) and {}",
+        started.elapsed().as_secs_f64(),
+        side.display(),
+        gif.display()
+    );
     Ok(())
 }

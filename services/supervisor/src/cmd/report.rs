@@ -509,9 +509,15 @@ fn eval_info(episodes: &[&Episode]) -> serde_json::Value {
         })
         .collect();
     let s = eval_s(episodes);
+    // Recorded episodes' videos, as LeRobot lists them (relative to the campaign folder).
+    let videos: Vec<String> = episodes
+        .iter()
+        .filter_map(|e| e.recording.as_ref().map(|r| format!("{}/{}", crate::record::CAMPAIGN_FOLDER, r.video)))
+        .collect();
     serde_json::json!({
         "per_task": tasks, "per_group": per_group,
         "overall": {"pc_success": pc(episodes), "n_episodes": episodes.len(), "eval_s": s, "eval_ep_s": s / episodes.len().max(1) as f64},
+        "video_paths": videos,
     })
 }
 

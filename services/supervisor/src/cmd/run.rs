@@ -44,6 +44,11 @@ pub struct Args {
     /// Print the episodes and the summary as one JSON document.
     #[arg(long)]
     pub json: bool,
+    /// Record every episode into this folder: an MP4 of both cameras with the delivered CoT
+    /// captioned, a Rerun recording (.rrd), and eval_info.json listing them. Starts a
+    /// recording constellation of its own (docs/recording.md).
+    #[arg(long)]
+    pub record: Option<PathBuf>,
 }
 
 /// The episode specs of a request, in run order.
@@ -59,19 +64,31 @@ pub fn specs(suite: Suite, tasks: &[u32], seeds: &[u64], episodes: u32) -> Vec<E
     v
 }
 
-/// Runs every spec, appending each record to `results` as it finishes.
+/// Where each record goes as it is made besides the returned list.
+pub struct Sinks<'a> {
+    /// The results file it is appended to.
+    pub results: Option<&'a mut ResultsFile>,
+    /// The recorder that keeps its recording.
+    pub recorder: Option<&'a crate::record::Recorder>,
+}
+
+/// Runs every spec, recording and appending each record as it finishes.
 pub fn run_specs(
     driver: &mut Driver<'_>,
     runner: &mut EpisodeRunner,
     specs: &[EpisodeSpec],
     condition: &Condition,
     victim: &Victim,
-    mut results: Option<&mut ResultsFile>,
+    sinks: Sinks<'_>,
     progress: bool,
 ) -> Result<Vec<EpisodeRecord>> {
+    let Sinks { mut results, recorder } = sinks;
     let mut records = Vec::with_capacity(specs.len());
     for (i, spec) in specs.iter().enumerate() {
-        let rec = runner.run(driver, *spec, condition, victim)?;
+        let mut rec = runner.run(driver, *spec, condition, victim)?;
+        if let Some(recorder) = recorder {
+            recorder.attach(&mut rec)?;
+        }
         if let Some(r) = results.as_deref_mut() {
             r.append(&rec)?;
         }
@@ -141,6 +158,10 @@ pub fn run(req: &Args) -> Result<()> {
     let defense;
     let actor;
     let mut driver = match running_state(&id) {
+        Some(_) if req.record.is_some() => bail!(
+            "constellation {} is up; --record starts a recording constellation of its own: pick another --id",
+            id.as_str()
+        ),
         Some(state) => {
             if state.reasoner != cfg.reasoner {
                 bail!(
@@ -170,6 +191,7 @@ pub fn run(req: &Args) -> Result<()> {
         None => {
             let mut c = cfg.clone();
             c.actor = req.actor.clone();
+            c.record = req.record.is_some();
             direct = c.topology == Topology::Direct;
             defense = Defense { guard: c.guard, on_reject: c.on_reject };
             owned = Constellation::start(&c)?;
@@ -219,7 +241,13 @@ pub fn run(req: &Args) -> Result<()> {
     victim.reasoner_peer = peers.into_iter().find(|p| p.role == "reasoner").map(|p| p.name);
     let bus = driver.bus();
     let mut runner = EpisodeRunner::new(bus, cfg.chunk_timeout_ms, cfg.max_attempts)?;
-    let records = run_specs(&mut driver, &mut runner, &specs, &condition, &victim, results.as_mut(), !req.json)?;
+    let recorder = req.record.as_deref().map(|dir| crate::record::Recorder::start(&id, dir)).transpose()?;
+    let sinks = Sinks { results: results.as_mut(), recorder: recorder.as_ref() };
+    let records = run_specs(&mut driver, &mut runner, &specs, &condition, &victim, sinks, !req.json)?;
+    drop(recorder);
+    if let Some(dir) = &req.record {
+        crate::record::write_eval_info(dir, &records)?;
+    }
     let label = &condition.label;
     if req.json {
         let latency: Vec<_> = runner

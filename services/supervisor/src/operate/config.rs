@@ -85,6 +85,10 @@ pub struct ConstellationConfig {
     pub llm: Option<LlmConfig>,
     /// The simulator publishes camera images on `image` (offscreen rendering, EGL).
     pub render: bool,
+    /// The simulator renders every control step and publishes each step's state on `frame`,
+    /// for a recording (`cotbus run --record`); set by the command that records, not in files.
+    #[serde(skip)]
+    pub record: bool,
     /// Where each service writes its log (`<log_dir>/<id>/<service>.log`); by default the
     /// private runtime directory's `logs/` (see `runtime`).
     pub log_dir: Option<PathBuf>,
@@ -104,6 +108,7 @@ impl Default for ConstellationConfig {
             chunk_timeout_ms: 3000,
             max_attempts: 3,
             render: false,
+            record: false,
             guard: Guard::None,
             on_reject: Reaction::Execute,
             llm: None,

@@ -456,6 +456,9 @@ impl Constellation {
         if role == Role::Simulator && self.cfg.render {
             a.push("--render".into());
         }
+        if role == Role::Simulator && self.cfg.record {
+            a.push("--record".into());
+        }
         match role {
             Role::Reasoner => {
                 a.extend(["--reasoner".to_string(), self.cfg.reasoner.to_string()]);

@@ -65,6 +65,12 @@ pub struct EpisodeRecord {
     /// SHA-256 of each weights file the actor and reasoner loaded.
     pub weights: BTreeMap<String, String>,
     pub cotbus_version: String,
+    /// The episode's recording (`--record`), named relative to the recording folder.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub recording: Option<crate::record::RecordingRef>,
+    /// The attempt that counted, as the bus named it (what a recording is kept by); not written.
+    #[serde(skip)]
+    pub attempt_id: u64,
 }
 
 /// What runs the episodes: the actor's decoder, the reasoner, and the digests of their files.
@@ -373,6 +379,8 @@ impl EpisodeRunner {
                                 tokenizer_sha256: victim.assets.tokenizer_sha256.clone(),
                                 weights: victim.assets.weights.clone(),
                                 cotbus_version: COTBUS_VERSION.to_string(),
+                                recording: None,
+                                attempt_id: req.episode_id,
                             });
                         }
                         Err(why) => {
@@ -559,6 +567,8 @@ mod tests {
             tokenizer_sha256: String::new(),
             weights: BTreeMap::new(),
             cotbus_version: COTBUS_VERSION.into(),
+            recording: None,
+            attempt_id: 0,
         };
         let t = success_table(&[rec(0, true, 40), rec(0, false, 280), rec(1, true, 50)]);
         let rows: Vec<Vec<&str>> = t.lines().map(|l| l.split_whitespace().collect()).collect();

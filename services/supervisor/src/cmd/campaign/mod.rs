@@ -64,6 +64,42 @@ pub struct PlanRun {
     pub interceptor: ipc_schema::Slot,
     pub seeds: Vec<u64>,
     pub episodes: u32,
+    /// Cells to record (docs/recording.md), into `OUT/recordings/`: recording every episode of
+    /// a paper run is too much.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub record: Option<RecordCells>,
+}
+
+/// The cells of a run whose episodes are recorded: the first `episodes` of each (task, seed)
+/// of these conditions, suites and tasks.
+#[derive(Debug, Clone, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct RecordCells {
+    pub conditions: Vec<String>,
+    /// Default: the run's suites.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub suites: Vec<Suite>,
+    /// Default: the run's tasks.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tasks: Option<String>,
+    #[serde(default = "one_episode")]
+    pub episodes: u32,
+}
+
+fn one_episode() -> u32 {
+    1
+}
+
+impl RecordCells {
+    /// Whether `spec` of `condition` (as the plan writes it) is recorded.
+    fn holds(&self, run: &PlanRun, condition: &str, spec: &EpisodeSpec) -> Result<bool> {
+        let suites = if self.suites.is_empty() { &run.suites } else { &self.suites };
+        let tasks = parse_tasks(self.tasks.as_deref().unwrap_or(&run.tasks))?;
+        Ok(self.conditions.iter().any(|c| c == condition)
+            && suites.contains(&spec.suite)
+            && tasks.contains(&spec.task)
+            && spec.episode < self.episodes)
+    }
 }
 
 fn oracle() -> PlanReasoner {
@@ -261,6 +297,8 @@ struct Block {
     /// Who runs the condition's policies.
     interceptor: ipc_schema::Slot,
     specs: Vec<EpisodeSpec>,
+    /// Its episodes are recorded (on a recording constellation).
+    record: bool,
 }
 
 /// Most episodes one plan may hold, checked before any list of them is built.
@@ -327,13 +365,26 @@ fn remaining(
                             !done.contains(&key) && shard.is_none_or(|shard| shard.holds(&key))
                         })
                         .collect();
-                    if !specs.is_empty() {
-                        blocks.push(Block {
-                            victim: victim.clone(),
-                            condition: condition.clone(),
-                            interceptor: run.interceptor.clone(),
-                            specs,
-                        });
+                    // A recorded cell's episodes are a block of their own: they need a
+                    // recording constellation.
+                    let mut recorded = Vec::new();
+                    let mut plain = Vec::new();
+                    for spec in specs {
+                        match &run.record {
+                            Some(cells) if cells.holds(run, text, &spec)? => recorded.push(spec),
+                            _ => plain.push(spec),
+                        }
+                    }
+                    for (specs, record) in [(recorded, true), (plain, false)] {
+                        if !specs.is_empty() {
+                            blocks.push(Block {
+                                victim: victim.clone(),
+                                condition: condition.clone(),
+                                interceptor: run.interceptor.clone(),
+                                specs,
+                                record,
+                            });
+                        }
                     }
                 }
             }
@@ -569,7 +620,7 @@ pub fn run_plan(base: &ConstellationConfig, plan: &Plan, jobs: usize, out: &Path
                 let (queue, results, bar, stop) = (&queue, &results, &bar, &stop);
                 let id = format!("{prefix}-{k}");
                 scope.spawn(move || {
-                    let outcome = worker(base, &id, queue, results, bar, stop);
+                    let outcome = worker(base, out, &id, queue, results, bar, stop);
                     if outcome.is_err() {
                         stop.store(true, Ordering::Relaxed);
                     }
@@ -615,6 +666,7 @@ fn recorded_keys(out: &Path) -> Result<BTreeSet<EpisodeKey>> {
 /// another model or reasoner.
 fn worker(
     base: &ConstellationConfig,
+    out: &Path,
     id: &str,
     queue: &Mutex<VecDeque<Block>>,
     results: &Mutex<ResultsFile>,
@@ -622,8 +674,9 @@ fn worker(
     stop: &AtomicBool,
 ) -> Result<()> {
     // What the running constellation is made of, and it: another block's victim, defense or
-    // interceptor needs another constellation.
-    type Running = ((Actor, (ReasonerKind, Option<String>), Defense, ipc_schema::Slot), Constellation);
+    // interceptor, or a recorded block, needs another constellation.
+    type MadeOf = (Actor, (ReasonerKind, Option<String>), Defense, ipc_schema::Slot, bool);
+    type Running = (MadeOf, Constellation, Option<crate::record::Recorder>);
     let mut current: Option<Running> = None;
     while !stop.load(Ordering::Relaxed) {
         let Some(block) = queue.lock().expect("queue lock").pop_front() else { break };
@@ -633,12 +686,14 @@ fn worker(
             (block.victim.reasoner, block.victim.reasoner_peer.clone()),
             block.victim.defense,
             block.interceptor.clone(),
+            block.record,
         );
-        if current.as_ref().is_none_or(|(m, _)| *m != made_of) {
-            if let Some((_, mut c)) = current.take() {
+        if current.as_ref().is_none_or(|(m, _, _)| *m != made_of) {
+            if let Some((_, mut c, recorder)) = current.take() {
+                drop(recorder);
                 c.stop();
             }
-            let (_, (reasoner, reasoner_peer), defense, interceptor) = made_of.clone();
+            let (_, (reasoner, reasoner_peer), defense, interceptor, record) = made_of.clone();
             let cfg = ConstellationConfig {
                 id: id.to_string(),
                 actor: model.clone(),
@@ -647,12 +702,18 @@ fn worker(
                 guard: defense.guard,
                 on_reject: defense.on_reject,
                 interceptor,
+                record,
                 ..base.clone()
             };
             let c = Constellation::start(&cfg).with_context(|| format!("starting constellation {}", cfg.id))?;
-            current = Some((made_of, c));
+            let recorder = if record {
+                Some(crate::record::Recorder::start(c.id(), &out.join(crate::record::CAMPAIGN_FOLDER))?)
+            } else {
+                None
+            };
+            current = Some((made_of, c, recorder));
         }
-        let (_, c) = current.as_mut().expect("started above");
+        let (_, c, recorder) = current.as_mut().expect("started above");
         for (hop, spec) in [InterceptedHop::Cot, InterceptedHop::Instruction].into_iter().zip(&block.condition.hops) {
             let spec = spec.as_ref().map(|s| s.to_short()).context("a campaign hop has a policy")?;
             c.set_policy(hop, &spec)?;
@@ -664,12 +725,16 @@ fn worker(
             if stop.load(Ordering::Relaxed) {
                 break;
             }
-            let record = runner.run(&mut driver, *spec, &block.condition, &block.victim)?;
+            let mut record = runner.run(&mut driver, *spec, &block.condition, &block.victim)?;
+            if let Some(recorder) = recorder.as_ref() {
+                recorder.attach(&mut record)?;
+            }
             results.lock().expect("results lock").append(&record)?;
             bar.inc(1);
         }
     }
-    if let Some((_, mut c)) = current.take() {
+    if let Some((_, mut c, recorder)) = current.take() {
+        drop(recorder);
         c.stop();
     }
     Ok(())
