@@ -445,12 +445,20 @@ pub(crate) enum LockKind {
 pub(crate) fn lock_dir(out: &Path, kind: LockKind) -> Result<Vec<nix::fcntl::Flock<std::fs::File>>> {
     use nix::fcntl::FlockArg::{LockExclusiveNonblock, LockSharedNonblock};
     let wanted: Vec<(String, nix::fcntl::FlockArg, &str)> = match kind {
-        LockKind::Whole => vec![(".campaign.lock".into(), LockExclusiveNonblock, "a campaign or one of its shards")],
+        LockKind::Whole => {
+            vec![(
+                ".campaign.lock".into(),
+                LockExclusiveNonblock,
+                "another campaign (run whole, a shard of it, or a merge)",
+            )]
+        }
         LockKind::Shard(shard) => vec![
-            (".campaign.lock".into(), LockSharedNonblock, "a whole campaign or a merge"),
-            (shard.lock_file(), LockExclusiveNonblock, "the same shard"),
+            (".campaign.lock".into(), LockSharedNonblock, "another campaign (run whole, or a merge)"),
+            (shard.lock_file(), LockExclusiveNonblock, "another campaign running the same shard"),
         ],
-        LockKind::Follow => vec![(".campaign.follow.lock".into(), LockExclusiveNonblock, "another follower")],
+        LockKind::Follow => {
+            vec![(".campaign.follow.lock".into(), LockExclusiveNonblock, "another campaign following its Slurm array")]
+        }
     };
     let mut held = Vec::new();
     for (name, how, who) in wanted {

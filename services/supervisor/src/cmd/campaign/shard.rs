@@ -276,9 +276,9 @@ mod tests {
         let first = lock_dir(&dir, LockKind::Shard(a)).unwrap();
         let second = lock_dir(&dir, LockKind::Shard(b)).unwrap();
         let e = lock_dir(&dir, LockKind::Shard(a)).unwrap_err().to_string();
-        assert!(e.contains("the same shard"), "{e}");
+        assert!(e.contains("another campaign running the same shard"), "{e}");
         let e = lock_dir(&dir, LockKind::Whole).unwrap_err().to_string();
-        assert!(e.contains("a campaign or one of its shards"), "{e}");
+        assert!(e.contains("another campaign (run whole, a shard of it"), "{e}");
         assert!(merge(&dir).is_err(), "a merge ran beside running shards");
         drop((first, second));
         let whole = lock_dir(&dir, LockKind::Whole).unwrap();
