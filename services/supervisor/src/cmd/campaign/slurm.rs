@@ -59,13 +59,14 @@ pub fn run(args: &Args, plan: &Plan) -> Result<()> {
     record_plan(plan, &out)?;
     let base = args.target.load()?;
 
+    let left = left_per_shard(plan, &out, &base, s.shards)?;
+    let total: usize = left.values().sum();
     let job = match running_job(&out)? {
         Some(job) => {
             eprintln!("job array {job} of this folder still runs; following it");
             job
         }
         None => {
-            let left = left_per_shard(plan, &out, &base, s.shards)?;
             if left.is_empty() {
                 let m = super::merge(&out)?;
                 eprintln!("campaign {}: every episode is recorded ({} in {})", plan.name, m.episodes, out.display());
@@ -79,13 +80,13 @@ pub fn run(args: &Args, plan: &Plan) -> Result<()> {
                 "submitted job array {job}: shards {} of {}, {} episodes (script {})",
                 shards.join(","),
                 s.shards,
-                left.values().sum::<usize>(),
+                total,
                 script.display()
             );
             job
         }
     };
-    follow(&job, &out, s.poll_s)?;
+    follow(&job, &out, total as u64, s.poll_s)?;
     report_tasks(&job, &out);
     let m = super::merge(&out)?;
     let left = left_per_shard(plan, &out, &base, s.shards)?;
@@ -236,13 +237,16 @@ fn recorded_lines(out: &Path) -> u64 {
 }
 
 /// Waits until no task of `job` is queued or running, with a progress bar over the lines the
-/// tasks append.
-fn follow(job: &str, out: &Path, poll_s: u64) -> Result<()> {
+/// tasks append against the `total` episodes that were left.
+fn follow(job: &str, out: &Path, total: u64, poll_s: u64) -> Result<()> {
     let start = recorded_lines(out);
-    let bar = indicatif::ProgressBar::new_spinner();
+    let bar = indicatif::ProgressBar::new(total);
     bar.set_style(
-        indicatif::ProgressStyle::with_template("{spinner} job {prefix}: {pos} episodes recorded, {per_sec} {msg}")
-            .expect("valid template"),
+        indicatif::ProgressStyle::with_template(
+            "job {prefix}: {pos}/{len} episodes [{bar:30}] {per_sec}, ETA {eta} {msg}",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
     );
     bar.set_prefix(job.to_string());
     loop {
