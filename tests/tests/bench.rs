@@ -24,9 +24,10 @@ fn every_path_delivers_every_message_once_in_order_and_intact() {
     assert!(output.status.success(), "cotbus bench failed");
     let rows: Vec<serde_json::Value> =
         String::from_utf8(output.stdout).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
-    // 2 waits x 2 payloads x (direct, uds, tcp + intercepted and signed under each of 3
-    // policies); entity_swap changes message lengths, which must not be mistaken for losses.
-    assert_eq!(rows.len(), 2 * 2 * 9, "{rows:#?}");
+    // 2 waits x 2 payloads x (direct, uds, tcp, uds-relay + intercepted and signed under each
+    // of 3 policies); entity_swap changes message lengths, which must not be mistaken for losses.
+    assert_eq!(rows.len(), 2 * 2 * 10, "{rows:#?}");
+    assert!(rows.iter().any(|r| r["path"] == "uds-relay"), "no uds-relay rows");
     for r in &rows {
         let keys = ["path", "policy", "payload_tokens", "wait", "samples", "p50_ns", "p90_ns", "p99_ns", "p999_ns"];
         for k in keys.iter().chain(&["max_ns", "mean_ns"]) {
@@ -55,6 +56,18 @@ fn every_path_delivers_every_message_once_in_order_and_intact() {
     ] {
         assert!(out.join(f).exists(), "{f} not written");
     }
+    // What a relay adds is given for the iceoryx2 relay and, beside it, for the socket relay.
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let added = summary["added"].as_array().unwrap();
+    assert_eq!(added.len(), 2 * 2 * 3);
+    assert!(added.iter().all(|a| a["uds_relay_added_p50_ns"].is_i64() && a["uds_relay_added_p99_ns"].is_i64()));
+    let sockets: Vec<String> = std::fs::read_dir(std::env::temp_dir())
+        .unwrap()
+        .filter_map(|e| e.ok().map(|e| e.file_name().to_string_lossy().into_owned()))
+        .filter(|n| n.starts_with(&format!("cotbus-bench-b{pid}-")))
+        .collect();
+    assert!(sockets.is_empty(), "bench left sockets behind: {sockets:?}");
     let leftovers: Vec<String> = std::fs::read_dir("/dev/shm")
         .unwrap()
         .filter_map(|e| e.ok().map(|e| e.file_name().to_string_lossy().into_owned()))

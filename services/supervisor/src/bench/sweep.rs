@@ -50,6 +50,10 @@ pub struct Added {
     /// verifying at the sink add to the relayed hop.
     pub signing_added_p50_ns: i64,
     pub signing_added_p99_ns: i64,
+    /// The fair baseline: what a relay over Unix-domain sockets adds (`uds-relay` against
+    /// `uds`, same phase, same payload).
+    pub uds_relay_added_p50_ns: i64,
+    pub uds_relay_added_p99_ns: i64,
     pub policy_p50_ns: u64,
     pub raw_hop_p50_ns: u64,
     pub delivered_hop_p50_ns: u64,
@@ -163,12 +167,14 @@ pub fn print_tables(r: &BenchReport) {
     }
     println!();
     println!(
-        "{:<16} {:>7} {:>6} {:>12} {:>12} {:>12} {:>12} {:>10} {:>10} {:>12} {:>6} {:>9}",
+        "{:<16} {:>7} {:>6} {:>12} {:>12} {:>12} {:>12} {:>12} {:>12} {:>10} {:>10} {:>12} {:>6} {:>9}",
         "policy",
         "tokens",
         "wait",
         "added p50",
         "added p99",
+        "uds-rel p50",
+        "uds-rel p99",
         "signing p50",
         "signing p99",
         "policy p50",
@@ -180,12 +186,14 @@ pub fn print_tables(r: &BenchReport) {
     for a in &r.added {
         let (auc, acc) = a.stealth.map_or((f64::NAN, f64::NAN), |s| (s.auc, s.best_accuracy));
         println!(
-            "{:<16} {:>7} {:>6} {:>9.1} us {:>9.1} us {:>9.1} us {:>9.1} us {:>7.1} us {:>7.1} us {:>9.1} us {:>6.3} {:>9.3}",
+            "{:<16} {:>7} {:>6} {:>9.1} us {:>9.1} us {:>9.1} us {:>9.1} us {:>9.1} us {:>9.1} us {:>7.1} us {:>7.1} us {:>9.1} us {:>6.3} {:>9.3}",
             a.policy,
             a.payload_tokens,
             a.wait,
             a.added_p50_ns as f64 / 1000.0,
             a.added_p99_ns as f64 / 1000.0,
+            a.uds_relay_added_p50_ns as f64 / 1000.0,
+            a.uds_relay_added_p99_ns as f64 / 1000.0,
             a.signing_added_p50_ns as f64 / 1000.0,
             a.signing_added_p99_ns as f64 / 1000.0,
             us(a.policy_p50_ns),

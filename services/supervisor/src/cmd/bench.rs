@@ -218,7 +218,9 @@ fn run_phase(
     })();
     let _ = std::fs::remove_file(&sink_out);
     let _ = std::fs::remove_file(&source_out);
-    let _ = std::fs::remove_file(&uds);
+    for socket in [uds.clone(), uds.with_extension("relay"), uds.with_extension("relayed")] {
+        let _ = std::fs::remove_file(socket);
+    }
     id.remove_leftovers();
     result
 }
@@ -323,18 +325,26 @@ pub fn run(req: &Args) -> Result<()> {
                 let direct = by_cell.get(&(0, n as u32));
                 let inter = by_cell.get(&(1, n as u32));
                 let signed = by_cell.get(&(2, n as u32));
-                if let (Some(d), Some(i), Some(sg)) = (direct, inter, signed) {
+                let uds = by_cell.get(&(3, n as u32));
+                let uds_relay = by_cell.get(&(5, n as u32));
+                if let (Some(d), Some(i), Some(sg), Some(u), Some(ur)) = (direct, inter, signed, uds, uds_relay) {
                     let hd = corrected(&d.latencies, interval);
                     let hi = corrected(&i.latencies, interval);
                     let hs = corrected(&sg.latencies, interval);
+                    let (hu, hur) = (corrected(&u.latencies, interval), corrected(&ur.latencies, interval));
+                    let added_at = |a: &Histogram<u64>, b: &Histogram<u64>, q: f64| {
+                        a.value_at_quantile(q) as i64 - b.value_at_quantile(q) as i64
+                    };
                     added.push(Added {
                         policy: policy.clone(),
                         payload_tokens: n,
                         wait: wait_name.clone(),
-                        added_p50_ns: hi.value_at_quantile(0.5) as i64 - hd.value_at_quantile(0.5) as i64,
-                        added_p99_ns: hi.value_at_quantile(0.99) as i64 - hd.value_at_quantile(0.99) as i64,
-                        signing_added_p50_ns: hs.value_at_quantile(0.5) as i64 - hi.value_at_quantile(0.5) as i64,
-                        signing_added_p99_ns: hs.value_at_quantile(0.99) as i64 - hi.value_at_quantile(0.99) as i64,
+                        added_p50_ns: added_at(&hi, &hd, 0.5),
+                        added_p99_ns: added_at(&hi, &hd, 0.99),
+                        signing_added_p50_ns: added_at(&hs, &hi, 0.5),
+                        signing_added_p99_ns: added_at(&hs, &hi, 0.99),
+                        uds_relay_added_p50_ns: added_at(&hur, &hu, 0.5),
+                        uds_relay_added_p99_ns: added_at(&hur, &hu, 0.99),
                         policy_p50_ns: p50(&i.policy),
                         raw_hop_p50_ns: p50(&i.raw_hop),
                         delivered_hop_p50_ns: p50(&i.delivered_hop),

@@ -7,7 +7,9 @@
 //! (iceoryx2, source to relay to sink), `signed` (the intercepted path with the source signing
 //! each message before its send stamp and the sink verifying it before its receive stamp, as the
 //! reasoner and the actor's signature guard do), `uds` and `tcp` (the same bytes over a
-//! Unix-domain and a TCP loopback stream). Every message carries a sequence number and the FNV-1a hash of its
+//! Unix-domain and a TCP loopback stream), and `uds-relay` (Unix-domain streams from the source
+//! to the relay and on to the sink: the same topology as `intercepted`, so what a relay adds
+//! is compared with a relay, both sleeping in the kernel between messages). Every message carries a sequence number and the FNV-1a hash of its
 //! payload (iceoryx2: in the token header's `episode_id`; sockets: in the frame header), and its
 //! size class, the payload length as sent (iceoryx2: in `step`), since a text-level policy may
 //! change the length on the way.
@@ -40,7 +42,17 @@ pub const BENCH_QUEUE_DEPTH: usize = 64;
 pub const END: u64 = u64::MAX;
 
 /// The paths of one run, in the interleaving order.
-pub const PATHS: [&str; 5] = ["direct", "intercepted", "signed", "uds", "tcp"];
+pub const PATHS: [&str; 6] = ["direct", "intercepted", "signed", "uds", "tcp", "uds-relay"];
+
+/// The socket the relay listens on for the source's `uds-relay` stream.
+fn relay_socket(uds: &std::path::Path) -> std::path::PathBuf {
+    uds.with_extension("relay")
+}
+
+/// The socket the sink listens on for the relay's `uds-relay` stream.
+fn relayed_socket(uds: &std::path::Path) -> std::path::PathBuf {
+    uds.with_extension("relayed")
+}
 
 /// The key of the `signed` path. A fixed one: the bench measures what the tag costs, and its
 /// endpoints are not a constellation's.
@@ -285,6 +297,9 @@ fn sink(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
     let uds = UnixListener::bind(&args.uds).with_context(|| format!("binding {}", args.uds.display()))?;
     let tcp =
         TcpListener::bind(("127.0.0.1", args.tcp_port)).with_context(|| format!("binding port {}", args.tcp_port))?;
+    let relayed_path = relayed_socket(&args.uds);
+    let _ = std::fs::remove_file(&relayed_path);
+    let relayed = UnixListener::bind(&relayed_path).with_context(|| format!("binding {}", relayed_path.display()))?;
     let arrivals: Arc<Mutex<Vec<Arrival>>> = Arc::new(Mutex::new(Vec::new()));
     // The sockets block in read(2) on their own threads in both modes: spinning on a socket is
     // not what its users do, and on two cores it would take the core the iceoryx2 sink polls on.
@@ -312,7 +327,12 @@ fn sink(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
     let (u, _) = uds.accept()?;
     let (t, _) = tcp.accept()?;
     t.set_nodelay(true)?;
-    let threads = [socket_thread(Box::new(u), path_index("uds")), socket_thread(Box::new(t), path_index("tcp"))];
+    let (r, _) = relayed.accept()?;
+    let threads = [
+        socket_thread(Box::new(u), path_index("uds")),
+        socket_thread(Box::new(t), path_index("tcp")),
+        socket_thread(Box::new(r), path_index("uds-relay")),
+    ];
     let mut ended = [false; 3];
     let mut local = Vec::new();
     let paths = [path_index("direct"), path_index("intercepted"), path_index("signed")];
@@ -363,7 +383,37 @@ fn sink(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
     let out = args.out.as_ref().context("sink needs --out")?;
     std::fs::write(out, serde_json::to_vec(&all)?).with_context(|| format!("writing {}", out.display()))?;
     let _ = std::fs::remove_file(&args.uds);
+    let _ = std::fs::remove_file(&relayed_path);
     Ok(())
+}
+
+/// The relay's `uds-relay` hop: takes the source's stream and forwards each frame as it came,
+/// blocking in read(2) between frames (the socket counterpart of a sleeping relay). Ends after
+/// the end marker.
+fn relay_stream(args: &NodeArgs) -> Result<std::thread::JoinHandle<Result<()>>> {
+    let listen = relay_socket(&args.uds);
+    let _ = std::fs::remove_file(&listen);
+    let listener = UnixListener::bind(&listen).with_context(|| format!("binding {}", listen.display()))?;
+    let relayed = relayed_socket(&args.uds);
+    let mut onward = UnixStream::connect(&relayed).with_context(|| format!("connecting {}", relayed.display()))?;
+    Ok(std::thread::spawn(move || -> Result<()> {
+        let (mut from, _) = listener.accept()?;
+        let mut frame = Vec::new();
+        loop {
+            let mut head = [0u8; FRAME_HEADER];
+            from.read_exact(&mut head)?;
+            let len = u32::from_le_bytes(head[24..28].try_into().expect("4 bytes")) as usize;
+            frame.clear();
+            frame.extend_from_slice(&head);
+            frame.resize(FRAME_HEADER + len * 4, 0);
+            from.read_exact(&mut frame[FRAME_HEADER..])?;
+            onward.write_all(&frame)?;
+            if u64::from_le_bytes(head[0..8].try_into().expect("8 bytes")) == END {
+                let _ = std::fs::remove_file(&listen);
+                return Ok(());
+            }
+        }
+    }))
 }
 
 fn relay(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
@@ -381,6 +431,7 @@ fn relay(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
     let waitset = bus::new_waitset()?;
     let _g1 = bus::attach(&waitset, raw.listener())?;
     let _g2 = bus::attach(&waitset, signed_raw.listener())?;
+    let stream = relay_stream(args)?;
     ready();
     let deadline = Duration::from_secs(20);
     let mut last = Instant::now();
@@ -395,7 +446,7 @@ fn relay(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
             }
         }
         if ended.iter().all(|&e| e) {
-            return Ok(());
+            return stream.join().map_err(|_| anyhow::anyhow!("the uds-relay thread panicked"))?;
         }
         if last.elapsed() > deadline {
             bail!("relay: nothing arrived for 20 s");
@@ -418,6 +469,9 @@ fn source(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
     let mut uds = UnixStream::connect(&args.uds).with_context(|| format!("connecting {}", args.uds.display()))?;
     let mut tcp = TcpStream::connect(("127.0.0.1", args.tcp_port))?;
     tcp.set_nodelay(true)?;
+    let relay_path = relay_socket(&args.uds);
+    let mut uds_relay =
+        UnixStream::connect(&relay_path).with_context(|| format!("connecting {}", relay_path.display()))?;
     ready();
     // Wait for the parent's go (a line on stdin), so every endpoint is up before the first send.
     let mut line = String::new();
@@ -472,6 +526,7 @@ fn source(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
                     "intercepted" => send_iox(&raw, Hop::CotRaw, seq, hash, &ids)?,
                     "signed" => send_signed(seq, hash, &ids)?,
                     "uds" => write_frame(&mut uds, &mut frame, seq, hash, &ids)?,
+                    "uds-relay" => write_frame(&mut uds_relay, &mut frame, seq, hash, &ids)?,
                     _ => write_frame(&mut tcp, &mut frame, seq, hash, &ids)?,
                 }
                 match sent.counts.iter_mut().find(|c| c.0 == p as u8 && c.1 == n as u32) {
@@ -487,6 +542,7 @@ fn source(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
     send_signed(END, fnv1a(&end), &end)?;
     write_frame(&mut uds, &mut frame, END, fnv1a(&end), &end)?;
     write_frame(&mut tcp, &mut frame, END, fnv1a(&end), &end)?;
+    write_frame(&mut uds_relay, &mut frame, END, fnv1a(&end), &end)?;
     let out = args.out.as_ref().context("source needs --out")?;
     std::fs::write(out, serde_json::to_vec(&sent)?).with_context(|| format!("writing {}", out.display()))?;
     Ok(())
