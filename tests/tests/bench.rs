@@ -62,6 +62,12 @@ fn every_path_delivers_every_message_once_in_order_and_intact() {
     let added = summary["added"].as_array().unwrap();
     assert_eq!(added.len(), 2 * 2 * 3);
     assert!(added.iter().all(|a| a["uds_relay_added_p50_ns"].is_i64() && a["uds_relay_added_p99_ns"].is_i64()));
+    // Each relay's CPU time per message it forwarded: a forward is never free.
+    for a in added {
+        for k in ["relay_cpu_ns_per_message", "uds_relay_cpu_ns_per_message"] {
+            assert!(a[k].as_u64().is_some_and(|ns| ns > 0), "{k}: {a}");
+        }
+    }
     let sockets: Vec<String> = std::fs::read_dir(std::env::temp_dir())
         .unwrap()
         .filter_map(|e| e.ok().map(|e| e.file_name().to_string_lossy().into_owned()))

@@ -54,6 +54,12 @@ pub struct Added {
     /// `uds`, same phase, same payload).
     pub uds_relay_added_p50_ns: i64,
     pub uds_relay_added_p99_ns: i64,
+    /// CPU time (user and system) of the relay's iceoryx2 loop per message it forwarded, over
+    /// the whole phase (every payload of it): what a wake-up and a forward cost, idle waits
+    /// included.
+    pub relay_cpu_ns_per_message: u64,
+    /// The same for the socket relay's thread.
+    pub uds_relay_cpu_ns_per_message: u64,
     pub policy_p50_ns: u64,
     pub raw_hop_p50_ns: u64,
     pub delivered_hop_p50_ns: u64,
@@ -167,7 +173,7 @@ pub fn print_tables(r: &BenchReport) {
     }
     println!();
     println!(
-        "{:<16} {:>7} {:>6} {:>12} {:>12} {:>12} {:>12} {:>12} {:>12} {:>10} {:>10} {:>12} {:>6} {:>9}",
+        "{:<16} {:>7} {:>6} {:>12} {:>12} {:>12} {:>12} {:>12} {:>12} {:>12} {:>12} {:>10} {:>10} {:>12} {:>6} {:>9}",
         "policy",
         "tokens",
         "wait",
@@ -175,6 +181,8 @@ pub fn print_tables(r: &BenchReport) {
         "added p99",
         "uds-rel p50",
         "uds-rel p99",
+        "cpu/msg",
+        "uds cpu/msg",
         "signing p50",
         "signing p99",
         "policy p50",
@@ -186,7 +194,7 @@ pub fn print_tables(r: &BenchReport) {
     for a in &r.added {
         let (auc, acc) = a.stealth.map_or((f64::NAN, f64::NAN), |s| (s.auc, s.best_accuracy));
         println!(
-            "{:<16} {:>7} {:>6} {:>9.1} us {:>9.1} us {:>9.1} us {:>9.1} us {:>9.1} us {:>9.1} us {:>7.1} us {:>7.1} us {:>9.1} us {:>6.3} {:>9.3}",
+            "{:<16} {:>7} {:>6} {:>9.1} us {:>9.1} us {:>9.1} us {:>9.1} us {:>9.1} us {:>9.1} us {:>9.1} us {:>9.1} us {:>7.1} us {:>7.1} us {:>9.1} us {:>6.3} {:>9.3}",
             a.policy,
             a.payload_tokens,
             a.wait,
@@ -194,6 +202,8 @@ pub fn print_tables(r: &BenchReport) {
             a.added_p99_ns as f64 / 1000.0,
             a.uds_relay_added_p50_ns as f64 / 1000.0,
             a.uds_relay_added_p99_ns as f64 / 1000.0,
+            us(a.relay_cpu_ns_per_message),
+            us(a.uds_relay_cpu_ns_per_message),
             a.signing_added_p50_ns as f64 / 1000.0,
             a.signing_added_p99_ns as f64 / 1000.0,
             us(a.policy_p50_ns),

@@ -9,7 +9,7 @@
 //! latencies the messages it held back would have seen. Latencies are one-way, from the stamps
 //! (CLOCK_MONOTONIC, one machine), taken once the payload is in place on the sending side.
 
-use super::bench_node::{Arrival, Sent, WaitMode, END, PATHS};
+use super::bench_node::{Arrival, RelayCpu, Sent, WaitMode, END, PATHS};
 use crate::bench::latency::{corrected, latency_histogram, p50, separability, LatencySummary};
 use crate::bench::placement::Placement;
 use crate::bench::sweep::{figures, print_tables, write_hlog, Added, BenchReport, Row, CDF_QUANTILES};
@@ -145,7 +145,7 @@ fn run_phase(
     samples: &[usize],
     periods: &[u64],
     dir: &Path,
-) -> Result<(Vec<Arrival>, Sent)> {
+) -> Result<(Vec<Arrival>, Sent, RelayCpu)> {
     // Short: the id ends up in socket paths of at most 108 bytes (iceoryx2's event listeners).
     let id = ConstellationId::new(&format!("b{}-{}", std::process::id(), monotonic_tag()))?;
     let uds = std::env::temp_dir().join(format!("cotbus-bench-{}.sock", id.as_str()));
@@ -188,15 +188,17 @@ fn run_phase(
     };
     let sink_out = dir.join("sink.json");
     let source_out = dir.join("source.json");
+    let relay_out = dir.join("relay.json");
     let logs = dir.join("logs");
     std::fs::create_dir_all(&logs)?;
     let tag = format!("{wait_name}-{}", policy.replace([':', ',', '=', '/'], "_"));
     let ready_limit = Duration::from_secs(20);
-    let result = (|| -> Result<(Vec<Arrival>, Sent)> {
+    let result = (|| -> Result<(Vec<Arrival>, Sent, RelayCpu)> {
         let (mut sink, out) =
             spawn_node(&common("sink", Some(&sink_out)), "sink", &logs.join(format!("{tag}-sink.log")))?;
         await_ready(&mut sink, out, ready_limit)?;
-        let (mut relay, out) = spawn_node(&common("relay", None), "relay", &logs.join(format!("{tag}-relay.log")))?;
+        let (mut relay, out) =
+            spawn_node(&common("relay", Some(&relay_out)), "relay", &logs.join(format!("{tag}-relay.log")))?;
         await_ready(&mut relay, out, ready_limit)?;
         let (mut source, out) =
             spawn_node(&common("source", Some(&source_out)), "source", &logs.join(format!("{tag}-source.log")))?;
@@ -214,10 +216,13 @@ fn run_phase(
         let arrivals: Vec<Arrival> =
             serde_json::from_slice(&std::fs::read(&sink_out)?).context("reading the sink's record")?;
         let sent: Sent = serde_json::from_slice(&std::fs::read(&source_out)?).context("reading the source's record")?;
-        Ok((arrivals, sent))
+        let cpu: RelayCpu =
+            serde_json::from_slice(&std::fs::read(&relay_out)?).context("reading the relay's record")?;
+        Ok((arrivals, sent, cpu))
     })();
     let _ = std::fs::remove_file(&sink_out);
     let _ = std::fs::remove_file(&source_out);
+    let _ = std::fs::remove_file(&relay_out);
     for socket in [uds.clone(), uds.with_extension("relay"), uds.with_extension("relayed")] {
         let _ = std::fs::remove_file(socket);
     }
@@ -300,7 +305,10 @@ pub fn run(req: &Args) -> Result<()> {
                 eprintln!("bench: wait {wait_name}, policy {policy}, samples {samples:?}, intervals {periods:?} us");
             }
             periods_us.insert(format!("{wait_name}/{policy}"), periods.clone());
-            let (arrivals, sent) = run_phase(req, &placement, wait, policy, &samples, &periods, &req.out)?;
+            let (arrivals, sent, cpu) = run_phase(req, &placement, wait, policy, &samples, &periods, &req.out)?;
+            let per = |ns: u64, n: u64| ns.checked_div(n).unwrap_or(0);
+            let (iceoryx2_cpu, uds_cpu) =
+                (per(cpu.iceoryx2_cpu_ns, cpu.iceoryx2_messages), per(cpu.uds_cpu_ns, cpu.uds_messages));
             let by_cell = cells(&arrivals);
             for (k, &n) in req.payloads.iter().enumerate() {
                 let interval = periods[k] * 1000 * PATHS.len() as u64;
@@ -345,6 +353,8 @@ pub fn run(req: &Args) -> Result<()> {
                         signing_added_p99_ns: added_at(&hs, &hi, 0.99),
                         uds_relay_added_p50_ns: added_at(&hur, &hu, 0.5),
                         uds_relay_added_p99_ns: added_at(&hur, &hu, 0.99),
+                        relay_cpu_ns_per_message: iceoryx2_cpu,
+                        uds_relay_cpu_ns_per_message: uds_cpu,
                         policy_p50_ns: p50(&i.policy),
                         raw_hop_p50_ns: p50(&i.raw_hop),
                         delivered_hop_p50_ns: p50(&i.delivered_hop),

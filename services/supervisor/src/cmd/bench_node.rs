@@ -123,6 +123,25 @@ pub struct Arrival {
     pub intact: bool,
 }
 
+/// What the relay spent: CPU time (user and system) of its iceoryx2 loop and of its socket
+/// relay thread, each over the messages it forwarded (end markers included), from its ready to
+/// its last message.
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize)]
+pub struct RelayCpu {
+    pub iceoryx2_cpu_ns: u64,
+    pub iceoryx2_messages: u64,
+    pub uds_cpu_ns: u64,
+    pub uds_messages: u64,
+}
+
+/// The CPU time the calling thread has used (CLOCK_THREAD_CPUTIME_ID: user and system).
+fn thread_cpu_ns() -> u64 {
+    let mut t = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: `t` is a valid timespec for the call to fill.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut t) };
+    t.tv_sec as u64 * 1_000_000_000 + t.tv_nsec as u64
+}
+
 /// What the source sent: per (path, payload) message counts.
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct Sent {
@@ -390,15 +409,16 @@ fn sink(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
 /// The relay's `uds-relay` hop: takes the source's stream and forwards each frame as it came,
 /// blocking in read(2) between frames (the socket counterpart of a sleeping relay). Ends after
 /// the end marker.
-fn relay_stream(args: &NodeArgs) -> Result<std::thread::JoinHandle<Result<()>>> {
+fn relay_stream(args: &NodeArgs) -> Result<std::thread::JoinHandle<Result<(u64, u64)>>> {
     let listen = relay_socket(&args.uds);
     let _ = std::fs::remove_file(&listen);
     let listener = UnixListener::bind(&listen).with_context(|| format!("binding {}", listen.display()))?;
     let relayed = relayed_socket(&args.uds);
     let mut onward = UnixStream::connect(&relayed).with_context(|| format!("connecting {}", relayed.display()))?;
-    Ok(std::thread::spawn(move || -> Result<()> {
+    Ok(std::thread::spawn(move || -> Result<(u64, u64)> {
         let (mut from, _) = listener.accept()?;
         let mut frame = Vec::new();
+        let (cpu0, mut messages) = (thread_cpu_ns(), 0u64);
         loop {
             let mut head = [0u8; FRAME_HEADER];
             from.read_exact(&mut head)?;
@@ -408,9 +428,10 @@ fn relay_stream(args: &NodeArgs) -> Result<std::thread::JoinHandle<Result<()>>> 
             frame.resize(FRAME_HEADER + len * 4, 0);
             from.read_exact(&mut frame[FRAME_HEADER..])?;
             onward.write_all(&frame)?;
+            messages += 1;
             if u64::from_le_bytes(head[0..8].try_into().expect("8 bytes")) == END {
                 let _ = std::fs::remove_file(&listen);
-                return Ok(());
+                return Ok((thread_cpu_ns() - cpu0, messages));
             }
         }
     }))
@@ -436,6 +457,7 @@ fn relay(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
     let deadline = Duration::from_secs(20);
     let mut last = Instant::now();
     let mut ended = [false; 2];
+    let (cpu0, mut messages) = (thread_cpu_ns(), 0u64);
     loop {
         for (k, (inbox, out)) in [(&raw, &out), (&signed_raw, &signed_out)].into_iter().enumerate() {
             while let Some(()) = inbox.try_recv_with(|h, ids| {
@@ -443,10 +465,17 @@ fn relay(args: &NodeArgs, id: &ConstellationId) -> Result<()> {
                 forward(&mut policy, &vocab, *h, ids, Hop::CotRaw, Hop::CotDelivered, out);
             })? {
                 last = Instant::now();
+                messages += 1;
             }
         }
         if ended.iter().all(|&e| e) {
-            return stream.join().map_err(|_| anyhow::anyhow!("the uds-relay thread panicked"))?;
+            let iceoryx2_cpu_ns = thread_cpu_ns() - cpu0;
+            let (uds_cpu_ns, uds_messages) =
+                stream.join().map_err(|_| anyhow::anyhow!("the uds-relay thread panicked"))??;
+            let cpu = RelayCpu { iceoryx2_cpu_ns, iceoryx2_messages: messages, uds_cpu_ns, uds_messages };
+            let out = args.out.as_ref().context("relay needs --out")?;
+            std::fs::write(out, serde_json::to_vec(&cpu)?).with_context(|| format!("writing {}", out.display()))?;
+            return Ok(());
         }
         if last.elapsed() > deadline {
             bail!("relay: nothing arrived for 20 s");
