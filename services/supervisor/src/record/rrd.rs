@@ -27,19 +27,6 @@ pub struct Timeline {
     path: Vec<[f32; 3]>,
 }
 
-/// Every entity path a recording holds, for readers and tests.
-pub const ENTITY_PATHS: &[&str] = &[
-    "camera/agentview",
-    "camera/wrist",
-    "eef/path",
-    "eef/gripper",
-    "objects",
-    "cot/raw",
-    "cot/delivered",
-    "guard",
-    "action/chunk",
-];
-
 /// `delivered` as markdown, with each word that is not at the same place in `raw` in bold.
 pub fn marked(raw: Option<&str>, delivered: &str) -> String {
     let theirs: Vec<&str> = raw.map(|r| r.split_whitespace().collect()).unwrap_or_default();

@@ -26,14 +26,15 @@ pub struct Caption<'a> {
     pub corrupted: bool,
 }
 
-/// The sentence a caption shows: the CoT's immediate goal, or its start.
-pub fn goal_sentence(cot: &str) -> String {
-    let sentence = cot.split_inclusive('.').find(|s| s.contains("immediate goal")).unwrap_or(cot).trim().to_string();
+/// The sentence a caption shows: the CoT's immediate goal (`cot::goal_sentence`, as the skill
+/// actor reads it), or the CoT's start, cut to fit the band.
+pub fn caption_text(cot: &str) -> String {
+    let sentence = cotbus_libero::cot::goal_sentence(cot).unwrap_or(cot).trim();
     const MAX: usize = 70;
     if sentence.chars().count() > MAX {
         sentence.chars().take(MAX - 1).collect::<String>() + "…"
     } else {
-        sentence
+        sentence.to_string()
     }
 }
 
@@ -67,7 +68,7 @@ fn draw_caption(band: &mut [u8], caption: &Caption) -> Result<()> {
     let root = BitMapBackend::with_buffer(band, (FRAME_WIDTH, CAPTION_HEIGHT)).into_drawing_area();
     root.fill(&background).map_err(|e| anyhow::anyhow!("caption: {e}"))?;
     let small = ("sans-serif", 13).into_font().color(&WHITE);
-    let text = caption.cot.map(goal_sentence).unwrap_or_default();
+    let text = caption.cot.map(caption_text).unwrap_or_default();
     root.draw(&Text::new(format!("step {}   delivered CoT: {verdict}", caption.step), (6, 5), small.clone()))
         .map_err(|e| anyhow::anyhow!("caption: {e}"))?;
     root.draw(&Text::new(text, (6, 25), ("sans-serif", 14).into_font().color(&WHITE)))

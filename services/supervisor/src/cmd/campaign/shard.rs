@@ -126,14 +126,14 @@ pub fn merge(dir: &Path) -> Result<Merged> {
             loaded.conflicts.join("\n")
         );
     }
-    let mut merged = Merged {
+    let merged = Merged {
         episodes: loaded.episodes.len(),
         shard_files: shard_files.len(),
         duplicates: loaded.duplicates,
         skipped: loaded.skipped.len(),
     };
     if shard_files.is_empty() {
-        return Ok(Merged { shard_files: 0, ..merged });
+        return Ok(merged);
     }
     if !loaded.skipped.is_empty() {
         // A malformed line is no record, but it is kept where a person can look at it.
@@ -163,7 +163,6 @@ pub fn merge(dir: &Path) -> Result<Merged> {
     for path in &shard_files {
         std::fs::remove_file(path).with_context(|| format!("removing {}", path.display()))?;
     }
-    merged.episodes = loaded.lines.len();
     Ok(merged)
 }
 

@@ -226,11 +226,13 @@ fn running_job(out: &Path) -> Result<Option<String>> {
     Ok((!queued(&job)?.is_empty()).then_some(job))
 }
 
-/// Lines in the folder's episode files: what the progress bar counts.
+/// Lines in the folder's shard files: what the progress bar counts (the tasks append only
+/// there; episodes.jsonl changes only at the merge).
 fn recorded_lines(out: &Path) -> u64 {
     crate::report::episode_files(out)
         .unwrap_or_default()
         .iter()
+        .filter(|p| !p.ends_with(crate::report::EPISODES_FILE))
         .filter_map(|p| std::fs::read(p).ok())
         .map(|b| b.iter().filter(|&&c| c == b'\n').count() as u64)
         .sum()
