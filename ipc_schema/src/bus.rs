@@ -289,8 +289,14 @@ pub mod qos {
     pub const MAX_ACTIVE_REQUESTS_PER_CLIENT: usize = 4;
     /// Responses a client holds per request before the server's next one waits.
     pub const MAX_RESPONSE_BUFFER: usize = 4;
+    /// The largest event id an event service carries. Data topics notify with id 0 and the
+    /// lifecycle event with the roles' ids (1-4). Kept small on purpose: a listener's every
+    /// drain swaps one shared counter per possible id, and iceoryx2's default of 255 made that
+    /// 256 atomic swaps per wake-up (several microseconds a relayed message).
+    pub const EVENT_ID_MAX: usize = 7;
+    const _: () = assert!(crate::rendezvous::Role::Actor as usize <= EVENT_ID_MAX);
 }
-use qos::{MAX_NODES, MAX_PUBLISHERS, MAX_SUBSCRIBERS, SUBSCRIBER_BUFFER};
+use qos::{EVENT_ID_MAX, MAX_NODES, MAX_PUBLISHERS, MAX_SUBSCRIBERS, SUBSCRIBER_BUFFER};
 
 impl Bus {
     /// Creates this process's node in constellation `id`.
@@ -349,29 +355,32 @@ impl Bus {
         Ok((full, name))
     }
 
-    /// A notifier on the event service paired with `topic`.
-    pub fn notifier(&self, topic: &str) -> Result<Notifier<Svc>, BusError> {
+    /// The event service paired with `topic`, opened or created with the schema's QoS.
+    fn event_service(
+        &self,
+        topic: &str,
+    ) -> Result<(String, iceoryx2::service::port_factory::event::PortFactory<Svc>), BusError> {
         let (full, name) = self.name(topic)?;
         let ev = self
             .node
             .service_builder(&name)
             .event()
             .max_nodes(MAX_NODES)
+            .event_id_max_value(EVENT_ID_MAX)
             .open_or_create()
             .map_err(|e| err_service(&full, e))?;
+        Ok((full, ev))
+    }
+
+    /// A notifier on the event service paired with `topic`.
+    pub fn notifier(&self, topic: &str) -> Result<Notifier<Svc>, BusError> {
+        let (full, ev) = self.event_service(topic)?;
         ev.notifier_builder().create().map_err(|e| err_port(&full, e))
     }
 
     /// A listener on the event service paired with `topic`.
     pub fn listener(&self, topic: &str) -> Result<Listener<Svc>, BusError> {
-        let (full, name) = self.name(topic)?;
-        let ev = self
-            .node
-            .service_builder(&name)
-            .event()
-            .max_nodes(MAX_NODES)
-            .open_or_create()
-            .map_err(|e| err_service(&full, e))?;
+        let (full, ev) = self.event_service(topic)?;
         ev.listener_builder().create().map_err(|e| err_port(&full, e))
     }
 
@@ -581,6 +590,32 @@ impl VersionGate {
     }
 }
 
+/// The next message `receive` yields that `gate` admits (by the schema version `version` reads).
+/// The listener is drained only once the subscriber looks empty, and the subscriber read once
+/// more after it: a receive loop pays one drain (a recv(2) and a pass over the event counters)
+/// per wake-up rather than per message, and a message whose wake-up that drain consumed is
+/// still returned, so no message is left waiting without a wake-up pending.
+fn next_admitted<S>(
+    listener: &Listener<Svc>,
+    gate: &VersionGate,
+    service: &str,
+    mut receive: impl FnMut() -> Result<Option<S>, BusError>,
+    version: impl Fn(&S) -> u32,
+) -> Result<Option<S>, BusError> {
+    let mut drained = false;
+    loop {
+        match receive()? {
+            Some(sample) if gate.admit(service, version(&sample)) => return Ok(Some(sample)),
+            Some(_) => {}
+            None if drained => return Ok(None),
+            None => {
+                let _ = listener.try_wait(|_| {});
+                drained = true;
+            }
+        }
+    }
+}
+
 impl<T: Debug + Copy + ZeroCopySend + Versioned + 'static> Inbox<T> {
     /// The listener woken on every send.
     pub fn listener(&self) -> &Listener<Svc> {
@@ -589,16 +624,16 @@ impl<T: Debug + Copy + ZeroCopySend + Versioned + 'static> Inbox<T> {
 
     /// The next waiting message of this schema version, copied out, if any (one of another
     /// version is dropped, logged and counted in [`Inbox::dropped`]). Pending wake-ups are
-    /// consumed as well.
+    /// consumed by the call that finds the inbox empty.
     pub fn try_recv(&self) -> Result<Option<T>, BusError> {
-        let _ = self.listener.try_wait(|_| {});
-        while let Some(sample) = self.subscriber.receive().map_err(|e| err_recv(&self.service, e))? {
-            let message = *sample.payload();
-            if self.dropped.admit(&self.service, message.schema_version()) {
-                return Ok(Some(message));
-            }
-        }
-        Ok(None)
+        let sample = next_admitted(
+            &self.listener,
+            &self.dropped,
+            &self.service,
+            || self.subscriber.receive().map_err(|e| err_recv(&self.service, e)),
+            |s| s.payload().schema_version(),
+        )?;
+        Ok(sample.map(|s| *s.payload()))
     }
 
     /// Messages dropped for another schema version since this inbox opened.
@@ -693,13 +728,14 @@ impl<T: SliceElement, H: SliceHeader> SliceInbox<T, H> {
     /// The next waiting message of this schema version, read in place in shared memory by
     /// `read` (zero-copy), if any; one of another version is dropped, logged and counted.
     pub fn try_recv_with<R>(&self, read: impl FnOnce(&H, &[T]) -> R) -> Result<Option<R>, BusError> {
-        let _ = self.listener.try_wait(|_| {});
-        while let Some(sample) = self.subscriber.receive().map_err(|e| err_recv(&self.service, e))? {
-            if self.dropped.admit(&self.service, sample.user_header().schema_version()) {
-                return Ok(Some(read(sample.user_header(), sample.payload())));
-            }
-        }
-        Ok(None)
+        let sample = next_admitted(
+            &self.listener,
+            &self.dropped,
+            &self.service,
+            || self.subscriber.receive().map_err(|e| err_recv(&self.service, e)),
+            |s| s.user_header().schema_version(),
+        )?;
+        Ok(sample.map(|s| read(s.user_header(), s.payload())))
     }
 
     /// Messages dropped for another schema version since this inbox opened.
@@ -741,13 +777,14 @@ impl<Req: Debug + Copy + ZeroCopySend + 'static, Resp: Debug + Copy + ZeroCopySe
     where
         Req: Versioned,
     {
-        let _ = self.listener.try_wait(|_| {});
-        while let Some(active) = self.server.receive().map_err(|e| err_recv(&self.service, e))? {
-            if self.dropped.admit(&self.service, active.payload().schema_version()) {
-                return Ok(Some(Pending { active }));
-            }
-        }
-        Ok(None)
+        let active = next_admitted(
+            &self.listener,
+            &self.dropped,
+            &self.service,
+            || self.server.receive().map_err(|e| err_recv(&self.service, e)),
+            |a| a.payload().schema_version(),
+        )?;
+        Ok(active.map(|active| Pending { active }))
     }
 
     /// Answers a request and wakes the caller.

@@ -273,7 +273,7 @@ fn qos_event() -> BTreeMap<&'static str, serde_json::Value> {
         ("max_nodes", qos::MAX_NODES.into()),
         ("max_listeners", defaults.max_listeners.into()),
         ("max_notifiers", defaults.max_notifiers.into()),
-        ("event_id_max_value", defaults.event_id_max_value.into()),
+        ("event_id_max_value", qos::EVENT_ID_MAX.into()),
     ])
 }
 
