@@ -68,6 +68,13 @@ fn every_path_delivers_every_message_once_in_order_and_intact() {
             assert!(a[k].as_u64().is_some_and(|ns| ns > 0), "{k}: {a}");
         }
     }
+    // The hop's work alone, beside the paths: a copy of each payload size is timed.
+    let work = summary["work"].as_array().unwrap();
+    assert_eq!(work.iter().map(|w| w["payload_tokens"].as_u64().unwrap()).collect::<Vec<_>>(), [16, 1024]);
+    for w in work {
+        let ns = |k: &str| w[k].as_u64().unwrap();
+        assert!(ns("copy_p50_ns") > 0 && ns("copy_p50_ns") <= ns("copy_p99_ns"), "{w}");
+    }
     let sockets: Vec<String> = std::fs::read_dir(std::env::temp_dir())
         .unwrap()
         .filter_map(|e| e.ok().map(|e| e.file_name().to_string_lossy().into_owned()))

@@ -3,8 +3,8 @@
 
 pub mod latency;
 pub mod placement;
-pub mod signing;
 pub mod sweep;
+pub mod work;
 
 use serde::{Deserialize, Serialize};
 

@@ -73,8 +73,8 @@ pub struct BenchReport {
     pub added: Vec<Added>,
     pub periods_us: BTreeMap<String, Vec<u64>>,
     pub placement: Placement,
-    /// What signing and verifying a CoT add to the hop, per payload.
-    pub signing: Vec<super::signing::SigningCost>,
+    /// What the hop's work costs alone (copying the payload, signing, verifying), per payload.
+    pub work: Vec<super::work::WorkCost>,
     pub wall_s: f64,
 }
 

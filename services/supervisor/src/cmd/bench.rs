@@ -380,8 +380,8 @@ pub fn run(req: &Args) -> Result<()> {
             cdf: CDF_QUANTILES.iter().map(|&q| (q, h.value_at_quantile(q))).collect(),
         })
         .collect();
-    let signing = crate::bench::signing::measure(&req.payloads, req.samples);
-    let report = BenchReport { rows, added, periods_us, placement, signing, wall_s: started.elapsed().as_secs_f64() };
+    let work = crate::bench::work::measure(&req.payloads, req.samples);
+    let report = BenchReport { rows, added, periods_us, placement, work, wall_s: started.elapsed().as_secs_f64() };
     std::fs::write(req.out.join("summary.json"), serde_json::to_string_pretty(&report)?)?;
     figures(&report, &req.out)?;
     if req.json {
@@ -390,7 +390,7 @@ pub fn run(req: &Args) -> Result<()> {
         }
     } else {
         print_tables(&report);
-        crate::bench::signing::print_table(&report.signing);
+        crate::bench::work::print_table(&report.work);
         println!("wrote {}/summary.json, hdr/*.hlog and figures ({:.0} s)", req.out.display(), report.wall_s);
     }
     Ok(())
