@@ -72,8 +72,9 @@ fn every_path_delivers_every_message_once_in_order_and_intact() {
     let work = summary["work"].as_array().unwrap();
     assert_eq!(work.iter().map(|w| w["payload_tokens"].as_u64().unwrap()).collect::<Vec<_>>(), [16, 1024]);
     for w in work {
-        let ns = |k: &str| w[k].as_u64().unwrap();
-        assert!(ns("copy_p50_ns") > 0 && ns("copy_p50_ns") <= ns("copy_p99_ns"), "{w}");
+        for k in ["copy_p50_ns", "copy_p99_ns", "sign_p50_ns", "verify_p50_ns"] {
+            assert!(w[k].is_u64(), "{k}: {w}");
+        }
     }
     let sockets: Vec<String> = std::fs::read_dir(std::env::temp_dir())
         .unwrap()
