@@ -1,9 +1,9 @@
 //! Recordings: `cotbus run --record DIR` writes, for each episode, an MP4 whose frames are the
 //! episode's steps and a Rerun recording with one entry per step on its timeline; both are read
-//! back here with tools of their own (ffprobe, and Rerun's decoder through
-//! `record::rrd::steps_per_entity`).
+//! back here with tools of their own (ffprobe, and Rerun's own decoder).
 
 use cotbus_e2e::{cotbus, unique_id, Watchdog};
+use std::collections::BTreeMap;
 use std::path::Path;
 use std::process::Command;
 use std::time::Duration;
@@ -21,6 +21,31 @@ fn probe(video: &Path) -> (u64, u64, u64) {
     let s = &v["streams"][0];
     let n = |f: &str| s[f].as_u64().or_else(|| s[f].as_str().and_then(|t| t.parse().ok())).unwrap();
     (n("nb_read_frames"), n("width"), n("height"))
+}
+
+/// Reads a recording back with Rerun's own decoder: per entity path (without the leading `/`),
+/// the `step` times it has rows at, sorted.
+fn steps_per_entity(path: &Path) -> BTreeMap<String, Vec<i64>> {
+    let file = std::io::BufReader::new(
+        std::fs::File::open(path).unwrap_or_else(|e| panic!("opening {}: {e}", path.display())),
+    );
+    let step = re_log_types::TimelineName::from("step");
+    let messages = re_log_encoding::Decoder::<re_log_types::LogMsg>::decode_eager(file)
+        .unwrap_or_else(|e| panic!("{} is not a Rerun recording: {e}", path.display()));
+    let mut out: BTreeMap<String, Vec<i64>> = BTreeMap::new();
+    for msg in messages {
+        let msg = msg.unwrap_or_else(|e| panic!("decoding {}: {e}", path.display()));
+        let re_log_types::LogMsg::ArrowMsg(_, arrow) = msg else { continue };
+        let chunk =
+            re_chunk::Chunk::from_arrow_msg(&arrow).unwrap_or_else(|e| panic!("a chunk of {}: {e}", path.display()));
+        let Some(times) = chunk.timelines().get(&step) else { continue };
+        let entity = chunk.entity_path().to_string().trim_start_matches('/').to_string();
+        out.entry(entity).or_default().extend(times.times_raw().iter().copied());
+    }
+    for v in out.values_mut() {
+        v.sort_unstable();
+    }
+    out
 }
 
 #[test]
@@ -50,8 +75,7 @@ fn a_recorded_run_leaves_a_video_and_a_timeline_of_every_step_of_each_episode() 
         // One frame a step, the initial state included; two 256x256 cameras over the caption.
         let (frames, width, height) = probe(&dir.join(rec["video"].as_str().unwrap()));
         assert_eq!((frames, width, height), (steps + 1, 512, 304), "{rec}");
-        let timeline =
-            cotbus_supervisor::record::rrd::steps_per_entity(&dir.join(rec["rrd"].as_str().unwrap())).unwrap();
+        let timeline = steps_per_entity(&dir.join(rec["rrd"].as_str().unwrap()));
         let every_step: Vec<i64> = (0..=steps as i64).collect();
         for entity in ["camera/agentview", "camera/wrist", "eef/path", "eef/gripper", "objects"] {
             assert_eq!(timeline.get(entity), Some(&every_step), "{entity} is not at every step");

@@ -120,27 +120,3 @@ impl Timeline {
         Ok(())
     }
 }
-
-/// Reads a recording back with Rerun's own decoder: per entity path (without the leading `/`),
-/// the `step` times it has rows at, sorted. What a reader checks a recording against.
-pub fn steps_per_entity(path: &Path) -> Result<std::collections::BTreeMap<String, Vec<i64>>> {
-    let file =
-        std::io::BufReader::new(std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?);
-    let mut out: std::collections::BTreeMap<String, Vec<i64>> = std::collections::BTreeMap::new();
-    let step = re_log_types::TimelineName::from("step");
-    let messages = re_log_encoding::Decoder::<re_log_types::LogMsg>::decode_eager(file)
-        .with_context(|| format!("{} is not a Rerun recording", path.display()))?;
-    for msg in messages {
-        let msg = msg.with_context(|| format!("decoding {}", path.display()))?;
-        let re_log_types::LogMsg::ArrowMsg(_, arrow) = msg else { continue };
-        let chunk =
-            re_chunk::Chunk::from_arrow_msg(&arrow).with_context(|| format!("a chunk of {}", path.display()))?;
-        let Some(times) = chunk.timelines().get(&step) else { continue };
-        let entity = chunk.entity_path().to_string().trim_start_matches('/').to_string();
-        out.entry(entity).or_default().extend(times.times_raw().iter().copied());
-    }
-    for v in out.values_mut() {
-        v.sort_unstable();
-    }
-    Ok(out)
-}
