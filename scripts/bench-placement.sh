@@ -4,8 +4,9 @@
 #   sched      the scheduler's own placement (what `cotbus bench` and the constellation do);
 #   onecpu     every endpoint on CPU 0 (`taskset -c 0`), so each wake-up is a same-CPU one;
 #   relaysink  the source on CPU 0, the relay and the sink on CPU 1 (their threads repinned with
-#              `taskset -a -p` as soon as each bench-node starts), so the relay's wake-up of the
-#              sink is a same-CPU one.
+#              `taskset -a -p` within about 5 ms of each bench-node's start; a run in which a
+#              role was never pinned is refused), so the relay's wake-up of the sink is a
+#              same-CPU one.
 # Prints, per placement and payload, the direct path's p50 and what the iceoryx2 relay and the
 # Unix-socket relay add (p50, p99), with each relay's CPU per message. Needs two CPUs and a
 # release build (cargo build --release -p cotbus). Results under OUT (default /tmp/bench-placement).
@@ -16,12 +17,17 @@ OUT=${OUT:-/tmp/bench-placement}
 ARGS=(bench --payload-tokens 16,256,4096 --wait event --policy passthrough --samples 2000 --period-us 500)
 mkdir -p "$OUT"
 
-# Pins every bench-node of ROLE (and all its threads) to CPU while the bench runs.
+# Pins every bench-node of ROLE (and all its threads) to CPU while the bench runs, and lists
+# the pids it pinned in OUT/pinned-ROLE, so a run whose nodes were not pinned is refused.
 repin() {
   local role=$1 cpu=$2 seen=" "
+  : >"$OUT/pinned-$role"
   while [ -e "$OUT/.running" ]; do
     for pid in $(pgrep -f "bench-node --role $role" || true); do
-      case "$seen" in *" $pid "*) ;; *) taskset -a -p -c "$cpu" "$pid" >/dev/null 2>&1 && seen="$seen$pid " ;; esac
+      case "$seen" in
+        *" $pid "*) ;;
+        *) taskset -a -p -c "$cpu" "$pid" >/dev/null 2>&1 && seen="$seen$pid " && echo "$pid" >>"$OUT/pinned-$role" ;;
+      esac
     done
     sleep 0.005
   done
@@ -38,7 +44,10 @@ one() {
       repin source 0 & repin relay 1 & repin sink 1 &
       "$BIN" "${ARGS[@]}" --out "$out" >"$out.log" 2>&1 || { rm -f "$OUT/.running"; wait; return 1; }
       rm -f "$OUT/.running"
-      wait ;;
+      wait
+      for role in source relay sink; do
+        [ -s "$OUT/pinned-$role" ] || { echo "bench-placement: no $role node was pinned; not counting $out" >&2; return 1; }
+      done ;;
   esac
   python3 - "$out" "$mode" <<'PY'
 import json, sys
