@@ -12,6 +12,7 @@ pub mod cot;
 pub mod expert;
 pub mod layout;
 pub mod predicate;
+pub mod real;
 pub mod rotation;
 pub mod scene;
 pub mod suite;

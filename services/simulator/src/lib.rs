@@ -4,6 +4,8 @@
 
 pub mod env;
 pub mod episode;
+pub mod osc;
+pub mod real_env;
 pub mod render;
 pub mod service;
 mod world_view;

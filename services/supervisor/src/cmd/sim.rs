@@ -40,6 +40,9 @@ pub enum Action {
         #[arg(long)]
         json: bool,
     },
+    /// The real LIBERO world against LIBERO itself (robosuite in the venv of
+    /// scripts/setup-libero.sh): state differences, check_success agreement, steps per second.
+    LiberoParity(super::libero_parity::Args),
     /// The scripted expert on every task of a suite, as a success table.
     Check {
         #[arg(long, default_value = "object")]
@@ -62,6 +65,7 @@ pub fn run(action: &Action) -> Result<()> {
         }
         Action::Bench { suite, seed, json } => bench(suite, seed, json),
         Action::Check { suite, episodes, seed, json } => check(suite, episodes, seed, json),
+        Action::LiberoParity(ref args) => super::libero_parity::run(args),
     }
 }
 
