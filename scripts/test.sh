@@ -3,6 +3,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
+# The real LIBERO reference (venv, hash-pinned) and the tasks the parity test replays; a machine
+# that exported more keeps them.
+COTBUS_LIBERO_TASKS=${COTBUS_LIBERO_TASKS:-all:0} scripts/setup-libero.sh
 # The constellations the end-to-end tests start write their logs to a scratch folder, so the
 # runtime directory is left as it was found.
 logs="$(mktemp -d)"

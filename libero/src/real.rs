@@ -512,3 +512,63 @@ mod tests {
         assert!(err.contains("basket_region"), "{err}");
     }
 }
+
+#[cfg(test)]
+mod load_tests {
+    use super::*;
+    use crate::suite::{task, Suite};
+
+    fn scratch(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("cotbus-real-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(d.join("libero_goal/0")).unwrap();
+        d
+    }
+
+    #[test]
+    fn a_missing_task_names_its_file_and_the_setup_script() {
+        let d = std::env::temp_dir().join("cotbus-real-nothing-here");
+        let err = RealTask::load(&d, task(Suite::Goal, 0).unwrap()).unwrap_err().to_string();
+        assert!(err.contains("libero_goal/0/task.json") && err.contains("setup-libero.sh"), "{err}");
+    }
+
+    #[test]
+    fn a_broken_or_foreign_export_is_refused_with_the_reason() {
+        let d = scratch("broken");
+        let file = d.join("libero_goal/0/task.json");
+        std::fs::write(&file, "{\"suite\": \"libero_goal\", \"index\": 0").unwrap();
+        let err = RealTask::load(&d, task(Suite::Goal, 0).unwrap()).unwrap_err().to_string();
+        assert!(err.contains("task.json") && err.contains("not a task export"), "{err}");
+        // A well-formed file for another task (the wrong instruction) is refused too.
+        let t = task(Suite::Goal, 0).unwrap();
+        let robot = serde_json::json!({
+            "arm_joints": vec!["j"; 7], "arm_actuators": vec!["a"; 7], "gripper_joints": ["f1", "f2"],
+            "gripper_actuators": ["g1", "g2"], "eef_site": "s", "kp": vec![150.0; 6], "kd": vec![24.5; 6],
+            "input_max": vec![1.0; 6], "input_min": vec![-1.0; 6], "output_max": vec![0.05; 6], "output_min": vec![-0.05; 6],
+            "nullspace_posture": vec![0.0; 7], "nullspace_kp": 10.0, "torque_low": vec![-80.0; 7], "torque_high": vec![80.0; 7],
+            "gripper_speed": 0.01, "control_freq": 20.0, "model_timestep": 0.002,
+            "initial_goal_ori": [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+        });
+        let doc = |instruction: &str, width: usize| {
+            serde_json::json!({
+                "suite": "libero_goal", "index": 0, "name": t.name, "instruction": instruction,
+                "bddl_language": "", "bddl_file": "", "goal": [{"check": "always"}], "robot": robot,
+                "cameras": {"agentview": "agentview", "eye_in_hand": "robot0_eye_in_hand"},
+                "nq": 2, "nv": 1, "init_states": vec![vec![0.0; width]], "scenes": {}
+            })
+            .to_string()
+        };
+        std::fs::write(&file, doc("put the bowl on the stove", 4)).unwrap();
+        let err = RealTask::load(&d, t).unwrap_err().to_string();
+        assert!(err.contains("put the bowl on the stove") && err.contains(&t.instruction), "{err}");
+        std::fs::write(&file, doc(&t.instruction, 5)).unwrap();
+        let err = RealTask::load(&d, t).unwrap_err().to_string();
+        assert!(err.contains("init state 0 has 5 values, expected 4"), "{err}");
+        std::fs::write(&file, doc(&t.instruction, 4)).unwrap();
+        let real = RealTask::load(&d, t).unwrap();
+        let err = real.scene_path(42).unwrap_err().to_string();
+        assert!(err.contains("no scene for fixture seed 42"), "{err}");
+        assert!(real.init_state(50).unwrap_err().to_string().contains("init state 50 asked, the task has 1"));
+        let _ = std::fs::remove_dir_all(&d);
+    }
+}

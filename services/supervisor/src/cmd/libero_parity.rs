@@ -87,6 +87,8 @@ pub struct EpisodeParity {
     pub steps: u32,
     /// Largest state differences over the horizon.
     pub max_difference: StateDifference,
+    /// The differences at the horizon's last step.
+    pub final_difference: StateDifference,
     /// Largest end-effector position difference (m).
     pub max_eef_diff: f64,
     /// Steps on which the two `check_success` disagree.
@@ -141,6 +143,7 @@ pub fn run(args: &Args) -> Result<()> {
                                 init,
                                 steps: 0,
                                 max_difference: StateDifference::default(),
+                                final_difference: StateDifference::default(),
                                 max_eef_diff: 0.0,
                                 success_disagreements: 0,
                                 reference_successes: 0,
@@ -160,6 +163,7 @@ pub fn run(args: &Args) -> Result<()> {
                             |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
                         let d = env.state_difference(&qpos);
                         row.max_difference = row.max_difference.max(d);
+                        row.final_difference = d;
                         if args.trace {
                             eprintln!("step {step}: {d:?}");
                         }

@@ -1,0 +1,52 @@
+//! The real LIBERO world against LIBERO itself: task 0 of each suite (the tasks scripts/test.sh
+//! exports), one init state, LIBERO's settle steps and 60 seeded random actions, replayed in
+//! robosuite (MuJoCo 3.3.7, the venv of scripts/setup-libero.sh) and in `RealEnv` (MuJoCo 3.17).
+//!
+//! The arm follows robosuite's controller to within 1e-4 rad and the end effector to 0.1 mm over
+//! the whole horizon; `check_success` agrees on every step; the free bodies end within 1 cm of
+//! LIBERO's. Along the way a body may differ more: an init state whose object starts inside
+//! another is resolved differently by the two MuJoCo versions (docs/libero.md).
+
+use serde_json::Value;
+
+#[test]
+fn the_real_world_follows_libero_on_every_suite() {
+    let out = cotbus_e2e::cotbus()
+        .args(["sim", "libero-parity", "--suite", "all", "--tasks", "0", "--inits", "1", "--steps", "60", "--json"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "libero-parity failed: {}", String::from_utf8_lossy(&out.stderr));
+    let rows: Vec<Value> = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(rows.len(), 4, "one row per suite: {rows:?}");
+    for r in &rows {
+        let at = |k: &str, f: &str| r[k][f].as_f64().unwrap();
+        let name = format!("{} task {} init {}", r["suite"], r["task"], r["init"]);
+        assert_eq!(r["steps"], 70, "{name}: settle steps and 60 actions");
+        assert!(at("max_difference", "arm") < 1e-4, "{name}: arm {}", at("max_difference", "arm"));
+        assert!(r["max_eef_diff"].as_f64().unwrap() < 1e-4, "{name}: eef {}", r["max_eef_diff"]);
+        assert_eq!(r["success_disagreements"], 0, "{name}");
+        assert!(
+            at("final_difference", "body_position") < 0.01,
+            "{name}: bodies end {} m apart",
+            at("final_difference", "body_position")
+        );
+        assert!(at("final_difference", "joints") < 1e-3, "{name}: joints {}", at("final_difference", "joints"));
+        assert!(r["rust_steps_per_second"].as_f64().unwrap() > 0.0);
+    }
+}
+
+#[test]
+fn a_task_that_was_not_exported_is_named_with_the_way_to_export_it() {
+    let dir = std::env::temp_dir().join(format!("cotbus-libero-empty-{}", std::process::id()));
+    std::fs::create_dir_all(dir.join("venv/bin")).unwrap();
+    std::fs::write(dir.join("venv/bin/python"), "").unwrap();
+    let out = cotbus_e2e::cotbus()
+        .env("COTBUS_LIBERO_HOME", &dir)
+        .args(["sim", "libero-parity", "--suite", "goal", "--tasks", "3"])
+        .output()
+        .unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(err.contains("libero_goal/3/task.json") && err.contains("setup-libero.sh"), "{err}");
+}
