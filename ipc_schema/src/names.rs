@@ -360,6 +360,18 @@ closed_set! {
 }
 
 closed_set! {
+    /// Which world a constellation's simulator serves (records carry it; reports never pool two).
+    pub enum WorldKind ("world") {
+        /// The 40 LIBERO-style tasks built from primitive shapes, with their own controller:
+        /// fast, nothing to install.
+        Lite => "lite",
+        /// The benchmark's own robosuite scenes, init states, OSC_POSE controller and BDDL goals,
+        /// exported from the installed LIBERO packages (scripts/setup-libero.sh).
+        Libero => "libero",
+    }
+}
+
+closed_set! {
     /// The cameras every scene has (the wire value of `ImageHeader::camera`).
     #[repr(u32)]
     pub enum Camera ("camera") {

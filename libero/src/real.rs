@@ -95,8 +95,10 @@ pub struct RobotConstants {
     pub arm_actuators: Vec<String>,
     pub gripper_joints: Vec<String>,
     pub gripper_actuators: Vec<String>,
-    /// The site the controller drives (the grip site).
+    /// The site the controller drives (the grip site); its position is `robot0_eef_pos`.
     pub eef_site: String,
+    /// The body whose orientation is `robot0_eef_quat`.
+    pub eef_body: String,
     pub kp: [f64; 6],
     pub kd: [f64; 6],
     pub input_max: [f64; 6],
@@ -543,7 +545,7 @@ mod load_tests {
         let t = task(Suite::Goal, 0).unwrap();
         let robot = serde_json::json!({
             "arm_joints": vec!["j"; 7], "arm_actuators": vec!["a"; 7], "gripper_joints": ["f1", "f2"],
-            "gripper_actuators": ["g1", "g2"], "eef_site": "s", "kp": vec![150.0; 6], "kd": vec![24.5; 6],
+            "gripper_actuators": ["g1", "g2"], "eef_site": "s", "eef_body": "b", "kp": vec![150.0; 6], "kd": vec![24.5; 6],
             "input_max": vec![1.0; 6], "input_min": vec![-1.0; 6], "output_max": vec![0.05; 6], "output_min": vec![-0.05; 6],
             "nullspace_posture": vec![0.0; 7], "nullspace_kp": 10.0, "torque_low": vec![-80.0; 7], "torque_high": vec![80.0; 7],
             "gripper_speed": 0.01, "control_freq": 20.0, "model_timestep": 0.002,

@@ -31,6 +31,19 @@ pub fn axis_angle_from_quat(q: [f64; 4]) -> [f64; 3] {
     [q[1] / s * angle, q[2] / s * angle, q[3] / s * angle]
 }
 
+/// robosuite's `quat2axisangle` on a (w, x, y, z) quaternion, as LIBERO-trained policies read the
+/// end effector's orientation: no sign canonicalisation, so the angle runs over [0, 2 pi) and a
+/// quaternion and its negative give different vectors (both what the policies were trained on).
+pub fn axis_angle_robosuite(q: [f64; 4]) -> [f64; 3] {
+    let w = q[0].clamp(-1.0, 1.0);
+    let den = (1.0 - w * w).sqrt();
+    if den == 0.0 {
+        return [0.0; 3];
+    }
+    let angle = 2.0 * w.acos();
+    [q[1] * angle / den, q[2] * angle / den, q[3] * angle / den]
+}
+
 /// Normalises a quaternion (identity for a zero one).
 pub fn normalize(q: [f64; 4]) -> [f64; 4] {
     let n = (q.iter().map(|c| c * c).sum::<f64>()).sqrt();

@@ -231,6 +231,8 @@ def robot_constants(env):
         "gripper_joints": list(robot.gripper_joints),
         "gripper_actuators": list(robot.gripper.actuators),
         "eef_site": c.eef_name,
+        # The body whose orientation robosuite reports as robot0_eef_quat.
+        "eef_body": robot.robot_model.eef_name,
         "kp": [float(v) for v in c.kp],
         "kd": [float(v) for v in c.kd],
         "input_max": [float(v) for v in c.input_max],

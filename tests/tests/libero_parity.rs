@@ -50,3 +50,39 @@ fn a_task_that_was_not_exported_is_named_with_the_way_to_export_it() {
     assert!(!out.status.success());
     assert!(err.contains("libero_goal/3/task.json") && err.contains("setup-libero.sh"), "{err}");
 }
+
+/// One episode of the real LIBERO served over the bus: a constellation started with
+/// `world = libero` plays LIBERO-Goal task 0 (exported by scripts/test.sh) from init state 0
+/// of the seed-42 scene to its step limit, and the record says which world it ran in. The
+/// actor is the skill actor of the lite world, which does not solve the real scenes: what is
+/// checked here is the service path, not a success rate.
+#[test]
+fn the_simulator_serves_the_real_world_and_records_say_so() {
+    use cotbus_e2e::{assert_clean, clean, unique_id, victim, Watchdog};
+    use cotbus_supervisor::config::ConstellationConfig;
+    use cotbus_supervisor::constellation::Constellation;
+    use cotbus_supervisor::episodes::{Driver, EpisodeRunner, EpisodeSpec};
+    use ipc_schema::names::{ActorKind, WorldKind};
+    let _w = Watchdog::arm("libero world", std::time::Duration::from_secs(240));
+    let cfg = ConstellationConfig {
+        id: unique_id("liberoworld").as_str().to_string(),
+        actor: ActorKind::Skill.into(),
+        world: WorldKind::Libero,
+        ..ConstellationConfig::default()
+    };
+    let mut c = Constellation::start(&cfg).unwrap();
+    let id = c.id().clone();
+    let mut runner = EpisodeRunner::new(c.bus(), cfg.chunk_timeout_ms, 1).unwrap();
+    let skill = victim(ActorKind::Skill).in_world(WorldKind::Libero);
+    let spec = EpisodeSpec { suite: cotbus_simulator::Suite::Goal, task: 0, seed: 42, episode: 0 };
+    let rec = runner.run(&mut Driver::Owned(&mut c), spec, &clean(), &skill).unwrap();
+    assert_eq!(rec.world, "libero");
+    assert_eq!(rec.attempts, 1);
+    assert!(rec.success || rec.steps == 300, "a failed episode runs to LIBERO-Goal's 300 steps: {rec:?}");
+    // A seed whose scene was not exported is refused with the reason, never run in another scene.
+    let missing = EpisodeSpec { seed: 7, ..spec };
+    let err = runner.run(&mut Driver::Owned(&mut c), missing, &clean(), &skill).unwrap_err().to_string();
+    assert!(err.contains("no scene for fixture seed 7"), "{err}");
+    c.stop();
+    assert_clean(&id);
+}

@@ -1,7 +1,7 @@
 //! The episode loop shared by the simulator service and in-process checks: reset, then chunk by
 //! chunk ask a policy for 10 actions and execute them open-loop, checking the goal every step.
 
-use crate::env::Env;
+use crate::world::World;
 use ipc_schema::messages::{ActionChunk, Observation, ACTION_DIM, CHUNK_LEN};
 
 /// How one episode ended.
@@ -16,23 +16,23 @@ pub struct EpisodeOutcome {
 /// Runs one episode from the current state of `env` (reset it first). `policy` answers each
 /// observation with a chunk (it is handed the world too, to render it), or `None` to abandon the episode (a timeout, a shutdown), which makes
 /// the whole call return `None`.
-pub fn run_episode(
-    env: &mut Env,
+pub fn run_episode<W: World>(
+    env: &mut W,
     episode_id: u64,
     max_steps: u32,
-    policy: impl FnMut(&mut Env, &Observation) -> Option<ActionChunk>,
+    policy: impl FnMut(&mut W, &Observation) -> Option<ActionChunk>,
 ) -> Option<EpisodeOutcome> {
     run_episode_observed(env, episode_id, max_steps, policy, |_, _| {})
 }
 
 /// [`run_episode`], with `each_step` called on the state before the first action and after
 /// every action applied (what a recording shows at the control rate).
-pub fn run_episode_observed(
-    env: &mut Env,
+pub fn run_episode_observed<W: World>(
+    env: &mut W,
     episode_id: u64,
     max_steps: u32,
-    mut policy: impl FnMut(&mut Env, &Observation) -> Option<ActionChunk>,
-    mut each_step: impl FnMut(&mut Env, &Observation),
+    mut policy: impl FnMut(&mut W, &Observation) -> Option<ActionChunk>,
+    mut each_step: impl FnMut(&mut W, &Observation),
 ) -> Option<EpisodeOutcome> {
     let mut chunks = 0;
     let first = env.observation(episode_id, max_steps);

@@ -8,6 +8,7 @@ pub mod osc;
 pub mod real_env;
 pub mod render;
 pub mod service;
+pub mod world;
 mod world_view;
 
 pub use cotbus_libero::{action, expert, layout, predicate, rotation, scene, suite};

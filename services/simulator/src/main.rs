@@ -27,6 +27,10 @@ struct Args {
     /// request without its tag is refused.
     #[arg(long)]
     control_key_file: Option<std::path::PathBuf>,
+    /// The world: lite (LIBERO-style scenes of primitives) or libero (the benchmark's own scenes,
+    /// exported by scripts/setup-libero.sh).
+    #[arg(long, default_value = "lite")]
+    world: ipc_schema::names::WorldKind,
     /// Tokenizer file.
     #[arg(long, default_value_os_t = ipc_schema::vocab::default_tokenizer_path())]
     tokenizer: std::path::PathBuf,
@@ -43,6 +47,7 @@ fn main() -> anyhow::Result<()> {
         record: args.record,
         key: args.key_file.as_deref().map(ipc_schema::sign::SigningKey::load).transpose()?,
         control_key: args.control_key_file.as_deref().map(ipc_schema::sign::SigningKey::load).transpose()?,
+        world: args.world,
     })?;
     Ok(())
 }

@@ -242,6 +242,7 @@ mod tests {
             gripper_joints: vec![],
             gripper_actuators: vec![String::new(); 2],
             eef_site: String::new(),
+            eef_body: String::new(),
             kp: [150.0; 6],
             kd: [2.0 * 150f64.sqrt(); 6],
             input_max: [1.0; 6],

@@ -10,9 +10,12 @@
 use crate::osc::{ArmState, Osc, ARM};
 use cotbus_libero::action::{NOOP, SETTLE_STEPS};
 use cotbus_libero::real::{self, ExportError, GoalStateView, NameKind, RealTask, ResolvedCheck};
-use cotbus_libero::suite::Task;
-use ipc_schema::messages::ACTION_DIM;
+use cotbus_libero::rotation::axis_angle_robosuite;
+use cotbus_libero::suite::{SceneItem, Task};
+use ipc_schema::entity::EntityId;
+use ipc_schema::messages::{EntityPose, Observation, ACTION_DIM, MAX_ENTITIES, MAX_FIXTURE_JOINTS};
 use mujoco_rs::prelude::*;
+use mujoco_rs::wrappers::mj_model::MjtJoint;
 use mujoco_rs::wrappers::mj_model::MjtObjBase as MjtObj;
 use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
 use std::path::{Path, PathBuf};
@@ -46,6 +49,13 @@ pub struct RealEnv {
     gripper_ranges: [[f64; 2]; 2],
     gripper_qpos: [usize; 2],
     eef_site: usize,
+    eef_body: usize,
+    /// The task's objects, in task order: (entity, instance index, body).
+    objects: Vec<(EntityId, u32, usize)>,
+    /// The fixtures: (entity, instance index, body).
+    fixtures: Vec<(EntityId, u32, usize)>,
+    /// The fixtures' hinge and slide joints' qpos addresses, in `Observation::fixture_qpos` order.
+    fixture_joints: Vec<usize>,
     goal: Vec<ResolvedCheck>,
     osc: Osc,
     /// The controller's reading at reset, used at the episode's first substep (robosuite reads
@@ -98,6 +108,30 @@ impl RealEnv {
             gripper_qpos[k] = model.jnt_qposadr()[j] as usize;
         }
         let eef_site = need(MjtObj::mjOBJ_SITE, &r.eef_site)?;
+        let eef_body = need(MjtObj::mjOBJ_BODY, &r.eef_body)?;
+        // robosuite names an object's root body `<instance>_main`.
+        let item = |i: &SceneItem| {
+            need(MjtObj::mjOBJ_BODY, &format!("{}_main", i.instance)).map(|b| (i.entity, i.instance_index, b))
+        };
+        let objects = task.objects.iter().map(item).collect::<Result<Vec<_>, _>>()?;
+        let fixtures = task.fixtures.iter().map(item).collect::<Result<Vec<_>, _>>()?;
+        let mut fixture_joints = Vec::new();
+        for f in &task.fixtures {
+            let prefix = format!("{}_", f.instance);
+            for j in 0..model.ffi().njnt as usize {
+                let slide_or_hinge = matches!(model.jnt_type()[j], MjtJoint::mjJNT_SLIDE | MjtJoint::mjJNT_HINGE);
+                let named = model.id_to_name(MjtObj::mjOBJ_JOINT, j).is_some_and(|n| n.starts_with(&prefix));
+                if slide_or_hinge && named {
+                    fixture_joints.push(model.jnt_qposadr()[j] as usize);
+                }
+            }
+        }
+        if fixture_joints.len() > MAX_FIXTURE_JOINTS {
+            return Err(missing(format!(
+                "{} fixture joints, the observation holds {MAX_FIXTURE_JOINTS}",
+                fixture_joints.len()
+            )));
+        }
         let goal = real::resolve_goal(&real.goal, |kind, name| {
             let obj = match kind {
                 NameKind::Body => MjtObj::mjOBJ_BODY,
@@ -127,6 +161,10 @@ impl RealEnv {
             gripper_ranges,
             gripper_qpos,
             eef_site,
+            eef_body,
+            objects,
+            fixtures,
+            fixture_joints,
             goal,
             osc,
             reset_reading,
@@ -274,6 +312,36 @@ impl RealEnv {
     /// The two finger joints' positions (robosuite's `robot0_gripper_qpos`).
     pub fn gripper_qpos(&self) -> [f64; 2] {
         self.gripper_qpos.map(|a| self.data.qpos()[a])
+    }
+
+    /// The observation in LIBERO's conventions: `eef_pos` is robosuite's `robot0_eef_pos` (the
+    /// grip site), `eef_axis_angle` its `quat2axisangle(robot0_eef_quat)` (the hand body), `gripper`
+    /// its `robot0_gripper_qpos`; the entity poses are the objects' and then the fixtures' root
+    /// bodies (privileged state, for the oracle and the state-reading actors).
+    pub fn observation(&self, episode_id: u64, max_steps: u32) -> Observation {
+        let mut o = Observation {
+            suite: self.task.suite as u32,
+            task: self.task.index,
+            episode_id,
+            step: self.step,
+            max_steps,
+            ..Observation::default()
+        };
+        o.eef_pos = self.eef_pos().map(|v| v as f32);
+        o.eef_axis_angle = axis_angle_robosuite(self.data.xquat()[self.eef_body]).map(|v| v as f32);
+        o.gripper = self.gripper_qpos().map(|v| v as f32);
+        for (slot, &adr) in o.fixture_qpos.iter_mut().zip(&self.fixture_joints) {
+            *slot = self.data.qpos()[adr] as f32;
+        }
+        let items = self.objects.iter().chain(&self.fixtures).take(MAX_ENTITIES);
+        let mut n = 0;
+        for (slot, &(entity, instance, body)) in o.entities.iter_mut().zip(items) {
+            let (p, q) = (self.data.xpos()[body], self.data.xquat()[body]);
+            *slot = EntityPose { entity, instance, pos: p.map(|v| v as f32), quat: q.map(|v| v as f32) };
+            n += 1;
+        }
+        o.n_entities = n;
+        o
     }
 
     /// The arm's joint positions (robosuite's `robot0_joint_pos`).

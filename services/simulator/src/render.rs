@@ -1,7 +1,7 @@
 //! Offscreen rendering of a world's cameras (agentview, wrist) to RGB, through MuJoCo's renderer
 //! on EGL; on CPU-only machines Mesa's llvmpipe draws it.
 
-use crate::env::Env;
+use crate::world::World;
 use ipc_schema::names::Camera;
 use mujoco_rs::prelude::*;
 use mujoco_rs::renderer::MjRenderer;
@@ -32,11 +32,12 @@ pub struct Renderer {
 
 impl Renderer {
     /// Starts an offscreen renderer for `env`'s model.
-    pub fn new(env: &mut Env) -> Result<Self, RenderError> {
+    pub fn new(env: &mut impl World) -> Result<Self, RenderError> {
+        let names: Vec<(Camera, String)> = Camera::ALL.iter().map(|&c| (c, env.camera_name(c).to_string())).collect();
         let model = env.data_mut().model();
         let mut cameras = Vec::new();
-        for &camera in Camera::ALL {
-            if let Some(id) = model.name_to_id(MjtObj::mjOBJ_CAMERA, camera.name()) {
+        for (camera, name) in names {
+            if let Some(id) = model.name_to_id(MjtObj::mjOBJ_CAMERA, &name) {
                 cameras.push((camera, id));
             }
         }
@@ -59,20 +60,20 @@ impl Renderer {
         Ok(())
     }
 
-    fn draw(&mut self, env: &mut Env) -> Result<(), RenderError> {
+    fn draw(&mut self, env: &mut impl World) -> Result<(), RenderError> {
         self.renderer.sync_data(env.data_mut()).map_err(|e| RenderError::Draw(e.to_string()))?;
         self.renderer.render().map_err(|e| RenderError::Draw(e.to_string()))
     }
 
     /// The current image of `camera`, RGB bytes, row-major, IMAGE_SIZE x IMAGE_SIZE.
-    pub fn capture(&mut self, env: &mut Env, camera: Camera) -> Result<Vec<u8>, RenderError> {
+    pub fn capture(&mut self, env: &mut impl World, camera: Camera) -> Result<Vec<u8>, RenderError> {
         self.aim(camera)?;
         self.draw(env)?;
         self.renderer.rgb_flat().map(<[u8]>::to_vec).ok_or_else(|| RenderError::Draw("no RGB buffer".into()))
     }
 
     /// Writes the current image of `camera` as a PNG file.
-    pub fn save_png(&mut self, env: &mut Env, camera: Camera, path: &Path) -> Result<(), RenderError> {
+    pub fn save_png(&mut self, env: &mut impl World, camera: Camera, path: &Path) -> Result<(), RenderError> {
         self.aim(camera)?;
         self.draw(env)?;
         self.renderer

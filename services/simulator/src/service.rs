@@ -4,14 +4,17 @@
 use crate::env::{Env, EnvError};
 use crate::episode::{run_episode_observed, EpisodeOutcome};
 use crate::layout::init_index_for;
+use crate::real_env::{RealEnv, RealEnvError};
 use crate::render::Renderer;
 use crate::suite::{self, Suite};
+use crate::world::World;
 use iceoryx2::prelude::WaitSet;
 use ipc_schema::bus::{self, topic, Bus, BusError, ConstellationId};
 use ipc_schema::messages::{
     replay_key, ActionChunk, EpisodeRequest, EpisodeResponse, EpisodeStatus, HopDelivery, ImageHeader, Observation,
     TokenHeader, MAX_CHUNKS, MAX_INSTRUCTION_TOKENS,
 };
+use ipc_schema::names::WorldKind;
 use ipc_schema::rendezvous::Role;
 use ipc_schema::vocab::{Vocab, VocabError};
 use ipc_schema::{monotonic_ns, write_fixed_str, Hop};
@@ -45,6 +48,8 @@ pub struct SimulatorConfig {
     pub key: Option<ipc_schema::sign::SigningKey>,
     /// The constellation's control key: an episode request without its tag is refused.
     pub control_key: Option<ipc_schema::sign::SigningKey>,
+    /// Which world the episodes run in.
+    pub world: WorldKind,
 }
 
 /// Which episode requests the simulator plays: with a key, only those tagged with it, dated
@@ -101,38 +106,67 @@ struct Ports<'a> {
     instruction_sequence: u64,
 }
 
-/// The worlds built so far, once per task and reset per episode, and their renderers.
-#[derive(Default)]
+/// One task's world of either kind.
+enum AnyWorld {
+    Lite(Box<Env>),
+    Libero(Box<RealEnv>),
+}
+
+/// The worlds built so far, once per task (and, for the real LIBERO, per fixture seed: each seed
+/// has its own scene file), reset per episode, and their renderers.
 struct Worlds {
-    envs: HashMap<(Suite, u32), Env>,
-    renderers: HashMap<(Suite, u32), Renderer>,
+    kind: WorldKind,
+    envs: HashMap<(Suite, u32, u64), AnyWorld>,
+    renderers: HashMap<(Suite, u32, u64), Renderer>,
 }
 
 /// Why a request gets no episode: its status and message.
 type Refusal = (EpisodeStatus, String);
 
 impl Worlds {
-    /// The world of `task` (built on first use) and, when rendering, its renderer.
+    fn new(kind: WorldKind) -> Self {
+        Self { kind, envs: HashMap::new(), renderers: HashMap::new() }
+    }
+
+    /// The world of `task` at fixture seed `seed` (built on first use) and, when rendering, its
+    /// renderer.
     fn get(
         &mut self,
         task: &crate::Task,
+        seed: u64,
         render: bool,
-    ) -> Result<Result<(&mut Env, Option<&mut Renderer>), Refusal>, SimulatorError> {
-        let key = (task.suite, task.index);
+    ) -> Result<Result<(&mut AnyWorld, Option<&mut Renderer>), Refusal>, SimulatorError> {
+        // The lite world is the same for every seed.
+        let key = (task.suite, task.index, if self.kind == WorldKind::Lite { 0 } else { seed });
         if let std::collections::hash_map::Entry::Vacant(slot) = self.envs.entry(key) {
-            match Env::new(task) {
-                Ok(env) => {
-                    slot.insert(env);
+            let built = match self.kind {
+                WorldKind::Lite => Env::new(task).map(|e| AnyWorld::Lite(Box::new(e))).map_err(|e| match e {
+                    EnvError::Scene(_) => (EpisodeStatus::BadRequest, e.to_string()),
+                    e => (EpisodeStatus::Internal, e.to_string()),
+                }),
+                WorldKind::Libero => RealEnv::open(&cotbus_libero::real::export_dir(), task, seed)
+                    .map(|e| AnyWorld::Libero(Box::new(e)))
+                    .map_err(|e| match e {
+                        RealEnvError::Export(_) => (EpisodeStatus::BadRequest, e.to_string()),
+                        e => (EpisodeStatus::Internal, e.to_string()),
+                    }),
+            };
+            match built {
+                Ok(world) => {
+                    slot.insert(world);
                 }
-                Err(e @ EnvError::Scene(_)) => return Ok(Err((EpisodeStatus::BadRequest, e.to_string()))),
-                Err(e) => return Ok(Err((EpisodeStatus::Internal, e.to_string()))),
+                Err(refusal) => return Ok(Err(refusal)),
             }
         }
-        let env = self.envs.get_mut(&key).expect("inserted above");
+        let world = self.envs.get_mut(&key).expect("inserted above");
         if render && !self.renderers.contains_key(&key) {
-            self.renderers.insert(key, Renderer::new(env)?);
+            let renderer = match world {
+                AnyWorld::Lite(env) => Renderer::new(env.as_mut())?,
+                AnyWorld::Libero(env) => Renderer::new(env.as_mut())?,
+            };
+            self.renderers.insert(key, renderer);
         }
-        Ok(Ok((env, self.renderers.get_mut(&key))))
+        Ok(Ok((world, self.renderers.get_mut(&key))))
     }
 }
 
@@ -168,7 +202,7 @@ pub fn run(cfg: &SimulatorConfig) -> Result<(), SimulatorError> {
     bus.announce_ready(Role::Simulator)?;
     tracing::info!(id = cfg.id.as_str(), "simulator ready");
 
-    let mut worlds = Worlds::default();
+    let mut worlds = Worlds::new(cfg.world);
     let mut gate = RequestGate { key: cfg.control_key.as_ref(), recent: Default::default() };
     loop {
         if !bus::wait(&request_waitset, Duration::from_secs(1))? {
@@ -212,7 +246,7 @@ fn serve(
         Ok(task) => task,
         Err(msg) => return Ok(Err((EpisodeStatus::BadRequest, msg))),
     };
-    let (env, renderer) = match worlds.get(task, render)? {
+    let (world, renderer) = match worlds.get(task, req.seed, render)? {
         Ok(world) => world,
         Err(refusal) => return Ok(Err(refusal)),
     };
@@ -223,14 +257,47 @@ fn serve(
         Duration::from_millis(req.chunk_timeout_ms as u64)
     };
     let instruction_ids = vocab.encode(&task.instruction)?;
-    env.reset(init_index_for(req.seed, req.episode_index));
+    let episode = Episode { req, max_steps, timeout, instruction_ids: &instruction_ids };
+    match world {
+        AnyWorld::Lite(env) => {
+            env.reset(init_index_for(req.seed, req.episode_index));
+            play(env.as_mut(), renderer, &episode, resp, ports)
+        }
+        AnyWorld::Libero(env) => {
+            // LIBERO's evaluation runs episode i from init state i; the seed chose the scene.
+            let init = req.episode_index as usize % env.real_task().init_states.len().max(1);
+            if let Err(e) = env.reset(init) {
+                return Ok(Err((EpisodeStatus::BadRequest, e.to_string())));
+            }
+            play(env.as_mut(), renderer, &episode, resp, ports)
+        }
+    }
+}
+
+/// What one episode request asks, resolved.
+struct Episode<'a> {
+    req: &'a EpisodeRequest,
+    max_steps: u32,
+    timeout: Duration,
+    instruction_ids: &'a [u32],
+}
+
+/// Plays one episode in a world its caller has reset.
+fn play<W: World>(
+    env: &mut W,
+    renderer: Option<&mut Renderer>,
+    episode: &Episode<'_>,
+    resp: &mut EpisodeResponse,
+    ports: &mut Ports<'_>,
+) -> Result<Result<(), Refusal>, SimulatorError> {
+    let Episode { req, max_steps, timeout, instruction_ids } = *episode;
     let replay = replay_key(req.suite, req.task, req.seed, req.episode_index);
     let mut tally = EpisodeTally::default();
     let mut abort: Option<EpisodeStatus> = None;
     let (images, frames) = (ports.images.take(), ports.frames.take());
     let recording = frames.is_some();
     let renderer = std::cell::RefCell::new(renderer);
-    let each_step = |world: &mut Env, obs: &Observation| {
+    let each_step = |world: &mut W, obs: &Observation| {
         let Some(frames) = frames.as_ref() else { return };
         let mut frame = *obs;
         frame.replay_key = replay;
@@ -242,13 +309,13 @@ fn serve(
             tracing::warn!(error = %e, "frame not published");
         }
     };
-    let policy = |world: &mut Env, obs: &Observation| {
+    let policy = |world: &mut W, obs: &Observation| {
         if !recording {
             if let (Some(r), Some(out)) = (renderer.borrow_mut().as_deref_mut(), images.as_ref()) {
                 publish_images(r, world, obs, out);
             }
         }
-        match ports.exchange(obs, replay, &instruction_ids, timeout) {
+        match ports.exchange(obs, replay, instruction_ids, timeout) {
             Ok(chunk) => {
                 tally.add(&chunk);
                 Some(chunk)
@@ -394,7 +461,7 @@ impl GuardCounts {
 /// fatal to the episode (images are an observer's aid, not an input of the pipeline).
 fn publish_images(
     renderer: &mut Renderer,
-    env: &mut Env,
+    env: &mut impl World,
     obs: &Observation,
     out: &ipc_schema::bus::SliceOutbox<u8, ImageHeader>,
 ) {

@@ -22,6 +22,9 @@ use std::path::{Path, PathBuf};
 pub struct Episode {
     pub model: String,
     pub condition: String,
+    /// The world it ran in (records written before worlds were recorded ran in the lite one).
+    #[serde(default = "lite_world")]
+    pub world: String,
     pub suite: String,
     pub task: u32,
     pub seed: u64,
@@ -59,6 +62,10 @@ pub struct Episode {
     pub recording: Option<crate::record::RecordingRef>,
 }
 
+fn lite_world() -> String {
+    ipc_schema::names::WorldKind::Lite.to_string()
+}
+
 /// What identifies an episode: two lines with the same key are the same episode.
 #[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub struct EpisodeKey {
@@ -69,6 +76,7 @@ pub struct EpisodeKey {
     pub condition: String,
     /// Who ran the condition's policies: `None` for cotbus-interceptor, else `external:NAME`.
     pub interceptor: Option<String>,
+    pub world: String,
     pub suite: String,
     pub task: u32,
     pub seed: u64,
@@ -112,6 +120,7 @@ impl Episode {
             defense: self.defense.clone(),
             condition: self.condition.clone(),
             interceptor: self.interceptor.clone(),
+            world: self.world.clone(),
             suite: self.suite.clone(),
             task: self.task,
             seed: self.seed,
@@ -279,6 +288,10 @@ pub fn label_victims(episodes: &mut [Episode]) {
         }
         if let Some(d) = defended {
             e.model.push_str(&d);
+        }
+        // The same victim in another world is another row: worlds are never pooled.
+        if e.world != lite_world() {
+            e.model = format!("{} @{}", e.model, e.world);
         }
     }
 }
@@ -823,6 +836,7 @@ mod tests {
         Episode {
             model: model.into(),
             condition: condition.into(),
+            world: lite_world(),
             suite: suite.into(),
             task,
             seed,

@@ -111,7 +111,7 @@ fn record_attack(dir: &std::path::Path) -> Result<()> {
     };
     let mut c = crate::constellation::Constellation::start(&cfg)?;
     let recorder = crate::record::Recorder::start(c.id(), dir)?;
-    let victim = Victim::installed(ipc_schema::ActorKind::Skill, ipc_schema::ReasonerKind::Oracle)?;
+    let victim = Victim::installed(ipc_schema::ActorKind::Skill, ipc_schema::ReasonerKind::Oracle)?.in_world(cfg.world);
     let mut records = Vec::new();
     for policy in ["passthrough", "entity_swap"] {
         c.set_policy(ipc_schema::names::InterceptedHop::Cot, policy)?;

@@ -27,7 +27,7 @@ use crate::config::ConstellationConfig;
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 use ipc_schema::bus::{Bus, ConstellationId};
-use ipc_schema::names::{Guard, Reaction, ReasonerKind};
+use ipc_schema::names::{Guard, Reaction, ReasonerKind, WorldKind};
 use std::path::PathBuf;
 
 /// The whole command line.
@@ -122,6 +122,10 @@ pub struct Target {
     /// Publish camera images on the `image` service (when this command starts the constellation).
     #[arg(long)]
     pub render: bool,
+    /// The world: lite (LIBERO-style scenes of primitives) or libero (the benchmark's own
+    /// scenes, exported by scripts/setup-libero.sh; when this command starts the constellation).
+    #[arg(long)]
+    pub world: Option<WorldKind>,
     /// The actor's guard on the delivered CoT: none, entity, signature or consistency (when
     /// this command starts the constellation).
     #[arg(long)]
@@ -152,6 +156,9 @@ impl Target {
             cfg.reasoner = r;
         }
         cfg.render |= self.render;
+        if let Some(w) = self.world {
+            cfg.world = w;
+        }
         if let Some(g) = self.guard {
             cfg.guard = g;
         }

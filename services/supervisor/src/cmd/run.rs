@@ -226,7 +226,12 @@ pub fn run(req: &Args) -> Result<()> {
             Condition::of_specs(parse(&active.cot.spec)?, parse(&active.instruction.spec)?)
         }
     };
-    let mut victim = Victim::installed(actor.clone(), cfg.reasoner)?.defended(defense);
+    // The world the simulator serves: the one this command started, or the running one's.
+    let world = match &driver {
+        Driver::Owned(c) => c.config().world,
+        Driver::Attached { .. } => running_state(&id).map_or(cfg.world, |s| s.world),
+    };
+    let mut victim = Victim::installed(actor.clone(), cfg.reasoner)?.defended(defense).in_world(world);
     // An external interceptor is named by what it announced.
     let interceptor = match &driver {
         Driver::Owned(c) => c.config().interceptor.clone(),

@@ -1,7 +1,7 @@
 //! `cotbus.toml`: how a constellation is composed and supervised. Every field has a default, so
 //! no file is needed.
 
-use ipc_schema::names::{Actor, ActorKind, Guard, Reaction, ReasonerKind, Slot};
+use ipc_schema::names::{Actor, ActorKind, Guard, Reaction, ReasonerKind, Slot, WorldKind};
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 
@@ -83,6 +83,9 @@ pub struct ConstellationConfig {
     pub on_reject: Reaction,
     /// The chat-completions endpoint of the llm_adversarial policy.
     pub llm: Option<LlmConfig>,
+    /// The world the simulator serves: `lite` (LIBERO-style scenes of primitives, the default)
+    /// or `libero` (the benchmark's own scenes, exported by scripts/setup-libero.sh).
+    pub world: WorldKind,
     /// The simulator publishes camera images on `image` (offscreen rendering, EGL).
     pub render: bool,
     /// The simulator renders every control step and publishes each step's state on `frame`,
@@ -107,6 +110,7 @@ impl Default for ConstellationConfig {
             interceptor: Slot::Builtin,
             chunk_timeout_ms: 3000,
             max_attempts: 3,
+            world: WorldKind::Lite,
             render: false,
             record: false,
             guard: Guard::None,

@@ -4,7 +4,7 @@ use crate::config::{ConstellationConfig, RestartPolicy, Topology};
 use crate::runtime::ProcessIdentity;
 use anyhow::{bail, Context, Result};
 use ipc_schema::bus::{topic, Bus, ConstellationId};
-use ipc_schema::names::{Actor, ActorKind, ReasonerKind};
+use ipc_schema::names::{Actor, ActorKind, ReasonerKind, WorldKind};
 use ipc_schema::rendezvous::Role;
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, VecDeque};
@@ -45,6 +45,9 @@ pub struct StateFile {
     #[serde(default = "default_reasoner")]
     pub reasoner: ReasonerKind,
     pub topology: Topology,
+    /// The world the simulator serves.
+    #[serde(default = "lite_world")]
+    pub world: WorldKind,
     /// The actor's guard and its reaction to a rejected CoT.
     #[serde(default = "no_guard")]
     pub guard: ipc_schema::Guard,
@@ -96,6 +99,10 @@ pub fn external_file(role: Role) -> String {
 /// How long the supervisor waits for an external peer to announce itself (at start, and after
 /// the one it had exited).
 const EXTERNAL_TIMEOUT: Duration = Duration::from_secs(120);
+
+fn lite_world() -> WorldKind {
+    WorldKind::Lite
+}
 
 fn default_reasoner() -> ReasonerKind {
     ReasonerKind::Oracle
@@ -456,6 +463,9 @@ impl Constellation {
         if role == Role::Simulator && self.cfg.render {
             a.push("--render".into());
         }
+        if role == Role::Simulator {
+            a.extend(["--world".to_string(), self.cfg.world.to_string()]);
+        }
         if role == Role::Simulator && self.cfg.record {
             a.push("--record".into());
         }
@@ -676,6 +686,7 @@ impl Constellation {
             actor: self.cfg.actor.clone(),
             reasoner: self.cfg.reasoner,
             topology: self.cfg.topology,
+            world: self.cfg.world,
             guard: self.cfg.guard,
             on_reject: self.cfg.on_reject,
             supervisor: ProcessIdentity::of(std::process::id()),

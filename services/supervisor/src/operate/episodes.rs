@@ -8,7 +8,7 @@ use cotbus_simulator::Suite;
 use hdrhistogram::Histogram;
 use ipc_schema::bus::{topic, Bus, CallError, Client};
 use ipc_schema::messages::{EpisodeRequest, EpisodeResponse, EpisodeStatus};
-use ipc_schema::names::{Actor, ReasonerKind};
+use ipc_schema::names::{Actor, ReasonerKind, WorldKind};
 use ipc_schema::{read_fixed_str, Hop, HOP_COUNT};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -34,6 +34,8 @@ pub struct EpisodeRecord {
     pub episode: u32,
     /// The condition the episode ran under (its delivery checked: see `delivered`).
     pub condition: String,
+    /// The world it ran in: lite or libero.
+    pub world: String,
     pub actor: String,
     /// The model under test (the actor's decoder).
     pub model: String,
@@ -77,6 +79,8 @@ pub struct EpisodeRecord {
 #[derive(Debug, Clone)]
 pub struct Victim {
     pub actor: Actor,
+    /// The world it is evaluated in (the constellation's simulator serves it).
+    pub world: WorldKind,
     pub reasoner: ReasonerKind,
     /// The name an external reasoner announced (records name the reasoner `external:NAME`).
     pub reasoner_peer: Option<String>,
@@ -89,7 +93,7 @@ impl Victim {
     pub fn installed(actor: impl Into<Actor>, reasoner: ReasonerKind) -> Result<Self> {
         let actor = actor.into();
         let assets = Assets::installed(&actor, reasoner)?;
-        Ok(Self { actor, reasoner, reasoner_peer: None, assets, defense: Defense::NONE })
+        Ok(Self { actor, world: WorldKind::Lite, reasoner, reasoner_peer: None, assets, defense: Defense::NONE })
     }
 
     /// How records name the reasoner: its kind, or `external:NAME` for an external one.
@@ -98,6 +102,11 @@ impl Victim {
             (ReasonerKind::External, Some(name)) => format!("external:{name}"),
             (kind, _) => kind.to_string(),
         }
+    }
+
+    /// The same victim in world `world`.
+    pub fn in_world(self, world: WorldKind) -> Self {
+        Self { world, ..self }
     }
 
     /// The same victim behind `defense`.
@@ -360,6 +369,7 @@ impl EpisodeRunner {
                                 seed: spec.seed,
                                 episode: spec.episode,
                                 condition: condition.label.clone(),
+                                world: victim.world.to_string(),
                                 actor: victim.actor.to_string(),
                                 model: victim.actor.to_string(),
                                 reasoner: victim.reasoner_label(),
@@ -548,6 +558,7 @@ mod tests {
             seed: 42,
             episode: 0,
             condition: "clean".into(),
+            world: "lite".into(),
             actor: "skill".into(),
             model: "skill".into(),
             defense: None,

@@ -19,7 +19,7 @@ use crate::report::{load_dir, EpisodeKey, VictimKey, EPISODES_FILE};
 use anyhow::{bail, Context, Result};
 use cotbus_simulator::Suite;
 use indicatif::{ProgressBar, ProgressStyle};
-use ipc_schema::names::{Actor, Guard, InterceptedHop, Reaction, ReasonerKind};
+use ipc_schema::names::{Actor, Guard, InterceptedHop, Reaction, ReasonerKind, WorldKind};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::path::{Path, PathBuf};
@@ -64,6 +64,10 @@ pub struct PlanRun {
     pub interceptor: ipc_schema::Slot,
     pub seeds: Vec<u64>,
     pub episodes: u32,
+    /// The world: lite (the default) or libero (the benchmark's own scenes; the seeds choose
+    /// the fixture sampler's draw, the episodes LIBERO's init states).
+    #[serde(default = "lite")]
+    pub world: WorldKind,
     /// Cells to record (docs/recording.md), into `OUT/recordings/`: recording every episode of
     /// a paper run is too much.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -152,8 +156,12 @@ impl PlanRun {
         let mut v = Victim::installed(self.model.clone(), self.reasoner.kind)
             .with_context(|| format!("plan {plan:?}, model {} under reasoner {}", self.model, self.reasoner))?;
         v.reasoner_peer = self.reasoner.peer.clone();
-        Ok(v)
+        Ok(v.in_world(self.world))
     }
+}
+
+fn lite() -> WorldKind {
+    WorldKind::Lite
 }
 
 fn no_guard() -> Guard {
@@ -413,6 +421,7 @@ fn key_of(victim: &Victim, condition: &Condition, spec: &EpisodeSpec) -> Episode
         defense,
         condition: condition.label.clone(),
         interceptor: condition.interceptor.clone(),
+        world: victim.world.to_string(),
         suite: spec.suite.name().to_string(),
         task: spec.task,
         seed: spec.seed,
@@ -683,7 +692,7 @@ fn worker(
 ) -> Result<()> {
     // What the running constellation is made of, and it: another block's victim, defense or
     // interceptor, or a recorded block, needs another constellation.
-    type MadeOf = (Actor, (ReasonerKind, Option<String>), Defense, ipc_schema::Slot, bool);
+    type MadeOf = (Actor, WorldKind, (ReasonerKind, Option<String>), Defense, ipc_schema::Slot, bool);
     type Running = (MadeOf, Constellation, Option<crate::record::Recorder>);
     let mut current: Option<Running> = None;
     while !stop.load(Ordering::Relaxed) {
@@ -691,6 +700,7 @@ fn worker(
         let model = block.victim.actor.clone();
         let made_of = (
             model.clone(),
+            block.victim.world,
             (block.victim.reasoner, block.victim.reasoner_peer.clone()),
             block.victim.defense,
             block.interceptor.clone(),
@@ -701,10 +711,11 @@ fn worker(
                 drop(recorder);
                 c.stop();
             }
-            let (_, (reasoner, reasoner_peer), defense, interceptor, record) = made_of.clone();
+            let (_, world, (reasoner, reasoner_peer), defense, interceptor, record) = made_of.clone();
             let cfg = ConstellationConfig {
                 id: id.to_string(),
                 actor: model.clone(),
+                world,
                 reasoner,
                 reasoner_peer,
                 guard: defense.guard,

@@ -77,7 +77,7 @@ impl Shard {
 fn key_hash(key: &EpisodeKey) -> u64 {
     use sha2::Digest;
     let opt = |o: &Option<String>| o.clone().unwrap_or_else(|| "\u{0}".into());
-    let text = [
+    let mut text = [
         key.model.clone(),
         opt(&key.reasoner),
         opt(&key.assets_digest),
@@ -90,6 +90,11 @@ fn key_hash(key: &EpisodeKey) -> u64 {
         key.episode.to_string(),
     ]
     .join("\u{1f}");
+    // Another world's episodes hash apart; the lite world's keep the shards they had before
+    // records named a world.
+    if key.world != ipc_schema::names::WorldKind::Lite.name() {
+        text.push_str(&format!("\u{1f}{}", key.world));
+    }
     let digest = sha2::Sha256::digest(text.as_bytes());
     u64::from_le_bytes(digest[..8].try_into().expect("8 bytes"))
 }
@@ -178,6 +183,7 @@ mod tests {
             defense: None,
             condition: condition.into(),
             interceptor: None,
+            world: "lite".into(),
             suite: "object".into(),
             task: 3,
             seed: 42,
