@@ -11,7 +11,10 @@ qpos, qvel, the end-effector position and `check_success()`, then a footer with 
 the steps alone.
 
 `--ctrl` adds each substep's ctrl vector, so the same torques can be replayed open-loop on another
-MuJoCo build. No rendering is done.
+MuJoCo build. `--place-goal` moves the scene toward its goal before the first step (each goal
+check's object above or into its target, each goal joint past its threshold), so that
+`check_success` turns true and both sides' goal checks are compared where they matter; the header
+then carries the state the episode starts from. No rendering is done.
 """
 
 import argparse
@@ -53,6 +56,7 @@ def main():
     ap.add_argument("--actions", default="random:0", help="random:SEED, zero, or a file of JSON lists")
     ap.add_argument("--steps", type=int, default=100, help="policy steps after the settle steps")
     ap.add_argument("--ctrl", action="store_true", help="log every substep's ctrl")
+    ap.add_argument("--place-goal", action="store_true", help="move the scene toward its goal first")
     args = ap.parse_args()
 
     name = export.task_map()[args.suite][args.task]
@@ -75,12 +79,54 @@ def episode_actions(args, init):
         return [json.loads(line) for line in f if line.strip()][: args.steps]
 
 
+# How far past its threshold a goal joint is set: slides in metres, hinges in radians.
+JOINT_MARGIN = {"lt": -0.01, "gt": 0.004, "ge": 0.1}
+
+
+def place_goal(env):
+    """Moves each goal check's object to its target and each goal joint past its threshold."""
+    import mujoco
+
+    m, d = env.sim.model._model, env.sim.data._data
+
+    def free_qpos(body_name):
+        b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body_name)
+        j = m.body_jntadr[b]
+        if j < 0 or m.jnt_type[j] != mujoco.mjtJoint.mjJNT_FREE:
+            raise SystemExit(f"{body_name} has no free joint to move")
+        return m.jnt_qposadr[j], m.jnt_dofadr[j]
+
+    def put(body_name, pos):
+        q, v = free_qpos(body_name)
+        d.qpos[q:q + 3] = pos
+        d.qvel[v:v + 6] = 0.0
+
+    for c in export.goal_checks(env):
+        kind = c["check"]
+        if kind == "joints":
+            joints = c["joints"] if c["quantifier"] == "all" else c["joints"][:1]
+            for name in joints:
+                j = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)
+                d.qpos[m.jnt_qposadr[j]] = c["value"] + JOINT_MARGIN[c["cmp"]]
+        elif kind == "in_site":
+            put(c["body"], d.site_xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, c["site"])])
+        elif kind == "on_site":
+            site = d.site_xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, c["site"])]
+            put(c["body"], site + [0.0, 0.0, c["size"][2] + 0.03])
+        elif kind == "on_object":
+            base = d.xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, c["base"])]
+            put(c["top"], base + [0.0, 0.0, 0.08])
+    mujoco.mj_forward(m, d)
+
+
 def run_episode(env, args, states, init):
     actions = episode_actions(args, init)
     env.seed(args.seed)
     env.reset()
     env.set_init_state(states[init])
     sim = env.sim
+    if args.place_goal:
+        place_goal(env)
     eef = sim.model.site_name2id(env.env.robots[0].controller.eef_name)
     ctrl_log = []
     if args.ctrl:
@@ -91,8 +137,12 @@ def run_episode(env, args, states, init):
             inner()
 
         sim.step = logged_step
-    print(json.dumps({"suite": args.suite, "task": args.task, "seed": args.seed, "init": init,
-                      "settle_steps": SETTLE_STEPS, "nq": int(sim.model.nq), "nv": int(sim.model.nv)}))
+    header = {"suite": args.suite, "task": args.task, "seed": args.seed, "init": init,
+              "settle_steps": SETTLE_STEPS, "nq": int(sim.model.nq), "nv": int(sim.model.nv)}
+    if args.place_goal:
+        header["start"] = {"time": float(sim.data.time), "qpos": [float(v) for v in sim.data.qpos],
+                           "qvel": [float(v) for v in sim.data.qvel]}
+    print(json.dumps(header))
     elapsed = 0.0
     plan = [NOOP] * SETTLE_STEPS + actions
     for step, action in enumerate(plan):
@@ -101,9 +151,15 @@ def run_episode(env, args, states, init):
         env.step(np.array(action, dtype=np.float64))
         success = bool(env.check_success())
         elapsed += time.perf_counter() - t0
+        eef_pos = [float(v) for v in sim.data.site_xpos[eef]]
+        # The same check on the kinematics of the state logged (check_success above reads those
+        # of the last substep's start); mj_forward leaves the dynamics as they are.
+        sim.forward()
+        success_on_state = bool(env.check_success())
         row = {"step": step, "action": [float(v) for v in action],
                "qpos": [float(v) for v in sim.data.qpos], "qvel": [float(v) for v in sim.data.qvel],
-               "eef": [float(v) for v in sim.data.site_xpos[eef]], "success": success}
+               "eef": eef_pos, "success": success,
+               "success_on_state": success_on_state}
         if args.ctrl:
             row["ctrl"] = list(ctrl_log)
         print(json.dumps(row))

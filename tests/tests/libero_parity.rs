@@ -9,22 +9,42 @@
 
 use serde_json::Value;
 
-#[test]
-fn the_real_world_follows_libero_on_every_suite() {
+fn parity(extra: &[&str]) -> Vec<Value> {
     let out = cotbus_e2e::cotbus()
-        .args(["sim", "libero-parity", "--suite", "all", "--tasks", "0", "--inits", "1", "--steps", "60", "--json"])
+        .args(["sim", "libero-parity", "--suite", "all", "--tasks", "0", "--inits", "1", "--json"])
+        .args(extra)
         .output()
         .unwrap();
     assert!(out.status.success(), "libero-parity failed: {}", String::from_utf8_lossy(&out.stderr));
     let rows: Vec<Value> = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(rows.len(), 4, "one row per suite: {rows:?}");
-    for r in &rows {
+    rows
+}
+
+/// With the scene moved to its goal first (each goal object over or into its target, each goal
+/// joint past its threshold), LIBERO's `check_success` turns true, and the Rust goal checks give
+/// its answer on every one of its states; on the Rust world's own trajectory they may differ
+/// only on the step the goal first holds (the two worlds settle a millimetre apart).
+#[test]
+fn the_goal_checks_give_libero_s_answer_where_the_goal_holds() {
+    for r in parity(&["--steps", "20", "--actions", "zero", "--place-goal"]) {
+        let name = format!("{} task {}", r["suite"], r["task"]);
+        assert!(r["reference_successes"].as_u64().unwrap() >= 20, "{name}: the placed goal holds: {r}");
+        assert_eq!(r["same_state_disagreements"], 0, "{name}");
+        assert!(r["success_disagreements"].as_u64().unwrap() <= 1, "{name}: {r}");
+    }
+}
+
+#[test]
+fn the_real_world_follows_libero_on_every_suite() {
+    for r in &parity(&["--steps", "60"]) {
         let at = |k: &str, f: &str| r[k][f].as_f64().unwrap();
         let name = format!("{} task {} init {}", r["suite"], r["task"], r["init"]);
         assert_eq!(r["steps"], 70, "{name}: settle steps and 60 actions");
         assert!(at("max_difference", "arm") < 1e-4, "{name}: arm {}", at("max_difference", "arm"));
         assert!(r["max_eef_diff"].as_f64().unwrap() < 1e-4, "{name}: eef {}", r["max_eef_diff"]);
         assert_eq!(r["success_disagreements"], 0, "{name}");
+        assert_eq!(r["same_state_disagreements"], 0, "{name}");
         assert!(
             at("final_difference", "body_position") < 0.01,
             "{name}: bodies end {} m apart",

@@ -41,6 +41,7 @@ pub struct RealEnv {
     real: RealTask,
     seed: u64,
     scene: PathBuf,
+    model: Arc<MjModel>,
     data: MjData<Arc<MjModel>>,
     arm_qpos: [usize; ARM],
     arm_dof: [usize; ARM],
@@ -65,6 +66,8 @@ pub struct RealEnv {
     substeps: usize,
     step: u32,
     full_m: Vec<f64>,
+    /// Scratch state for [`RealEnv::goal_on_state`], made on first use.
+    probe: Option<MjData<Arc<MjModel>>>,
 }
 
 impl RealEnv {
@@ -153,7 +156,8 @@ impl RealEnv {
             task: task.clone(),
             seed,
             scene,
-            data: MjData::new(model),
+            data: MjData::new(model.clone()),
+            model,
             arm_qpos,
             arm_dof,
             arm_actuators,
@@ -172,6 +176,7 @@ impl RealEnv {
             substeps,
             step: 0,
             full_m: vec![0.0; nv * nv],
+            probe: None,
             real,
         })
     }
@@ -215,6 +220,25 @@ impl RealEnv {
     /// [`RealEnv::reset`] without the settle steps (the parity check replays them as actions).
     pub fn reset_without_settling(&mut self, index: usize) -> Result<(), RealEnvError> {
         let (time, qpos, qvel) = self.real.init_state(index)?;
+        let (qpos, qvel) = (qpos.to_vec(), qvel.to_vec());
+        self.reset_to_state(time, &qpos, &qvel)
+    }
+
+    /// Resets to a given state (time, qpos, qvel), as `env.set_init_state` would, without the
+    /// settle steps; the lengths must be the model's.
+    pub fn reset_to_state(&mut self, time: f64, qpos: &[f64], qvel: &[f64]) -> Result<(), RealEnvError> {
+        if qpos.len() != self.real.nq || qvel.len() != self.real.nv {
+            return Err(RealEnvError::Missing {
+                path: self.scene.clone(),
+                message: format!(
+                    "a state of {} qpos and {} qvel, the model has {} and {}",
+                    qpos.len(),
+                    qvel.len(),
+                    self.real.nq,
+                    self.real.nv
+                ),
+            });
+        }
         self.data.reset();
         // SAFETY: `time` is a plain field of the data this struct owns.
         unsafe { self.data.ffi_mut().time = time };
@@ -292,6 +316,17 @@ impl RealEnv {
     /// LIBERO's `check_success` now.
     pub fn goal_reached(&self) -> bool {
         real::goal_holds(&self.goal, &View(&self.data))
+    }
+
+    /// LIBERO's `check_success` on another state (qpos, qvel) of this scene, its kinematics and
+    /// contacts computed afresh in a scratch copy; this world's own state is left as it is.
+    pub fn goal_on_state(&mut self, qpos: &[f64], qvel: &[f64]) -> bool {
+        let model = &self.model;
+        let probe = self.probe.get_or_insert_with(|| MjData::new(model.clone()));
+        probe.qpos_mut().copy_from_slice(qpos);
+        probe.qvel_mut().copy_from_slice(qvel);
+        probe.forward();
+        real::goal_holds(&self.goal, &View(probe))
     }
 
     /// The generalized positions.

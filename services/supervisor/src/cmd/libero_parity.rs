@@ -32,6 +32,10 @@ pub struct Args {
     /// The actions: `random:SEED` (seed offset by the init index) or `zero`.
     #[arg(long, default_value = "random:0")]
     pub actions: String,
+    /// Move the scene toward its goal before the first step (the reference does it with
+    /// LIBERO's own objects), so the goal checks are compared where they turn true.
+    #[arg(long)]
+    pub place_goal: bool,
     /// Policy steps after the 10 settle steps.
     #[arg(long, default_value_t = 100)]
     pub steps: u32,
@@ -73,9 +77,33 @@ pub fn parse_indices(text: &str) -> Result<Indices, String> {
 #[derive(Deserialize)]
 #[serde(untagged)]
 enum ReferenceLine {
-    Step { step: u32, action: [f64; 7], qpos: Vec<f64>, eef: [f64; 3], success: bool },
-    Footer { init: u32, steps: u32, steps_per_second: f64 },
-    Header { init: u32, nq: usize },
+    Step {
+        step: u32,
+        action: [f64; 7],
+        qpos: Vec<f64>,
+        qvel: Vec<f64>,
+        eef: [f64; 3],
+        success: bool,
+        success_on_state: bool,
+    },
+    Footer {
+        init: u32,
+        steps: u32,
+        steps_per_second: f64,
+    },
+    Header {
+        init: u32,
+        nq: usize,
+        start: Option<StartState>,
+    },
+}
+
+/// The state a `--place-goal` episode starts from.
+#[derive(Deserialize)]
+struct StartState {
+    time: f64,
+    qpos: Vec<f64>,
+    qvel: Vec<f64>,
 }
 
 /// What one episode's comparison found.
@@ -91,8 +119,10 @@ pub struct EpisodeParity {
     pub final_difference: StateDifference,
     /// Largest end-effector position difference (m).
     pub max_eef_diff: f64,
-    /// Steps on which the two `check_success` disagree.
+    /// Steps on which the two `check_success` disagree, each on its own trajectory.
     pub success_disagreements: u32,
+    /// Steps on which they disagree on the same state (LIBERO's, logged): the goal checks alone.
+    pub same_state_disagreements: u32,
     /// Steps on which LIBERO's `check_success` held.
     pub reference_successes: u32,
     pub rust_steps_per_second: f64,
@@ -117,6 +147,7 @@ pub fn run(args: &Args) -> Result<()> {
                 .arg(&script)
                 .args(["--suite", s.json_key(), "--task", &index.to_string(), "--seed", &args.seed.to_string()])
                 .args(["--inits", &inits, "--actions", &args.actions, "--steps", &args.steps.to_string()])
+                .args(args.place_goal.then_some("--place-goal"))
                 .env("LIBERO_CONFIG_PATH", home.join("config"))
                 .env("MUJOCO_GL", "egl")
                 .stdout(Stdio::piped())
@@ -131,11 +162,14 @@ pub fn run(args: &Args) -> Result<()> {
                     format!("reference line {}: {}", n + 1, line.chars().take(120).collect::<String>())
                 })?;
                 match parsed {
-                    ReferenceLine::Header { init, nq } => {
+                    ReferenceLine::Header { init, nq, start } => {
                         if nq != env.qpos().len() {
                             bail!("the reference has nq {nq}, the Rust scene {}", env.qpos().len());
                         }
-                        env.reset_without_settling(init as usize)?;
+                        match start {
+                            Some(s) => env.reset_to_state(s.time, &s.qpos, &s.qvel)?,
+                            None => env.reset_without_settling(init as usize)?,
+                        }
                         current = Some((
                             EpisodeParity {
                                 suite: s.name(),
@@ -146,6 +180,7 @@ pub fn run(args: &Args) -> Result<()> {
                                 final_difference: StateDifference::default(),
                                 max_eef_diff: 0.0,
                                 success_disagreements: 0,
+                                same_state_disagreements: 0,
                                 reference_successes: 0,
                                 rust_steps_per_second: 0.0,
                                 reference_steps_per_second: 0.0,
@@ -153,7 +188,7 @@ pub fn run(args: &Args) -> Result<()> {
                             0.0,
                         ));
                     }
-                    ReferenceLine::Step { step, action, qpos, eef, success } => {
+                    ReferenceLine::Step { step, action, qpos, qvel, eef, success, success_on_state } => {
                         let (row, rust_seconds) = current.as_mut().context("a step before any header")?;
                         let t0 = Instant::now();
                         env.apply_f64(&action);
@@ -169,6 +204,7 @@ pub fn run(args: &Args) -> Result<()> {
                         }
                         row.max_eef_diff = row.max_eef_diff.max(diff(&env.eef_pos(), &eef));
                         row.success_disagreements += u32::from(ours != success);
+                        row.same_state_disagreements += u32::from(env.goal_on_state(&qpos, &qvel) != success_on_state);
                         row.reference_successes += u32::from(success);
                         row.steps = step + 1;
                     }
@@ -181,7 +217,7 @@ pub fn run(args: &Args) -> Result<()> {
                         row.reference_steps_per_second = steps_per_second;
                         if !args.json {
                             println!(
-                                "{:<8} task {index} init {init:>2}: max arm {:.1e} rad, bodies {:.1e} m {:.1e} rad, joints {:.1e}, eef {:.1e} m; check_success disagrees on {}/{} steps ({} true in LIBERO); {:.0} steps/s against {:.0}",
+                                "{:<8} task {index} init {init:>2}: max arm {:.1e} rad, bodies {:.1e} m {:.1e} rad, joints {:.1e}, eef {:.1e} m; check_success disagrees on {}/{} steps ({} on LIBERO's states; {} true in LIBERO); {:.0} steps/s against {:.0}",
                                 s.name(),
                                 row.max_difference.arm,
                                 row.max_difference.body_position,
@@ -190,6 +226,7 @@ pub fn run(args: &Args) -> Result<()> {
                                 row.max_eef_diff,
                                 row.success_disagreements,
                                 row.steps,
+                                row.same_state_disagreements,
                                 row.reference_successes,
                                 row.rust_steps_per_second,
                                 row.reference_steps_per_second
@@ -213,7 +250,9 @@ pub fn run(args: &Args) -> Result<()> {
             .iter()
             .filter(|r| {
                 let d = r.max_difference;
-                d.arm.max(d.body_position).max(d.body_rotation).max(d.joints) > tol || r.success_disagreements > 0
+                d.arm.max(d.body_position).max(d.body_rotation).max(d.joints) > tol
+                    || r.success_disagreements > 0
+                    || r.same_state_disagreements > 0
             })
             .collect();
         if !over.is_empty() {
