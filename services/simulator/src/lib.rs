@@ -6,6 +6,7 @@ pub mod env;
 pub mod episode;
 pub mod osc;
 pub mod real_env;
+pub mod real_expert;
 pub mod render;
 pub mod service;
 pub mod world;

@@ -379,6 +379,95 @@ impl RealEnv {
         o
     }
 
+    /// The goal's checks, with the ids they read (privileged: for the expert).
+    pub fn goal_checks(&self) -> &[ResolvedCheck] {
+        &self.goal
+    }
+
+    /// A site's world position.
+    pub fn site_pos(&self, site: usize) -> [f64; 3] {
+        self.data.site_xpos()[site]
+    }
+
+    /// The world-frame bounding box (min, max corners) of a body's collision geoms (those that
+    /// collide: contype or conaffinity set), from each geom's own box; the body's position when
+    /// it has none.
+    pub fn body_box(&self, body: usize) -> ([f64; 3], [f64; 3]) {
+        let m = self.data.model();
+        let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+        for g in 0..m.ffi().ngeom as usize {
+            if m.geom_bodyid()[g] as usize != body || (m.geom_contype()[g] == 0 && m.geom_conaffinity()[g] == 0) {
+                continue;
+            }
+            let [cx, cy, cz, hx, hy, hz] = m.geom_aabb()[g];
+            let (p, r) = (self.data.geom_xpos()[g], self.data.geom_xmat()[g]);
+            for corner in 0..8 {
+                let local = [
+                    cx + if corner & 1 == 0 { -hx } else { hx },
+                    cy + if corner & 2 == 0 { -hy } else { hy },
+                    cz + if corner & 4 == 0 { -hz } else { hz },
+                ];
+                for k in 0..3 {
+                    let w = p[k] + r[3 * k] * local[0] + r[3 * k + 1] * local[1] + r[3 * k + 2] * local[2];
+                    lo[k] = lo[k].min(w);
+                    hi[k] = hi[k].max(w);
+                }
+            }
+        }
+        if lo[0].is_finite() {
+            (lo, hi)
+        } else {
+            let p = self.data.xpos()[body];
+            (p, p)
+        }
+    }
+
+    /// The direction (world xy, unit) along which the fingers close: from the left finger's body
+    /// to the right one's.
+    pub fn finger_axis(&self) -> [f64; 2] {
+        let m = self.data.model();
+        let body = |k: usize| {
+            let adr = self.gripper_qpos[k];
+            let j = (0..m.ffi().njnt as usize).find(|&j| m.jnt_qposadr()[j] as usize == adr).unwrap_or(0);
+            self.data.xpos()[m.jnt_bodyid()[j] as usize]
+        };
+        let (l, r) = (body(0), body(1));
+        let (dx, dy) = (r[0] - l[0], r[1] - l[1]);
+        let n = (dx * dx + dy * dy).sqrt().max(1e-9);
+        [dx / n, dy / n]
+    }
+
+    /// A body's half extents along its own x and y axes (its collision geoms' boxes), and those
+    /// axes in world xy: what a grasp lines the fingers up with.
+    pub fn body_footprint(&self, body: usize) -> ([f64; 2], [[f64; 2]; 2]) {
+        let m = self.data.model();
+        let (bp, br) = (self.data.xpos()[body], self.data.xmat()[body]);
+        let mut half = [0.0f64; 2];
+        for g in 0..m.ffi().ngeom as usize {
+            if m.geom_bodyid()[g] as usize != body || (m.geom_contype()[g] == 0 && m.geom_conaffinity()[g] == 0) {
+                continue;
+            }
+            let [cx, cy, cz, hx, hy, hz] = m.geom_aabb()[g];
+            let (p, r) = (self.data.geom_xpos()[g], self.data.geom_xmat()[g]);
+            for corner in 0..8 {
+                let local = [
+                    cx + if corner & 1 == 0 { -hx } else { hx },
+                    cy + if corner & 2 == 0 { -hy } else { hy },
+                    cz + if corner & 4 == 0 { -hz } else { hz },
+                ];
+                let w: [f64; 3] = std::array::from_fn(|k| {
+                    p[k] + r[3 * k] * local[0] + r[3 * k + 1] * local[1] + r[3 * k + 2] * local[2] - bp[k]
+                });
+                for (a, h) in half.iter_mut().enumerate() {
+                    // The body's axis a is column a of its orientation.
+                    let along = br[a] * w[0] + br[3 + a] * w[1] + br[6 + a] * w[2];
+                    *h = h.max(along.abs());
+                }
+            }
+        }
+        (half, [[br[0], br[3]], [br[1], br[4]]])
+    }
+
     /// The arm's joint positions (robosuite's `robot0_joint_pos`).
     pub fn arm_qpos(&self) -> [f64; ARM] {
         self.arm_qpos.map(|a| self.data.qpos()[a])

@@ -11,6 +11,7 @@ pub mod data;
 pub mod demo;
 pub mod down;
 pub mod fidelity;
+pub mod libero_expert;
 pub mod libero_parity;
 pub mod policy;
 pub mod render;

@@ -43,6 +43,8 @@ pub enum Action {
     /// The real LIBERO world against LIBERO itself (robosuite in the venv of
     /// scripts/setup-libero.sh): state differences, check_success agreement, steps per second.
     LiberoParity(super::libero_parity::Args),
+    /// The scripted real-world expert (privileged state) on LIBERO's init states: success per task.
+    LiberoExpert(super::libero_expert::Args),
     /// The scripted expert on every task of a suite, as a success table.
     Check {
         #[arg(long, default_value = "object")]
@@ -66,6 +68,7 @@ pub fn run(action: &Action) -> Result<()> {
         Action::Bench { suite, seed, json } => bench(suite, seed, json),
         Action::Check { suite, episodes, seed, json } => check(suite, episodes, seed, json),
         Action::LiberoParity(ref args) => super::libero_parity::run(args),
+        Action::LiberoExpert(ref args) => super::libero_expert::run(args),
     }
 }
 
