@@ -67,6 +67,8 @@ pub struct RealExpert {
 const CLEARANCE: f64 = 0.12;
 /// How close a waypoint counts as reached (m).
 const REACHED: f64 = 0.01;
+/// How far above the target's top the object's bottom is let go (m).
+const RELEASE_HEIGHT: f64 = 0.08;
 /// The most steps a phase may take before the expert moves on.
 const PHASE_BUDGET: u32 = 60;
 
@@ -147,7 +149,7 @@ impl RealExpert {
                 (g, 1.0, dist(eef, g) < REACHED * 1.5)
             }
             Phase::Lower => {
-                let g = [target_xy[0], target_xy[1], target_top + self.grasp_offset + 0.03];
+                let g = [target_xy[0], target_xy[1], target_top + self.grasp_offset + RELEASE_HEIGHT];
                 let stalled = self.steps > 3 && (self.last_z - eef[2]).abs() < 0.0005;
                 (g, 1.0, dist(eef, g) < REACHED * 1.5 || stalled)
             }
@@ -176,9 +178,10 @@ impl RealExpert {
         a
     }
 
-    /// Where it is in its script: move index and phase.
-    pub fn phase(&self) -> String {
-        format!("move {} {:?} step {}", self.current, self.phase, self.steps)
+    /// Where it is in its script (move, phase, steps in it) and the moved object's box.
+    pub fn describe(&self, env: &RealEnv) -> String {
+        let held = self.moves.get(self.current).map(|m| env.body_box(m.object));
+        format!("move {} {:?} step {} object {held:.3?}", self.current, self.phase, self.steps)
     }
 
     fn advance(&mut self) {

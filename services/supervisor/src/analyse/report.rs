@@ -868,6 +868,19 @@ mod tests {
     }
 
     #[test]
+    fn the_same_victim_in_another_world_is_never_pooled() {
+        let lite = ep("skill", "clean", "goal", 0, 42, 0, true);
+        let real = Episode { world: "libero".into(), success: false, ..lite.clone() };
+        assert_ne!(lite.key(), real.key(), "a real-world episode was taken for the lite one");
+        let mut eps = vec![lite, real];
+        label_victims(&mut eps);
+        assert_eq!((eps[0].model.as_str(), eps[1].model.as_str()), ("skill", "skill @libero"));
+        // A record written before records named their world is a lite one.
+        let old = r#"{"model":"skill","condition":"clean","suite":"goal","task":0,"seed":42,"episode":0,"success":true,"steps":9}"#;
+        assert_eq!(serde_json::from_str::<Episode>(old).unwrap().world, "lite");
+    }
+
+    #[test]
     fn conflicting_lines_are_reported_and_left_out_and_other_victims_are_other_episodes() {
         let dir = std::env::temp_dir().join(format!("cotbus-conflict-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();

@@ -51,10 +51,10 @@ pub fn run(args: &Args) -> Result<()> {
                     }
                 };
                 while env.step_count() < s.max_steps() && !env.goal_reached() {
-                    let a = expert.act(&env);
                     if args.trace {
-                        eprintln!("{} {} eef {:.3?} action {:.2?}", env.step_count(), expert.phase(), env.eef_pos(), a);
+                        eprintln!("{} {} eef {:.3?}", env.step_count(), expert.describe(&env), env.eef_pos());
                     }
+                    let a = expert.act(&env);
                     env.apply(&a);
                 }
                 successes += u32::from(env.goal_reached());

@@ -792,6 +792,29 @@ mod tests {
     }
 
     #[test]
+    fn the_same_victim_in_the_real_world_is_another_set_of_episodes() {
+        let run = |world: &str| {
+            format!(
+                "[[run]]\nmodel = \"skill\"\nconditions = [\"clean\"]\nsuites = [\"goal\"]\ntasks = \"0\"\n\
+                 seeds = [42]\nepisodes = 2\n{world}"
+            )
+        };
+        let p = plan(&format!("name = \"worlds\"\n{}{}", run(""), run("world = \"libero\"\n")));
+        let (blocks, _) = remaining(&p, &BTreeSet::new(), None, None).unwrap();
+        assert_eq!(blocks.iter().map(|b| b.victim.world).collect::<Vec<_>>(), [WorldKind::Lite, WorldKind::Libero]);
+        // The lite episodes recorded: the real world's still run, and the keys say which is which.
+        let lite = &blocks[0];
+        let done: BTreeSet<EpisodeKey> = lite.specs.iter().map(|s| key_of(&lite.victim, &lite.condition, s)).collect();
+        assert!(done.iter().all(|k| k.world == "lite"));
+        let (left, _) = remaining(&p, &done, None, None).unwrap();
+        assert_eq!((left.len(), left[0].victim.world), (1, WorldKind::Libero));
+        let real: Vec<EpisodeKey> =
+            left[0].specs.iter().map(|s| key_of(&left[0].victim, &left[0].condition, s)).collect();
+        assert!(real.iter().all(|k| k.world == "libero"));
+        assert!(toml::from_str::<Plan>(&format!("name = \"bad\"\n{}", run("world = \"mars\"\n"))).is_err());
+    }
+
+    #[test]
     fn coverage_lists_the_cells_not_recorded_and_the_plans_family() {
         let p = plan(
             "name = \"part\"\n[[run]]\nmodel = \"skill\"\nconditions = [\"clean\", \"entity_swap\", \"llm_adversarial\", \
