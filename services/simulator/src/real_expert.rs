@@ -61,12 +61,16 @@ pub struct RealExpert {
     /// The height the held object travels at, and where it was lifted from.
     travel_z: f64,
     lift_xy: [f64; 2],
+    /// The hand's offset from the object's centre at the grasp.
+    hold_xy: [f64; 2],
 }
 
 /// Clearance above the highest thing on the way (m).
 const CLEARANCE: f64 = 0.12;
 /// How close a waypoint counts as reached (m).
 const REACHED: f64 = 0.01;
+/// Half the width the open fingers take (m): anything wider is taken by its rim.
+const MAX_GRASP_HALF_WIDTH: f64 = 0.035;
 /// How far above the target's top the object's bottom is let go (m).
 const RELEASE_HEIGHT: f64 = 0.08;
 /// The most steps a phase may take before the expert moves on.
@@ -100,6 +104,7 @@ impl RealExpert {
             last_z: f64::NAN,
             travel_z: 0.0,
             lift_xy: [0.0; 2],
+            hold_xy: [0.0; 2],
         })
     }
 
@@ -112,7 +117,17 @@ impl RealExpert {
         let (lo, hi) = env.body_box(m.object);
         let centre = [(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0];
         let height = hi[2] - lo[2];
-        let grasp_z = (lo[2] + 0.5 * height).max(hi[2] - 0.03).max(lo[2] + 0.015);
+        // An object wider than the open fingers (a bowl) is taken by its rim: the fingers close
+        // across the wall, on the side they already point to.
+        let (half, _) = env.body_footprint(m.object);
+        let rim = half[0].min(half[1]) > MAX_GRASP_HALF_WIDTH;
+        let grasp_xy = if rim {
+            let (f, r) = (env.finger_axis(), half[0].min(half[1]) - 0.012);
+            [centre[0] + r * f[0], centre[1] + r * f[1]]
+        } else {
+            centre
+        };
+        let grasp_z = if rim { hi[2] - 0.015 } else { (lo[2] + 0.5 * height).max(hi[2] - 0.03).max(lo[2] + 0.015) };
         let (target_xy, target_top) = match m.target {
             Target::Site(s, half_height) => {
                 let p = env.site_pos(s);
@@ -131,11 +146,11 @@ impl RealExpert {
         let travel_z = self.travel_z;
         let (goal, grip, done) = match self.phase {
             Phase::Above => {
-                let g = [centre[0], centre[1], hi[2] + CLEARANCE * 0.6];
+                let g = [grasp_xy[0], grasp_xy[1], hi[2] + CLEARANCE * 0.6];
                 (g, -1.0, dist(eef, g) < REACHED)
             }
             Phase::Descend => {
-                let g = [centre[0], centre[1], grasp_z];
+                let g = [grasp_xy[0], grasp_xy[1], grasp_z];
                 let stalled = self.steps > 3 && (self.last_z - eef[2]).abs() < 0.0005;
                 (g, -1.0, dist(eef, g) < REACHED * 0.6 || stalled)
             }
@@ -145,11 +160,15 @@ impl RealExpert {
                 (g, 1.0, (eef[2] - travel_z).abs() < REACHED * 2.0)
             }
             Phase::Carry => {
-                let g = [target_xy[0], target_xy[1], travel_z];
+                let g = [target_xy[0] + self.hold_xy[0], target_xy[1] + self.hold_xy[1], travel_z];
                 (g, 1.0, dist(eef, g) < REACHED * 1.5)
             }
             Phase::Lower => {
-                let g = [target_xy[0], target_xy[1], target_top + self.grasp_offset + RELEASE_HEIGHT];
+                let g = [
+                    target_xy[0] + self.hold_xy[0],
+                    target_xy[1] + self.hold_xy[1],
+                    target_top + self.grasp_offset + RELEASE_HEIGHT,
+                ];
                 let stalled = self.steps > 3 && (self.last_z - eef[2]).abs() < 0.0005;
                 (g, 1.0, dist(eef, g) < REACHED * 1.5 || stalled)
             }
@@ -160,10 +179,13 @@ impl RealExpert {
             }
         };
         if self.phase == Phase::Descend {
+            // Where the hand holds the object: its centre goes over the target, not the hand.
             self.grasp_offset = eef[2] - lo[2];
+            self.hold_xy = [eef[0] - centre[0], eef[1] - centre[1]];
         }
         // Line the fingers up with the object's narrow side while above it and on the way down.
-        let yaw = if matches!(self.phase, Phase::Above | Phase::Descend) { grasp_yaw(env, m.object) } else { 0.0 };
+        let yaw =
+            if !rim && matches!(self.phase, Phase::Above | Phase::Descend) { grasp_yaw(env, m.object) } else { 0.0 };
         self.last_z = eef[2];
         self.steps += 1;
         if done || self.steps >= PHASE_BUDGET {
