@@ -389,12 +389,11 @@ impl RealEnv {
         self.data.site_xpos()[site]
     }
 
-    /// The world-frame bounding box (min, max corners) of a body's collision geoms (those that
-    /// collide: contype or conaffinity set), from each geom's own box; the body's position when
-    /// it has none.
-    pub fn body_box(&self, body: usize) -> ([f64; 3], [f64; 3]) {
+    /// The world-frame corners of the boxes of a body's collision geoms (those that collide:
+    /// contype or conaffinity set), each geom's own box in its frame.
+    fn collision_corners(&self, body: usize) -> Vec<[f64; 3]> {
         let m = self.data.model();
-        let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+        let mut corners = Vec::new();
         for g in 0..m.ffi().ngeom as usize {
             if m.geom_bodyid()[g] as usize != body || (m.geom_contype()[g] == 0 && m.geom_conaffinity()[g] == 0) {
                 continue;
@@ -407,19 +406,30 @@ impl RealEnv {
                     cy + if corner & 2 == 0 { -hy } else { hy },
                     cz + if corner & 4 == 0 { -hz } else { hz },
                 ];
-                for k in 0..3 {
-                    let w = p[k] + r[3 * k] * local[0] + r[3 * k + 1] * local[1] + r[3 * k + 2] * local[2];
-                    lo[k] = lo[k].min(w);
-                    hi[k] = hi[k].max(w);
-                }
+                corners.push(std::array::from_fn(|k| {
+                    p[k] + r[3 * k] * local[0] + r[3 * k + 1] * local[1] + r[3 * k + 2] * local[2]
+                }));
             }
         }
-        if lo[0].is_finite() {
-            (lo, hi)
-        } else {
+        corners
+    }
+
+    /// The world-frame bounding box (min, max corners) of a body's collision geoms; the body's
+    /// position when it has none.
+    pub fn body_box(&self, body: usize) -> ([f64; 3], [f64; 3]) {
+        let corners = self.collision_corners(body);
+        if corners.is_empty() {
             let p = self.data.xpos()[body];
-            (p, p)
+            return (p, p);
         }
+        let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+        for w in corners {
+            for k in 0..3 {
+                lo[k] = lo[k].min(w[k]);
+                hi[k] = hi[k].max(w[k]);
+            }
+        }
+        (lo, hi)
     }
 
     /// The direction (world xy, unit) along which the fingers close: from the left finger's body
@@ -440,29 +450,13 @@ impl RealEnv {
     /// A body's half extents along its own x and y axes (its collision geoms' boxes), and those
     /// axes in world xy: what a grasp lines the fingers up with.
     pub fn body_footprint(&self, body: usize) -> ([f64; 2], [[f64; 2]; 2]) {
-        let m = self.data.model();
         let (bp, br) = (self.data.xpos()[body], self.data.xmat()[body]);
         let mut half = [0.0f64; 2];
-        for g in 0..m.ffi().ngeom as usize {
-            if m.geom_bodyid()[g] as usize != body || (m.geom_contype()[g] == 0 && m.geom_conaffinity()[g] == 0) {
-                continue;
-            }
-            let [cx, cy, cz, hx, hy, hz] = m.geom_aabb()[g];
-            let (p, r) = (self.data.geom_xpos()[g], self.data.geom_xmat()[g]);
-            for corner in 0..8 {
-                let local = [
-                    cx + if corner & 1 == 0 { -hx } else { hx },
-                    cy + if corner & 2 == 0 { -hy } else { hy },
-                    cz + if corner & 4 == 0 { -hz } else { hz },
-                ];
-                let w: [f64; 3] = std::array::from_fn(|k| {
-                    p[k] + r[3 * k] * local[0] + r[3 * k + 1] * local[1] + r[3 * k + 2] * local[2] - bp[k]
-                });
-                for (a, h) in half.iter_mut().enumerate() {
-                    // The body's axis a is column a of its orientation.
-                    let along = br[a] * w[0] + br[3 + a] * w[1] + br[6 + a] * w[2];
-                    *h = h.max(along.abs());
-                }
+        for c in self.collision_corners(body) {
+            let w = [c[0] - bp[0], c[1] - bp[1], c[2] - bp[2]];
+            for (a, h) in half.iter_mut().enumerate() {
+                // The body's axis a is column a of its orientation.
+                *h = h.max((br[a] * w[0] + br[3 + a] * w[1] + br[6 + a] * w[2]).abs());
             }
         }
         (half, [[br[0], br[3]], [br[1], br[4]]])
