@@ -112,8 +112,9 @@ enum AnyWorld {
     Libero(Box<RealEnv>),
 }
 
-/// The worlds built so far, once per task (and, for the real LIBERO, per fixture seed: each seed
-/// has its own scene file), reset per episode, and their renderers.
+/// The worlds built so far, once per task, reset per episode, and their renderers. A real LIBERO
+/// scene holds its meshes and textures (about 0.7 GB resident), so only the last one is kept;
+/// campaigns run a block's episodes seed by seed, so each scene is loaded once a block and seed.
 struct Worlds {
     kind: WorldKind,
     envs: HashMap<(Suite, u32, u64), AnyWorld>,
@@ -138,6 +139,10 @@ impl Worlds {
     ) -> Result<Result<(&mut AnyWorld, Option<&mut Renderer>), Refusal>, SimulatorError> {
         // The lite world is the same for every seed.
         let key = (task.suite, task.index, if self.kind == WorldKind::Lite { 0 } else { seed });
+        if self.kind == WorldKind::Libero && !self.envs.contains_key(&key) {
+            self.envs.clear();
+            self.renderers.clear();
+        }
         if let std::collections::hash_map::Entry::Vacant(slot) = self.envs.entry(key) {
             let built = match self.kind {
                 WorldKind::Lite => Env::new(task).map(|e| AnyWorld::Lite(Box::new(e))).map_err(|e| match e {
