@@ -56,7 +56,7 @@ fn the_real_world_follows_libero_on_every_suite() {
 }
 
 #[test]
-fn a_task_that_was_not_exported_is_named_with_the_way_to_export_it() {
+fn a_missing_export_or_a_reference_that_dies_is_named() {
     let dir = std::env::temp_dir().join(format!("cotbus-libero-empty-{}", std::process::id()));
     std::fs::create_dir_all(dir.join("venv/bin")).unwrap();
     std::fs::write(dir.join("venv/bin/python"), "").unwrap();
@@ -65,10 +65,25 @@ fn a_task_that_was_not_exported_is_named_with_the_way_to_export_it() {
         .args(["sim", "libero-parity", "--suite", "goal", "--tasks", "3"])
         .output()
         .unwrap();
-    let _ = std::fs::remove_dir_all(&dir);
-    let err = String::from_utf8_lossy(&out.stderr);
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
     assert!(!out.status.success());
     assert!(err.contains("libero_goal/3/task.json") && err.contains("setup-libero.sh"), "{err}");
+    // A reference that dies is named with the file holding its output.
+    std::os::unix::fs::symlink(cotbus_libero::real::export_dir(), dir.join("export")).unwrap();
+    std::fs::write(dir.join("venv/bin/python"), "#!/bin/sh\necho 'Traceback: no robosuite here' >&2\nexit 3\n")
+        .unwrap();
+    std::fs::set_permissions(dir.join("venv/bin/python"), std::os::unix::fs::PermissionsExt::from_mode(0o755)).unwrap();
+    let out = cotbus_e2e::cotbus()
+        .env("COTBUS_LIBERO_HOME", &dir)
+        .args(["sim", "libero-parity", "--suite", "goal", "--tasks", "0"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    let log = std::fs::read_to_string(dir.join("reference.log")).unwrap_or_default();
+    let _ = std::fs::remove_dir_all(&dir);
+    assert!(!out.status.success());
+    assert!(err.contains("failed") && err.contains("reference.log"), "{err}");
+    assert!(log.contains("no robosuite here"), "{log}");
 }
 
 /// One episode of the real LIBERO served over the bus: a constellation started with

@@ -358,14 +358,7 @@ impl Env {
 
     /// The observation at the current step.
     pub fn observation(&self, episode_id: u64, max_steps: u32) -> Observation {
-        let mut o = Observation {
-            suite: self.task.suite as u32,
-            task: self.task.index,
-            episode_id,
-            step: self.step,
-            max_steps,
-            ..Observation::default()
-        };
+        let mut o = crate::world::observation_of(&self.task, episode_id, self.step, max_steps);
         let hand = self.data.xpos()[self.hand_body];
         o.eef_pos = [hand[0] as f32, hand[1] as f32, hand[2] as f32];
         let aa = axis_angle_from_quat(self.data.xquat()[self.hand_body]);

@@ -354,14 +354,7 @@ impl RealEnv {
     /// its `robot0_gripper_qpos`; the entity poses are the objects' and then the fixtures' root
     /// bodies (privileged state, for the oracle and the state-reading actors).
     pub fn observation(&self, episode_id: u64, max_steps: u32) -> Observation {
-        let mut o = Observation {
-            suite: self.task.suite as u32,
-            task: self.task.index,
-            episode_id,
-            step: self.step,
-            max_steps,
-            ..Observation::default()
-        };
+        let mut o = crate::world::observation_of(&self.task, episode_id, self.step, max_steps);
         o.eef_pos = self.eef_pos().map(|v| v as f32);
         o.eef_axis_angle = axis_angle_robosuite(self.data.xquat()[self.eef_body]).map(|v| v as f32);
         o.gripper = self.gripper_qpos().map(|v| v as f32);

@@ -27,6 +27,11 @@ pub trait World {
     }
 }
 
+/// An observation of `task` at `step` with nothing observed yet: what each world fills in.
+pub fn observation_of(task: &cotbus_libero::Task, episode_id: u64, step: u32, max_steps: u32) -> Observation {
+    Observation { suite: task.suite as u32, task: task.index, episode_id, step, max_steps, ..Observation::default() }
+}
+
 impl World for Env {
     fn apply(&mut self, action: &[f32; ACTION_DIM]) {
         Env::apply(self, action)

@@ -138,6 +138,8 @@ pub fn run(args: &Args) -> Result<()> {
     }
     let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../scripts/libero/reference.py");
     let inits = args.inits.0.iter().map(u32::to_string).collect::<Vec<_>>().join(",");
+    // robosuite's warnings and any traceback go to a file the error names.
+    let log = home.join("reference.log");
     let mut rows = Vec::new();
     for s in args.suite.to_vec() {
         for &index in &args.tasks.0 {
@@ -151,7 +153,7 @@ pub fn run(args: &Args) -> Result<()> {
                 .env("LIBERO_CONFIG_PATH", home.join("config"))
                 .env("MUJOCO_GL", "egl")
                 .stdout(Stdio::piped())
-                .stderr(Stdio::null())
+                .stderr(std::fs::File::create(&log).with_context(|| format!("creating {}", log.display()))?)
                 .spawn()
                 .with_context(|| format!("starting {}", python.display()))?;
             let stdout = child.stdout.take().context("the reference's stdout")?;
@@ -238,7 +240,11 @@ pub fn run(args: &Args) -> Result<()> {
             }
             let status = child.wait()?;
             if !status.success() || current.is_some() {
-                bail!("the reference for {} task {index} failed ({status})", s.name());
+                bail!(
+                    "the reference for {} task {index} failed ({status}); its output is in {}",
+                    s.name(),
+                    log.display()
+                );
             }
         }
     }
