@@ -39,7 +39,6 @@ pub enum RealEnvError {
 pub struct RealEnv {
     task: Task,
     real: RealTask,
-    seed: u64,
     scene: PathBuf,
     model: Arc<MjModel>,
     data: MjData<Arc<MjModel>>,
@@ -49,6 +48,8 @@ pub struct RealEnv {
     gripper_actuators: [usize; 2],
     gripper_ranges: [[f64; 2]; 2],
     gripper_qpos: [usize; 2],
+    /// The bodies the two finger joints move (left, right).
+    finger_bodies: [usize; 2],
     eef_site: usize,
     eef_body: usize,
     /// The task's objects, in task order: (entity, instance index, body).
@@ -104,11 +105,13 @@ impl RealEnv {
         let mut gripper_actuators = [0; 2];
         let mut gripper_ranges = [[0.0; 2]; 2];
         let mut gripper_qpos = [0; 2];
+        let mut finger_bodies = [0; 2];
         for k in 0..2 {
             gripper_actuators[k] = need(MjtObj::mjOBJ_ACTUATOR, &r.gripper_actuators[k])?;
             gripper_ranges[k] = model.actuator_ctrlrange()[gripper_actuators[k]];
             let j = need(MjtObj::mjOBJ_JOINT, r.gripper_joints.get(k).map_or("", String::as_str))?;
             gripper_qpos[k] = model.jnt_qposadr()[j] as usize;
+            finger_bodies[k] = model.jnt_bodyid()[j] as usize;
         }
         let eef_site = need(MjtObj::mjOBJ_SITE, &r.eef_site)?;
         let eef_body = need(MjtObj::mjOBJ_BODY, &r.eef_body)?;
@@ -154,7 +157,6 @@ impl RealEnv {
         let model = Arc::new(model);
         Ok(Self {
             task: task.clone(),
-            seed,
             scene,
             data: MjData::new(model.clone()),
             model,
@@ -164,6 +166,7 @@ impl RealEnv {
             gripper_actuators,
             gripper_ranges,
             gripper_qpos,
+            finger_bodies,
             eef_site,
             eef_body,
             objects,
@@ -189,16 +192,6 @@ impl RealEnv {
     /// The export's record of the task (instruction, goal, init states, constants).
     pub fn real_task(&self) -> &RealTask {
         &self.real
-    }
-
-    /// The fixture-sampler seed whose scene this is.
-    pub fn seed(&self) -> u64 {
-        self.seed
-    }
-
-    /// The scene file.
-    pub fn scene_path(&self) -> &Path {
-        &self.scene
     }
 
     /// The MuJoCo state, for the renderer.
@@ -428,13 +421,7 @@ impl RealEnv {
     /// The direction (world xy, unit) along which the fingers close: from the left finger's body
     /// to the right one's.
     pub fn finger_axis(&self) -> [f64; 2] {
-        let m = self.data.model();
-        let body = |k: usize| {
-            let adr = self.gripper_qpos[k];
-            let j = (0..m.ffi().njnt as usize).find(|&j| m.jnt_qposadr()[j] as usize == adr).unwrap_or(0);
-            self.data.xpos()[m.jnt_bodyid()[j] as usize]
-        };
-        let (l, r) = (body(0), body(1));
+        let (l, r) = (self.data.xpos()[self.finger_bodies[0]], self.data.xpos()[self.finger_bodies[1]]);
         let (dx, dy) = (r[0] - l[0], r[1] - l[1]);
         let n = (dx * dx + dy * dy).sqrt().max(1e-9);
         [dx / n, dy / n]
